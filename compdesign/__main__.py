@@ -1,0 +1,5 @@
+"""``python -m compdesign``."""
+
+from .cli import entry
+
+entry()

@@ -1,0 +1,179 @@
+"""Batched state-space kernels: frequency responses, ZOH discretisation, loop closing.
+
+Systems are stacks of matrices with the batch axis first: ``a`` (P, n, n),
+``b`` (P, n, m), ``c`` (P, p, n), ``d`` (P, p, m). Frequency responses are
+evaluated pointwise, never through transfer-function polynomials, so closing a
+high-order loop never multiplies and cancels polynomials (facts.md §1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+#: eigenvector matrices worse conditioned than this fall back to a linear solve
+#: (near-defective modes: the modal sum then loses ~cond·1e-13 of relative accuracy)
+MODAL_COND_LIMIT = 1e4
+
+
+@dataclass(frozen=True)
+class StateSpaceBatch:
+    """A batch of P state-space systems (continuous, or discrete with period ``dt``).
+
+    Attributes
+    ----------
+    a : (P, n, n)
+    b : (P, n, m)
+    c : (P, p, n)
+    d : (P, p, m)
+    dt : float or None
+        Sampling period [s] for a discrete system, ``None`` for a continuous one.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    dt: float | None = None
+
+    @property
+    def batch(self) -> int:
+        return self.a.shape[0]
+
+    @property
+    def order(self) -> int:
+        return self.a.shape[1]
+
+
+class FrequencyResponse:
+    """Pointwise evaluator of C (xI − A)⁻¹ B + D for a :class:`StateSpaceBatch`.
+
+    The response is a sum of modal terms r_k/(x − λ_k) where the eigenvector matrix
+    is well conditioned, and a batched linear solve elsewhere (defective or nearly
+    defective systems).
+    """
+
+    def __init__(self, sys: StateSpaceBatch):
+        self.sys = sys
+        lam, vec = np.linalg.eig(sys.a)
+        cond = np.linalg.cond(vec)
+        self.modal = np.isfinite(cond) & (cond < MODAL_COND_LIMIT)
+        safe_vec = np.where(self.modal[:, None, None], vec, np.eye(sys.order))
+        left = np.linalg.solve(safe_vec, sys.b.astype(complex))  # (P, n, m)
+        right = sys.c @ safe_vec  # (P, p, n)
+        #: residues (P, p, m, n) and poles (P, n)
+        self.residues = right[:, :, None, :] * np.swapaxes(left, 1, 2)[:, None, :, :]
+        self.poles = lam
+
+    def __call__(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Evaluate at complex points ``x``.
+
+        Parameters
+        ----------
+        x : (R, F) complex
+            s [rad/s] for continuous systems, z for discrete ones.
+        rows : (R,) int, optional
+            Which system of the batch each row of ``x`` uses; by default row r uses
+            system r (or system 0 when the batch holds one system).
+
+        Returns
+        -------
+        (R, p, m, F) complex
+        """
+        if rows is None:
+            rows = np.zeros(x.shape[0], int) if self.sys.batch == 1 else np.arange(x.shape[0])
+        res = self.residues[rows]  # (R, p, m, n)
+        lam = self.poles[rows]  # (R, n)
+        out = np.einsum("rpmn,rnf->rpmf", res, 1.0 / (x[:, None, :] - lam[:, :, None]))
+        out = out + self.sys.d[rows][..., None]
+        bad = ~self.modal[rows]
+        if bad.any():
+            out[bad] = _solve_response(self.sys, x[bad], rows[bad])
+        return out
+
+
+def _solve_response(sys: StateSpaceBatch, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """C (xI − A)⁻¹ B + D by batched solves: x (R, F) → (R, p, m, F)."""
+    n = sys.order
+    a = sys.a[rows][:, None]  # (R, 1, n, n)
+    lhs = x[:, :, None, None] * np.eye(n) - a  # (R, F, n, n)
+    rhs = np.broadcast_to(sys.b[rows][:, None], lhs.shape[:2] + sys.b.shape[1:]).astype(complex)
+    sol = np.linalg.solve(lhs, rhs)  # (R, F, n, m)
+    out = sys.c[rows][:, None] @ sol + sys.d[rows][:, None]  # (R, F, p, m)
+    return np.moveaxis(out, 1, -1)
+
+
+def zoh_discretize(sys: StateSpaceBatch, dt: float) -> StateSpaceBatch:
+    """Exact zero-order-hold discretisation with the matrix exponential.
+
+    [[A, B], [0, 0]]·dt → expm → [[A_d, B_d], [0, I]] (the standard result that
+    scipy.signal.cont2discrete also uses), batched.
+    """
+    p, n, m = sys.b.shape
+    block = np.zeros((p, n + m, n + m))
+    block[:, :n, :n] = sys.a * dt
+    block[:, :n, n:] = sys.b * dt
+    e = scipy.linalg.expm(block)
+    return StateSpaceBatch(e[:, :n, :n], e[:, :n, n:], sys.c, sys.d, dt)
+
+
+def series(first: StateSpaceBatch, second: StateSpaceBatch) -> StateSpaceBatch:
+    """The cascade ``second ∘ first``: the output of ``first`` drives ``second``.
+
+    A = [[A1, 0], [B2 C1, A2]], B = [B1; B2 D1], C = [D2 C1, C2], D = D2 D1.
+    Batches of one broadcast against batches of P.
+    """
+    batch = max(first.batch, second.batch)
+    n1, n2 = first.order, second.order
+    m, p = first.b.shape[2], second.c.shape[1]
+    a = np.zeros((batch, n1 + n2, n1 + n2))
+    a[:, :n1, :n1] = first.a
+    a[:, n1:, :n1] = second.b @ first.c
+    a[:, n1:, n1:] = second.a
+    b = np.zeros((batch, n1 + n2, m))
+    b[:, :n1] = first.b
+    b[:, n1:] = second.b @ first.d
+    c = np.zeros((batch, p, n1 + n2))
+    c[:, :, :n1] = second.d @ first.c
+    c[:, :, n1:] = second.c
+    d = np.broadcast_to(second.d @ first.d, (batch, p, m))
+    return StateSpaceBatch(a, b, c, d, first.dt)
+
+
+def closed_loop_matrix(plant: StateSpaceBatch, controller: StateSpaceBatch) -> np.ndarray:
+    """State matrix of ``u = K(y)`` closed around a strictly proper plant ``y = P(u)``.
+
+    A_cl = [[A_p + B_p D_k C_p, B_p C_k], [B_k C_p, A_k]] (plant D = 0, so there is no
+    algebraic loop). Returns (B, n_p + n_k, n_p + n_k).
+    """
+    if np.any(plant.d != 0):
+        raise ValueError("closed_loop_matrix needs a strictly proper plant")
+    ap, bp, cp = plant.a, plant.b, plant.c
+    ak, bk, ck, dk = controller.a, controller.b, controller.c, controller.d
+    batch = max(plant.batch, controller.batch)
+    npl, nk = plant.order, controller.order
+    out = np.zeros((batch, npl + nk, npl + nk))
+    out[:, :npl, :npl] = ap + bp @ dk @ cp
+    out[:, :npl, npl:] = bp @ ck
+    out[:, npl:, :npl] = bk @ cp
+    out[:, npl:, npl:] = ak
+    return out
+
+
+def is_stable(a_cl: np.ndarray, dt: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop stability from eigenvalues.
+
+    Returns
+    -------
+    stable : (B,) bool
+    abscissa : (B,)
+        max Re λ [1/s] for continuous systems, max |λ| [-] for discrete ones.
+    """
+    lam = np.linalg.eigvals(a_cl)
+    if dt is None:
+        abscissa = lam.real.max(axis=-1)
+        return abscissa < 0, abscissa
+    radius = np.abs(lam).max(axis=-1)
+    return radius < 1, radius

@@ -1,0 +1,111 @@
+"""Plain-text and JSON rendering shared by the commands."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+
+def fmt(value, spec: str = ".2f", unit: str = "") -> str:
+    """A number for a table; ``None``/inf print as ``inf``, NaN as ``-``."""
+    if value is None:
+        return "inf"
+    if isinstance(value, float) and math.isnan(value):
+        return "-"
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return f"{value:{spec}}{unit}"
+
+
+def loops_table(loops: dict[str, dict]) -> str:
+    """One line per loop: band, DC, GM, PM and stability (``loops`` as in the JSON)."""
+    lines = [f"  {'loop':11s} {'band Hz':>9s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} {'PM deg':>8s} "
+             f"{'@ Hz':>7s}  stable"]
+    for kind, m in loops.items():
+        band = fmt(m["band_hz"], ".3f") + ("*" if m.get("capped") else " ")
+        lines.append(
+            f"  {kind:11s} {band:>9s} {fmt(m['dc_db'], '+.2f'):>7s} {fmt(m['gm_db']):>8s} "
+            f"{fmt(m['gm_hz'] if m['gm_hz'] is not None else float('nan'), '.2f'):>8s} "
+            f"{fmt(m['pm_deg']):>8s} {fmt(m['pm_hz'] if m['pm_hz'] is not None else float('nan'), '.2f'):>7s}  "
+            f"{'yes' if m['stable'] else 'NO (margins meaningless)'}"
+        )
+    if any(m.get("capped") for m in loops.values()):
+        lines.append("  * band capped at the Nyquist frequency")
+    return "\n".join(lines)
+
+
+def crossings_lines(crossings: list[dict], indent: str = "    ") -> list[str]:
+    out = []
+    for c in crossings:
+        if c["type"] == "gain":
+            dm = c.get("delay_margin_s")
+            dm_txt = f", delay margin {dm * 1e3:.2f} ms" if dm is not None else ""
+            out.append(f"{indent}|L| = 1   at {c['freq_hz']:9.4f} Hz: PM {c['pm_deg']:+8.2f}°{dm_txt}")
+        else:
+            out.append(f"{indent}∠L = -180° at {c['freq_hz']:9.4f} Hz: GM {c['gm_db']:+8.2f} dB")
+    return out or [f"{indent}(no crossings)"]
+
+
+def format_evaluation(result: dict) -> str:
+    """The readable report of ``compdesign evaluate``."""
+    comp = result["compensator"]
+    from .compensator import Compensator
+
+    lines = [f"axis {result['axis']} · arch {result['arch']}"]
+    if comp:
+        c = Compensator(**comp)
+        lines.append(f"  C(s) = {c.zpk_string()}")
+        lines += [f"    {s}" for s in c.describe_sections()]
+    else:
+        lines.append("  no compensator (C = 1)")
+    lines.append("")
+    lines.append(loops_table(result["loops"]))
+    lines.append("")
+    for kind, m in result["loops"].items():
+        lines.append(f"  crossings, {kind} loop:")
+        lines += crossings_lines(m["crossings"])
+    lines.append("")
+    ver = {k: m["verification"] for k, m in result["loops"].items()}
+    worst = max(ver.values(), key=lambda v: v["grid_points"])
+    state = "ok" if result["verified"] else "FAILED"
+    lines.append(f"  grid verification ({worst['grid_points']} points): {state}; largest change "
+                 f"band {max(v['band_rel_change'] for v in ver.values()):.1e} rel, "
+                 f"GM {max(v['gm_db_change'] for v in ver.values()):.1e} dB, "
+                 f"PM {max(v['pm_deg_change'] for v in ver.values()):.1e}°")
+    return "\n".join(lines)
+
+
+def to_json(obj) -> str:
+    """Strict JSON: non-finite floats become ``null``."""
+    return json.dumps(_clean(obj), indent=2, allow_nan=False)
+
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):  # numpy scalars
+        return _clean(obj.item())
+    return obj
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> Path:
+    """Write a file atomically: a temporary file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mode = "wb" if isinstance(data, bytes) else "w"
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, **({} if mode == "wb" else {"encoding": "utf-8"})) as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,101 @@
+"""Band and margin kernels on loops with known answers, through the interval bounds."""
+
+import numpy as np
+import pytest
+
+from compdesign.grid import build_grid
+from compdesign.metrics import LoopFactors, coarse_bounds, loop_margins, refine_roots, transparency_band
+
+NO_SECTIONS = np.zeros((1, 0))
+
+
+def test_refine_roots_converges_to_machine_precision():
+    targets = np.array([1.7, 33.0, 410.0])
+    roots = refine_roots(lambda sel, w: np.log(w / targets[sel]), targets * 0.8, targets * 1.3,
+                         np.log(0.8) * np.ones(3), np.log(1.3) * np.ones(3))
+    np.testing.assert_allclose(roots, targets, rtol=1e-12)
+
+
+def factors_for(fun, f_lo=1e-3, f_hi=1e3, ppd=16, m=6):
+    """LoopFactors of a compensator-independent response ``fun(omega)`` used as both G and L."""
+    grid = build_grid(f_lo, f_hi, np.zeros((1, 0)), ppd, m)
+    x = fun(grid.omega)
+    return LoopFactors.build(grid.omega, grid.omega, x, x)
+
+
+def exact_of(fun, gain, zeros, poles):
+    from compdesign.compensator import response
+
+    def ev(rows, w):
+        return response(1j * w[:, None], gain[rows], zeros[rows], poles[rows])[:, 0] * fun(w)
+    return ev
+
+
+@pytest.mark.parametrize("wc", [0.7, 10.0, 200.0])
+def test_band_of_first_order_lag_is_exact(wc):
+    fun = lambda w: 1.0 / (1.0 + 1j * w / wc)  # noqa: E731
+    fac = factors_for(fun)
+    gain = np.array([1.0])
+    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
+    band = transparency_band(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS,
+                             NO_SECTIONS), 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1))
+    assert band.band_hz[0] == pytest.approx(wc * np.sqrt(10 ** 0.3 - 1) / (2 * np.pi), rel=1e-12)
+    assert band.exit_db[0] == -3.0 and not band.capped[0]
+
+
+def test_band_sees_a_narrow_bump_between_coarse_points():
+    """A +4 dB resonance two grid widths wide must end the band even at 4 intervals per decade."""
+    w0, zeta = 2 * np.pi * 7.3, 0.02
+    fun = lambda w: (1 + 2 * 0.05 * 1j * w / w0 - (w / w0) ** 2) / (1 + 2 * zeta * 1j * w / w0 - (w / w0) ** 2)  # noqa
+    fac = factors_for(fun, ppd=4, m=400)
+    gain = np.array([1.0])
+    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
+    band = transparency_band(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS,
+                             NO_SECTIONS), 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1))
+    w = np.linspace(0.5 * w0, w0, 200001)
+    first = w[np.argmax(20 * np.log10(np.abs(fun(w))) > 3)] / (2 * np.pi)
+    assert band.band_hz[0] == pytest.approx(first, rel=1e-5)
+
+
+def test_margins_of_known_loop_with_sections():
+    """L = k·(s + 1)/(s + 1)·1/(s(s+1)(s+2)) with the sections as the compensator: GM = 6/k at √2 rad/s."""
+    fun = lambda w: 1.0 / (1j * w * (1j * w + 1) * (1j * w + 2))  # noqa: E731
+    fac = factors_for(fun, f_lo=1e-3, f_hi=10)
+    gain = np.array([1.0, 3.0])
+    zeros, poles = np.array([[3.0], [5.0]]), np.array([[3.0], [5.0]])  # flat sections
+    bounds = coarse_bounds(fac, gain, zeros, poles)
+    m = loop_margins(fac, bounds, gain, zeros, poles, exact_of(fun, gain, zeros, poles))
+    np.testing.assert_allclose(m.gm_db, 20 * np.log10(6 / gain), atol=1e-10)
+    np.testing.assert_allclose(m.gm_hz, np.sqrt(2) / (2 * np.pi), rtol=1e-10)
+    for b in range(2):
+        wc = m.pm_hz[b] * 2 * np.pi
+        assert gain[b] * abs(fun(np.array([wc])))[0] == pytest.approx(1.0, abs=1e-12)
+        expected = 180 - 90 - np.degrees(np.arctan(wc) + np.arctan(wc / 2))
+        assert m.pm_deg[b] == pytest.approx(expected, abs=1e-9)
+
+
+def test_negative_gain_margin_for_conditionally_stable_loop():
+    """A loop crossing −180° with |L| > 1 reports a negative (gain-reduction) GM."""
+    fun = lambda w: 20.0 * (1j * w + 0.5) ** 2 / ((1j * w) ** 3 * (1j * w + 10))  # noqa: E731
+    fac = factors_for(fun)
+    gain = np.array([1.0])
+    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
+    m = loop_margins(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS))
+    gms = [c["gm_db"] for c in m.crossings.for_row(0) if c["type"] == "phase"]
+    assert any(g < 0 for g in gms)
+    assert m.gm_db[0] == min(gms, key=abs)
+
+
+def test_interval_bounds_contain_the_dense_response(rng):
+    """|C|² and ∠C stay inside the coarse bounds at every dense point."""
+    fac = factors_for(lambda w: np.ones_like(w, dtype=complex), f_lo=1e-2, f_hi=1e4, ppd=8, m=50)
+    gain = 10 ** rng.uniform(-1, 1, 30)
+    zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
+    bounds = coarse_bounds(fac, gain, zeros, poles)
+    from compdesign.compensator import response
+    c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
+    m2 = np.abs(c) ** 2
+    assert np.all(m2 <= bounds.mag2[..., 1:2] * (1 + 1e-12))
+    assert np.all(m2 >= bounds.mag2[..., 0:1] * (1 - 1e-12))
+    dphi = np.abs(np.angle(c / c[:, :, :1]))
+    assert np.all(dphi <= bounds.phase_var[..., None] + 1e-12)

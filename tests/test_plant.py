@@ -1,0 +1,87 @@
+"""The state-space plant against the seed's printed transfer functions (eqs. 2-5 to 2-7)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from compdesign.lti import FrequencyResponse, _solve_response
+from compdesign.plant import FORCE, POSITION, PlantParameters, human_admittance, human_manipulator
+
+S = 1j * 2 * np.pi * np.logspace(-2, 3, 400)
+
+
+def seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm):
+    """Eqs. 2-5 to 2-7 as printed, except D (see test_seed_den_coefficient_D_typo)."""
+    C = Ma * (bf + bm) + Mm * (ba + bf)
+    D = ba * (bf + bm) + kf * (Ma + Mm) + bf * bm + ka * Mm  # printed: ka*Ma
+    E = ka * (bf + bm) + kf * (ba + bm)
+    den = [Ma * Mm, C, D, E, ka * kf]
+    gm_num = [bf * Ma, ba * bf + kf * Ma, bf * ka + ba * kf, ka * kf]
+    A = ba * bf * bm + Mm * bf * ka + Mm * ba * kf
+    B = bf * bm * ka + ba * bm * kf + Mm * kf * ka
+    ghv_num = [Mm * ba * bf, A, B, bm * kf * ka, 0.0]
+    yh_num = [Ma, ba + bf, ka + kf]
+    yh_den = [Ma * bf, ba * bf + Ma * kf, bf * ka + ba * kf, ka * kf]
+    return den, gm_num, ghv_num, yh_num, yh_den
+
+
+def params(**kw):
+    return PlantParameters(**{k: np.atleast_1d(float(v)) for k, v in kw.items()})
+
+
+PHI = dict(Ma=3.25, ba=93.0, ka=4.3, bf=9.8, kf=46.0, Mm=1.85, bm=1.0)
+
+positive = st.floats(0.05, 500.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(Ma=positive, ba=positive, ka=positive, bf=positive, kf=positive, Mm=positive, bm=positive)
+def test_state_space_equals_seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm):
+    p = params(Ma=Ma, ba=ba, ka=ka, bf=bf, kf=kf, Mm=Mm, bm=bm)
+    h = FrequencyResponse(human_manipulator(p))(S[None])[0]
+    den, gm_num, ghv_num, yh_num, yh_den = seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm)
+    gm = np.polyval(gm_num, S) / np.polyval(den, S)
+    yh = np.polyval(yh_num, S) / np.polyval(yh_den, S)
+    np.testing.assert_allclose(h[FORCE, 0], gm, rtol=1e-7)
+    # eq. 2-6 takes X_hv positive the other way: only the sign differs
+    np.testing.assert_allclose(h[FORCE, 1], -np.polyval(ghv_num, S) / np.polyval(den, S), rtol=1e-7)
+    # X_m/F_m = G_m·Y_h, with no polynomial product formed
+    np.testing.assert_allclose(h[POSITION, 0], gm * yh, rtol=1e-7)
+    ya = FrequencyResponse(human_admittance(p))(S[None])[0, 0, 0]
+    np.testing.assert_allclose(ya, yh, rtol=1e-7)
+
+
+def test_seed_den_coefficient_D_typo():
+    """The printed D of eq. 2-6 has ka·Ma where the equations of motion give ka·Mm.
+
+    The difference is ka·(Ma − Mm) = 6.02 on phi; the seed's own loop figures are
+    matched either way (PM 50.4° with the physical D, 50.7° with the printed one).
+    """
+    Ma, ba, ka, bf, kf, Mm, bm = PHI.values()
+    printed = ba * (bf + bm) + kf * (Ma + Mm) + bf * bm + ka * Ma
+    den = seed_polynomials(**PHI)[0]
+    h = FrequencyResponse(human_manipulator(params(**PHI)))
+    # the denominator's s² coefficient from the state space: char. polynomial of A
+    char = np.poly(human_manipulator(params(**PHI)).a[0]) * Ma * Mm
+    assert char[2] == pytest.approx(den[2], rel=1e-12)
+    assert printed - den[2] == pytest.approx(ka * (Ma - Mm))
+    assert h.modal.all()
+
+
+def test_modal_and_solve_paths_agree(rng):
+    p = params(**PHI)
+    sys = human_manipulator(p)
+    x = S[None]
+    modal = FrequencyResponse(sys)(x)
+    direct = _solve_response(sys, x, np.zeros(1, int))
+    np.testing.assert_allclose(modal, direct, rtol=1e-10, atol=1e-14)
+
+
+def test_ill_conditioned_plant_falls_back_to_solve():
+    # a critically damped finger mode makes the eigenvector matrix nearly singular
+    kf, Mm = 100.0, 1.0
+    p = params(Ma=1e6, ba=1e6, ka=1e6, bf=2 * np.sqrt(kf * Mm) - 1.0, kf=kf, Mm=Mm, bm=1.0)
+    fr = FrequencyResponse(human_manipulator(p))
+    direct = _solve_response(fr.sys, S[None], np.zeros(1, int))
+    np.testing.assert_allclose(fr(S[None]), direct, rtol=1e-9, atol=1e-15)
