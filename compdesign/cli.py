@@ -96,6 +96,51 @@ def cmd_reproduce(args) -> int:
     return 0 if all(r["pass"] for r in rows) else 1
 
 
+# --------------------------------------------------------------------------- design
+def cmd_design(args) -> int:
+    from .errors import InfeasibleError
+    from .optimize import design
+    from .report import format_design, to_json, write_atomic
+
+    problem = load_from_args(args)
+    max_gain = None if args.max_gain_db is None else (args.max_gain_db if args.max_gain_db != "none" else "none")
+    overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
+                 "seed": args.seed}
+    if max_gain is not None:
+        overrides["max_gain_db"] = None if max_gain == "none" else max_gain
+    axis = axis_name(args, problem)
+    result = design(problem, args.arch, backend=args.backend, axis=axis, **overrides)
+    data = result.to_dict()
+    paths = []
+    if args.out != "-":
+        from pathlib import Path
+
+        out = Path(args.out)
+        paths.append(str(write_atomic(out / f"{axis}-{args.arch}.json", to_json(data) + "\n")))
+        if args.plot:
+            from .plots import plot_design
+
+            paths.append(str(plot_design(result, out / f"{axis}-{args.arch}.png")))
+    print(to_json(data) if args.json else format_design(data, paths))
+    if not result.verified or result.status != "optimal":
+        failed = [k for k, v in data["verification"]["checks"].items() if not v]
+        v = data["verification"]
+        raise InfeasibleError(
+            f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
+            f"infeasible design: band {v['band_hz']:.3f} Hz, GM {v['gm_db']} dB, PM {v['pm_deg']}°, "
+            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'} (written with verified: false)")
+    return 0
+
+
+def _max_gain(text: str):
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'--max-gain-db expects a number [dB] or "none", got {text!r}') from None
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
@@ -126,6 +171,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="poles p_i [rad/s]: roots at s = -p_i")
     p.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the table")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("design", help="optimise the lead/lag compensator for the widest verified band",
+                       description="Maximise the ±3 dB transparency band over C(s) = K·∏(s+z_i)/(s+p_i) subject "
+                                   "to GM/PM, closed-loop stability and a peak-gain limit, then verify on the exact "
+                                   "discrete loop on a refined grid. Defaults come from the problem's [design] "
+                                   "table; flags override them.",
+                       epilog="example: compdesign design --axis phi --arch closed --backend auto --seed 0\n"
+                              "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_problem_args(p)
+    p.add_argument("--backend", choices=("auto", "casadi", "scipy", "cvxpy"), default="auto",
+                   help="auto (default): screening + multistart IPOPT + discrete polish; casadi: IPOPT only; "
+                        "scipy: differential evolution; cvxpy: convex numerator design")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--sections", type=int, help="number of lead/lag sections n (default: [design].sections)")
+    p.add_argument("--min-gm", type=float, metavar="DB", help="minimum |GM| [dB] at every phase crossover")
+    p.add_argument("--min-pm", type=float, metavar="DEG", help="minimum PM [deg] at every gain crossover")
+    p.add_argument("--max-gain-db", type=_max_gain, metavar="DB|none", help="peak |C(jω)| [dB], or none")
+    p.add_argument("--loop", choices=("zoh", "discrete"), default="zoh",
+                   help="design loop: zoh = continuous × exact ZOH (default) or the exact discrete loop")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing)")
+    p.add_argument("--json", action="store_true", help="print the result JSON instead of the summary")
+    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
+                   help="write the Bode/Nyquist figure next to the JSON (default on)")
+    p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("reproduce", help="the seed's simulation cases A-D side by side with ours",
                        description="Reproduce the seed's Tables 2-2 and 2-3 on the phi model: band and PM on the "

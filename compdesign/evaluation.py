@@ -117,14 +117,17 @@ _CACHE: dict[tuple, Evaluator] = {}
 _CACHE_SIZE = 64
 
 
-def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int = POINTS_PER_DECADE) -> Evaluator:
-    """A cached :class:`Evaluator` for (problem, arch, loop, density)."""
-    key = (problem.hash, arch, loop, points_per_decade)
+def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int = POINTS_PER_DECADE,
+              subdivisions: int = SUBDIVISIONS, band_db: float | None = None) -> Evaluator:
+    """A cached :class:`Evaluator` for (problem, arch, loop, grid, corridor half-width [dB])."""
+    band_db = problem.band_db if band_db is None else band_db
+    key = (problem.hash, arch, loop, points_per_decade, subdivisions, band_db)
     ev = _CACHE.get(key)
     if ev is None:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        ev = _CACHE[key] = Evaluator.for_problem(problem, arch, loop, points_per_decade)
+        ev = _CACHE[key] = Evaluator(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, band_db,
+                                     points_per_decade, subdivisions)
     return ev
 
 

@@ -64,8 +64,10 @@ def pade_hold(x: np.ndarray) -> np.ndarray:
 
     D(x) − D(−x) = 2x·(c1 + c3·x²), so the hold is (1 + x²/42)/D(x): no cancellation.
     """
-    den = np.polyval(PADE4[::-1], x)
-    return 2 * (PADE4[1] + PADE4[3] * x**2) / den
+    den = PADE4[4]
+    for coef in PADE4[3::-1]:  # Horner, so that symbolic complex values work too
+        den = den * x + coef
+    return 2 * (PADE4[1] + PADE4[3] * x * x) / den
 
 
 def exact_hold(x: np.ndarray) -> np.ndarray:
@@ -89,6 +91,24 @@ def pade_hold_ss(T: float) -> StateSpaceBatch:
     c = (num[1:] - num[0] * den[1:])[None, :]
     d = np.array([[num[0]]])
     return StateSpaceBatch(a[None] / T, b[None] / T, c[None], d[None])
+
+
+def combine(arch: str, pf, px, cm, ze):
+    """G_transp/C and L/C from P_f = F_h/F_m, P_x = X_m/F_m and C_m.
+
+    ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
+    Z_e·G_m'·Y_h with G_m' = C_m·G_m/(1 + C_m·G_m) (eqs. 2-18 to 2-20). Works on
+    numpy arrays and on the symbolic complex values of the casadi backend.
+    """
+    if arch == "open":
+        return pf, ze * px
+    sens = 1.0 / (1.0 + cm * pf)
+    return cm * pf * sens, ze * cm * px * sens
+
+
+def force_controller(kp, ki, x, T: float, discrete: bool):
+    """C_m = Kp + Ki/s (eq. 2-15) at s = x, or its Tustin form Kp + Ki·(T/2)(z + 1)/(z − 1) at z = x."""
+    return kp + ki * (T / 2) * (x + 1.0) / (x - 1.0) if discrete else kp + ki / x
 
 
 @dataclass(frozen=True)
@@ -211,10 +231,7 @@ class HapticLoop:
         """C_m = Kp + Ki/s (eq. 2-15), Tustin on the discrete loop: (R, F)."""
         r = self._plant_rows(omega.shape[0], rows)
         kp, ki = self.constants.Kp[r][:, None], self.constants.Ki[r][:, None]
-        if self.is_discrete:
-            z = np.exp(1j * omega * self.T)
-            return kp + ki * (self.T / 2) * (z + 1) / (z - 1)
-        return kp + ki / (1j * omega)
+        return force_controller(kp, ki, self._variable(omega), self.T, self.is_discrete)
 
     def factors(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The compensator-independent parts: G_transp/C and L/C, each (R, F).
@@ -224,11 +241,8 @@ class HapticLoop:
         """
         pf, px = self.plant_response(omega, rows)
         ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
-        if self.arch == "open":
-            return pf, ze * px
-        cm = self.force_controller_response(omega, rows)
-        sens = 1.0 / (1.0 + cm * pf)
-        return cm * pf * sens, ze * cm * px * sens
+        cm = self.force_controller_response(omega, rows) if self.arch == "closed" else None
+        return combine(self.arch, pf, px, cm, ze)
 
     def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None):
         """Transparency G_transp and loop L at ``omega``.

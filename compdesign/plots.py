@@ -61,3 +61,71 @@ def plot_seed_cases(problem, rows: list[dict], path: str | Path) -> Path:
     for ax in (ax_m, ax_p):
         ax.grid(True, which="both", alpha=0.3)
     return save(fig, path)
+
+
+def plot_design(result, path: str | Path) -> Path:
+    """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist.
+
+    Everything on the exact discrete loop, the uncompensated loop for comparison.
+    """
+    plt = _pyplot()
+    problem, arch, comp = result.problem, result.spec.arch, result.compensator
+    ver = result.verification
+    gt_c, lo_c = responses(problem, arch, comp)
+    gt_u, lo_u = responses(problem, arch, None)
+    fig = plt.figure(figsize=(12, 8))
+    ax_t = fig.add_subplot(2, 2, 1)
+    ax_lm = fig.add_subplot(2, 2, 2)
+    ax_lp = fig.add_subplot(2, 2, 4, sharex=ax_lm)
+    ax_n = fig.add_subplot(2, 2, 3)
+    band = ver["band_hz"]
+    ax_t.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB")
+    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
+    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
+    ax_t.axvspan(problem.f_min_hz, band, color="C0", alpha=0.08)
+    ax_t.axvline(band, color="C0", ls="--", lw=1)
+    ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points",
+                  color="C0")
+    ax_t.set_ylim(-20, 10)
+    ax_t.set_ylabel("|G_transp| [dB]")
+    ax_t.set_xlabel("frequency [Hz]")
+    ax_t.set_title("Transparency (exact discrete loop)")
+    ax_t.legend(fontsize=8, loc="lower left")
+
+    for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
+        ax_lm.semilogx(PLOT_HZ, 20 * np.log10(np.abs(lo)), color=color, label=label)
+        ax_lp.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(lo))), color=color)
+    ax_lm.axhline(0, color="k", lw=0.6)
+    ax_lp.axhline(-180, color="k", lw=0.6)
+    disc = result.evaluation.loops["discrete"]
+    for c in disc.crossings.for_row(0):
+        if c["type"] == "gain":
+            ax_lp.plot(c["freq_hz"], c["pm_deg"] - 180, "v", color="C1")
+            ax_lp.annotate(f"PM {c['pm_deg']:.1f}°", (c["freq_hz"], c["pm_deg"] - 180), xytext=(5, 5),
+                           textcoords="offset points", fontsize=8)
+        else:
+            ax_lm.plot(c["freq_hz"], -c["gm_db"], "^", color="C1")
+            ax_lm.annotate(f"GM {c['gm_db']:.1f} dB", (c["freq_hz"], -c["gm_db"]), xytext=(5, -12),
+                           textcoords="offset points", fontsize=8)
+    ax_lm.set_ylabel("|L| [dB]")
+    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
+    ax_lm.legend(fontsize=8)
+    ax_lp.set_ylabel("∠L [deg]")
+    ax_lp.set_xlabel("frequency [Hz]")
+
+    theta = np.linspace(0, 2 * np.pi, 200)
+    ax_n.plot(np.cos(theta), np.sin(theta), color="0.7", lw=0.8)
+    for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
+        ax_n.plot(lo.real, lo.imag, color=color, label=label)
+        ax_n.plot(lo.real, -lo.imag, color=color, ls=":", lw=0.8)
+    ax_n.plot(-1, 0, "r+", ms=12)
+    ax_n.set_xlim(-2.5, 1.5)
+    ax_n.set_ylim(-2, 2)
+    ax_n.set_aspect("equal")
+    ax_n.set_title("Nyquist near −1")
+    ax_n.legend(fontsize=8, loc="lower right")
+    for ax in (ax_t, ax_lm, ax_lp, ax_n):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}", fontsize=10)
+    fig.tight_layout()
+    return save(fig, path)

@@ -109,3 +109,35 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def format_design(result: dict, paths: list[str] = ()) -> str:
+    """The readable summary of ``compdesign design`` (from the result JSON)."""
+    from .compensator import Compensator
+
+    c = Compensator(**result["compensator"])
+    ver, des = result["verification"], result["design_loop"]
+    cons = result["constraints"]
+    peak = "none" if cons["max_gain_db"] is None else f"{cons['max_gain_db']:g} dB"
+    lines = [
+        f"axis {result['axis']} · arch {result['arch']} · backend {result['solver']['backend']} · "
+        f"seed {result['solver']['seed']}",
+        f"  constraints: GM ≥ {cons['min_gm_db']:g} dB, PM ≥ {cons['min_pm_deg']:g}°, peak |C| ≤ {peak}, "
+        f"stable; design loop {des['loop']} (corridor ±{des['corridor_db']:g} dB)",
+        "",
+        f"  C(s) = {c.zpk_string()}",
+        *[f"    {s}" for s in c.describe_sections()],
+        f"    peak gain {ver['peak_gain_db']:.2f} dB",
+        "",
+        loops_table(result["loops"]),
+        "",
+        "  active: " + ("; ".join(result["active_constraints"]) or "none"),
+        f"  verification (exact discrete loop, T = {ver['sample_period_s'] * 1e3:g} ms, {ver['grid_points']} "
+        f"points): {'PASS' if ver['passed'] else 'FAIL'} — band {ver['band_hz']:.3f} Hz, GM {fmt(ver['gm_db'])} dB,"
+        f" PM {fmt(ver['pm_deg'])}°, {'stable' if ver['stable'] else 'UNSTABLE'}"
+        + ("" if ver["passed"] else " — failed: " + ", ".join(k for k, v in ver["checks"].items() if not v)),
+        f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
+        f" s",
+    ]
+    lines += [f"  wrote {p}" for p in paths]
+    return "\n".join(lines)

@@ -1,0 +1,227 @@
+"""One result type for every backend: :class:`DesignResult`, and the verification behind it.
+
+Whatever the backend, a design ends here. Its figures are recomputed from the
+compensator alone: on the design loop (guarded corridor, as optimised), on every
+reported loop, and on the exact discrete loop at the problem's T on a verification
+grid about 40× denser than the default, against the unguarded constraints. A design
+that fails that verification is reported with ``verified: false`` and never as a
+success.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from ..compensator import Compensator, peak_gain
+from ..evaluation import VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, Evaluation, evaluate, evaluator
+from .spec import DesignSpec, assess, design_evaluator
+
+#: schema of the result JSON (bumped on incompatible changes)
+RESULT_SCHEMA_VERSION = 1
+#: a constraint within this much of its bound is reported as active
+ACTIVE_DB, ACTIVE_DEG, ACTIVE_REL = 0.05, 0.05, 1e-6
+#: tolerance of the verification checks (round-off of the exact figures)
+VERIFY_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """A designed compensator with its exact figures, verification and provenance.
+
+    Attributes
+    ----------
+    axis : name of the problem
+    problem : the problem designed for
+    spec : constraints, bounds, guards and seed
+    backend : ``auto``, ``casadi``, ``scipy`` or ``cvxpy``
+    status : ``optimal`` (verified, the best the backend found) or ``infeasible``
+    compensator : the design
+    evaluation : figures on the continuous, Padé and discrete loops, grid-checked
+    design_loop : figures on the design loop with the guarded corridor
+    verification : discrete loop on the verification grid, checks and ``passed``
+    active : the constraints and bounds that bind
+    solver : backend statistics (starts, iterations, evaluations, stages)
+    timings : wall times [s]
+    """
+
+    axis: str
+    problem: object
+    spec: DesignSpec
+    backend: str
+    status: str
+    compensator: Compensator
+    evaluation: Evaluation
+    design_loop: dict
+    verification: dict
+    active: list
+    solver: dict
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def verified(self) -> bool:
+        return bool(self.verification["passed"])
+
+    @property
+    def band_hz(self) -> float:
+        """The verified band: exact discrete loop, ±band_db [Hz]."""
+        return float(self.verification["band_hz"])
+
+    def to_dict(self) -> dict:
+        """The result JSON (keys of ``compdesign evaluate --json`` plus design fields)."""
+        out = self.evaluation.to_dict(self.axis)
+        out.update({
+            "schema_version": RESULT_SCHEMA_VERSION,
+            "status": self.status,
+            "verified": self.verified,
+            "verification": self.verification,
+            "design_loop": self.design_loop,
+            "constraints": {
+                "min_gm_db": self.spec.min_gm_db, "min_pm_deg": self.spec.min_pm_deg,
+                "max_gain_db": self.spec.max_gain_db, "stable": True,
+            },
+            "active_constraints": self.active,
+            "spec": self.spec.to_dict(),
+            "sections": self.compensator.describe_sections(),
+            "solver": {"backend": self.backend, "seed": self.spec.seed, **self.solver},
+            "timings_s": self.timings,
+            "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
+            "provenance": provenance(),
+        })
+        return out
+
+
+def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
+    """Check a compensator against the unguarded constraints on the exact discrete loop.
+
+    The figures come from the verification grid (``VERIFY_POINTS_PER_DECADE`` ×
+    ``VERIFY_SUBDIVISIONS``); the peak gain is exact (Tustin preserves it).
+    """
+    ev = evaluator(problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(*comp.arrays())
+    peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
+    gm, pm = float(ev.gm_db[0]), float(ev.pm_deg[0])
+    checks = {
+        "stable": bool(ev.stable[0]),
+        "gm": bool(abs(gm) >= spec.min_gm_db - VERIFY_TOL),
+        "pm": bool(pm >= spec.min_pm_deg - VERIFY_TOL),
+        "peak_gain": spec.max_gain_db is None or peak_db <= spec.max_gain_db + VERIFY_TOL,
+    }
+    return {
+        "loop": "discrete", "sample_period_s": problem.T, "grid_points": ev.grid_points,
+        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]),
+        "gm_db": gm if np.isfinite(gm) else None, "pm_deg": pm if np.isfinite(pm) else None,
+        "peak_gain_db": peak_db, "stable": bool(ev.stable[0]), "spectral_radius": float(ev.abscissa[0]),
+        "checks": checks, "passed": all(checks.values()),
+    }
+
+
+def active_constraints(problem, spec: DesignSpec, theta: np.ndarray, design: dict) -> list[str]:
+    """Names of the constraints and bounds that bind at θ (on the design loop, guards included)."""
+    out = []
+    gm_floor, pm_floor = spec.min_gm_db + spec.gm_guard_db, spec.min_pm_deg + spec.pm_guard_deg
+    if design["gm_db"] is not None and abs(abs(design["gm_db"]) - gm_floor) <= ACTIVE_DB:
+        out.append(f"gain margin {spec.min_gm_db:g} dB")
+    if design["pm_deg"] is not None and abs(design["pm_deg"] - pm_floor) <= ACTIVE_DEG:
+        out.append(f"phase margin {spec.min_pm_deg:g}°")
+    if spec.max_gain_db is not None and abs(design["peak_gain_db"] - spec.max_gain_db) <= ACTIVE_DB:
+        out.append(f"peak gain {spec.max_gain_db:g} dB")
+    lo, hi = spec.log_bounds()
+    names = ["K"] + [f"z{i + 1}" for i in range(spec.sections)] + [f"p{i + 1}" for i in range(spec.sections)]
+    for name, t, a, b in zip(names, theta, lo, hi):
+        if abs(t - a) <= ACTIVE_REL * max(1.0, abs(a)) or abs(t - b) <= ACTIVE_REL * max(1.0, abs(b)):
+            out.append(f"bound {name} = {np.exp(t):.6g}")
+    for touch in design["corridor_touches"]:
+        out.append(f"corridor {touch['side_db']:+g} dB at {touch['freq_hz']:.4g} Hz")
+    return out
+
+
+def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
+    """Figures on the design loop as the optimiser saw them (guarded corridor and floors)."""
+    ev_obj = design_evaluator(problem, spec)
+    a = assess(ev_obj, spec, theta[None])
+    g, z, p = spec.unpack(theta)
+    omega = ev_obj.grid.flat()
+    lg = 20 * np.log10(np.abs(ev_obj.loop.responses(omega, g, z, p)[0][0]))
+    w = omega[0] / (2 * np.pi)
+    half = problem.band_db - spec.band_guard_db
+    inside = (w >= problem.f_min_hz) & (w <= a.band_hz[0])
+    touches = []
+    for i in np.flatnonzero(inside[1:-1]) + 1:
+        for side in (1, -1):
+            v = side * lg
+            if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= half - 0.01:
+                touches.append({"freq_hz": float(w[i]), "side_db": side * half})
+    return {
+        "loop": spec.loop, "corridor_db": half, "band_hz": float(a.band_hz[0]),
+        "gm_db": float(a.gm_db[0]) if np.isfinite(a.gm_db[0]) else None,
+        "pm_deg": float(a.pm_deg[0]) if np.isfinite(a.pm_deg[0]) else None,
+        "stable": bool(a.stable[0]), "peak_gain_db": float(a.peak_db[0]), "violation": float(a.violation[0]),
+        "corridor_touches": touches,
+    }
+
+
+def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict,
+             timings: dict) -> DesignResult:
+    """Build the :class:`DesignResult` of θ: exact figures, verification, active set."""
+    comp = spec.compensator(theta)
+    theta = spec.theta(comp)
+    design = design_loop_figures(problem, spec, theta)
+    verification = verify(problem, spec, comp)
+    feasible = design["violation"] <= 0 and verification["passed"]
+    return DesignResult(
+        axis=axis, problem=problem, spec=spec, backend=backend,
+        status="optimal" if feasible else "infeasible", compensator=comp,
+        evaluation=evaluate(problem, spec.arch, comp), design_loop=design, verification=verification,
+        active=active_constraints(problem, spec, theta, design), solver=solver, timings=timings,
+    )
+
+
+def provenance() -> dict:
+    """Versions and revision that produced a result."""
+    from .. import __version__
+
+    versions = {}
+    for name in ("numpy", "scipy", "control", "casadi", "cvxpy"):
+        mod = sys.modules.get(name)
+        versions[name] = getattr(mod, "__version__", None) if mod else _dist_version(name)
+    return {
+        "compdesign": __version__, "git_revision": _git_revision(), "python": platform.python_version(),
+        "platform": platform.platform(), "dependencies": versions,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _dist_version(name: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _git_revision() -> str | None:
+    here = Path(__file__).resolve().parents[2]
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                           capture_output=True, text=True, timeout=5).stdout.strip()
+    return out.stdout.strip() + ("-dirty" if dirty else "")
+
+
+def result_hash(data: dict) -> str:
+    """sha256 of a result JSON without its provenance and timings (which change run to run)."""
+    core = {k: v for k, v in data.items() if k not in ("provenance", "timings_s")}
+    return hashlib.sha256(json.dumps(core, sort_keys=True, separators=(",", ":")).encode()).hexdigest()

@@ -1,0 +1,34 @@
+"""scipy backend: differential evolution on the exact metrics.
+
+A global search with no model of the problem: every candidate is scored by
+:func:`~compdesign.optimize.spec.assess` (exact band, margins, stability and peak
+gain on the design loop), feasible ones by −band and infeasible ones by
+10³ + their constraint shortfall. It is the backstop of ``auto`` and the
+baseline of ``benchmarks/bench_design.py``. The population is evaluated as one
+batch per generation (``vectorized``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .spec import DesignSpec, assess, design_evaluator
+
+#: the baseline the design targets are quoted against: population 30, 300 generations
+POPSIZE, MAXITER = 30, 300
+
+
+def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITER):
+    """Differential evolution over the log box. Returns θ (1 + 2n,) and statistics."""
+    from scipy.optimize import differential_evolution
+
+    ev = design_evaluator(problem, spec)
+    lo, hi = spec.log_bounds()
+
+    def merit(x):
+        return assess(ev, spec, np.asarray(x).T).merit()
+
+    res = differential_evolution(merit, list(zip(lo, hi)), popsize=popsize, maxiter=maxiter, seed=spec.seed,
+                                 vectorized=True, updating="deferred", polish=False, tol=0.0)
+    return res.x, {"generations": int(res.nit), "evaluations": int(res.nit + 1) * popsize * spec.dim,
+                   "popsize": popsize, "maxiter": maxiter, "message": str(res.message)}
