@@ -21,15 +21,13 @@ from .result import verify
 from .search import screen
 from .spec import DesignSpec
 
-#: IPOPT starts taken from the screening
-STARTS = 4
 #: a verified band below this fraction of the design-loop band triggers the discrete polish
 DISCRETE_SHORTFALL = 0.999
 #: generations of the last-resort differential evolution
 FALLBACK_GENERATIONS = 60
 
 
-def run(problem, spec: DesignSpec, starts: int = STARTS):
+def run(problem, spec: DesignSpec):
     """The ``auto`` backend. Returns θ and statistics of every stage."""
     stages: dict[str, dict] = {}
     t0 = time.perf_counter()
@@ -37,14 +35,15 @@ def run(problem, spec: DesignSpec, starts: int = STARTS):
     stages["screen"] = {"candidates": int(scr.theta.shape[0]), "feasible": int(scr.assessment.feasible.sum()),
                         "seconds": round(time.perf_counter() - t0, 4)}
     t0 = time.perf_counter()
-    results, stats = casadi_backend.polish_all(problem, spec, scr.starts(starts))
+    results, stats = casadi_backend.polish_all(problem, spec, scr)
     best = casadi_backend.best_of(results)
     stages["casadi"] = {**stats, "seconds": round(time.perf_counter() - t0, 4)}
 
     if not best.assessment.feasible[0]:
         t0 = time.perf_counter()
         seeds = cvxpy_backend.initial_points(problem, spec, scr)
-        more, stats = casadi_backend.polish_all(problem, spec, seeds) if len(seeds) else ([], {})
+        more = casadi_backend.designer(problem, spec).polish(seeds) if len(seeds) else []
+        stats = {"starts": len(more)}
         stages["cvxpy_init"] = {**stats, "seeds": int(len(seeds)), "seconds": round(time.perf_counter() - t0, 4)}
         best = casadi_backend.best_of(results + more)
     theta = best.theta
@@ -60,7 +59,7 @@ def run(problem, spec: DesignSpec, starts: int = STARTS):
     design_band = float(best.assessment.band_hz[0])
     if spec.loop != "discrete" and (not check["passed"] or check["band_hz"] < DISCRETE_SHORTFALL * design_band):
         dspec = replace(spec, loop="discrete")
-        polished = casadi_backend.designer(problem, dspec).polish(theta)
+        polished = casadi_backend.designer(problem, dspec).polish(theta[None])[0]
         alt = verify(problem, spec, dspec.compensator(polished.theta))
         better = alt["passed"] and (not check["passed"] or alt["band_hz"] > check["band_hz"])
         stages["discrete_polish"] = {"used": bool(better), "band_hz": alt["band_hz"],

@@ -37,9 +37,9 @@ from ..loops import HapticLoop, combine, force_controller
 from .spec import DesignSpec, assess, design_evaluator
 
 #: band points of the moving grid, and parameter slots for refinement points
-BAND_POINTS = 48
-BAND_SLOTS = 12
-PEAK_GRID_RAD_S = np.logspace(-3, 6, 46)
+BAND_POINTS = 32
+BAND_SLOTS = 8
+PEAK_GRID_RAD_S = np.logspace(-3, 6, 24)
 PEAK_SLOTS = 4
 #: refinement rounds per start
 EXCHANGE_ROUNDS = 6
@@ -48,7 +48,11 @@ EXTREMUM_DB = 1.0
 #: the NLP keeps this much further inside its constraints than the exact check,
 #: so that IPOPT's feasibility tolerance never decides a corridor exit
 NLP_INNER_DB, NLP_INNER_DEG = 1e-4, 1e-3
+#: later rounds restart from the previous round's primal-dual point
+IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-8,
+              "ipopt.warm_start_mult_bound_push": 1e-8, "ipopt.mu_init": 1e-5}
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 250,
+                 "ipopt.mu_strategy": "adaptive",
                  "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": 1e-10, "ipopt.acceptable_tol": 1e-8}
 
 
@@ -181,7 +185,7 @@ class Structure:
 
 
 #: decision-variable slots for tracked points; unused slots are fixed and their constraints freed
-GAIN_SLOTS, PHASE_SLOTS, EXTREMA_SLOTS = 2, 3, 6
+GAIN_SLOTS, PHASE_SLOTS, EXTREMA_SLOTS = 2, 3, 4
 
 
 @dataclass
@@ -242,6 +246,9 @@ class CasadiDesigner:
         self.ell = 2 * (self.problem.band_db - spec.band_guard_db - NLP_INNER_DB) * np.log(10) / 20
         for t in [float(t) for t in np.linspace(0.0, 1.0, BAND_POINTS)] + [t_extra[i] for i in range(BAND_SLOTS)]:
             add("band", transparency(self.lw_min + t * (u - self.lw_min)), -self.ell, self.ell)
+        for i in range(1, n):  # tied sections: all equal to the first (freed unless polishing tied)
+            add("tie", theta[1 + i] - theta[1], -np.inf, np.inf)
+            add("tie", theta[1 + n + i] - theta[1 + n], -np.inf, np.inf)
         for i in range(EXTREMA_SLOTS):  # stationarity, value, inside the band
             expr = transparency(ve[i])
             add(("ext", i), ca.jacobian(expr, ve[i]), -np.inf, np.inf)
@@ -269,6 +276,7 @@ class CasadiDesigner:
         x = ca.vertcat(theta, u, vg, vp, vk, ve)
         nlp = {"x": x, "f": -u, "g": ca.vertcat(*g), "p": ca.vertcat(t_extra, w_extra)}
         self.solver = ca.nlpsol("band_edge", "ipopt", nlp, IPOPT_OPTIONS)
+        self.warm_solver = ca.nlpsol("band_edge_warm", "ipopt", nlp, {**IPOPT_OPTIONS, **IPOPT_WARM})
         self.rows = {k: np.array(v) for k, v in rows.items()}
         self.lbg0, self.ubg0 = np.array(lbg), np.array(ubg)
         self.n_theta = 1 + 2 * n
@@ -276,10 +284,12 @@ class CasadiDesigner:
         self.g_lin = 10 ** (-(spec.min_gm_db + spec.gm_guard_db + NLP_INNER_DB) / 20)
 
     # ------------------------------------------------------------------ bounds of a structure
-    def _bounds(self, st: Structure):
+    def _bounds(self, st: Structure, tied: bool = False):
         """Variable and constraint bounds, and initial slot values, that realise a structure."""
         lo_t, hi_t = self.spec.log_bounds()
         lbg, ubg = self.lbg0.copy(), self.ubg0.copy()
+        if tied and "tie" in self.rows:
+            lbg[self.rows["tie"]] = ubg[self.rows["tie"]] = 0.0
         slots_g = np.full(GAIN_SLOTS, self.lw_hi)
         slots_p = np.full(PHASE_SLOTS, self.lw_hi)
         slot_k = np.array([self.lw_hi])
@@ -319,28 +329,31 @@ class CasadiDesigner:
         return lbx, ubx, lbg, ubg, slot_values
 
     # ------------------------------------------------------------------ structure
-    def structure(self, theta: np.ndarray, band_hz: float, assessment) -> Structure:
-        """Crossovers, peak and transparency extrema of θ (assessed on the design loop)."""
+    def structures(self, theta: np.ndarray, band_hz: np.ndarray, assessment) -> list[Structure]:
+        """Crossovers, peak and transparency extrema of each θ (B, d), assessed on the design loop."""
         gain, zeros, poles = self.spec.unpack(theta)
-        cross = assessment.evaluation.crossings.for_row(0)
-        nyq_hz = 0.5 / self.problem.T
-        gains = sorted((c for c in cross if c["type"] == "gain"), key=lambda c: c["pm_deg"])
-        phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz * (1 - 1e-9)),
-                        key=lambda c: abs(c["gm_db"]))
-        nyquist = any(c["type"] == "phase" and c["freq_hz"] >= nyq_hz * (1 - 1e-9) for c in cross)
         _, w_peak = peak_gain(gain, zeros, poles)
-        interior = self.spec.max_gain_db is not None and 0 < w_peak[0] < np.inf
-        return Structure(
-            gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),
-            phases=tuple((np.log(2 * np.pi * c["freq_hz"]), 1 if c["gm_db"] > 0 else -1) for c in phases),
-            nyquist=bool(nyquist), peak=float(np.log(w_peak[0])) if interior else None,
-            extrema=self._extrema(gain, zeros, poles, band_hz))
-
-    def _extrema(self, gain, zeros, poles, band_hz: float):
-        """Local extrema of ln|G_transp|² inside the band within EXTREMUM_DB of the corridor, nearest first."""
         omega = self.evaluator.grid.flat()
-        lg = np.log(np.abs(self.evaluator.loop.responses(omega, gain, zeros, poles)[0][0]) ** 2)
-        w = omega[0]
+        lg = np.log(np.abs(self.evaluator.loop.responses(omega, gain, zeros, poles)[0]) ** 2)
+        # on the discrete loop a crossover at Nyquist is pinned there (L(−1) is real)
+        nyq_hz = 0.5 / self.problem.T * (1 - 1e-9) if self.nyquist_possible else np.inf
+        out = []
+        for b in range(theta.shape[0]):
+            cross = assessment.evaluation.crossings.for_row(b)
+            gains = sorted((c for c in cross if c["type"] == "gain"), key=lambda c: c["pm_deg"])
+            phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz),
+                            key=lambda c: abs(c["gm_db"]))
+            interior = self.spec.max_gain_db is not None and 0 < w_peak[b] < np.inf
+            out.append(Structure(
+                gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),
+                phases=tuple((np.log(2 * np.pi * c["freq_hz"]), 1 if c["gm_db"] > 0 else -1) for c in phases),
+                nyquist=any(c["type"] == "phase" and c["freq_hz"] >= nyq_hz for c in cross),
+                peak=float(np.log(w_peak[b])) if interior else None,
+                extrema=self._extrema(omega[0], lg[b], band_hz[b])))
+        return out
+
+    def _extrema(self, w: np.ndarray, lg: np.ndarray, band_hz: float):
+        """Local extrema of ln|G_transp|² (``lg`` on ``w`` [rad/s]) inside the band, near the corridor first."""
         ell = 2 * (self.problem.band_db - self.spec.band_guard_db) * np.log(10) / 20
         near = 2 * EXTREMUM_DB * np.log(10) / 20
         inside = (w > 2 * np.pi * self.problem.f_min_hz) & (w < 2 * np.pi * band_hz)
@@ -356,54 +369,94 @@ class CasadiDesigner:
         return tuple((logw, side) for _, logw, side in sorted(found))
 
     # ------------------------------------------------------------------ solve
-    def polish(self, theta0: np.ndarray) -> LocalResult:
-        """Climb the band edge from θ0 with semi-infinite refinement; exact figures at the end."""
+    def polish(self, starts: np.ndarray, tied=None) -> list[LocalResult]:
+        """Climb the band edge from each start θ (k, d), with semi-infinite refinement.
+
+        The starts advance in lockstep so that the exact checks of a round are one
+        batch. ``tied`` (k,) bool keeps the sections of a start equal to each other.
+        Each result is the best θ met, with its exact design-loop figures.
+        """
         spec = self.spec
-        theta = np.asarray(theta0, float)
-        start = assess(self.evaluator, spec, theta[None])
-        u = np.log(max(2 * np.pi * start.band_hz[0], np.exp(self.lw_min) * 1.01))
-        t_extra = np.ones(BAND_SLOTS)
-        w_extra = np.full(PEAK_SLOTS, PEAK_GRID_RAD_S[0])
-        n_t = n_w = 0
-        iterations, statuses = 0, []
-        structure = self.structure(theta, start.band_hz[0], start)
-        best, rounds = (theta, start), 0
-        for rounds in range(1, EXCHANGE_ROUNDS + 1):
-            lbx, ubx, lbg, ubg, slots = self._bounds(structure)
-            x0 = np.clip(np.concatenate([theta, [u], slots]), lbx, ubx)
-            sol = self.solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=np.concatenate([t_extra, w_extra]))
-            stats = self.solver.stats()
-            iterations += stats["iter_count"]
-            statuses.append(stats["return_status"])
-            xs = np.array(sol["x"]).ravel()
-            if not np.all(np.isfinite(xs)):
+        theta = np.array(starts, float, ndmin=2)
+        k = theta.shape[0]
+        tied = np.zeros(k, bool) if tied is None else np.asarray(tied, bool)
+        if tied.any():  # start tied sections from their geometric means
+            n = spec.sections
+            theta[tied, 1 : 1 + n] = theta[tied, 1 : 1 + n].mean(axis=1, keepdims=True)
+            theta[tied, 1 + n :] = theta[tied, 1 + n :].mean(axis=1, keepdims=True)
+        first = assess(self.evaluator, spec, theta)
+        u = np.log(np.maximum(2 * np.pi * first.band_hz, np.exp(self.lw_min) * 1.01))
+        t_extra = np.ones((k, BAND_SLOTS))
+        w_extra = np.full((k, PEAK_SLOTS), PEAK_GRID_RAD_S[0])
+        n_t, n_w = np.zeros(k, int), np.zeros(k, int)
+        iterations, statuses, rounds = np.zeros(k, int), [[] for _ in range(k)], np.zeros(k, int)
+        structure = self.structures(theta, first.band_hz, first)
+        best = [(theta[i].copy(), _row(first, i)) for i in range(k)]
+        active = np.ones(k, bool)
+        duals = [None] * k
+        for _ in range(EXCHANGE_ROUNDS):
+            idx = np.flatnonzero(active)
+            if not idx.size:
                 break
-            theta, u = xs[: self.n_theta], xs[self.n_theta]
-            exact = assess(self.evaluator, spec, theta[None])
-            if exact.merit()[0] <= best[1].merit()[0]:
-                best = (theta, exact)
-            changed = False
-            if 0 < exact.band_hz[0] < np.exp(u) / (2 * np.pi) * (1 - 1e-7) and n_t < BAND_SLOTS:
-                # a corridor exit between band points: make it a band point
-                t_extra[n_t] = (np.log(2 * np.pi * exact.band_hz[0]) - self.lw_min) / (u - self.lw_min)
-                n_t, changed = n_t + 1, True
-            if spec.max_gain_db is not None and exact.peak_db[0] > spec.max_gain_db and n_w < PEAK_SLOTS:
-                w_pk = peak_gain(*spec.unpack(theta))[1][0]
-                if np.isfinite(w_pk) and w_pk > 0:
-                    w_extra[n_w] = w_pk
-                    n_w, changed = n_w + 1, True
-            new = self.structure(theta, max(exact.band_hz[0], np.exp(u) / (2 * np.pi)), exact)
-            changed |= new.signature() != structure.signature()
-            structure = new
-            if not changed:
+            for i in idx:
+                lbx, ubx, lbg, ubg, slots = self._bounds(structure[i], bool(tied[i]))
+                x0 = np.clip(np.concatenate([theta[i], [u[i]], slots]), lbx, ubx)
+                args = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=np.concatenate([t_extra[i], w_extra[i]]))
+                solver = self.solver
+                if duals[i] is not None:
+                    solver = self.warm_solver
+                    args.update(lam_x0=duals[i][0], lam_g0=duals[i][1])
+                sol = solver(**args)
+                duals[i] = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
+                stats = solver.stats()
+                iterations[i] += stats["iter_count"]
+                statuses[i].append(stats["return_status"])
+                rounds[i] += 1
+                xs = np.array(sol["x"]).ravel()
+                if np.all(np.isfinite(xs)):
+                    theta[i], u[i] = xs[: self.n_theta], xs[self.n_theta]
+                else:
+                    active[i] = False
+            idx = idx[active[idx]]
+            if not idx.size:
                 break
-        return LocalResult(best[0], best[1], iterations, rounds, statuses)
+            exact = assess(self.evaluator, spec, theta[idx])
+            band_nlp = np.exp(u[idx]) / (2 * np.pi)
+            new = self.structures(theta[idx], np.maximum(exact.band_hz, band_nlp), exact)
+            w_pk = peak_gain(*spec.unpack(theta[idx]))[1]
+            for j, i in enumerate(idx):
+                row = _row(exact, j)
+                if row.merit()[0] <= best[i][1].merit()[0]:
+                    best[i] = (theta[i].copy(), row)
+                changed = new[j].signature() != structure[i].signature()
+                structure[i] = new[j]
+                if 0 < exact.band_hz[j] < band_nlp[j] * (1 - 1e-7) and n_t[i] < BAND_SLOTS:
+                    # a corridor exit between band points: make it a band point
+                    t_extra[i, n_t[i]] = (np.log(2 * np.pi * exact.band_hz[j]) - self.lw_min) / (u[i] - self.lw_min)
+                    n_t[i] += 1
+                    changed = True
+                if (spec.max_gain_db is not None and exact.peak_db[j] > spec.max_gain_db and n_w[i] < PEAK_SLOTS
+                        and 0 < w_pk[j] < np.inf):
+                    w_extra[i, n_w[i]] = w_pk[j]
+                    n_w[i] += 1
+                    changed = True
+                active[i] = changed
+        return [LocalResult(best[i][0], best[i][1], int(iterations[i]), int(rounds[i]), statuses[i])
+                for i in range(k)]
+
+
+def _row(a, i: int):
+    """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
+    from .spec import Assessment
+
+    return Assessment(*(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db",
+                                                           "violation")), evaluation=None)
 
 
 # --------------------------------------------------------------------------- backend
 _DESIGNERS: dict[tuple, CasadiDesigner] = {}
-#: multistart width of the casadi backend on its own
-STARTS = 8
+#: starts of the multistart (equal-section ones included)
+STARTS = 10
 
 
 def designer(problem, spec: DesignSpec) -> CasadiDesigner:
@@ -414,11 +467,20 @@ def designer(problem, spec: DesignSpec) -> CasadiDesigner:
     return _DESIGNERS[key]
 
 
-def polish_all(problem, spec: DesignSpec, starts: np.ndarray) -> tuple[list[LocalResult], dict]:
-    """Polish every start; statistics of the whole multistart."""
+def polish_all(problem, spec: DesignSpec, scr) -> tuple[list[LocalResult], dict]:
+    """The multistart from a screening: equal-section starts tied, then released; statistics.
+
+    The best equal-section candidates are polished with their sections tied (a
+    double lead at full gain is often the optimum, and its basin is narrow), the
+    pattern-diverse starts freely; the best tied result is then polished freely.
+    """
     fresh = (problem.hash, spec) not in _DESIGNERS
     d = designer(problem, spec)
-    results = [d.polish(th) for th in starts]
+    starts, tied = scr.starts(STARTS)
+    results = d.polish(starts, tied)
+    if tied.any():
+        best_tied = best_of([r for r, t in zip(results, tied) if t])
+        results += d.polish(best_tied.theta[None])
     stats = {"starts": len(results), "ipopt_iterations": int(sum(r.iterations for r in results)),
              "refinement_rounds": [r.rounds for r in results],
              "ipopt_status": [r.statuses[-1] if r.statuses else "not run" for r in results],
@@ -431,10 +493,10 @@ def best_of(results: list[LocalResult]) -> LocalResult:
     return min(results, key=lambda r: float(r.assessment.merit()[0]))
 
 
-def run(problem, spec: DesignSpec, starts: int = STARTS):
-    """Multistart IPOPT from the best screened candidates. Returns θ and statistics."""
+def run(problem, spec: DesignSpec):
+    """Multistart IPOPT from the screened candidates. Returns θ and statistics."""
     from .search import screen
 
     scr = screen(problem, spec)
-    results, stats = polish_all(problem, spec, scr.starts(starts))
+    results, stats = polish_all(problem, spec, scr)
     return best_of(results).theta, {"screened": int(scr.theta.shape[0]), **stats}

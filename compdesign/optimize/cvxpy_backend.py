@@ -21,6 +21,8 @@ the program is compiled once per pole set (DPP).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..loops import HapticLoop
@@ -45,20 +47,20 @@ class NumeratorProgram:
         n = spec.sections
         self.c = cp.Variable(n + 1, nonneg=True)  # N(s) = Σ c_k s^k, positive coefficients
         self.slack = cp.Variable(nonneg=True)
+        # DPP: every parameter multiplies the variable at most once
         self.band_re, self.band_im = cp.Parameter((BAND_POINTS, n + 1)), cp.Parameter((BAND_POINTS, n + 1))
-        self.phase_cos, self.phase_sin = cp.Parameter(BAND_POINTS), cp.Parameter(BAND_POINTS)
-        self.loop_re, self.loop_im = cp.Parameter((LOOP_POINTS, n + 1)), cp.Parameter((LOOP_POINTS, n + 1))
-        self.dir_re, self.dir_im = cp.Parameter(LOOP_POINTS), cp.Parameter(LOOP_POINTS)
+        self.band_lin = cp.Parameter((BAND_POINTS, n + 1))  # Re(e^{−jφ}·basis): the linearised lower corridor
+        self.loop_lin = cp.Parameter((LOOP_POINTS, n + 1))  # Re(conj(d)·basis), d the unit direction of 1 + L
+        self.dir_re = cp.Parameter(LOOP_POINTS)
         half = problem.band_db - spec.band_guard_db
         hi, lo = 10 ** (half / 20), 10 ** (-half / 20)
         g_re, g_im = self.band_re @ self.c, self.band_im @ self.c
-        l_re, l_im = self.loop_re @ self.c, self.loop_im @ self.c
         pm = np.radians(spec.min_pm_deg + spec.pm_guard_deg)
         self.radius = max(2 * np.sin(pm / 2), 1 - 10 ** (-(spec.min_gm_db + spec.gm_guard_db) / 20))
         cons = [
             cp.square(g_re) + cp.square(g_im) <= hi**2,
-            cp.multiply(self.phase_cos, g_re) + cp.multiply(self.phase_sin, g_im) >= lo - self.slack,
-            cp.multiply(self.dir_re, 1 + l_re) + cp.multiply(self.dir_im, l_im) >= self.radius - self.slack,
+            self.band_lin @ self.c >= lo - self.slack,
+            self.dir_re + self.loop_lin @ self.c >= self.radius - self.slack,
         ]
         k_lo, k_hi = spec.gain_bounds
         cons += [self.c[n] >= k_lo, self.c[n] <= k_hi]
@@ -89,19 +91,24 @@ class NumeratorProgram:
 
     def feasible(self, band_rad_s: float, c_ref: np.ndarray) -> np.ndarray | None:
         """Numerator coefficients meeting the program at this band edge, or None."""
+        import cvxpy as cp
+
         b_re, b_im = self._band_basis(band_rad_s)
         self.band_re.value, self.band_im.value = b_re, b_im
-        self.loop_re.value, self.loop_im.value = self.loop_basis
+        band, loop = b_re + 1j * b_im, self.loop_basis[0] + 1j * self.loop_basis[1]
         c = c_ref
         for _ in range(LINEARISATIONS):
-            g = (b_re + 1j * b_im) @ c
-            self.phase_cos.value, self.phase_sin.value = np.cos(np.angle(g)), np.sin(np.angle(g))
-            one_l = 1 + (self.loop_basis[0] + 1j * self.loop_basis[1]) @ c
+            phase = np.exp(-1j * np.angle(band @ c))
+            self.band_lin.value = (phase[:, None] * band).real
+            one_l = 1 + loop @ c
             unit = one_l / np.maximum(np.abs(one_l), 1e-12)
-            self.dir_re.value, self.dir_im.value = unit.real, unit.imag
+            self.loop_lin.value = (np.conj(unit)[:, None] * loop).real
+            self.dir_re.value = unit.real
             try:
-                self.program.solve(solver="CLARABEL")
-            except Exception:  # a numerically failed conic solve is an infeasible step
+                with warnings.catch_warnings():  # "may be inaccurate": every result is assessed exactly anyway
+                    warnings.simplefilter("ignore", UserWarning)
+                    self.program.solve(solver="CLARABEL")
+            except cp.error.SolverError:  # a numerically failed conic solve is an infeasible step
                 return None
             if self.c.value is None:
                 return None
@@ -142,7 +149,7 @@ def _numerator(spec: DesignSpec, theta: np.ndarray) -> np.ndarray:
 def from_screen(problem, spec: DesignSpec, scr, pole_sets: int) -> list[np.ndarray]:
     """Convex designs for the poles of the best screened candidates (θ each)."""
     out = []
-    for theta in scr.starts(pole_sets):
+    for theta in scr.starts(pole_sets)[0]:
         poles = np.exp(theta[1 + spec.sections:])
         prog = NumeratorProgram(problem, spec, poles)
         c = prog.bisect(_numerator(spec, theta))
@@ -164,7 +171,7 @@ def run(problem, spec: DesignSpec, pole_sets: int = POLE_SETS):
     scr = screen(problem, spec)
     cands = from_screen(problem, spec, scr, pole_sets)
     if not cands:
-        best = scr.starts(1)[0]
+        best = scr.starts(1)[0][0]
         return best, {"pole_sets": pole_sets, "convex_designs": 0}
     a = assess(design_evaluator(problem, spec), spec, np.array(cands))
     return np.array(cands)[int(np.argmin(a.merit()))], {"pole_sets": pole_sets, "convex_designs": len(cands)}

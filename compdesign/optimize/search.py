@@ -2,9 +2,10 @@
 
 A randomly shifted Halton sample of θ = ln[K, z…, p…] over the box (low
 discrepancy, seeded; it avoids importing scipy.stats, which alone takes about a
-second), plus the problem's reference compensator and the uncompensated loop when
-they fit, is assessed exactly in one batch. The best distinct candidates seed
-the local searches.
+second), the same roots with K at the peak-gain limit, a grid of equal-section designs,
+and the problem's reference compensator and the uncompensated loop when they fit, are assessed
+exactly in one batch. Distinct candidates covering the root orderings seed the
+local searches.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..compensator import peak_gain
 from .spec import Assessment, DesignSpec, assess, design_evaluator
 
 #: default screening sample
@@ -20,26 +22,52 @@ SCREEN_SAMPLES = 1024
 PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47)
 #: starts closer than this in θ (sections sorted by zero) count as one
 MIN_START_DISTANCE = 0.5
+#: grid of the equal-section family per axis, and how many of them always start
+EQUAL_GRID, EQUAL_STARTS = 24, 3
 
 
 @dataclass(frozen=True)
 class Screen:
-    """Screened candidates: θ (N, 1 + 2n) and their exact assessment on the design loop."""
+    """Screened candidates: θ (N, 1 + 2n), their exact assessment on the design loop, and
+    how many of the first rows are equal-section candidates (:func:`equal_sections`)."""
 
     theta: np.ndarray
     assessment: Assessment
+    n_equal: int = 0
 
-    def starts(self, count: int) -> np.ndarray:
-        """Up to ``count`` distinct candidates, best merit first: (k, 1 + 2n)."""
-        order = np.argsort(self.assessment.merit(), kind="stable")
-        chosen: list[np.ndarray] = []
+    def starts(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Up to ``count`` distinct candidates (k, 1 + 2n), and which are equal-section ones (k,).
+
+        Local searches from different orderings of the roots (which zero lies
+        below which pole: lead or lag sections, and in which order) end in
+        different basins. The first picks are the best equal-section candidates,
+        then the best candidate of each ordering, best ordering first; the rest
+        are the best remaining by merit.
+        """
+        merit = self.assessment.merit()
+        order = np.argsort(merit, kind="stable")
+        patterns = [root_pattern(t) for t in self.theta]
+        first_of: dict[tuple, int] = {}
         for i in order:
+            first_of.setdefault(patterns[i], i)
+        equal = [i for i in order if i < self.n_equal][:EQUAL_STARTS]
+        lead = equal + [i for i in first_of.values() if i not in equal]
+        ranked = lead + [i for i in order if i not in set(lead)]
+        chosen: list[int] = []
+        for i in ranked:
             key = canonical(self.theta[i])
-            if all(np.linalg.norm(key - canonical(c)) >= MIN_START_DISTANCE for c in chosen):
-                chosen.append(self.theta[i])
+            if all(np.linalg.norm(key - canonical(self.theta[c])) >= MIN_START_DISTANCE for c in chosen):
+                chosen.append(i)
             if len(chosen) == count:
                 break
-        return np.array(chosen)
+        return self.theta[chosen], np.array(chosen) < self.n_equal
+
+
+def root_pattern(theta: np.ndarray) -> tuple:
+    """The ordering of the roots along the frequency axis, sections sorted by zero."""
+    c = canonical(theta)
+    n = (c.size - 1) // 2
+    return tuple(np.argsort(c[1:], kind="stable") >= n)  # True where a pole comes
 
 
 def canonical(theta: np.ndarray) -> np.ndarray:
@@ -68,6 +96,13 @@ def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
     """Assess a seeded Sobol sample of the box (plus the reference designs) on the design loop."""
     lo, hi = spec.log_bounds()
     theta = lo + halton(samples, spec.dim, spec.seed) * (hi - lo)
+    if spec.max_gain_db is not None:
+        # the same roots with K raised to the peak-gain limit: band-optimal designs spend it
+        g, z, p = spec.unpack(theta)
+        saturated = theta.copy()
+        saturated[:, 0] = np.clip(np.log(10 ** (spec.max_gain_db / 20) / peak_gain(np.ones_like(g), z, p)[0]),
+                                  lo[0], hi[0])
+        theta = np.vstack([theta, saturated])
     extra = []
     for _, comp in problem.references:
         if comp.sections == spec.sections:
@@ -76,4 +111,24 @@ def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
     flat[0] = np.clip(0.0, lo[0], hi[0])  # K = 1 with z = p: the uncompensated loop
     extra.append(flat)
     theta = np.vstack([theta, *extra])
-    return Screen(theta, assess(design_evaluator(problem, spec), spec, theta))
+    equal = equal_sections(spec)
+    return Screen(np.vstack([equal, theta]), assess(design_evaluator(problem, spec), spec, np.vstack([equal, theta])),
+                  equal.shape[0])
+
+
+def equal_sections(spec: DesignSpec) -> np.ndarray:
+    """Compensators of n identical sections (z, p) on a log grid, K at the peak-gain limit (or 1).
+
+    Band-optimal designs are often of this kind (a double lead at full gain), and
+    its basin is narrow for a local search started elsewhere. (EQUAL_GRID², 1 + 2n).
+    """
+    lo, hi = spec.log_bounds()
+    n = spec.sections
+    r = np.linspace(lo[1], hi[1], EQUAL_GRID)
+    zz, pp = (m.ravel() for m in np.meshgrid(r, r))
+    theta = np.column_stack([np.zeros_like(zz), np.repeat(zz[:, None], n, 1), np.repeat(pp[:, None], n, 1)])
+    if spec.max_gain_db is not None:
+        g, z, p = spec.unpack(theta)
+        theta[:, 0] = np.log(10 ** (spec.max_gain_db / 20) / peak_gain(np.ones_like(g), z, p)[0])
+    theta[:, 0] = np.clip(theta[:, 0], lo[0], hi[0])
+    return theta
