@@ -42,7 +42,8 @@ import numpy as np
 from . import compensator as comp_mod
 from . import grid as grid_mod
 from .errors import ProblemError
-from .lti import FrequencyResponse, StateSpaceBatch, closed_loop_matrix, is_stable, series, zoh_discretize
+from .lti import (FrequencyResponse, StateSpaceBatch, closed_loop_matrix, delay_line, is_stable, series,
+                  zoh_discretize, zoh_discretize_delayed)
 from .plant import FORCE, POSITION, PlantParameters, force_input_plant, human_zeros
 
 Arch = Literal["open", "closed"]
@@ -73,6 +74,37 @@ def pade_hold(x: np.ndarray) -> np.ndarray:
 def exact_hold(x: np.ndarray) -> np.ndarray:
     """(1 − e^{−x})/x (eq. 2-22) with x = sT, accurate as x → 0."""
     return -np.expm1(-x) / x
+
+
+def pade_delay(x: np.ndarray) -> np.ndarray:
+    """(4, 4) Padé approximant of e^{−x}: D(−x)/D(x), x = sτ."""
+    num, den = PADE4[4], PADE4[4]
+    for coef in PADE4[3::-1]:
+        den = den * x + coef
+        num = num * (-x) + coef
+    return num / den
+
+
+def pade_delay_ss(tau: np.ndarray) -> StateSpaceBatch:
+    """State space of :func:`pade_delay` in s for delays τ (P,) [s], realised in x = sτ.
+
+    A row with τ = 0 is the identity (D = 1, with decoupled stable states).
+    """
+    tau = np.asarray(tau, float)
+    p = tau.size
+    den = PADE4[::-1] / PADE4[4]
+    num = np.array([PADE4[k] * (-1) ** k for k in range(4, -1, -1)]) / PADE4[4]
+    a_x = np.zeros((4, 4))
+    a_x[0, :] = -den[1:]
+    a_x[1:, :-1] = np.eye(3)
+    c_x = num[1:] - num[0] * den[1:]
+    safe = np.where(tau > 0, tau, 1.0)
+    a = np.where((tau > 0)[:, None, None], a_x / safe[:, None, None], -np.eye(4))
+    b = np.zeros((p, 4, 1))
+    b[tau > 0, 0, 0] = 1.0 / tau[tau > 0]
+    c = np.where((tau > 0)[:, None, None], c_x[None, None, :], 0.0)
+    d = np.where((tau > 0)[:, None, None], num[0], 1.0)
+    return StateSpaceBatch(a, b, np.broadcast_to(c, (p, 1, 4)).copy(), np.broadcast_to(d, (p, 1, 1)).copy())
 
 
 def pade_hold_ss(T: float) -> StateSpaceBatch:
@@ -138,7 +170,14 @@ class HapticLoop:
         self.params, self.constants, self.T = params, constants, float(T)
         self.arch, self.kind = arch, kind
         self.continuous_plant = force_input_plant(params)
-        self.plant = zoh_discretize(self.continuous_plant, T) if kind == "discrete" else self.continuous_plant
+        self.delayed = bool(np.any(params.delay_s > 0))
+        self.delay_samples = np.zeros(params.batch, int)
+        if kind != "discrete":
+            self.plant = self.continuous_plant
+        elif self.delayed:  # exact: whole samples plus the fractional part in the hold (lti docs)
+            self.plant, self.delay_samples = zoh_discretize_delayed(self.continuous_plant, T, params.delay_s)
+        else:
+            self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
 
     # ------------------------------------------------------------------ constructors
@@ -202,11 +241,27 @@ class HapticLoop:
         return np.exp(1j * omega * self.T) if self.is_discrete else 1j * omega
 
     def plant_response(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """P_f = F_h/F_m and P_x = X_m/F_m (hold included for zoh/pade): each (R, F)."""
-        resp = self._response(self._variable(omega), self._plant_rows(omega.shape[0], rows))[:, :, 0, :]
+        """P_f = F_h/F_m and P_x = X_m/F_m, hold and transport delay included: each (R, F).
+
+        The delay τ is e^{−jωτ} on the continuous and zoh loops, its (4, 4) Padé
+        approximant on the pade loop, and exact on the discrete loop: z^{−k} times
+        the fractional hold (Γ0 + Γ1·z⁻¹) of :func:`~compdesign.lti.zoh_discretize_delayed`.
+        """
+        r = self._plant_rows(omega.shape[0], rows)
+        x = self._variable(omega)
+        h = self._response(x, r)  # (R, 2, m, F)
+        if self.is_discrete:
+            resp = h[:, :, 0, :]
+            if self.delayed:
+                resp = (resp + h[:, :, 1, :] / x[:, None, :]) * x[:, None, :] ** -self.delay_samples[r][:, None, None]
+            return resp[:, FORCE], resp[:, POSITION]
+        resp = h[:, :, 0, :]
         if self.kind in ("zoh", "pade"):
-            hold = (exact_hold if self.kind == "zoh" else pade_hold)(1j * omega * self.T)
-            resp = resp * hold[:, None, :]
+            resp = resp * (exact_hold if self.kind == "zoh" else pade_hold)(1j * omega * self.T)[:, None, :]
+        if self.delayed:
+            tau = self.params.delay_s[r][:, None]
+            delay = pade_delay(1j * omega * tau) if self.kind == "pade" else np.exp(-1j * omega * tau)
+            resp = resp * delay[:, None, :]
         return resp[:, FORCE], resp[:, POSITION]
 
     def _plant_rows(self, count: int, rows: np.ndarray | None) -> np.ndarray:
@@ -291,12 +346,14 @@ class HapticLoop:
         c = self.constants
         if self.is_discrete:
             sections = comp_mod.discrete_sections(zeros, poles, self.T)
-            plant = self.plant
+            plant = delay_line(self.plant, self.delay_samples) if self.delayed else self.plant
         else:
             sections = comp_mod.continuous_sections(zeros, poles)
             plant = self.continuous_plant
             if self.kind in ("zoh", "pade"):
                 plant = series(pade_hold_ss(self.T), plant)
+            if self.delayed:
+                plant = series(pade_delay_ss(self.params.delay_s), plant)
         ctrl = _controller(plant.batch, self.arch, sections, gain, c, self.T if self.is_discrete else None)
         return is_stable(closed_loop_matrix(plant, ctrl), self.T if self.is_discrete else None)
 

@@ -119,6 +119,66 @@ def zoh_discretize(sys: StateSpaceBatch, dt: float) -> StateSpaceBatch:
     return StateSpaceBatch(e[:, :n, :n], e[:, :n, n:], sys.c, sys.d, dt)
 
 
+def zoh_discretize_delayed(sys: StateSpaceBatch, dt: float, delay: np.ndarray):
+    """Exact ZOH discretisation of a single-input system whose input is delayed by τ (P,) [s].
+
+    With τ = (k + α)·T, 0 ≤ α < 1, the held input u[n] reaches the plant over
+    [nT + τ, (n+1)T + τ), so (Åström & Wittenmark, Computer-Controlled Systems, §2.3)
+
+        x[n+1] = A_d x[n] + Γ0 u[n−k] + Γ1 u[n−k−1],
+        Γ0 = ∫_0^{(1−α)T} e^{Aσ} dσ B,   Γ1 = e^{A(1−α)T} ∫_0^{αT} e^{Aσ} dσ B,
+
+    and the transfer function is C (zI − A_d)⁻¹ (Γ0 + Γ1 z⁻¹) z^{−k}.
+
+    Returns
+    -------
+    sys_d : StateSpaceBatch with two inputs, [Γ0, Γ1]
+    k : (P,) int, whole samples of delay
+    """
+    delay = np.asarray(delay, float)
+    k = np.floor(delay / dt + 1e-9).astype(int)
+    alpha = np.clip(delay / dt - k, 0.0, 1.0)
+    p, n, _ = sys.b.shape
+    ad = scipy.linalg.expm(sys.a * dt)
+    gamma0 = _integral_b(sys, (1 - alpha) * dt)
+    gamma1 = scipy.linalg.expm(sys.a * ((1 - alpha) * dt)[:, None, None]) @ _integral_b(sys, alpha * dt)
+    b = np.concatenate([gamma0, gamma1], axis=2)
+    return StateSpaceBatch(ad, b, sys.c, np.zeros(sys.c.shape[:2] + (2,)), dt), k
+
+
+def _integral_b(sys: StateSpaceBatch, h: np.ndarray) -> np.ndarray:
+    """∫_0^h e^{Aσ} dσ B per system, for steps h (P,) [s]: (P, n, 1)."""
+    p, n, m = sys.b.shape
+    block = np.zeros((p, n + m, n + m))
+    block[:, :n, :n] = sys.a * h[:, None, None]
+    block[:, :n, n:] = sys.b * h[:, None, None]
+    return scipy.linalg.expm(block)[:, :n, n:]
+
+
+def delay_line(sys_d: StateSpaceBatch, k: np.ndarray) -> StateSpaceBatch:
+    """The delayed discrete plant of :func:`zoh_discretize_delayed` as one state space.
+
+    A shift register w_1…w_K (K = max k + 1) holds past inputs, w_j[n] = u[n−j];
+    x[n+1] = A_d x + Γ0 u[n−k] + Γ1 u[n−k−1]. Input u[n], outputs [F_h, X_m],
+    strictly proper. Register taps beyond a row's delay are unused (stable modes at 0).
+    """
+    p, n, _ = sys_d.b.shape
+    q = int(k.max()) + 1
+    a = np.zeros((p, n + q, n + q))
+    a[:, :n, :n] = sys_d.a
+    b = np.zeros((p, n + q, 1))
+    b[:, n, 0] = 1.0  # w_1[n+1] = u[n]
+    a[:, n + 1 :, n : n + q - 1] = np.eye(q - 1)  # w_{j+1}[n+1] = w_j[n]
+    rows = np.arange(p)
+    for col, lag in ((0, k), (1, k + 1)):
+        direct = lag == 0  # u[n] itself enters the state update
+        b[direct, :n, 0] += sys_d.b[direct, :, col]
+        tap = ~direct
+        a[rows[tap], :n, n + lag[tap] - 1] += sys_d.b[tap, :, col]
+    c = np.concatenate([sys_d.c, np.zeros((p, sys_d.c.shape[1], q))], axis=2)
+    return StateSpaceBatch(a, b, c, np.zeros((p, sys_d.c.shape[1], 1)), sys_d.dt)
+
+
 def series(first: StateSpaceBatch, second: StateSpaceBatch) -> StateSpaceBatch:
     """The cascade ``second ∘ first``: the output of ``first`` drives ``second``.
 

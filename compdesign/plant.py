@@ -23,6 +23,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .errors import ProblemError
 from .lti import StateSpaceBatch
 
 #: output rows of the plant
@@ -40,6 +41,15 @@ class PlantParameters:
     kf: np.ndarray  #: finger stiffness [N/m]
     Mm: np.ndarray  #: manipulator inertia [kg]
     bm: np.ndarray  #: manipulator damping [N·s/m]
+    actuator_bandwidth_hz: np.ndarray | None = None  #: first-order actuator lag [Hz]; inf = ideal
+    delay_s: np.ndarray | None = None  #: transport delay of the force command [s]
+    force_gain: np.ndarray | None = None  #: static gain from commanded to applied force [-]
+
+    def __post_init__(self):
+        shape = np.shape(self.Ma)
+        for name, default in (("actuator_bandwidth_hz", np.inf), ("delay_s", 0.0), ("force_gain", 1.0)):
+            value = getattr(self, name)
+            object.__setattr__(self, name, np.broadcast_to(default if value is None else value, shape).astype(float))
 
     @classmethod
     def from_problems(cls, problems) -> "PlantParameters":
@@ -50,7 +60,18 @@ class PlantParameters:
                 cols[name].append(getattr(prob.human, name))
             cols["Mm"].append(prob.manipulator.Mm)
             cols["bm"].append(prob.manipulator.bm)
+            cols["actuator_bandwidth_hz"].append(prob.actuator.bandwidth_hz)
+            cols["delay_s"].append(prob.actuator.delay_s)
+            cols["force_gain"].append(prob.actuator.force_gain)
         return cls(**{k: np.asarray(v, dtype=float) for k, v in cols.items()})
+
+    @property
+    def has_actuator_lag(self) -> bool:
+        """Whether the batch models the actuator lag (all or none of its plants)."""
+        finite = np.isfinite(self.actuator_bandwidth_hz)
+        if finite.any() and not finite.all():
+            raise ProblemError("a batch of plants must all have, or all lack, actuator.bandwidth_hz")
+        return bool(finite.any())
 
     @property
     def batch(self) -> int:
@@ -112,9 +133,27 @@ def human_admittance(p: PlantParameters) -> StateSpaceBatch:
 
 
 def force_input_plant(p: PlantParameters) -> StateSpaceBatch:
-    """The loop's plant: input F_m only, outputs [F_h, X_m] (X_hv = 0 as in §III)."""
+    """The loop's plant: input the force command, outputs [F_h, X_m] (X_hv = 0 as in §III).
+
+    The command reaches the manipulator through the static ``force_gain`` and, when
+    ``actuator_bandwidth_hz`` is finite, a first-order lag ω_a/(s + ω_a) realised as
+    a fifth state (the applied force). The transport delay is not part of this
+    state space: each loop kind models it (:mod:`compdesign.loops`).
+    """
     sys = human_manipulator(p)
-    return StateSpaceBatch(sys.a, sys.b[:, :, :1], sys.c, sys.d[:, :, :1])
+    a, b, c, d = sys.a, sys.b[:, :, :1] * p.force_gain[:, None, None], sys.c, sys.d[:, :, :1]
+    if not p.has_actuator_lag:
+        return StateSpaceBatch(a, b, c, d)
+    w_a = 2 * np.pi * p.actuator_bandwidth_hz
+    n = p.batch
+    a5 = np.zeros((n, 5, 5))
+    a5[:, :4, :4] = a
+    a5[:, :4, 4] = b[:, :, 0]  # the applied force drives the manipulator
+    a5[:, 4, 4] = -w_a
+    b5 = np.zeros((n, 5, 1))
+    b5[:, 4, 0] = w_a
+    c5 = np.concatenate([c, np.zeros((n, 2, 1))], axis=2)
+    return StateSpaceBatch(a5, b5, c5, d)
 
 
 def human_zeros(p: PlantParameters) -> np.ndarray:

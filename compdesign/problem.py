@@ -21,6 +21,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from .compensator import Compensator
 from .errors import ProblemError
 
@@ -94,6 +96,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "f_min_hz": Field(_positive, 0.01, "Hz", "lower edge of the transparency band"),
         "band_db": Field(_positive, 3.0, "dB", "half-width of the transparency corridor"),
     },
+    "actuator": {  # optional model elements (issue 4): all default to an ideal actuator
+        "bandwidth_hz": Field(_positive_or_none, "none", "Hz", "first-order actuator/amplifier bandwidth"),
+        "delay_s": Field(_non_negative, 0.0, "s", "transport delay of the force command (whole or fractional T)"),
+        "force_gain": Field(_positive, 1.0, "-", "static gain from commanded to applied force"),
+    },
     "design": {
         "sections": Field(_positive_int, 2, "", "number of lead/lag sections n"),
         "min_gm_db": Field(_non_negative, 10.0, "dB", "minimum gain margin"),
@@ -128,6 +135,33 @@ class Manipulator:
 
 
 @dataclass(frozen=True)
+class Actuator:
+    """Unmodelled dynamics of the force path, as explicit model elements (issue 4)."""
+
+    bandwidth_hz: float = np.inf  #: first-order lag bandwidth [Hz]; inf = ideal
+    delay_s: float = 0.0  #: transport delay [s]
+    force_gain: float = 1.0  #: applied/commanded force [-]
+
+
+#: the seed's experimental cases (Figure 2-6 architectures, chapter IV) and their measured figures
+CALIBRATION_CASES = ("A", "B", "C", "D")
+TARGET_KEYS = ("pm_deg", "pm_hz", "gm_db", "gm_hz", "band_hz")
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The ``[calibration]`` table: free parameters with bounds, and measured targets per case."""
+
+    starts: int
+    bounds: dict  #: "table.key" → (low, high)
+    targets: dict  #: case → {pm_deg, pm_hz, gm_db, gm_hz, band_hz} (any subset)
+
+    def to_dict(self) -> dict:
+        return {"starts": self.starts, "bounds": {k: list(v) for k, v in self.bounds.items()},
+                "targets": {k: dict(v) for k, v in self.targets.items()}}
+
+
+@dataclass(frozen=True)
 class DesignSettings:
     """The ``[design]`` table: constraints and box bounds of the optimiser (issue 3)."""
 
@@ -154,10 +188,12 @@ class Problem:
     Kp: float  #: PI proportional gain [N/N] (eq. 2-15)
     Ki: float  #: PI integral gain [N/(N·s)] (eq. 2-15)
     T: float  #: sampling period [s]
+    actuator: Actuator
     f_min_hz: float
     band_db: float
     design: DesignSettings
     references: tuple[tuple[str, Compensator], ...] = ()
+    calibration: CalibrationSettings | None = field(default=None, compare=False, repr=False)
     data: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -275,7 +311,7 @@ def apply_assignment(data: dict, text: str) -> None:
 def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Problem:
     """Validate a raw problem dict (as parsed from TOML) into a :class:`Problem`."""
     raw = copy.deepcopy(raw)
-    known_tables = set(SCHEMA) | {"reference"}
+    known_tables = set(SCHEMA) | {"reference", "calibration"}
     for table in raw:
         if table not in known_tables:
             raise ProblemError(f"{source}: [{table}]: unknown table (known: {', '.join(sorted(known_tables))})")
@@ -322,6 +358,10 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         references.append((arch, comp))
         data["reference"][arch] = comp.to_dict()
 
+    calibration = None
+    if "calibration" in raw:
+        calibration = _calibration(raw["calibration"], data, source)
+        data["calibration"] = calibration.to_dict()
     design = data["design"]
     return Problem(
         name=name,
@@ -332,6 +372,9 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         Kp=data["force_control"]["Kp"],
         Ki=data["force_control"]["Ki"],
         T=data["sampling"]["T"],
+        actuator=Actuator(
+            bandwidth_hz=np.inf if data["actuator"]["bandwidth_hz"] == "none" else float(data["actuator"]["bandwidth_hz"]),
+            delay_s=float(data["actuator"]["delay_s"]), force_gain=float(data["actuator"]["force_gain"])),
         f_min_hz=data["analysis"]["f_min_hz"],
         band_db=data["analysis"]["band_db"],
         design=DesignSettings(
@@ -343,5 +386,55 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
             root_bounds_rad_s=tuple(float(v) for v in design["root_bounds_rad_s"]),
         ),
         references=tuple(references),
+        calibration=calibration,
         data=data,
     )
+
+
+def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
+    """Validate ``[calibration]``: starts, free-parameter bounds and the seed's targets."""
+    where = f"{source}: calibration"
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{where}: must be a table")
+    for key in raw:
+        if key not in ("starts", "bounds", "targets"):
+            raise ProblemError(f"{where}.{key}: unknown key (known: starts, bounds, targets)")
+    starts = raw.get("starts", 8)
+    if not (isinstance(starts, int) and not isinstance(starts, bool) and starts >= 1):
+        raise ProblemError(f"{where}.starts: must be a positive integer, got {starts!r}")
+    bounds_raw = raw.get("bounds")
+    if not isinstance(bounds_raw, dict) or not bounds_raw:
+        raise ProblemError(f"{where}.bounds: missing (a table of \"table.key\" = [low, high] free parameters)")
+    bounds = {}
+    for dotted, pair in bounds_raw.items():
+        parts = dotted.split(".")
+        spec = SCHEMA.get(parts[0], {}).get(parts[1]) if len(parts) == 2 else None
+        if spec is None:
+            raise ProblemError(f"{where}.bounds.{dotted}: not a problem value (expected table.key, e.g. manipulator.Mm)")
+        ok = (isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) and math.isfinite(v) for v in pair)
+              and 0 <= pair[0] < pair[1])
+        if not ok:
+            raise ProblemError(f"{where}.bounds.{dotted}: must be [low, high] with 0 <= low < high, got {pair!r}")
+        value = data[parts[0]][parts[1]]
+        if not _is_number(value) or not pair[0] <= value <= pair[1]:
+            raise ProblemError(f"{where}.bounds.{dotted}: current value {value!r} is outside [{pair[0]}, {pair[1]}]")
+        bounds[dotted] = (float(pair[0]), float(pair[1]))
+    targets_raw = raw.get("targets")
+    if not isinstance(targets_raw, dict) or not targets_raw:
+        raise ProblemError(f"{where}.targets: missing (tables targets.A … targets.D of the seed's measurements)")
+    targets = {}
+    for case, table in targets_raw.items():
+        if case not in CALIBRATION_CASES:
+            raise ProblemError(f"{where}.targets.{case}: unknown case (known: {', '.join(CALIBRATION_CASES)})")
+        if not isinstance(table, dict):
+            raise ProblemError(f"{where}.targets.{case}: must be a table")
+        for key, value in table.items():
+            if key not in TARGET_KEYS:
+                raise ProblemError(f"{where}.targets.{case}.{key}: unknown key (known: {', '.join(TARGET_KEYS)})")
+            if not (_is_number(value) and math.isfinite(value) and value >= 0):
+                raise ProblemError(f"{where}.targets.{case}.{key}: must be a non-negative number, got {value!r}")
+        targets[case] = {k: float(v) for k, v in table.items()}
+    for case in ("A", "C"):
+        if not {"pm_deg", "gm_db"} <= set(targets.get(case, {})):
+            raise ProblemError(f"{where}.targets.{case}: the fitted cases A and C need pm_deg and gm_db")
+    return CalibrationSettings(int(starts), bounds, targets)

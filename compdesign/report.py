@@ -139,5 +139,33 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
         f" s",
     ]
+    ref = result.get("reference")
+    if ref:
+        rc = Compensator(**ref["compensator"])
+        lines.append(f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz, "
+                     f"GM {fmt(ref['gm_db'])} dB, PM {fmt(ref['pm_deg'])}°, peak {ref['peak_gain_db']:.2f} dB, "
+                     + ("meets the constraints" if ref["passed"] else
+                        "fails: " + ", ".join(k for k, v in ref["checks"].items() if not v)))
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
+
+
+def summary_markdown(results: list[dict]) -> str:
+    """One table of designs (result JSONs), ours against the problem's own compensator."""
+    lines = ["# Reference designs", "",
+             "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
+             "constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable) and is verified on the exact "
+             "discrete loop. \"seed\" is the thesis's own compensator for that case evaluated on the same "
+             "model (for x, y, z the calibrated models, see `calibration-<axis>.md`). Band on the exact "
+             "discrete loop, ±3 dB.", "",
+             "| axis | arch | ours: band Hz | GM dB | PM ° | peak dB | verified | seed: band Hz | GM dB | PM ° "
+             "| peak dB | seed meets constraints |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        v, s = r["verification"], r.get("reference")
+        seed = (f"{s['band_hz']:.2f} | {fmt(s['gm_db'])} | {fmt(s['pm_deg'])} | {s['peak_gain_db']:.2f} | "
+                f"{'yes' if s['passed'] else 'no (' + ', '.join(k for k, ok in s['checks'].items() if not ok) + ')'}"
+                if s else "- | - | - | - | -")
+        lines.append(f"| {r['axis']} | {r['arch']} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
+                     f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {seed} |")
+    lines += ["", "Figures: `<axis>-<arch>.png` (transparency, loop Bode with margins, Nyquist)."]
+    return "\n".join(lines) + "\n"

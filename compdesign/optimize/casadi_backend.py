@@ -43,8 +43,9 @@ PEAK_GRID_RAD_S = np.logspace(-3, 6, 24)
 PEAK_SLOTS = 4
 #: refinement rounds per start
 EXCHANGE_ROUNDS = 6
-#: transparency extrema this close to the corridor [dB] are tracked exactly
-EXTREMUM_DB = 1.0
+#: transparency extrema this close to the corridor [dB] are tracked exactly, and phase
+#: crossovers this far above the GM floor [dB] (the others cannot bind in one round)
+EXTREMUM_DB, TRACK_GM_DB = 1.0, 20.0
 #: the NLP keeps this much further inside its constraints than the exact check,
 #: so that IPOPT's feasibility tolerance never decides a corridor exit
 NLP_INNER_DB, NLP_INNER_DEG = 1e-4, 1e-3
@@ -116,18 +117,30 @@ class SymbolicLoop:
             raise CompdesignError("the plant is nearly defective (repeated modes): the casadi backend needs its "
                                   "modal form; use --backend scipy")
         self.poles = resp.poles[0]
-        self.residues = resp.residues[0, :, 0, :]  # (2, n): F_h and X_m
+        self.residues = resp.residues[0]  # (2, m, n): F_h and X_m per input (m = 2: delayed hold)
+        self.delay_s = float(problem.actuator.delay_s)
+        self.delay_samples = int(self.loop.delay_samples[0])
         self.spec, self.T = spec, problem.T
 
     def factors(self, ca, w):
-        """G_transp/C and L/C at ω = w (casadi scalar) [rad/s]."""
+        """G_transp/C and L/C at ω = w (casadi scalar) [rad/s], as :meth:`HapticLoop.factors`."""
         T, discrete = self.T, self.loop.is_discrete
         x = SymComplex(ca.cos(w * T), ca.sin(w * T)) if discrete else SymComplex(0.0, w)
-        pf, px = (sum((complex(r) / (x - complex(lam)) for r, lam in zip(row, self.poles)), SymComplex(0.0))
-                  for row in self.residues)
+
+        def modal(res):
+            return sum((complex(r) / (x - complex(lam)) for r, lam in zip(res, self.poles)), SymComplex(0.0))
+
+        pf, px = (modal(row[0]) for row in self.residues)
+        if discrete and self.loop.delayed:  # (Γ0 + Γ1 z⁻¹)·z^{−k}
+            z_inv = SymComplex(ca.cos(w * T), -ca.sin(w * T))
+            lag = SymComplex(ca.cos(self.delay_samples * w * T), -ca.sin(self.delay_samples * w * T))
+            pf, px = ((p + modal(row[1]) * z_inv) * lag for p, row in zip((pf, px), self.residues))
         if self.loop.kind == "zoh":  # (1 − e^{−jωT})/(jωT) at the plant input, eq. 2-22
             hold = SymComplex(ca.sin(w * T) / (w * T), (ca.cos(w * T) - 1) / (w * T))
             pf, px = pf * hold, px * hold
+        if not discrete and self.loop.delayed:  # e^{−jωτ}
+            delay = SymComplex(ca.cos(w * self.delay_s), -ca.sin(w * self.delay_s))
+            pf, px = pf * delay, px * delay
         c = self.loop.constants
         cm = force_controller(float(c.Kp[0]), float(c.Ki[0]), x, T, discrete) if self.spec.arch == "closed" else None
         return combine(self.spec.arch, pf, px, cm, float(c.Ze[0]))
@@ -337,12 +350,13 @@ class CasadiDesigner:
         lg = np.log(np.abs(self.evaluator.loop.responses(omega, gain, zeros, poles)[0]) ** 2)
         # on the discrete loop a crossover at Nyquist is pinned there (L(−1) is real)
         nyq_hz = 0.5 / self.problem.T * (1 - 1e-9) if self.nyquist_possible else np.inf
+        gm_floor = self.spec.min_gm_db + self.spec.gm_guard_db
         out = []
         for b in range(theta.shape[0]):
             cross = assessment.evaluation.crossings.for_row(b)
             gains = sorted((c for c in cross if c["type"] == "gain"), key=lambda c: c["pm_deg"])
-            phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz),
-                            key=lambda c: abs(c["gm_db"]))
+            phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz
+                             and abs(c["gm_db"]) < gm_floor + TRACK_GM_DB), key=lambda c: abs(c["gm_db"]))
             interior = self.spec.max_gain_db is not None and 0 < w_peak[b] < np.inf
             out.append(Structure(
                 gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),

@@ -51,6 +51,8 @@ class DesignResult:
     active : the constraints and bounds that bind
     solver : backend statistics (starts, iterations, evaluations, stages)
     timings : wall times [s]
+    reference : the problem's own compensator for this architecture (the seed's) verified
+        the same way, for comparison; ``None`` if the problem has none
     """
 
     axis: str
@@ -65,6 +67,7 @@ class DesignResult:
     active: list
     solver: dict
     timings: dict = field(default_factory=dict)
+    reference: dict | None = None
 
     @property
     def verified(self) -> bool:
@@ -93,6 +96,7 @@ class DesignResult:
             "sections": self.compensator.describe_sections(),
             "solver": {"backend": self.backend, "seed": self.spec.seed, **self.solver},
             "timings_s": self.timings,
+            "reference": self.reference,
             "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
             "provenance": provenance(),
         })
@@ -176,11 +180,16 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
     design = design_loop_figures(problem, spec, theta)
     verification = verify(problem, spec, comp)
     feasible = design["violation"] <= 0 and verification["passed"]
+    reference = None
+    if any(arch == spec.arch for arch, _ in problem.references):
+        seed = problem.reference(spec.arch)
+        reference = {"compensator": seed.to_dict(), **verify(problem, spec, seed)}
     return DesignResult(
         axis=axis, problem=problem, spec=spec, backend=backend,
         status="optimal" if feasible else "infeasible", compensator=comp,
         evaluation=evaluate(problem, spec.arch, comp), design_loop=design, verification=verification,
         active=active_constraints(problem, spec, theta, design), solver=solver, timings=timings,
+        reference=reference,
     )
 
 
