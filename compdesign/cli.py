@@ -8,6 +8,7 @@ Heavy modules are imported inside the commands, so ``--help`` starts fast.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .errors import CompdesignError
@@ -102,6 +103,8 @@ def cmd_design(args) -> int:
     from .optimize import design
     from .report import format_design, to_json, write_atomic
 
+    if args.export and args.out == "-":
+        raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
     problem = load_from_args(args)
     max_gain = None if args.max_gain_db is None else (args.max_gain_db if args.max_gain_db != "none" else "none")
     overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
@@ -109,18 +112,20 @@ def cmd_design(args) -> int:
     if max_gain is not None:
         overrides["max_gain_db"] = None if max_gain == "none" else max_gain
     axis = axis_name(args, problem)
-    result = design(problem, args.arch, backend=args.backend, axis=axis, **overrides)
+    robust = robust_request(args, problem) if args.robust else None
+    result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()
     paths = []
     if args.out != "-":
         from pathlib import Path
 
         out = Path(args.out)
-        paths.append(str(write_atomic(out / f"{axis}-{args.arch}.json", to_json(data) + "\n")))
+        stem = f"{axis}-{args.arch}" + (f"-robust-{data['robust']['range']}" if args.robust else "")
+        paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
         if args.plot:
             from .plots import plot_design
 
-            paths.append(str(plot_design(result, out / f"{axis}-{args.arch}.png")))
+            paths.append(str(plot_design(result, out / f"{stem}.png")))
     print(to_json(data) if args.json else format_design(data, paths))
     if not result.verified or result.status != "optimal":
         failed = [k for k, v in data["verification"]["checks"].items() if not v]
@@ -129,6 +134,97 @@ def cmd_design(args) -> int:
             f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
             f"infeasible design: band {v['band_hz']:.3f} Hz, GM {v['gm_db']} dB, PM {v['pm_deg']}°, "
             f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'} (written with verified: false)")
+    if args.export:
+        from .export import export_result
+
+        for path in export_result(paths[0], args.export):
+            if not args.json:
+                print(f"  wrote {path}")
+    return 0
+
+
+def robust_request(args, problem) -> dict:
+    """Scenarios (the nominal first) and a fresh population from ``--robust RANGE``."""
+    import numpy as np
+
+    from .loops import SWEEPABLE
+    from .ranges import SampleSpace, load_ranges
+
+    if args.scenarios < 2:
+        raise CompdesignError(f"--scenarios {args.scenarios}: need at least 2 (the nominal and one more)")
+    if args.verify_samples < 1000:
+        raise CompdesignError(f"--verify-samples {args.verify_samples}: at least 1000 humans verify a robust design")
+    rng = load_ranges(args.robust, SWEEPABLE)
+    draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=args.scenarios - 1, seed=args.seed).table()
+    nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
+    scenarios = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
+    # an independent sample: another scramble of the sequence
+    population = SampleSpace(rng.name, rng.parameters, "sobol", samples=args.verify_samples,
+                             seed=args.seed + FRESH_SEED_OFFSET).table()
+    return {"scenarios": scenarios, "population": population, "objective": args.robust_objective,
+            "range": rng.name, "range_file": rng.path, "sampler": "sobol", "seed": args.seed,
+            "fresh_seed": args.seed + FRESH_SEED_OFFSET}
+
+
+#: the fresh verification sample of a robust design uses this seed offset
+FRESH_SEED_OFFSET = 1_000_003
+
+
+def cmd_calibrate(args) -> int:
+    from pathlib import Path
+
+    from .calibrate import calibrate, markdown, write_problem
+    from .problem import load_problem, resolve
+    from .report import to_json, write_atomic
+
+    if args.starts is not None and args.starts < 1:
+        raise CompdesignError(f"--starts {args.starts}: need at least one start")
+    path = resolve(args.problem or args.axis)
+    problem = load_problem(path)
+
+    def progress(i, n):
+        if not args.json:
+            print(f"\r  start {i}/{n}", end="", file=sys.stderr, flush=True)
+
+    result = calibrate(problem, args.starts, args.seed, progress)
+    if not args.json:
+        print(file=sys.stderr)
+    out = Path(args.out)
+    paths = [write_atomic(out / f"calibration-{problem.name}.json", to_json(result.to_dict()) + "\n"),
+             write_atomic(out / f"calibration-{problem.name}.md", markdown(result))]
+    if args.write:
+        paths.append(write_problem(path, result))
+    if args.json:
+        print(to_json(result.to_dict()))
+    else:
+        print(markdown(result))
+        print("\n".join(f"wrote {p}" for p in paths))
+    return 0 if result.passed else 1
+
+
+def cmd_summarize(args) -> int:
+    import json
+    from pathlib import Path
+
+    from .report import summary_markdown, write_atomic
+
+    folder = Path(args.dir)
+    results = []
+    for path in sorted(folder.glob("*-*.json")):
+        if path.name.startswith(("calibration-", "sweep-")) or path.name.endswith(".coeffs.json"):
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CompdesignError(f"{path}: not a result JSON ({exc})") from None
+        if "verification" in data and "arch" in data:
+            results.append(data)
+    if not results:
+        raise CompdesignError(f"{folder}: no design results (<axis>-<arch>.json) to summarise")
+    order = {"phi": 0, "x": 1, "y": 2, "z": 3}
+    results.sort(key=lambda r: (order.get(r["axis"], 9), r["axis"], r["arch"] != "open"))
+    path = write_atomic(folder / "README.md", summary_markdown(results))
+    print(f"wrote {path} ({len(results)} designs)")
     return 0
 
 
@@ -191,12 +287,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-gain-db", type=_max_gain, metavar="DB|none", help="peak |C(jω)| [dB], or none")
     p.add_argument("--loop", choices=("zoh", "discrete"), default="zoh",
                    help="design loop: zoh = continuous × exact ZOH (default) or the exact discrete loop")
+    p.add_argument("--robust", metavar="RANGE",
+                   help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
+                        "or FILE:NAME): the band every scenario keeps, margins on all of them")
+    p.add_argument("--scenarios", type=int, default=64,
+                   help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
+    p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
+                   help="maximise the worst scenario's band (default) or the 5th percentile")
+    p.add_argument("--verify-samples", type=int, default=1000,
+                   help="fresh, independent humans that verify a --robust design (default 1000)")
     p.add_argument("--out", default="results", metavar="DIR",
                    help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the summary")
     p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
                    help="write the Bode/Nyquist figure next to the JSON (default on)")
+    from .export import parse_formats
+
+    p.add_argument("--export", type=parse_formats, default=[], metavar="json,csv,c",
+                   help="once verified, also export the coefficients next to the JSON (compdesign export)")
     p.set_defaults(func=cmd_design)
+
+    from .export import add_parser as add_export_parser
+    from .sweep import add_parser as add_sweep_parser
+
+    add_export_parser(sub)
+    add_sweep_parser(sub)
+
+    p = sub.add_parser(
+        "calibrate", help="fit a device axis's model to the seed's measured margins (cases A and C)",
+        description="Fit the free parameters of the problem's [calibration] table (manipulator, actuator lag, "
+                    "transport delay, force gain, ...) by bounded least squares, from several starts, to the "
+                    "seed's uncompensated measurements (cases A and C) on the exact discrete loop. Reports target "
+                    "vs model for all four cases A-D (B and D are validation) and writes "
+                    "DIR/calibration-<axis>.json and .md. Exit 1 if the required fit (A and C within PM ±10°, "
+                    "GM ±3 dB) is not met.",
+        epilog="example: compdesign calibrate --axis y --write",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    group = p.add_mutually_exclusive_group(required=True)
+    group.add_argument("--axis", help="device axis: problems/AXIS.toml")
+    group.add_argument("--problem", metavar="PATH", help="any problem file with a [calibration] table")
+    p.add_argument("--starts", type=int, help="least-squares starts (default: [calibration].starts)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the space-filling starts (default 0)")
+    p.add_argument("--out", default="results", metavar="DIR", help="where to write the reports (default results/)")
+    p.add_argument("--write", action="store_true",
+                   help="write the fitted values into the problem file (comments kept)")
+    p.add_argument("--json", action="store_true", help="print the calibration JSON instead of the table")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("summarize", help="tabulate the design results of a folder into its README.md",
+                       description="Read DIR/<axis>-<arch>.json design results and write DIR/README.md: one table "
+                                   "of our designs against each problem's own (the seed's) compensator.")
+    p.add_argument("dir", nargs="?", default="results", help="results folder (default results/)")
+    p.set_defaults(func=cmd_summarize)
 
     p = sub.add_parser("reproduce", help="the seed's simulation cases A-D side by side with ours",
                        description="Reproduce the seed's Tables 2-2 and 2-3 on the phi model: band and PM on the "
@@ -226,4 +368,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
+    # every matrix here is tiny: BLAS threads only contend, with each other and with the
+    # sweep's worker processes (set before numpy is first imported)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     sys.exit(main())

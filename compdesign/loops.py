@@ -42,6 +42,7 @@ import numpy as np
 from . import compensator as comp_mod
 from . import grid as grid_mod
 from .errors import ProblemError
+from .problem import SCHEMA
 from .lti import (FrequencyResponse, StateSpaceBatch, closed_loop_matrix, delay_line, is_stable, series,
                   zoh_discretize, zoh_discretize_delayed)
 from .plant import FORCE, POSITION, PlantParameters, force_input_plant, human_zeros
@@ -125,6 +126,17 @@ def pade_hold_ss(T: float) -> StateSpaceBatch:
     return StateSpaceBatch(a[None] / T, b[None] / T, c[None], d[None])
 
 
+#: problem values that may differ across a batch of plants, and their field
+SWEEPABLE = {
+    **{f"human.{k}": k for k in ("Ma", "ba", "ka", "bf", "kf")},
+    "manipulator.Mm": "Mm", "manipulator.bm": "bm",
+    "environment.Ze": "Ze", "force_control.Kp": "Kp", "force_control.Ki": "Ki",
+    "actuator.bandwidth_hz": "actuator_bandwidth_hz", "actuator.delay_s": "delay_s",
+    "actuator.force_gain": "force_gain",
+}
+PLANT_FIELDS = ("Ma", "ba", "ka", "bf", "kf", "Mm", "bm", "actuator_bandwidth_hz", "delay_s", "force_gain")
+
+
 def combine(arch: str, pf, px, cm, ze):
     """G_transp/C and L/C from P_f = F_h/F_m, P_x = X_m/F_m and C_m.
 
@@ -195,6 +207,36 @@ class HapticLoop:
         constants = LoopConstants(*(np.array([getattr(p, k) for p in problems], float) for k in ("Ze", "Kp", "Ki")))
         return cls(PlantParameters.from_problems(problems), constants, first.T, arch, kind)
 
+    @classmethod
+    def from_values(cls, problem, arch: str, kind: str, values: dict) -> "HapticLoop":
+        """A batch of N plants: ``problem`` with some values replaced by arrays.
+
+        ``values`` maps dotted keys (``human.kf``, ``manipulator.Mm``,
+        ``environment.Ze``, ``force_control.Ki``, ``actuator.delay_s``, …) to
+        arrays (N,); each entry is checked like the problem file's.
+        """
+        n = len(next(iter(values.values()))) if values else 1
+        base = PlantParameters.from_problems([problem])
+        cols = {f: np.full(n, getattr(base, f)[0]) for f in PLANT_FIELDS}
+        consts = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki}
+        consts = {k: np.full(n, float(v)) for k, v in consts.items()}
+        for dotted, arr in values.items():
+            arr = np.asarray(arr, float)
+            if arr.shape != (n,):
+                raise ProblemError(f"{dotted}: every swept value needs the same number of samples ({n})")
+            table, _, key = dotted.partition(".")
+            field = SWEEPABLE.get(dotted)
+            if field is None:
+                raise ProblemError(f"{dotted}: cannot be varied across a batch (known: {', '.join(SWEEPABLE)})")
+            check = SCHEMA[table][key].check
+            ok = np.isfinite(arr) & ((arr > 0) if check(0.0) else (arr >= 0))  # positive or non-negative fields
+            if not ok.all():
+                bad = float(arr[~ok][0])
+                raise ProblemError(f"{dotted}: {check(bad)}, got {bad!r}")
+            (consts if field in consts else cols)[field] = arr
+        return cls(PlantParameters(**cols), LoopConstants(consts["Ze"], consts["Kp"], consts["Ki"]), problem.T,
+                   arch, kind)
+
     # ------------------------------------------------------------------ properties
     @property
     def is_discrete(self) -> bool:
@@ -240,7 +282,8 @@ class HapticLoop:
         """s = jω, or z = e^{jωT} for the discrete loop."""
         return np.exp(1j * omega * self.T) if self.is_discrete else 1j * omega
 
-    def plant_response(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def plant_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
+                       x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """P_f = F_h/F_m and P_x = X_m/F_m, hold and transport delay included: each (R, F).
 
         The delay τ is e^{−jωτ} on the continuous and zoh loops, its (4, 4) Padé
@@ -248,7 +291,7 @@ class HapticLoop:
         the fractional hold (Γ0 + Γ1·z⁻¹) of :func:`~compdesign.lti.zoh_discretize_delayed`.
         """
         r = self._plant_rows(omega.shape[0], rows)
-        x = self._variable(omega)
+        x = self._variable(omega) if x is None else x
         h = self._response(x, r)  # (R, 2, m, F)
         if self.is_discrete:
             resp = h[:, :, 0, :]
@@ -282,11 +325,13 @@ class HapticLoop:
         """C(jω), or the Tustin-discretised C(e^{jωT}): (R, F)."""
         return comp_mod.response(1j * self.compensator_frequency(omega), gain, zeros, poles)
 
-    def force_controller_response(self, omega: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    def force_controller_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
+                                  x: np.ndarray | None = None) -> np.ndarray:
         """C_m = Kp + Ki/s (eq. 2-15), Tustin on the discrete loop: (R, F)."""
         r = self._plant_rows(omega.shape[0], rows)
         kp, ki = self.constants.Kp[r][:, None], self.constants.Ki[r][:, None]
-        return force_controller(kp, ki, self._variable(omega), self.T, self.is_discrete)
+        x = self._variable(omega) if x is None else x
+        return force_controller(kp, ki, x, self.T, self.is_discrete)
 
     def factors(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The compensator-independent parts: G_transp/C and L/C, each (R, F).
@@ -294,9 +339,10 @@ class HapticLoop:
         ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
         Z_e·G_m'·Y_h with G_m' = C_m·G_m/(1 + C_m·G_m) (eqs. 2-18 to 2-20).
         """
-        pf, px = self.plant_response(omega, rows)
+        x = self._variable(omega)
+        pf, px = self.plant_response(omega, rows, x)
         ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
-        cm = self.force_controller_response(omega, rows) if self.arch == "closed" else None
+        cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
         return combine(self.arch, pf, px, cm, ze)
 
     def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None):

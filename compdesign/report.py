@@ -104,6 +104,9 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     try:
         with os.fdopen(fd, mode, **({} if mode == "wb" else {"encoding": "utf-8"})) as fh:
             fh.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; results are for everyone to read
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -139,6 +142,18 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
         f" s",
     ]
+    rob = result.get("robust")
+    if rob:
+        scen, pop = rob["design_scenarios"], rob["fresh_sample"]
+        lines.append(f"  robust ({rob['objective']}) over {scen['samples']} humans of {rob['range']}: band p5 "
+                     f"{scen['band_p5_hz']:.2f} Hz, min {scen['band_min_hz']:.2f} Hz, meeting the constraints "
+                     f"{scen['fraction_meeting_constraints']:.1%}")
+        w = pop["worst"]
+        lines.append(f"  fresh sample of {pop['samples']} humans: band p5 {pop['band_p5_hz']:.2f} Hz, median "
+                     f"{pop['band_median_hz']:.2f} Hz, min {pop['band_min_hz']:.2f} Hz, meeting the constraints "
+                     f"{pop['fraction_meeting_constraints']:.1%}; worst human: "
+                     + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
+                     + f" (band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints)")
     ref = result.get("reference")
     if ref:
         rc = Compensator(**ref["compensator"])

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..compensator import peak_gain
 from ..errors import CompdesignError
+from ..evaluation import Evaluator
 from ..loops import HapticLoop, combine, force_controller
 from .spec import DesignSpec, assess, design_evaluator
 
@@ -41,8 +42,8 @@ BAND_POINTS = 32
 BAND_SLOTS = 8
 PEAK_GRID_RAD_S = np.logspace(-3, 6, 24)
 PEAK_SLOTS = 4
-#: refinement rounds per start
-EXCHANGE_ROUNDS = 6
+#: refinement rounds per start, and scenario-exchange rounds of a robust design
+EXCHANGE_ROUNDS, ROBUST_ROUNDS = 6, 14
 #: transparency extrema this close to the corridor [dB] are tracked exactly, and phase
 #: crossovers this far above the GM floor [dB] (the others cannot bind in one round)
 EXTREMUM_DB, TRACK_GM_DB = 1.0, 20.0
@@ -67,10 +68,13 @@ class SymComplex:
 
     @staticmethod
     def of(v) -> "SymComplex":
+        """A number, or a real casadi expression, as a SymComplex."""
         if isinstance(v, SymComplex):
             return v
-        v = complex(v)
-        return SymComplex(v.real, v.imag)
+        if isinstance(v, (int, float, complex, np.number)):
+            v = complex(v)
+            return SymComplex(v.real, v.imag)
+        return SymComplex(v, 0.0)
 
     def __add__(self, o):
         o = SymComplex.of(o)
@@ -108,48 +112,66 @@ class SymComplex:
 
 # --------------------------------------------------------------------------- symbolic loop
 class SymbolicLoop:
-    """The design loop's G_transp and L at a symbolic frequency, from the plant's modal form."""
+    """G_transp/C and L/C at a symbolic frequency, for plant data given as parameters.
 
-    def __init__(self, problem, spec: DesignSpec):
-        self.loop = HapticLoop.from_problem(problem, spec.arch, spec.loop)
-        resp = self.loop._response
+    The plant enters through its modal form; its poles, residues and loop
+    constants are a parameter vector (:meth:`parameters`, one row per plant of the
+    batch), so one NLP serves any plant of the same structure: the nominal one, or
+    any scenario of a robust design.
+    """
+
+    def __init__(self, loop: HapticLoop, spec: DesignSpec):
+        self.loop, self.spec, self.T = loop, spec, loop.T
+        resp = loop._response
         if not resp.modal.all():
             raise CompdesignError("the plant is nearly defective (repeated modes): the casadi backend needs its "
                                   "modal form; use --backend scipy")
-        self.poles = resp.poles[0]
-        self.residues = resp.residues[0]  # (2, m, n): F_h and X_m per input (m = 2: delayed hold)
-        self.delay_s = float(problem.actuator.delay_s)
-        self.delay_samples = int(self.loop.delay_samples[0])
-        self.spec, self.T = spec, problem.T
+        self.poles, self.residues = resp.poles, resp.residues  # (S, n), (S, 2, m, n)
+        self.n, self.m = self.poles.shape[1], self.residues.shape[2]
 
-    def factors(self, ca, w):
-        """G_transp/C and L/C at ω = w (casadi scalar) [rad/s], as :meth:`HapticLoop.factors`."""
-        T, discrete = self.T, self.loop.is_discrete
+    def parameters(self) -> np.ndarray:
+        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples]: (S, n_par)."""
+        c, s = self.loop.constants, self.poles.shape[0]
+        res = self.residues.reshape(s, -1)
+        return np.column_stack([self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
+                                self.loop.params.delay_s, self.loop.delay_samples])
+
+    @property
+    def n_par(self) -> int:
+        return 2 * self.n + 4 * self.m * self.n + 5
+
+    def factors(self, ca, w, par):
+        """G_transp/C and L/C at ω = w [rad/s] for plant data ``par``, as :meth:`HapticLoop.factors`."""
+        n, m, T, discrete = self.n, self.m, self.T, self.loop.is_discrete
+        lam = [SymComplex(par[i], par[n + i]) for i in range(n)]
+        k = 2 * n
+        size = 2 * m * n
+        res = [SymComplex(par[k + j], par[k + size + j]) for j in range(size)]  # (2, m, n) flattened
+        ze, kp, ki, tau, lag = (par[k + 2 * size + j] for j in range(5))
         x = SymComplex(ca.cos(w * T), ca.sin(w * T)) if discrete else SymComplex(0.0, w)
 
-        def modal(res):
-            return sum((complex(r) / (x - complex(lam)) for r, lam in zip(res, self.poles)), SymComplex(0.0))
+        def modal(out, inp):
+            return sum((res[(out * m + inp) * n + i] / (x - lam[i]) for i in range(n)), SymComplex(0.0))
 
-        pf, px = (modal(row[0]) for row in self.residues)
+        pf, px = modal(0, 0), modal(1, 0)
         if discrete and self.loop.delayed:  # (Γ0 + Γ1 z⁻¹)·z^{−k}
             z_inv = SymComplex(ca.cos(w * T), -ca.sin(w * T))
-            lag = SymComplex(ca.cos(self.delay_samples * w * T), -ca.sin(self.delay_samples * w * T))
-            pf, px = ((p + modal(row[1]) * z_inv) * lag for p, row in zip((pf, px), self.residues))
+            shift = SymComplex(ca.cos(lag * w * T), -ca.sin(lag * w * T))
+            pf, px = (pf + modal(0, 1) * z_inv) * shift, (px + modal(1, 1) * z_inv) * shift
         if self.loop.kind == "zoh":  # (1 − e^{−jωT})/(jωT) at the plant input, eq. 2-22
             hold = SymComplex(ca.sin(w * T) / (w * T), (ca.cos(w * T) - 1) / (w * T))
             pf, px = pf * hold, px * hold
         if not discrete and self.loop.delayed:  # e^{−jωτ}
-            delay = SymComplex(ca.cos(w * self.delay_s), -ca.sin(w * self.delay_s))
+            delay = SymComplex(ca.cos(w * tau), -ca.sin(w * tau))
             pf, px = pf * delay, px * delay
-        c = self.loop.constants
-        cm = force_controller(float(c.Kp[0]), float(c.Ki[0]), x, T, discrete) if self.spec.arch == "closed" else None
-        return combine(self.spec.arch, pf, px, cm, float(c.Ze[0]))
+        cm = force_controller(SymComplex(kp), SymComplex(ki), x, T, discrete) if self.spec.arch == "closed" else None
+        return combine(self.spec.arch, pf, px, cm, SymComplex(ze))
 
     def function(self, ca):
-        """casadi Function ω → [ln|G_transp/C|², Re L/C, Im L/C, Ω] at ω [rad/s]."""
-        w = ca.SX.sym("w")
-        t0, l0 = self.factors(ca, w)
-        return ca.Function("loop_factors", [w], [ca.log(t0.abs2()), l0.re, l0.im, self.comp_omega(ca, w)])
+        """casadi Function (ω, plant data) → [ln|G_transp/C|², Re L/C, Im L/C, Ω] at ω [rad/s]."""
+        w, par = ca.SX.sym("w"), ca.SX.sym("plant", self.n_par)
+        t0, l0 = self.factors(ca, w, par)
+        return ca.Function("loop_factors", [w, par], [ca.log(t0.abs2()), l0.re, l0.im, self.comp_omega(ca, w)])
 
     def comp_omega(self, ca, w):
         """The compensator's frequency variable Ω: ω, or the Tustin warp (2/T)·tan(ωT/2)."""
@@ -172,29 +194,27 @@ def compensator_function(ca, n: int):
 # --------------------------------------------------------------------------- structure and NLP
 @dataclass(frozen=True)
 class Structure:
-    """What the NLP tracks with decision variables at one point.
+    """What the NLP tracks with decision variables for one plant at one point.
 
     ``gains``: log-frequencies of the gain crossovers; ``phases``: (log-frequency,
     side) of the phase crossovers, side +1 if |L| < 1 there (GM > 0) or −1 if
     |L| > 1 (a gain-reduction margin); ``nyquist``: a discrete loop whose L(−1)
-    is negative (a phase crossover pinned at Nyquist); ``peak``: log-frequency of
-    an interior maximum of |C(jω)|, held at its stationary point so that the
-    peak-gain constraint is exact; ``extrema``: (log-frequency, side) of local
-    maxima (+1) and minima (−1) of |G_transp| inside the band and near the
-    corridor, held at their stationary points so that the corridor is exact there
-    (the local reduction of the semi-infinite problem).
+    is negative (a phase crossover pinned at Nyquist); ``extrema``:
+    (log-frequency, side) of local maxima (+1) and minima (−1) of |G_transp|
+    inside the band and near the corridor, held at their stationary points so
+    that the corridor is exact there (the local reduction of the semi-infinite
+    problem). The compensator's interior peak-gain maximum is tracked the same
+    way, once for all plants.
     """
 
     gains: tuple[float, ...]
     phases: tuple[tuple[float, int], ...]
     nyquist: bool
-    peak: float | None
     extrema: tuple[tuple[float, int], ...]
 
     def signature(self) -> tuple:
         """What changes the active constraint set (frequencies aside)."""
-        return (len(self.gains), tuple(s for _, s in self.phases), self.nyquist, self.peak is not None,
-                tuple(s for _, s in self.extrema))
+        return (len(self.gains), tuple(s for _, s in self.phases), self.nyquist, tuple(s for _, s in self.extrema))
 
 
 #: decision-variable slots for tracked points; unused slots are fixed and their constraints freed
@@ -213,19 +233,30 @@ class LocalResult:
 
 
 class CasadiDesigner:
-    """The band-edge NLP of one problem and spec, built once; structure only changes bounds."""
+    """The band-edge NLP of one problem and spec, built once.
 
-    def __init__(self, problem, spec: DesignSpec):
+    It has ``slots`` plant slots sharing θ and the band edge u; each slot takes
+    any plant of ``loop``'s batch through parameters (one slot for a nominal
+    design, several for the scenarios of a robust one). The tracked structure of
+    each slot only changes bounds, never the NLP.
+    """
+
+    def __init__(self, problem, spec: DesignSpec, loop: HapticLoop | None = None, slots: int = 1):
         import casadi as ca
 
-        self.ca, self.problem, self.spec = ca, problem, spec
-        self.sym = SymbolicLoop(problem, spec)
-        self.evaluator = design_evaluator(problem, spec)
+        self.ca, self.problem, self.spec, self.slots = ca, problem, spec, slots
+        if loop is None:
+            self.evaluator = design_evaluator(problem, spec)
+            loop = self.evaluator.loop
+        else:
+            self.evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db)
+        self.sym = SymbolicLoop(loop, spec)
+        self.plants = self.sym.parameters()
         self.lw_min = np.log(2 * np.pi * problem.f_min_hz)
         self.lw_cap = np.log(np.pi / problem.T)
         grid = self.evaluator.grid.coarse
         self.lw_lo, self.lw_hi = np.log(grid.min()), np.log(grid.max())
-        self.nyquist_possible = self.sym.loop.is_discrete
+        self.nyquist_possible = loop.is_discrete
         t0 = time.perf_counter()
         self._build()
         self.build_seconds = time.perf_counter() - t0
@@ -234,39 +265,20 @@ class CasadiDesigner:
         ca, spec, sym = self.ca, self.spec, self.sym
         n = spec.sections
         loop_fn, comp_fn = sym.function(ca), compensator_function(ca, n)
-        theta = ca.SX.sym("theta", 1 + 2 * n)
-        u = ca.SX.sym("u")
-        vg, vp, vk, ve = (ca.SX.sym(name, k) for name, k in
-                          (("vg", GAIN_SLOTS), ("vp", PHASE_SLOTS), ("vk", 1), ("ve", EXTREMA_SLOTS)))
-        t_extra, w_extra = ca.SX.sym("t_extra", BAND_SLOTS), ca.SX.sym("w_extra", PEAK_SLOTS)
+        theta, u, vk = ca.SX.sym("theta", 1 + 2 * n), ca.SX.sym("u"), ca.SX.sym("vk", 1)
+        w_extra = ca.SX.sym("w_extra", PEAK_SLOTS)
         g, lbg, ubg, rows = [], [], [], {}
 
-        def add(key, expr, lo, hi):
+        def add(key, expr, lo=-np.inf, hi=np.inf):
             rows.setdefault(key, []).append(len(g))
             g.append(expr)
             lbg.append(lo)
             ubg.append(hi)
 
-        def transparency(logw):
-            log_t0, _, _, w_c = loop_fn(ca.exp(logw))
-            return comp_fn(theta, w_c)[0] + log_t0
-
-        def loop_at(logw):
-            _, re0, im0, w_c = loop_fn(ca.exp(logw))
-            _, c_re, c_im, _ = comp_fn(theta, w_c)
-            return SymComplex(c_re, c_im) * SymComplex(re0, im0)
-
         self.ell = 2 * (self.problem.band_db - spec.band_guard_db - NLP_INNER_DB) * np.log(10) / 20
-        for t in [float(t) for t in np.linspace(0.0, 1.0, BAND_POINTS)] + [t_extra[i] for i in range(BAND_SLOTS)]:
-            add("band", transparency(self.lw_min + t * (u - self.lw_min)), -self.ell, self.ell)
         for i in range(1, n):  # tied sections: all equal to the first (freed unless polishing tied)
-            add("tie", theta[1 + i] - theta[1], -np.inf, np.inf)
-            add("tie", theta[1 + n + i] - theta[1 + n], -np.inf, np.inf)
-        for i in range(EXTREMA_SLOTS):  # stationarity, value, inside the band
-            expr = transparency(ve[i])
-            add(("ext", i), ca.jacobian(expr, ve[i]), -np.inf, np.inf)
-            add(("ext", i), expr, -np.inf, np.inf)
-            add(("ext", i), ve[i] - u, -np.inf, np.inf)
+            add("tie", theta[1 + i] - theta[1])
+            add("tie", theta[1 + n + i] - theta[1 + n])
         if spec.max_gain_db is not None:
             self.peak = 2 * (spec.max_gain_db - NLP_INNER_DB) * np.log(10) / 20
             add("peak", 2 * theta[0], -np.inf, self.peak)  # ω → ∞: |C| → K
@@ -274,20 +286,44 @@ class CasadiDesigner:
             for w in [float(w) for w in PEAK_GRID_RAD_S] + [w_extra[i] for i in range(PEAK_SLOTS)]:
                 add("peak", comp_fn(theta, w)[0], -np.inf, self.peak)
             log_mag2, _, _, slope = comp_fn(theta, ca.exp(vk[0]))
-            add("peak_point", slope, -np.inf, np.inf)
-            add("peak_point", log_mag2, -np.inf, np.inf)
-        for i in range(GAIN_SLOTS):
-            lo = loop_at(vg[i])
-            add(("gain", i), ca.log(lo.abs2()), -np.inf, np.inf)
-            add(("gain", i), lo.re / ca.sqrt(lo.abs2()), -np.inf, np.inf)
-        for i in range(PHASE_SLOTS):
-            lo = loop_at(vp[i])
-            add(("phase", i), lo.im / ca.sqrt(lo.abs2()), -np.inf, np.inf)
-            add(("phase", i), lo.re, -np.inf, np.inf)
-        if self.nyquist_possible:
-            add("nyquist", loop_at(np.log(np.pi / self.problem.T * (1 - 1e-9))).re, -np.inf, np.inf)
-        x = ca.vertcat(theta, u, vg, vp, vk, ve)
-        nlp = {"x": x, "f": -u, "g": ca.vertcat(*g), "p": ca.vertcat(t_extra, w_extra)}
+            add("peak_point", slope)
+            add("peak_point", log_mag2)
+        xs, ps = [theta, u, vk], [w_extra]
+        for q in range(self.slots):
+            par, t_extra = ca.SX.sym(f"plant{q}", sym.n_par), ca.SX.sym(f"t_extra{q}", BAND_SLOTS)
+            vg, vp, ve = (ca.SX.sym(f"{name}{q}", k) for name, k in
+                          (("vg", GAIN_SLOTS), ("vp", PHASE_SLOTS), ("ve", EXTREMA_SLOTS)))
+            xs += [vg, vp, ve]
+            ps += [par, t_extra]
+
+            def transparency(logw, par=par):
+                log_t0, _, _, w_c = loop_fn(ca.exp(logw), par)
+                return comp_fn(theta, w_c)[0] + log_t0
+
+            def loop_at(logw, par=par):
+                _, re0, im0, w_c = loop_fn(ca.exp(logw), par)
+                _, c_re, c_im, _ = comp_fn(theta, w_c)
+                return SymComplex(c_re, c_im) * SymComplex(re0, im0)
+
+            for t in [float(t) for t in np.linspace(0.0, 1.0, BAND_POINTS)] + \
+                    [t_extra[i] for i in range(BAND_SLOTS)]:
+                add(("band", q), transparency(self.lw_min + t * (u - self.lw_min)))
+            for i in range(EXTREMA_SLOTS):  # stationarity, value, inside the band
+                expr = transparency(ve[i])
+                add(("ext", q, i), ca.jacobian(expr, ve[i]))
+                add(("ext", q, i), expr)
+                add(("ext", q, i), ve[i] - u)
+            for i in range(GAIN_SLOTS):
+                lo = loop_at(vg[i])
+                add(("gain", q, i), ca.log(lo.abs2()))
+                add(("gain", q, i), lo.re / ca.sqrt(lo.abs2()))
+            for i in range(PHASE_SLOTS):
+                lo = loop_at(vp[i])
+                add(("phase", q, i), lo.im / ca.sqrt(lo.abs2()))
+                add(("phase", q, i), lo.re)
+            if self.nyquist_possible:
+                add(("nyquist", q), loop_at(np.log(np.pi / self.problem.T * (1 - 1e-9))).re)
+        nlp = {"x": ca.vertcat(*xs), "f": -u, "g": ca.vertcat(*g), "p": ca.vertcat(*ps)}
         self.solver = ca.nlpsol("band_edge", "ipopt", nlp, IPOPT_OPTIONS)
         self.warm_solver = ca.nlpsol("band_edge_warm", "ipopt", nlp, {**IPOPT_OPTIONS, **IPOPT_WARM})
         self.rows = {k: np.array(v) for k, v in rows.items()}
@@ -296,56 +332,83 @@ class CasadiDesigner:
         self.cos_pm = np.cos(np.radians(spec.min_pm_deg + spec.pm_guard_deg + NLP_INNER_DEG))
         self.g_lin = 10 ** (-(spec.min_gm_db + spec.gm_guard_db + NLP_INNER_DB) / 20)
 
-    # ------------------------------------------------------------------ bounds of a structure
-    def _bounds(self, st: Structure, tied: bool = False):
-        """Variable and constraint bounds, and initial slot values, that realise a structure."""
+    # ------------------------------------------------------------------ bounds and parameters
+    def _problem(self, slots: list, peak: float | None, tied: bool, t_extra: dict, w_extra: np.ndarray):
+        """Bounds, initial slot values and parameters for slot contents ``slots``.
+
+        ``slots[q]`` is None (unused) or (plant index, Structure, band constrained).
+        """
         lo_t, hi_t = self.spec.log_bounds()
         lbg, ubg = self.lbg0.copy(), self.ubg0.copy()
-        if tied and "tie" in self.rows:
-            lbg[self.rows["tie"]] = ubg[self.rows["tie"]] = 0.0
-        slots_g = np.full(GAIN_SLOTS, self.lw_hi)
-        slots_p = np.full(PHASE_SLOTS, self.lw_hi)
-        slot_k = np.array([self.lw_hi])
-        slots_e = np.full(EXTREMA_SLOTS, self.lw_min)
-        free_g, free_p, free_e = np.zeros(GAIN_SLOTS, bool), np.zeros(PHASE_SLOTS, bool), np.zeros(EXTREMA_SLOTS, bool)
 
         def set_rows(key, bounds):
             for r, (a, b) in zip(self.rows[key], bounds):
                 lbg[r], ubg[r] = a, b
 
-        for i, w in enumerate(st.gains[:GAIN_SLOTS]):
-            slots_g[i], free_g[i] = w, True
-            set_rows(("gain", i), [(0.0, 0.0), (-self.cos_pm, np.inf)])
-        for i, (w, side) in enumerate(st.phases[:PHASE_SLOTS]):
-            slots_p[i], free_p[i] = w, True
-            set_rows(("phase", i), [(0.0, 0.0), (-self.g_lin, 0.0) if side > 0 else (-np.inf, -1.0 / self.g_lin)])
-        if st.nyquist:
-            set_rows("nyquist", [(-self.g_lin, np.inf)])
-        free_k = st.peak is not None and "peak_point" in self.rows
-        if free_k:
-            slot_k[0] = st.peak
-            set_rows("peak_point", [(0.0, 0.0), (-np.inf, self.peak)])
-        for i, (w, side) in enumerate(st.extrema[:EXTREMA_SLOTS]):
-            slots_e[i], free_e[i] = w, True
-            set_rows(("ext", i), [(0.0, 0.0), (-np.inf, self.ell) if side > 0 else (-self.ell, np.inf),
-                                  (-np.inf, 0.0)])
+        if tied and "tie" in self.rows:
+            lbg[self.rows["tie"]] = ubg[self.rows["tie"]] = 0.0
         lw_root = np.log(self.spec.root_bounds_rad_s)
-        slot_values = np.concatenate([slots_g, slots_p, slot_k, slots_e])
-        free = np.concatenate([free_g, free_p, [free_k], free_e])
-        slot_lo = np.concatenate([np.full(GAIN_SLOTS + PHASE_SLOTS, self.lw_lo), [lw_root[0] - 3.0],
-                                  np.full(EXTREMA_SLOTS, self.lw_min)])
-        slot_hi = np.concatenate([np.full(GAIN_SLOTS + PHASE_SLOTS, self.lw_hi), [lw_root[1] + 3.0],
-                                  np.full(EXTREMA_SLOTS, self.lw_cap)])
-        slot_values = np.clip(slot_values, slot_lo, slot_hi)
-        lbx = np.concatenate([lo_t, [self.lw_min], np.where(free, slot_lo, slot_values)])
-        ubx = np.concatenate([hi_t, [self.lw_cap], np.where(free, slot_hi, slot_values)])
-        return lbx, ubx, lbg, ubg, slot_values
+        free_k = peak is not None and "peak_point" in self.rows
+        if free_k:
+            set_rows("peak_point", [(0.0, 0.0), (-np.inf, self.peak)])
+        k_val = np.clip(peak if free_k else lw_root[1], lw_root[0] - 3.0, lw_root[1] + 3.0)
+        lbx = [lo_t, [self.lw_min], [lw_root[0] - 3.0 if free_k else k_val]]
+        ubx = [hi_t, [self.lw_cap], [lw_root[1] + 3.0 if free_k else k_val]]
+        x0 = [[k_val]]
+        params = [w_extra]
+        for q, content in enumerate(slots):
+            vg = np.full(GAIN_SLOTS, self.lw_hi)
+            vp = np.full(PHASE_SLOTS, self.lw_hi)
+            ve = np.full(EXTREMA_SLOTS, self.lw_min)
+            fg, fp, fe = np.zeros(GAIN_SLOTS, bool), np.zeros(PHASE_SLOTS, bool), np.zeros(EXTREMA_SLOTS, bool)
+            plant = 0
+            if content is not None:
+                plant, st, band_on = content
+                if band_on:
+                    set_rows(("band", q), [(-self.ell, self.ell)] * len(self.rows[("band", q)]))
+                for i, w in enumerate(st.gains[:GAIN_SLOTS]):
+                    vg[i], fg[i] = w, True
+                    set_rows(("gain", q, i), [(0.0, 0.0), (-self.cos_pm, np.inf)])
+                for i, (w, side) in enumerate(st.phases[:PHASE_SLOTS]):
+                    vp[i], fp[i] = w, True
+                    set_rows(("phase", q, i), [(0.0, 0.0), (-self.g_lin, 0.0) if side > 0
+                                               else (-np.inf, -1.0 / self.g_lin)])
+                if st.nyquist:
+                    set_rows(("nyquist", q), [(-self.g_lin, np.inf)])
+                if band_on:
+                    for i, (w, side) in enumerate(st.extrema[:EXTREMA_SLOTS]):
+                        ve[i], fe[i] = w, True
+                        set_rows(("ext", q, i), [(0.0, 0.0), (-np.inf, self.ell) if side > 0 else (-self.ell, np.inf),
+                                                 (-np.inf, 0.0)])
+            for vals, free, lo, hi in ((vg, fg, self.lw_lo, self.lw_hi), (vp, fp, self.lw_lo, self.lw_hi),
+                                       (ve, fe, self.lw_min, self.lw_cap)):
+                vals = np.clip(vals, lo, hi)
+                lbx.append(np.where(free, lo, vals))
+                ubx.append(np.where(free, hi, vals))
+                x0.append(vals)
+            params += [self.plants[plant], t_extra.get(plant, np.ones(BAND_SLOTS))]
+        return (np.concatenate(lbx), np.concatenate(ubx), lbg, ubg, np.concatenate(x0), np.concatenate(params))
+
+    def _solve(self, theta, u, slots, peak, tied, t_extra, w_extra, duals):
+        """One IPOPT solve; returns θ, u, duals, iterations and status."""
+        lbx, ubx, lbg, ubg, x_slots, params = self._problem(slots, peak, tied, t_extra, w_extra)
+        x0 = np.clip(np.concatenate([theta, [u], x_slots]), lbx, ubx)
+        args = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=params)
+        solver = self.solver
+        if duals is not None:
+            solver = self.warm_solver
+            args.update(lam_x0=duals[0], lam_g0=duals[1])
+        sol = solver(**args)
+        stats = solver.stats()
+        xs = np.array(sol["x"]).ravel()
+        duals = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
+        return xs[: self.n_theta], xs[self.n_theta], duals, stats["iter_count"], stats["return_status"], \
+            bool(np.all(np.isfinite(xs)))
 
     # ------------------------------------------------------------------ structure
     def structures(self, theta: np.ndarray, band_hz: np.ndarray, assessment) -> list[Structure]:
-        """Crossovers, peak and transparency extrema of each θ (B, d), assessed on the design loop."""
+        """Crossovers and transparency extrema of each row of θ (B, d), assessed on the design loop."""
         gain, zeros, poles = self.spec.unpack(theta)
-        _, w_peak = peak_gain(gain, zeros, poles)
         omega = self.evaluator.grid.flat()
         lg = np.log(np.abs(self.evaluator.loop.responses(omega, gain, zeros, poles)[0]) ** 2)
         # on the discrete loop a crossover at Nyquist is pinned there (L(−1) is real)
@@ -357,14 +420,19 @@ class CasadiDesigner:
             gains = sorted((c for c in cross if c["type"] == "gain"), key=lambda c: c["pm_deg"])
             phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz
                              and abs(c["gm_db"]) < gm_floor + TRACK_GM_DB), key=lambda c: abs(c["gm_db"]))
-            interior = self.spec.max_gain_db is not None and 0 < w_peak[b] < np.inf
             out.append(Structure(
                 gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),
                 phases=tuple((np.log(2 * np.pi * c["freq_hz"]), 1 if c["gm_db"] > 0 else -1) for c in phases),
                 nyquist=any(c["type"] == "phase" and c["freq_hz"] >= nyq_hz for c in cross),
-                peak=float(np.log(w_peak[b])) if interior else None,
-                extrema=self._extrema(omega[0], lg[b], band_hz[b])))
+                extrema=self._extrema(omega[min(b, omega.shape[0] - 1)], lg[b], band_hz[b])))
         return out
+
+    def peak_point(self, theta: np.ndarray) -> float | None:
+        """ln ω of the interior peak of |C(jω)| (None at DC or ω → ∞, or without the constraint)."""
+        if self.spec.max_gain_db is None:
+            return None
+        w = peak_gain(*self.spec.unpack(theta))[1][0]
+        return float(np.log(w)) if 0 < w < np.inf else None
 
     def _extrema(self, w: np.ndarray, lg: np.ndarray, band_hz: float):
         """Local extrema of ln|G_transp|² (``lg`` on ``w`` [rad/s]) inside the band, near the corridor first."""
@@ -382,9 +450,18 @@ class CasadiDesigner:
                     found.append((ell - b, np.log(w[i]) + float(np.clip(shift, -h0, h1)), side))
         return tuple((logw, side) for _, logw, side in sorted(found))
 
+    def _peak_exchange(self, theta, peak_db, w_extra, n_w) -> int:
+        """Add the exact peak-gain frequency as a peak point if the grid let it through."""
+        if self.spec.max_gain_db is not None and peak_db > self.spec.max_gain_db and n_w < PEAK_SLOTS:
+            w_pk = peak_gain(*self.spec.unpack(theta))[1][0]
+            if 0 < w_pk < np.inf:
+                w_extra[n_w] = w_pk
+                return n_w + 1
+        return n_w
+
     # ------------------------------------------------------------------ solve
     def polish(self, starts: np.ndarray, tied=None) -> list[LocalResult]:
-        """Climb the band edge from each start θ (k, d), with semi-infinite refinement.
+        """Climb the band edge from each start θ (k, d) on the nominal plant, with refinement.
 
         The starts advance in lockstep so that the exact checks of a round are one
         batch. ``tied`` (k,) bool keeps the sections of a start equal to each other.
@@ -400,7 +477,7 @@ class CasadiDesigner:
             theta[tied, 1 + n :] = theta[tied, 1 + n :].mean(axis=1, keepdims=True)
         first = assess(self.evaluator, spec, theta)
         u = np.log(np.maximum(2 * np.pi * first.band_hz, np.exp(self.lw_min) * 1.01))
-        t_extra = np.ones((k, BAND_SLOTS))
+        t_extra = [{0: np.ones(BAND_SLOTS)} for _ in range(k)]
         w_extra = np.full((k, PEAK_SLOTS), PEAK_GRID_RAD_S[0])
         n_t, n_w = np.zeros(k, int), np.zeros(k, int)
         iterations, statuses, rounds = np.zeros(k, int), [[] for _ in range(k)], np.zeros(k, int)
@@ -412,23 +489,17 @@ class CasadiDesigner:
             idx = np.flatnonzero(active)
             if not idx.size:
                 break
+            peaks = {}
             for i in idx:
-                lbx, ubx, lbg, ubg, slots = self._bounds(structure[i], bool(tied[i]))
-                x0 = np.clip(np.concatenate([theta[i], [u[i]], slots]), lbx, ubx)
-                args = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=np.concatenate([t_extra[i], w_extra[i]]))
-                solver = self.solver
-                if duals[i] is not None:
-                    solver = self.warm_solver
-                    args.update(lam_x0=duals[i][0], lam_g0=duals[i][1])
-                sol = solver(**args)
-                duals[i] = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
-                stats = solver.stats()
-                iterations[i] += stats["iter_count"]
-                statuses[i].append(stats["return_status"])
+                peaks[i] = self.peak_point(theta[i])
+                th, ui, duals[i], its, status, ok = self._solve(
+                    theta[i], u[i], [(0, structure[i], True)], peaks[i], bool(tied[i]),
+                    t_extra[i], w_extra[i], duals[i])
+                iterations[i] += its
+                statuses[i].append(status)
                 rounds[i] += 1
-                xs = np.array(sol["x"]).ravel()
-                if np.all(np.isfinite(xs)):
-                    theta[i], u[i] = xs[: self.n_theta], xs[self.n_theta]
+                if ok:
+                    theta[i], u[i] = th, ui
                 else:
                     active[i] = False
             idx = idx[active[idx]]
@@ -437,26 +508,107 @@ class CasadiDesigner:
             exact = assess(self.evaluator, spec, theta[idx])
             band_nlp = np.exp(u[idx]) / (2 * np.pi)
             new = self.structures(theta[idx], np.maximum(exact.band_hz, band_nlp), exact)
-            w_pk = peak_gain(*spec.unpack(theta[idx]))[1]
             for j, i in enumerate(idx):
                 row = _row(exact, j)
                 if row.merit()[0] <= best[i][1].merit()[0]:
                     best[i] = (theta[i].copy(), row)
                 changed = new[j].signature() != structure[i].signature()
+                changed |= (self.peak_point(theta[i]) is None) != (peaks[i] is None)
                 structure[i] = new[j]
                 if 0 < exact.band_hz[j] < band_nlp[j] * (1 - 1e-7) and n_t[i] < BAND_SLOTS:
                     # a corridor exit between band points: make it a band point
-                    t_extra[i, n_t[i]] = (np.log(2 * np.pi * exact.band_hz[j]) - self.lw_min) / (u[i] - self.lw_min)
+                    t_extra[i][0][n_t[i]] = (np.log(2 * np.pi * exact.band_hz[j]) - self.lw_min) / (u[i] - self.lw_min)
                     n_t[i] += 1
                     changed = True
-                if (spec.max_gain_db is not None and exact.peak_db[j] > spec.max_gain_db and n_w[i] < PEAK_SLOTS
-                        and 0 < w_pk[j] < np.inf):
-                    w_extra[i, n_w[i]] = w_pk[j]
-                    n_w[i] += 1
-                    changed = True
-                active[i] = changed
+                before = n_w[i]
+                n_w[i] = self._peak_exchange(theta[i], exact.peak_db[j], w_extra[i], n_w[i])
+                active[i] = changed or n_w[i] != before
         return [LocalResult(best[i][0], best[i][1], int(iterations[i]), int(rounds[i]), statuses[i])
                 for i in range(k)]
+
+    def polish_robust(self, theta0: np.ndarray, ignored: int = 0, rounds: int = ROBUST_ROUNDS) -> LocalResult:
+        """Maximise the band that every scenario keeps (but the ``ignored`` worst), margins on all.
+
+        Scenario exchange: the NLP carries the nominal plant (scenario 0) and the
+        scenarios that currently limit the band or violate a margin, up to the slot
+        count; after each solve every scenario is checked exactly in one batch, and
+        the worst offenders replace the scenarios with the most slack.
+        """
+        spec, nsc = self.spec, self.plants.shape[0]
+        theta = np.asarray(theta0, float)
+        t_extra = {s: np.ones(BAND_SLOTS) for s in range(nsc)}
+        n_t = dict.fromkeys(range(nsc), 0)
+        w_extra, n_w = np.full(PEAK_SLOTS, PEAK_GRID_RAD_S[0]), 0
+        a = assess(self.evaluator, spec, np.repeat(theta[None], nsc, 0))
+        merit = robust_merit(a, ignored)
+        best = (theta.copy(), a, merit)
+        order = np.argsort(a.band_hz + 1e6 * (a.violation > 0) * 0)
+        active = [0] + [int(s) for s in np.argsort(a.band_hz) if s != 0][: max(0, min(self.slots, 3) - 1)]
+        u = np.log(max(2 * np.pi * robust_band(a, ignored), np.exp(self.lw_min) * 1.01))
+        iterations, statuses, duals, count = 0, [], None, 0
+        for count in range(1, rounds + 1):
+            skip = set(ignored_scenarios(a, ignored))
+            structure = self.structures(np.repeat(theta[None], nsc, 0), np.maximum(a.band_hz, np.exp(u) / (2 * np.pi)), a)
+            slots = [(s, structure[s], s not in skip) for s in active] + [None] * (self.slots - len(active))
+            th, un, duals_new, its, status, ok = self._solve(theta, u, slots, self.peak_point(theta), False,
+                                                             t_extra, w_extra, duals)
+            iterations += its
+            statuses.append(status)
+            if not ok:
+                break
+            theta, u = th, un
+            a = assess(self.evaluator, spec, np.repeat(theta[None], nsc, 0))
+            merit = robust_merit(a, ignored)
+            if merit <= best[2]:
+                best = (theta.copy(), a, merit)
+            skip = set(ignored_scenarios(a, ignored))
+            u_hz = np.exp(u) / (2 * np.pi)
+            short = [s for s in range(nsc) if s not in skip and 0 < a.band_hz[s] < u_hz * (1 - 1e-7)]
+            offenders = [s for s in range(nsc) if a.violation[s] > 0 or s in short]
+            changed = False
+            for s in short:
+                if s in active and n_t[s] < BAND_SLOTS:
+                    t_extra[s][n_t[s]] = (np.log(2 * np.pi * a.band_hz[s]) - self.lw_min) / (u - self.lw_min)
+                    n_t[s] += 1
+                    changed = True
+            newcomers = sorted((s for s in offenders if s not in active),
+                               key=lambda s: (-a.violation[s], a.band_hz[s]))
+            for s in newcomers:
+                if len(active) < self.slots:
+                    active.append(s)
+                else:  # replace the active scenario with the most slack (never the nominal)
+                    slack = [(a.band_hz[x] * (a.violation[x] <= 0), x) for x in active[1:] if x not in offenders]
+                    if not slack:
+                        break
+                    active[active.index(max(slack)[1])] = s
+                changed, duals_new = True, None
+            before = n_w
+            n_w = self._peak_exchange(theta, float(a.peak_db[0]), w_extra, n_w)
+            duals = duals_new
+            if not (changed or n_w != before):
+                break
+        return LocalResult(best[0], best[1], iterations, count, statuses)
+
+
+def ignored_scenarios(a, ignored: int) -> list[int]:
+    """The ``ignored`` scenarios with the narrowest band (never the nominal, scenario 0)."""
+    if ignored <= 0:
+        return []
+    order = [int(s) for s in np.argsort(a.band_hz, kind="stable") if s != 0]
+    return order[:ignored]
+
+
+def robust_band(a, ignored: int) -> float:
+    """The band every scenario but the ``ignored`` narrowest ones reaches [Hz]."""
+    keep = np.ones(a.band_hz.size, bool)
+    keep[ignored_scenarios(a, ignored)] = False
+    return float(a.band_hz[keep].min())
+
+
+def robust_merit(a, ignored: int) -> float:
+    """To minimise: −robust band if every scenario meets the margins, else 1e3 + total shortfall."""
+    violation = float(np.sum(a.violation))
+    return -robust_band(a, ignored) if violation <= 0 else 1e3 + violation
 
 
 def _row(a, i: int):

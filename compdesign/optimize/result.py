@@ -53,6 +53,8 @@ class DesignResult:
     timings : wall times [s]
     reference : the problem's own compensator for this architecture (the seed's) verified
         the same way, for comparison; ``None`` if the problem has none
+    robust : for a robust design, its objective, range and the checks on every design
+        scenario and on a fresh sample of humans (:mod:`.robust`)
     """
 
     axis: str
@@ -68,6 +70,7 @@ class DesignResult:
     solver: dict
     timings: dict = field(default_factory=dict)
     reference: dict | None = None
+    robust: dict | None = None
 
     @property
     def verified(self) -> bool:
@@ -97,6 +100,7 @@ class DesignResult:
             "solver": {"backend": self.backend, "seed": self.spec.seed, **self.solver},
             "timings_s": self.timings,
             "reference": self.reference,
+            "robust": self.robust,
             "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
             "provenance": provenance(),
         })
@@ -158,6 +162,9 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
     half = problem.band_db - spec.band_guard_db
     inside = (w >= problem.f_min_hz) & (w <= a.band_hz[0])
     touches = []
+    first = int(np.argmax(inside))
+    if inside.any() and abs(lg[first]) >= half - 0.01:  # the corridor is spent at the band's lower edge
+        touches.append({"freq_hz": float(w[first]), "side_db": float(np.sign(lg[first]) * half)})
     for i in np.flatnonzero(inside[1:-1]) + 1:
         for side in (1, -1):
             v = side * lg

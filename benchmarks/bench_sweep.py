@@ -1,0 +1,167 @@
+"""Sweep throughput: ``compdesign sweep evaluate`` end to end, in-process, and on Dask.
+
+    python benchmarks/bench_sweep.py [--samples 10000] [--repeat 3] [--only cli,dask,robust]
+
+The sweep is the issue's: phi, closed, the design in results/phi-closed.json, the
+thesis-neighbourhood range, Sobol with seed 1. Every figure is the best of
+``--repeat`` runs (the machine is shared; the best is the least disturbed), with
+the median beside it.
+
+Sections, one function each in :data:`SECTIONS` (add a ``name: function`` entry
+for a new one; each takes the parsed arguments and prints its own table):
+
+``cli``
+    ``compdesign sweep evaluate`` as a subprocess, start-up, figures and files
+    included: default workers (every core; required ≤ 10 s, target ≤ 3 s for
+    10,000 samples), ``--workers 1`` (in-process), and ``--workers 1`` with a
+    single-threaded BLAS (``OPENBLAS_NUM_THREADS=1``, what the pool's workers use).
+``dask``
+    :func:`compdesign.sweep.sweep_evaluate` on a ``dask.distributed.LocalCluster``
+    with 1 and then 2 worker processes of one thread (cluster start-up and worker
+    warm-up excluded), and the ratio (required ≤ 0.6).
+``robust``
+    ``compdesign design --robust thesis-neighbourhood --scenarios 64`` for both
+    objectives, end to end (target ≤ 10 s), with the fresh-sample figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DESIGN = ROOT / "results" / "phi-closed.json"
+REQUIRED_S, TARGET_S, DASK_RATIO = 10.0, 3.0, 0.6
+
+
+def sweep_args(samples: int, out: Path) -> list[str]:
+    design = ["--design", str(DESIGN)] if DESIGN.is_file() else ["--compensator", "reference"]
+    return ["sweep", "evaluate", "--axis", "phi", "--arch", "closed", *design, "--ranges", "thesis-neighbourhood",
+            "--samples", str(samples), "--seed", "1", "--out", str(out), "--quiet"]
+
+
+def best_of(repeat: int, fn) -> tuple[float, float]:
+    """(best, median) wall time of ``repeat`` calls [s]."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), statistics.median(times)
+
+
+def line(label: str, best: float, median: float, note: str = "") -> None:
+    print(f"  {label:44s} {best:7.2f} s  (median {median:6.2f} s)  {note}")
+
+
+def section_cli(args) -> None:
+    """End-to-end subprocess runs: default workers, in-process, in-process with a single-threaded BLAS."""
+    print(f"\ncompdesign sweep evaluate, {args.samples} samples, end to end (start-up, figures and files included)")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "sweep.parquet"
+        cases = (("default workers (every core)", [], {}),
+                 ("--workers 1 (in-process)", ["--workers", "1"], {}),
+                 ("--workers 1, OPENBLAS_NUM_THREADS=1", ["--workers", "1"], {"OPENBLAS_NUM_THREADS": "1"}))
+        for label, extra, env in cases:
+            def once():
+                cmd = [sys.executable, "-m", "compdesign", *sweep_args(args.samples, out), *extra]
+                done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **env}, cwd=tmp)
+                if done.returncode != 0:
+                    raise SystemExit(done.stderr)
+
+            best, median = best_of(args.repeat, once)
+            note = ""
+            if not extra:
+                verdict = "meets the target" if best <= TARGET_S else (
+                    "meets the requirement" if best <= REQUIRED_S else "FAILS the requirement")
+                note = f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}"
+            line(label, best, median, note)
+        summary = json.loads(out.with_suffix(".summary.json").read_text())
+    band, frac = summary["metrics"]["band_hz"], summary["fraction"]
+    print(f"  figures of the sweep: band min {band['min']:.3f} Hz, p5 {band['p5']:.3f} Hz, median "
+          f"{band['median']:.3f} Hz; meets the constraints {frac['meets_constraints']:.1%}")
+
+
+def section_dask(args) -> None:
+    """LocalCluster with 1 and 2 single-threaded worker processes; the time ratio."""
+    from dask.distributed import LocalCluster
+
+    from compdesign import Compensator, load_problem
+    from compdesign.loops import SWEEPABLE
+    from compdesign.ranges import SampleSpace, load_ranges
+    from compdesign.scheduler import Execution
+    from compdesign.sweep import sweep_evaluate
+
+    phi = load_problem("phi")
+    comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference(
+        "closed")
+    rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
+    print(f"\nDask LocalCluster, {args.samples} samples (no figures; cluster start-up and warm-up excluded)")
+    times = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in (1, 2):
+            with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                              silence_logs=40) as cluster:
+                execution = Execution(scheduler=cluster.scheduler_address)
+
+                def once(samples=args.samples):
+                    sweep_evaluate(phi, "closed", comp, SampleSpace(rng.name, rng.parameters, "sobol", samples, 1),
+                                   Path(tmp) / f"dask-{workers}.parquet", execution=execution, plot=False)
+
+                once(samples=200 * workers)  # every worker imports compdesign once
+                times[workers] = best_of(args.repeat, once)
+            line(f"{workers} worker{'s' if workers > 1 else ''}", *times[workers])
+    ratio = times[2][0] / times[1][0]
+    print(f"  2 workers / 1 worker: {ratio:.2f} (required ≤ {DASK_RATIO:g}: "
+          f"{'met' if ratio <= DASK_RATIO else 'NOT met'})")
+
+
+#: every section, in the order they run; add a ``name: function(args)`` entry for a new one
+def section_robust(args) -> None:
+    """``compdesign design --robust thesis-neighbourhood --scenarios 64`` end to end; the fresh-sample figures."""
+    print("\nrobust design, phi, closed, thesis-neighbourhood, 64 scenarios, 1000 fresh humans (end to end)")
+    with tempfile.TemporaryDirectory() as tmp:
+        for objective in ("worst", "p5"):
+            out = Path(tmp)
+
+            def once():
+                cmd = [sys.executable, "-m", "compdesign", "design", "--axis", "phi", "--arch", "closed", "--robust",
+                       "thesis-neighbourhood", "--scenarios", "64", "--robust-objective", objective, "--out",
+                       str(out), "--no-plot"]
+                done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
+                if done.returncode != 0:
+                    raise SystemExit(done.stderr)
+
+            best, median = best_of(args.repeat, once)
+            data = json.loads((out / "phi-closed-robust-thesis-neighbourhood.json").read_text())
+            fresh = data["robust"]["fresh_sample"]
+            line(f"--robust-objective {objective}", best, median,
+                 f"target ≤ 10 s; fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
+                 f"{fresh['band_median_hz']:.2f} Hz, meeting {fresh['fraction_meeting_constraints']:.1%} (≥ 99 %)")
+
+
+SECTIONS = {"cli": section_cli, "dask": section_dask, "robust": section_robust}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=10_000, help="rows of every sweep (default 10000)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per figure; the best is reported (default 3)")
+    ap.add_argument("--only", default=",".join(SECTIONS), help=f"sections to run (default {','.join(SECTIONS)})")
+    args = ap.parse_args()
+    print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start")
+    for name in args.only.split(","):
+        if name not in SECTIONS:
+            raise SystemExit(f"--only {name}: unknown section (known: {', '.join(SECTIONS)})")
+        SECTIONS[name](args)
+
+
+if __name__ == "__main__":
+    main()
