@@ -20,8 +20,8 @@ for a new one; each takes the parsed arguments and prints its own table):
     with 1 and then 2 worker processes of one thread (cluster start-up and worker
     warm-up excluded), and the ratio (required ≤ 0.6).
 ``robust``
-    ``compdesign design --robust thesis-neighbourhood --scenarios 64`` for both
-    objectives, end to end (target ≤ 10 s), with the fresh-sample figures.
+    ``compdesign design --robust thesis-neighbourhood``: ``worst`` over 64 scenarios
+    (target ≤ 10 s) and ``p5`` over 256, end to end, with the fresh-sample figures.
 """
 
 from __future__ import annotations
@@ -126,14 +126,14 @@ def section_dask(args) -> None:
 #: every section, in the order they run; add a ``name: function(args)`` entry for a new one
 def section_robust(args) -> None:
     """``compdesign design --robust thesis-neighbourhood --scenarios 64`` end to end; the fresh-sample figures."""
-    print("\nrobust design, phi, closed, thesis-neighbourhood, 64 scenarios, 1000 fresh humans (end to end)")
+    print("\nrobust design, phi, closed, thesis-neighbourhood, 1000 fresh humans (end to end)")
     with tempfile.TemporaryDirectory() as tmp:
-        for objective in ("worst", "p5"):
+        for objective, scenarios in (("worst", 64), ("p5", 256)):
             out = Path(tmp)
 
             def once():
                 cmd = [sys.executable, "-m", "compdesign", "design", "--axis", "phi", "--arch", "closed", "--robust",
-                       "thesis-neighbourhood", "--scenarios", "64", "--robust-objective", objective, "--out",
+                       "thesis-neighbourhood", "--scenarios", str(scenarios), "--robust-objective", objective, "--out",
                        str(out), "--no-plot"]
                 done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
                 if done.returncode != 0:
@@ -142,8 +142,8 @@ def section_robust(args) -> None:
             best, median = best_of(args.repeat, once)
             data = json.loads((out / "phi-closed-robust-thesis-neighbourhood.json").read_text())
             fresh = data["robust"]["fresh_sample"]
-            line(f"--robust-objective {objective}", best, median,
-                 f"target ≤ 10 s; fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
+            line(f"--robust-objective {objective}, {scenarios} scenarios", best, median,
+                 f"target ≤ 10 s (64 scenarios); fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
                  f"{fresh['band_median_hz']:.2f} Hz, meeting {fresh['fraction_meeting_constraints']:.1%} (≥ 99 %)")
 
 

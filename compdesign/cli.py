@@ -293,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", type=int, default=64,
                    help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
     p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
-                   help="maximise the worst scenario's band (default) or the 5th percentile")
+                   help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
+                        "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)")
     p.add_argument("--verify-samples", type=int, default=1000,
                    help="fresh, independent humans that verify a --robust design (default 1000)")
     p.add_argument("--out", default="results", metavar="DIR",

@@ -7,22 +7,28 @@ transfer-function polynomials (facts.md §1).
 from __future__ import annotations
 
 from .compensator import Compensator
-from .plant import FORCE, POSITION, PlantParameters, human_admittance, human_manipulator
+from .loops import pade_delay_ss
+from .plant import FORCE, POSITION, PlantParameters, force_input_plant, human_admittance, human_manipulator
 
 
 def to_control(problem, arch: str, compensator: Compensator | None = None) -> dict:
     """Continuous-time systems of one architecture as python-control objects.
 
-    Returns a dict with ``Gm`` (F_h/F_m, eq. 2-5), ``Ghv`` (F_h/X_hv, eq. 2-6, with
-    X_hv positive in the direction of x_m), ``Yh`` (X_m/F_h, eq. 2-7), ``C``
-    (eq. 2-12), ``Cm`` (eq. 2-15, closed only), ``Gm_closed`` (G_m', eq. 2-18,
-    closed only), ``transparency`` and ``loop`` (L, closed with negative feedback).
+    Returns a dict with ``Gm`` (F_h/F_m, eq. 2-5, with the actuator elements of
+    ``[actuator]``: lag and force gain, and a transport delay as its (4, 4) Padé
+    approximant), ``Ghv`` (F_h/X_hv, eq. 2-6, with X_hv positive in the direction of
+    x_m), ``Yh`` (X_m/F_h, eq. 2-7), ``C`` (eq. 2-12), ``Cm`` (eq. 2-15, closed only),
+    ``Gm_closed`` (G_m', eq. 2-18, closed only), ``transparency`` and ``loop`` (L,
+    closed with negative feedback).
     """
     import control as ct
 
     params = PlantParameters.from_problems([problem])
-    plant = _first(ct, human_manipulator(params))
-    out = {"Gm": plant[FORCE, 0], "Ghv": plant[FORCE, 1], "Yh": _first(ct, human_admittance(params))}
+    plant = _first(ct, force_input_plant(params))
+    if problem.actuator.delay_s > 0:
+        plant = plant * _first(ct, pade_delay_ss(params.delay_s))
+    mechanics = _first(ct, human_manipulator(params))
+    out = {"Gm": plant[FORCE, 0], "Ghv": mechanics[FORCE, 1], "Yh": _first(ct, human_admittance(params))}
     comp = compensator or Compensator(1.0)
     c_sys = ct.ss([], [], [], [[comp.gain]])
     for z, p in zip(comp.zeros, comp.poles):

@@ -86,7 +86,10 @@ class FrequencyResponse:
             rows = np.zeros(x.shape[0], int) if self.sys.batch == 1 else np.arange(x.shape[0])
         res = self.residues[rows]  # (R, p, m, n)
         lam = self.poles[rows]  # (R, n)
-        out = np.einsum("rpmn,rnf->rpmf", res, 1.0 / (x[:, None, :] - lam[:, :, None]))
+        d = x[:, None, :] - lam[:, :, None]
+        inv = d.conj()
+        inv /= d.real * d.real + d.imag * d.imag  # 1/d without numpy's slower complex division
+        out = np.einsum("rpmn,rnf->rpmf", res, inv)
         out = out + self.sys.d[rows][..., None]
         bad = ~self.modal[rows]
         if bad.any():

@@ -99,14 +99,22 @@ class LoopFactors:
         k, m1 = loop.shape[1], loop.shape[2]
         idx = np.arange(k)[:, None] * (m1 - 1) + np.arange(m1)[None, :]
         ph = phase[:, idx]  # (G, K, m+1)
-        var = np.max(np.abs(ph - ph[:, :, :1]), axis=2)
+        var = _reduce_last(np.maximum, np.abs(ph - ph[:, :, :1]))
         return cls(omega, comp_omega, transparency, loop,
-                   np.stack([t2.min(axis=2), t2.max(axis=2)], axis=-1),
-                   np.stack([l2.min(axis=2), l2.max(axis=2)], axis=-1), var)
+                   np.stack([_reduce_last(np.minimum, t2), _reduce_last(np.maximum, t2)], axis=-1),
+                   np.stack([_reduce_last(np.minimum, l2), _reduce_last(np.maximum, l2)], axis=-1), var)
 
     @property
     def coarse_omega(self) -> np.ndarray:
         return np.concatenate([self.omega[:, :, 0], self.omega[:, -1:, -1]], axis=1)
+
+
+def _reduce_last(ufunc, x: np.ndarray) -> np.ndarray:
+    """``ufunc`` over a short last axis, slice by slice (4× faster than ``axis=-1`` here)."""
+    out = x[..., 0].copy()
+    for j in range(1, x.shape[-1]):
+        ufunc(out, x[..., j], out=out)
+    return out
 
 
 @dataclass(frozen=True)

@@ -325,12 +325,19 @@ class CasadiDesigner:
                 add(("nyquist", q), loop_at(np.log(np.pi / self.problem.T * (1 - 1e-9))).re)
         nlp = {"x": ca.vertcat(*xs), "f": -u, "g": ca.vertcat(*g), "p": ca.vertcat(*ps)}
         self.solver = ca.nlpsol("band_edge", "ipopt", nlp, IPOPT_OPTIONS)
-        self.warm_solver = ca.nlpsol("band_edge_warm", "ipopt", nlp, {**IPOPT_OPTIONS, **IPOPT_WARM})
+        self._nlp, self._warm = nlp, None
         self.rows = {k: np.array(v) for k, v in rows.items()}
         self.lbg0, self.ubg0 = np.array(lbg), np.array(ubg)
         self.n_theta = 1 + 2 * n
         self.cos_pm = np.cos(np.radians(spec.min_pm_deg + spec.pm_guard_deg + NLP_INNER_DEG))
         self.g_lin = 10 ** (-(spec.min_gm_db + spec.gm_guard_db + NLP_INNER_DB) / 20)
+
+    @property
+    def warm_solver(self):
+        """The same NLP with IPOPT's warm start, built on first use."""
+        if self._warm is None:
+            self._warm = self.ca.nlpsol("band_edge_warm", "ipopt", self._nlp, {**IPOPT_OPTIONS, **IPOPT_WARM})
+        return self._warm
 
     # ------------------------------------------------------------------ bounds and parameters
     def _problem(self, slots: list, peak: float | None, tied: bool, t_extra: dict, w_extra: np.ndarray):

@@ -29,33 +29,46 @@ from .spec import DesignSpec, assess
 OBJECTIVES = ("worst", "p5")
 #: NLP plant slots, screening subset and sample, starts polished on all scenarios (equal-section ones first)
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
+#: the equal-section family is short-listed on this many scenarios, then ranked on all of them
+EQUAL_SCENARIOS, EQUAL_SHORTLIST = 16, 24
 #: chunk of the population check (bigger chunks get slower: memory traffic)
 CHUNK = 500
 
 
-def ignored_count(objective: str, scenarios: int) -> int:
-    """Scenarios left out of the band objective: none for ``worst``, 5 % for ``p5``."""
-    return int(0.05 * scenarios) if objective == "p5" else 0
+def ignored_count(objective: str, scenarios: int, dim: int) -> int:
+    """Scenarios left out of the band objective: none for ``worst``; for ``p5``, 5 % less the design's dimension.
+
+    Discarding the k narrowest of S scenarios with d decision variables leaves an
+    out-of-sample shortfall probability of roughly (k + d)/S (the scenario
+    approach with discarding: Campi & Garatti, J. Optim. Theory Appl. 148:257,
+    2011). Discarding a full 5 % of 64 scenarios was measured here to give a fresh
+    5th percentile of 2.35 Hz against 6.34 Hz on the scenarios, so ``p5`` keeps
+    k = ⌊0.05·S⌋ − (d + 1): none for 64 scenarios (it is then ``worst``), 6 for 256.
+    """
+    if objective != "p5":
+        return 0
+    return max(0, int(0.05 * scenarios) - (dim + 1))
 
 
 def run(problem, spec: DesignSpec, scenarios: dict, objective: str = "worst"):
     """Robust design over ``scenarios`` (dotted key → (S,) values, nominal first). Returns θ and statistics."""
     t0 = time.perf_counter()
     nsc = len(next(iter(scenarios.values())))
-    ignored = ignored_count(objective, nsc)
+    ignored = ignored_count(objective, nsc, spec.dim)
     loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
     designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
     t_build = time.perf_counter() - t0
 
-    # screening: the equal-section family on every scenario (a double lead is often the robust
-    # optimum, and its basin is narrow), the general sample on a space-filling subset
+    # screening: the equal-section family short-listed on a subset and ranked on every scenario (a
+    # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
     t0 = time.perf_counter()
     per_scenario = [Evaluator(HapticLoop.from_values(problem, spec.arch, spec.loop,
                                                      {k: v[s : s + 1] for k, v in scenarios.items()}),
                               problem.f_min_hz, problem.band_db - spec.band_guard_db) for s in range(nsc)]
     equal = equal_sections(spec)
+    shortlist = np.array(_best(equal, per_scenario[:EQUAL_SCENARIOS], spec, 0, EQUAL_SHORTLIST))
     general = screen(problem, spec, SCREEN_SAMPLES).theta
-    starts = [*_best(equal, per_scenario, spec, ignored, EQUAL_STARTS),
+    starts = [*_best(shortlist, per_scenario, spec, ignored, EQUAL_STARTS),
               *_best(general, per_scenario[:SCREEN_SCENARIOS], spec, 0, STARTS - EQUAL_STARTS)]
     t_screen = time.perf_counter() - t0
 
