@@ -222,8 +222,14 @@ def cmd_summarize(args) -> int:
     if not results:
         raise CompdesignError(f"{folder}: no design results (<axis>-<arch>.json) to summarise")
     order = {"phi": 0, "x": 1, "y": 2, "z": 3}
-    results.sort(key=lambda r: (order.get(r["axis"], 9), r["axis"], r["arch"] != "open"))
-    path = write_atomic(folder / "README.md", summary_markdown(results))
+    results.sort(key=lambda r: (order.get(r["axis"], 9), r["axis"], r["arch"] != "open", bool(r.get("robust"))))
+    sweeps = []
+    for path in sorted(folder.glob("*.summary.json")):
+        try:
+            sweeps.append((path.name.removesuffix(".summary.json"), json.loads(path.read_text(encoding="utf-8"))))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CompdesignError(f"{path}: not a sweep summary ({exc})") from None
+    path = write_atomic(folder / "README.md", summary_markdown(results, sweeps))
     print(f"wrote {path} ({len(results)} designs)")
     return 0
 

@@ -165,8 +165,8 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
     return "\n".join(lines)
 
 
-def summary_markdown(results: list[dict]) -> str:
-    """One table of designs (result JSONs), ours against the problem's own compensator."""
+def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = ()) -> str:
+    """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
     lines = ["# Reference designs", "",
              "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
              "constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable) and is verified on the exact "
@@ -180,7 +180,17 @@ def summary_markdown(results: list[dict]) -> str:
         seed = (f"{s['band_hz']:.2f} | {fmt(s['gm_db'])} | {fmt(s['pm_deg'])} | {s['peak_gain_db']:.2f} | "
                 f"{'yes' if s['passed'] else 'no (' + ', '.join(k for k, ok in s['checks'].items() if not ok) + ')'}"
                 if s else "- | - | - | - | -")
-        lines.append(f"| {r['axis']} | {r['arch']} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
+        arch = r["arch"] + (f" (robust, {r['robust']['range']})" if r.get("robust") else "")
+        lines.append(f"| {r['axis']} | {arch} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
                      f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {seed} |")
     lines += ["", "Figures: `<axis>-<arch>.png` (transparency, loop Bode with margins, Nyquist)."]
+    if sweeps:
+        lines += ["", "## Sweeps", "", "`compdesign sweep evaluate` on the exact discrete loop, one row per human "
+                  "(`<name>.parquet`, `<name>.summary.json`, `<name>.png`).", "",
+                  "| sweep | compensator | humans | band p5 Hz | median Hz | min Hz | meeting constraints |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, s in sweeps:
+            b = s["metrics"]["band_hz"]
+            lines.append(f"| {name} | {s.get('compensator_source') or 'none'} | {s['rows']} ({s['definition']['sampling']['name']}) "
+                         f"| {b['p5']:.2f} | {b['median']:.2f} | {b['min']:.2f} | {s['fraction']['meets_constraints']:.1%} |")
     return "\n".join(lines) + "\n"

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 3.84555 (s+17.5202)(s+1839.42) / ((s+361.095)(s+361.095))
- *   gain 3.8455501829777323, zeros [17.520233366199097, 1839.4217731704566] rad/s, poles [361.09456481392766, 361.0945648305581] rad/s
+ *   gain 3.8455470878399196, zeros [17.52017320215623, 1839.4234293069417] rad/s, poles [361.09458437536176, 361.09458436240067] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.129901 deg, peak 19.999900 dB, stable
- *   float32: band 60.526438 Hz, GM 34.166375 dB, PM 115.129976 deg, peak 19.999900 dB, stable
+ *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130073 deg, peak 19.999900 dB, stable
+ *   float32: band 60.526439 Hz, GM 34.166375 dB, PM 115.130148 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 a8ee941751c1dfed6aa2ac288c5ca9b8b8ec2c74419a97b49e345d291a453d47
- *   result sha256 faa8ada69341ca03f0cdba98a07b0453aff594664338ea0d9c5aa327f17f5885 (phi-closed.json)
+ *   result sha256 7d5515e163cf4c82093db949fae34f5cc0021cc47226603e4a6da78493601dfc (phi-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -24,8 +24,8 @@
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    5.3433723f, -0.22347878f, 0.0f, 0.6941295f, 0.0f,
-    1.0f, -0.9826319f, 0.0f, 0.6941295f, 0.0f,
+    5.34337f, -0.22347629f, 0.0f, 0.6941295f, 0.0f,
+    1.0f, -0.982632f, 0.0f, 0.6941295f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 0.96649 (s+3.46742)(s+2000) / ((s+96.8254)(s+96.8254))
- *   gain 0.9664904632570952, zeros [3.467421986686708, 1999.9999650030754] rad/s, poles [96.82543584867746, 96.82543584867746] rad/s
+ *   gain 0.9664904632570942, zeros [3.467421986686706, 1999.9999650030754] rad/s, poles [96.82543584867737, 96.82543584867737] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 11.192568 Hz, GM 25.191339 dB, PM 88.811586 deg, peak 19.999900 dB, stable
  *   float32: band 11.192571 Hz, GM 25.191336 dB, PM 88.811578 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 a8ee941751c1dfed6aa2ac288c5ca9b8b8ec2c74419a97b49e345d291a453d47
- *   result sha256 4cda51742ed2701473c13e642d1b9ef44d28e3a5cac2ec7cb143399286578a05 (phi-open.json)
+ *   result sha256 76045a42e2556a9004af72c2c00706969e94651a210191bcd86b0146ef38e03f (phi-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+8.1928)(s+8.1928) / ((s+30.7651)(s+30.7651))
- *   gain 9.999884871815281, zeros [8.192796726739706, 8.192796726739706] rad/s, poles [30.765094474405853, 30.765094474405853] rad/s
+ *   gain 9.999884871704095, zeros [8.192796726748224, 8.192796726748224] rad/s, poles [30.765094474266782, 30.765094474266782] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 4.617615 Hz, GM 10.499909 dB, PM 63.440640 deg, peak 19.999900 dB, stable
  *   float32: band 4.617611 Hz, GM 10.499953 dB, PM 63.441244 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 ac204de8a69b1cd380c65a68f1dca1a1918598b9f7df5481e337ffc88d612970
- *   result sha256 25273e03fc5fad5aa9da5d0f4a1882b8f99dab333fa20e2c11feb0a6c152ef8b (x-closed.json)
+ *   result sha256 4c78c4705f75de1decd1d1672b1835501cf05251b37e477d0e2922d18ca0f03e (x-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 1.87723 (s+5.06331)(s+1658.63) / ((s+259.153)(s+53.2873))
- *   gain 1.8772301879226372, zeros [5.06331283004984, 1658.632128024529] rad/s, poles [259.15262492229425, 53.287304367705694] rad/s
+ * Continuous design: C(s) = 1.87723 (s+5.06331)(s+1658.63) / ((s+53.2873)(s+259.153))
+ *   gain 1.8772299082350734, zeros [5.063312864012348, 1658.6323761110664] rad/s, poles [53.28730474668914, 259.15262449606723] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 18.848704 Hz, GM 13.557727 dB, PM 121.735160 deg, peak 19.999900 dB, stable
  *   float32: band 18.848706 Hz, GM 13.557732 dB, PM 121.735483 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 ac204de8a69b1cd380c65a68f1dca1a1918598b9f7df5481e337ffc88d612970
- *   result sha256 e30e0250fc5554b1faba65908bc2f335276128482e5f188f1f533e4620376c4f (x-open.json)
+ *   result sha256 177e0bc8acc0cd71892cd25f189a4240c2cef5865bfd1a1a692d5ab7db115309 (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -24,7 +24,7 @@
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    2.9687188f, -0.2769957f, 0.0f, 0.7705754f, 0.0f,
+    2.9687185f, -0.27699545f, 0.0f, 0.7705754f, 0.0f,
     1.0f, -0.9949495f, 0.0f, 0.9480956f, 0.0f,
 };
 

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+26.5077)(s+26.5077) / ((s+99.5177)(s+99.5177))
- *   gain 9.999884871780118, zeros [26.5076951478662, 26.5076951478662] rad/s, poles [99.51774443111279, 99.51774443111279] rad/s
+ *   gain 9.999884871780118, zeros [26.507695147866283, 26.507695147866283] rad/s, poles [99.51774443111304, 99.51774443111304] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 6.925136 Hz, GM 10.500688 dB, PM 103.472468 deg, peak 19.999900 dB, stable
  *   float32: band 6.925128 Hz, GM 10.500738 dB, PM 103.473100 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 55425113a734d2720d610ad08f2a3283c169f3031dc0ff626a849150e6973bae
- *   result sha256 b672e0c4acd802ebd9aef47757dbeab35a5a7a294fb2a0038e4e242c9b280cac (y-closed.json)
+ *   result sha256 b7cb9a31d478f3e41bd4656a1eefee83fdd1810729830368f01d3dc933ca636f (y-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

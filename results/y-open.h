@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 2.2132 (s+12.0605)(s+2000) / ((s+223.029)(s+223.029))
- *   gain 2.2131960019374857, zeros [12.060511677237194, 1999.999984063171] rad/s, poles [223.02947687372398, 223.02947687372398] rad/s
+ *   gain 2.2131960019374857, zeros [12.060511677237162, 1999.999984063171] rad/s, poles [223.02947687372418, 223.02947687372418] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 24.800613 Hz, GM 14.011502 dB, PM 114.175171 deg, peak 19.999900 dB, stable
  *   float32: band 24.800616 Hz, GM 14.011505 dB, PM 114.175327 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 55425113a734d2720d610ad08f2a3283c169f3031dc0ff626a849150e6973bae
- *   result sha256 c1c4578ffb32a1a4e1baaf8a433a920aec15b8f008f2618fabd360306e2d757c (y-open.json)
+ *   result sha256 d5175cf537b0aca8040d761050758a29216d8131fb01468eb65a6e2d803c678e (y-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

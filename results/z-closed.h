@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+9.66821)(s+9.66821) / ((s+2.0436)(s+324.421))
- *   gain 9.999884712544118, zeros [9.668212434004985, 9.668212434004985] rad/s, poles [2.0436024253514327, 324.42077280407165] rad/s
+ *   gain 9.99988469830464, zeros [9.668212434508817, 9.668212434508817] rad/s, poles [2.0436024255053162, 324.4207723509642] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (24577 frequencies):
  *   float64: band 3.662416 Hz, GM 37.912287 dB, PM 74.269316 deg, peak 19.999900 dB, stable
  *   float32: band 3.662408 Hz, GM 37.912302 dB, PM 74.270383 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 96c81d331f7d21ac4d64c99ea2799ebb7f167ceb9e7e77d0432205fc4e89cc03
- *   result sha256 ad40512e20f724a04a20d29b3a8684924965bdf9769b74aa0e66c239d1ec1183 (z-closed.json)
+ *   result sha256 5453bb090c3c7ce63b1c06de1ce18ec834be423809008e6ab5642338d30d9f01 (z-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+5.35032)(s+5.35032) / ((s+22.1971)(s+22.1971))
- *   gain 9.999884871857132, zeros [5.350320801330682, 5.350320801330682] rad/s, poles [22.197079075785695, 22.197079075785695] rad/s
+ *   gain 9.999884871857132, zeros [5.3503208013306836, 5.3503208013306836] rad/s, poles [22.197079075785695, 22.197079075785695] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 7.044553 Hz, GM 22.947238 dB, PM 91.656558 deg, peak 19.999900 dB, stable
  *   float32: band 7.044555 Hz, GM 22.947254 dB, PM 91.657058 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 96c81d331f7d21ac4d64c99ea2799ebb7f167ceb9e7e77d0432205fc4e89cc03
- *   result sha256 7a70e483ece14107ca8c79eee01b67e8a98faebb34ed63839cfdeaf4d8815cd5 (z-open.json)
+ *   result sha256 6923a322055712a5088658679777d23e98b0a341c15a9c1288a9ab2562302998 (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
