@@ -5,7 +5,10 @@
 For the phi axis, open and closed, with the default constraints, it runs:
 
 * the baseline: differential evolution (the scipy backend) with population 30
-  and 300 generations on the exact metrics, the run the issue's targets quote;
+  and 300 generations on the exact metrics, the run the issue's targets quote,
+  vectorised (one batch per generation, our scipy backend: the ratios are against
+  it); and the same run as scipy's default DE (one candidate per call, immediate
+  updating: the classic algorithm, which the issue's ~16 s resembles);
 * every backend through :func:`compdesign.optimize.design`: auto cold (first
   design of the process, NLP built) and warm (NLP cached), casadi, cvxpy;
 
@@ -46,15 +49,18 @@ def row(label, r, seconds, baseline_s, best=None):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="baseline with 60 generations instead of 300")
+    ap.add_argument("--quick", action="store_true",
+                    help="baseline with 60 generations instead of 300, and no scipy-default DE run")
     args = ap.parse_args()
     phi = load_problem("phi")
     gens = 60 if args.quick else 300
     for arch in ("open", "closed"):
         print(f"\nphi · {arch} · default constraints (best known {BEST_KNOWN_HZ[arch]} Hz)")
-        de, t_de = timed(lambda: design(phi, arch, backend="scipy", spec=None) if gens == 300 else
-                         _short_de(phi, arch, gens))
+        de, t_de = timed(lambda: _de(phi, arch, gens, vectorized=True))
         row(f"DE pop30×{gens}", de, t_de, t_de, BEST_KNOWN_HZ[arch])
+        if not args.quick:
+            classic, t_classic = timed(lambda: _de(phi, arch, gens, vectorized=False))
+            row("  scipy default DE", classic, t_classic, t_de, BEST_KNOWN_HZ[arch])
         casadi_backend._DESIGNERS.clear()
         cold, t_cold = timed(lambda: design(phi, arch))
         row("auto (cold)", cold, t_cold, t_de, BEST_KNOWN_HZ[arch])
@@ -63,6 +69,9 @@ def main() -> None:
         for backend in ("casadi", "cvxpy"):
             r, t = timed(lambda: design(phi, arch, backend=backend))
             row(backend, r, t, t_de, BEST_KNOWN_HZ[arch])
+        if not args.quick:
+            print(f"  auto against scipy's default DE ({t_classic:.1f} s, one candidate per call, immediate "
+                  f"updating): cold ×{t_cold / t_classic:.4f}, warm ×{t_warm / t_classic:.4f}")
 
     print("\nconstraints set to the seed compensators' own discrete margins and peak gain")
     for arch, seed_band in (("open", 4.6), ("closed", 35.6)):
@@ -79,13 +88,14 @@ def main() -> None:
         print(f"           compensator {r.compensator.zpk_string()}; band {r.band_hz / disc.band_hz[0]:.3f}× the seed's")
 
 
-def _short_de(phi, arch, gens):
+def _de(phi, arch, gens, vectorized):
+    """One DE run of population 30 on the exact metrics, finalised like every design."""
     from compdesign.optimize import scipy_backend
     from compdesign.optimize.result import finalize
     from compdesign.optimize.spec import DesignSpec
 
     spec = DesignSpec.from_problem(phi, arch)
-    theta, stats = scipy_backend.run(phi, spec, maxiter=gens)
+    theta, stats = scipy_backend.run(phi, spec, maxiter=gens, vectorized=vectorized)
     return finalize(phi, "phi", spec, "scipy", theta, stats, {})
 
 

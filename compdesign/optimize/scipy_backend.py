@@ -18,17 +18,26 @@ from .spec import DesignSpec, assess, design_evaluator
 POPSIZE, MAXITER = 30, 300
 
 
-def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITER):
-    """Differential evolution over the log box. Returns θ (1 + 2n,) and statistics."""
+def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITER, vectorized: bool = True):
+    """Differential evolution over the log box. Returns θ (1 + 2n,) and statistics.
+
+    ``vectorized`` scores each generation as one batch (``updating="deferred"``);
+    otherwise scipy's default DE runs, one candidate per call with immediate
+    updating (the classic algorithm, and much slower).
+    """
     from scipy.optimize import differential_evolution
 
     ev = design_evaluator(problem, spec)
     lo, hi = spec.log_bounds()
 
     def merit(x):
-        return assess(ev, spec, np.asarray(x).T).merit()
+        if vectorized:  # x (d, S): the whole population
+            return assess(ev, spec, np.asarray(x).T).merit()
+        return float(assess(ev, spec, np.asarray(x)[None]).merit()[0])
 
+    options = {"vectorized": True, "updating": "deferred"} if vectorized else {}
     res = differential_evolution(merit, list(zip(lo, hi)), popsize=popsize, maxiter=maxiter, seed=spec.seed,
-                                 vectorized=True, updating="deferred", polish=False, tol=0.0)
-    return res.x, {"generations": int(res.nit), "evaluations": int(res.nit + 1) * popsize * spec.dim,
-                   "popsize": popsize, "maxiter": maxiter, "message": str(res.message)}
+                                 polish=False, tol=0.0, **options)
+    return res.x, {"generations": int(res.nit), "evaluations": int(res.nfev) * (popsize * spec.dim if vectorized
+                                                                                   else 1),
+                   "popsize": popsize, "maxiter": maxiter, "vectorized": vectorized, "message": str(res.message)}
