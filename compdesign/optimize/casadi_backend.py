@@ -18,10 +18,14 @@ symbolic frequency.
 
 Semi-infinite refinement: after each solve the exact evaluator re-checks the
 design on the full interval grid. A corridor exit between band points adds that
-point (as a parameter, with no rebuild), a peak-gain excess adds its frequency,
-and a change in the set of crossovers rebuilds the crossing variables; then the
-NLP is solved again from where it stopped. A design is returned with its exact
-figures only.
+point, a peak-gain excess adds its frequency (both as parameters), and a change in
+the set of crossovers or extrema moves them into or out of their variable slots
+(by bounds: the NLP is built once); then the NLP is solved again, warm-started,
+from where it stopped. A design is returned with its exact figures only.
+
+Robust designs use the same NLP with several plant slots sharing θ and ω_b, each
+filled with one scenario's plant data, exchanged until every scenario keeps the
+band and the margins (:meth:`CasadiDesigner.polish_robust`).
 """
 
 from __future__ import annotations
@@ -549,7 +553,6 @@ class CasadiDesigner:
         a = assess(self.evaluator, spec, np.repeat(theta[None], nsc, 0))
         merit = robust_merit(a, ignored)
         best = (theta.copy(), a, merit)
-        order = np.argsort(a.band_hz + 1e6 * (a.violation > 0) * 0)
         active = [0] + [int(s) for s in np.argsort(a.band_hz) if s != 0][: max(0, min(self.slots, 3) - 1)]
         u = np.log(max(2 * np.pi * robust_band(a, ignored), np.exp(self.lw_min) * 1.01))
         iterations, statuses, duals, count = 0, [], None, 0
