@@ -28,7 +28,7 @@ import numpy as np
 from .compensator import Compensator
 from .errors import ProblemError
 from .evaluation import Evaluator
-from .loops import HapticLoop
+from .loops import SWEEPABLE
 from .problem import CALIBRATION_CASES, from_dict
 
 #: architecture and whether the seed's compensator is used, per case
@@ -59,6 +59,10 @@ class FreeParameters:
         if problem.calibration is None:
             raise ProblemError(f"{problem.source}: no [calibration] table: nothing to calibrate")
         keys = tuple(problem.calibration.bounds)
+        fixed = [k for k in keys if k not in SWEEPABLE]
+        if fixed:
+            raise ProblemError(f"{problem.source}: calibration.bounds.{fixed[0]}: cannot be fitted "
+                               f"(free parameters: {', '.join(SWEEPABLE)})")
         lo, hi = (np.array([problem.calibration.bounds[k][i] for k in keys]) for i in (0, 1))
         return cls(keys, lo, hi)
 
@@ -95,17 +99,12 @@ def with_values(problem, free: FreeParameters, values: np.ndarray):
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problems: list, case: str):
-    """Band and margins of one case for a batch of problems, exact discrete loop: a BatchEvaluation."""
+def case_figures(problem, values: dict, case: str):
+    """Band and margins of one case on the exact discrete loop, for ``problem`` with
+    ``values`` (dotted key → (N,), empty for the problem itself): a BatchEvaluation."""
     arch, compensated = CASES[case]
-    loop = HapticLoop.from_problems(problems, arch, "discrete")
-    ev = Evaluator(loop, problems[0].f_min_hz, problems[0].band_db)
-    if compensated:
-        comps = [p.reference(arch) for p in problems]
-        gain = np.array([c.gain for c in comps])
-        return ev(gain, np.array([c.zeros for c in comps]), np.array([c.poles for c in comps]))
-    nb = len(problems)
-    return ev(np.ones(nb), np.zeros((nb, 0)), np.zeros((nb, 0)))
+    ev = Evaluator.for_values(problem, arch, "discrete", values)
+    return ev.population(problem.reference(arch) if compensated else Compensator(1.0))
 
 
 def figures_row(ev, b: int) -> dict:
@@ -143,10 +142,11 @@ class Fit:
 
     def residuals(self, unit: np.ndarray) -> np.ndarray:
         """(B, d) → (B, r); an unstable loop scores its margins as measured (negative PM/GM)."""
-        problems = [with_values(self.problem, self.free, v) for v in self.free.values(unit)]
-        figs = {c: case_figures(problems, c) for c in FITTED}
+        values = self.free.values(unit)
+        columns = {key: values[:, j] for j, key in enumerate(self.free.keys)}
+        figs = {c: case_figures(self.problem, columns, c) for c in FITTED}
         rows = []
-        for b in range(len(problems)):
+        for b in range(values.shape[0]):
             r = [residuals(figures_row(figs[c], b), self.targets[c]) for c in FITTED]
             # an unstable case is infeasible for a calibrated model: push it away
             r.append(np.array([0.0 if all(figs[c].stable[b] for c in FITTED) else 10.0]))
@@ -225,7 +225,7 @@ def report_cases(problem) -> dict:
         target = problem.calibration.targets.get(case)
         if not target:
             continue
-        model = figures_row(case_figures([problem], case), 0)
+        model = figures_row(case_figures(problem, {}, case), 0)
         res = residuals(model, target)
         diff = {k: (None if model[k] is None else model[k] - v) for k, v in target.items()}
         out[case] = {"architecture": CASES[case][0], "compensator": CASES[case][1], "fitted": case in FITTED,

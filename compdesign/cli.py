@@ -106,11 +106,10 @@ def cmd_design(args) -> int:
     if args.export and args.out == "-":
         raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
     problem = load_from_args(args)
-    max_gain = None if args.max_gain_db is None else (args.max_gain_db if args.max_gain_db != "none" else "none")
     overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
                  "seed": args.seed}
-    if max_gain is not None:
-        overrides["max_gain_db"] = None if max_gain == "none" else max_gain
+    if args.max_gain_db is not None:  # "none" lifts the limit
+        overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
     axis = axis_name(args, problem)
     robust = robust_request(args, problem) if args.robust else None
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)

@@ -97,6 +97,21 @@ class Evaluator:
         return cls(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, problem.band_db,
                    points_per_decade, subdivisions)
 
+    @classmethod
+    def for_values(cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None) -> "Evaluator":
+        """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
+
+        See :meth:`HapticLoop.from_values`; an empty ``values`` is the problem itself.
+        """
+        return cls(HapticLoop.from_values(problem, arch, loop, values), problem.f_min_hz,
+                   problem.band_db if band_db is None else band_db)
+
+    def population(self, comp: Compensator) -> BatchEvaluation:
+        """One compensator on every plant of the batch: arrays (P,)."""
+        n = self.loop.batch
+        gain, zeros, poles = comp.arrays()
+        return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0))
+
     def __call__(self, gain, zeros, poles) -> BatchEvaluation:
         """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s]."""
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)

@@ -167,7 +167,7 @@ def _gather(factors: LoopFactors, rows: np.ndarray, k: np.ndarray, gain, zeros, 
     return factors.omega[g, k], c * getattr(factors, which)[g, k]
 
 
-def _per_row(factors: LoopFactors, arr: np.ndarray, nb: int) -> np.ndarray:
+def _per_row(arr: np.ndarray, nb: int) -> np.ndarray:
     return np.broadcast_to(arr, (nb,) + arr.shape[1:])
 
 
@@ -200,9 +200,9 @@ def transparency_band(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, p
     nb = gain.shape[0]
     lim_hi = 10 ** (band_db / 10)
     lim_lo = 1.0 / lim_hi
-    t_m2 = _per_row(factors, factors.transparency_mag2, nb)
+    t_m2 = _per_row(factors.transparency_mag2, nb)
     inside = (bounds.mag2[..., 1] * t_m2[..., 1] <= lim_hi) & (bounds.mag2[..., 0] * t_m2[..., 0] >= lim_lo)
-    start = _per_row(factors, factors.omega[:, :, 0], nb)
+    start = _per_row(factors.omega[:, :, 0], nb)
     candidate = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
@@ -312,7 +312,7 @@ def loop_margins(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles,
     (as MATLAB's ``allmargin`` reports it).
     """
     nb = gain.shape[0]
-    l_m2 = _per_row(factors, factors.loop_mag2, nb)
+    l_m2 = _per_row(factors.loop_mag2, nb)
     # gain crossovers: intervals where |L|² may reach 1
     maybe = (bounds.mag2[..., 1] * l_m2[..., 1] >= 1) & (bounds.mag2[..., 0] * l_m2[..., 0] <= 1)
     rows, k = np.nonzero(maybe)
@@ -331,7 +331,7 @@ def loop_margins(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles,
     l0c = np.concatenate([factors.loop[:, :, 0], factors.loop[:, -1:, -1]], axis=1)
     lc = bounds.c * l0c
     distance = np.pi - np.abs(np.angle(lc[:, :-1]))
-    maybe = distance <= bounds.phase_var + _per_row(factors, factors.loop_phase_var, nb)
+    maybe = distance <= bounds.phase_var + _per_row(factors.loop_phase_var, nb)
     rows, k = np.nonzero(maybe)
     omega, lo = _gather(factors, rows, k, gain, zeros, poles, "loop")
     im = lo.imag / np.abs(lo)

@@ -138,15 +138,11 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
     import numpy as np
 
     from .evaluation import Evaluator
-    from .loops import HapticLoop
     from .optimize.result import VERIFY_TOL
 
     problem = task.problem.load()
     n = _rows(task.values)
-    ev = Evaluator(HapticLoop.from_values(problem, task.arch, "discrete", task.values), problem.f_min_hz,
-                   problem.band_db)
-    gain, zeros, poles = task.compensator.arrays()
-    m = ev(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0))
+    m = Evaluator.for_values(problem, task.arch, "discrete", task.values).population(task.compensator)
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - VERIFY_TOL
     pm_ok = m.pm_deg >= task.min_pm_deg - VERIFY_TOL
     return {"sample": np.arange(task.start, task.start + n), **task.values,
