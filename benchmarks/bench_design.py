@@ -14,9 +14,9 @@ For the phi axis, open and closed, with the default constraints, it runs:
 
 and prints the verified band (exact discrete loop, dense grid), GM, PM, peak
 gain, wall time and the time ratio against the baseline. A second table sets
-the constraints to the seed compensators' own discrete margins and peak gain
-(designing on the exact discrete loop with no margin guards, so that the seed's
-compensator is itself feasible) and compares the band with the seed's.
+the constraints to the thesis compensators' own discrete margins and peak gain
+(designing on the exact discrete loop with no margin guards, so that the thesis's
+compensator is itself feasible) and compares the band with the thesis's.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ import argparse
 import time
 
 from compdesign import evaluate, load_problem
-from compdesign.compensator import peak_gain
+from compdesign.model.compensator import peak_gain
 from compdesign.optimize import design
-from compdesign.optimize import casadi_backend
+from compdesign.optimize.backends import casadi as casadi_backend
 
 BEST_KNOWN_HZ = {"open": 11.25, "closed": 59.4}
 
@@ -73,24 +73,24 @@ def main() -> None:
             print(f"  auto against scipy's default DE ({t_classic:.1f} s, one candidate per call, immediate "
                   f"updating): cold ×{t_cold / t_classic:.4f}, warm ×{t_warm / t_classic:.4f}")
 
-    print("\nconstraints set to the seed compensators' own discrete margins and peak gain")
+    print("\nconstraints set to the thesis compensators' own discrete margins and peak gain")
     for arch, seed_band in (("open", 4.6), ("closed", 35.6)):
         ref = phi.reference(arch)
         disc = evaluate(phi, arch, ref).loops["discrete"]
         pk = 20 * __import__("numpy").log10(peak_gain(*ref.arrays())[0][0])
-        # on the exact discrete loop and without design guards, so that the seed's design is itself feasible
+        # on the exact discrete loop and without design guards, so that the thesis's design is itself feasible
         r, t = timed(lambda: design(phi, arch, loop="discrete", gm_guard_db=0.0, pm_guard_deg=0.0,
                                     min_gm_db=float(abs(disc.gm_db[0])) - 1e-6,
                                     min_pm_deg=float(disc.pm_deg[0]) - 1e-6, max_gain_db=float(pk) + 1e-6))
         print(f"  {arch:6s} seed C: band {disc.band_hz[0]:.3f} Hz (published {seed_band} Hz), GM "
               f"{disc.gm_db[0]:.2f} dB, PM {disc.pm_deg[0]:.2f}°, peak {pk:.2f} dB")
         row(f"auto, {arch}", r, t, None)
-        print(f"           compensator {r.compensator.zpk_string()}; band {r.band_hz / disc.band_hz[0]:.3f}× the seed's")
+        print(f"           compensator {r.compensator.zpk_string()}; band {r.band_hz / disc.band_hz[0]:.3f}× the thesis's")
 
 
 def _de(phi, arch, gens, vectorized):
     """One DE run of population 30 on the exact metrics, finalised like every design."""
-    from compdesign.optimize import scipy_backend
+    from compdesign.optimize.backends import scipy as scipy_backend
     from compdesign.optimize.result import finalize
     from compdesign.optimize.spec import DesignSpec
 

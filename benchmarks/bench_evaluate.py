@@ -24,9 +24,14 @@ import control as ct
 import numpy as np
 
 from compdesign import evaluate_batch, load_problem, to_control
-from compdesign.evaluation import VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, Evaluator, evaluator
-from compdesign.loops import PADE4
-from compdesign.plant import PlantParameters, force_input_plant
+from compdesign.analysis.evaluation import (
+    VERIFY_POINTS_PER_DECADE,
+    VERIFY_SUBDIVISIONS,
+    Evaluator,
+    evaluator,
+)
+from compdesign.analysis.loops import PADE4
+from compdesign.model.plant import PlantParameters, force_input_plant
 
 
 def python_control_loop(problem, arch, comp, loop):

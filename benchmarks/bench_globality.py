@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 from compdesign import load_problem
-from compdesign.optimize import casadi_backend, scipy_backend
+from compdesign.optimize.backends import casadi as casadi_backend
+from compdesign.optimize.backends import scipy as scipy_backend
 from compdesign.optimize.search import screen
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 

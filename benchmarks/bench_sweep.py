@@ -16,7 +16,7 @@ for a new one; each takes the parsed arguments and prints its own table):
     10,000 samples), ``--workers 1`` (in-process), and ``--workers 1`` with a
     single-threaded BLAS (``OPENBLAS_NUM_THREADS=1``, what the pool's workers use).
 ``dask``
-    :func:`compdesign.sweep.sweep_evaluate` on a ``dask.distributed.LocalCluster``
+    :func:`compdesign.sweep.run.sweep_evaluate` on a ``dask.distributed.LocalCluster``
     with 1 and then 2 worker processes of one thread (cluster start-up and worker
     warm-up excluded), and the ratio (required ≤ 0.6).
 ``robust``
@@ -94,10 +94,10 @@ def section_dask(args) -> None:
     from dask.distributed import LocalCluster
 
     from compdesign import Compensator, load_problem
-    from compdesign.loops import SWEEPABLE
-    from compdesign.ranges import SampleSpace, load_ranges
-    from compdesign.scheduler import Execution
-    from compdesign.sweep import sweep_evaluate
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.sweep.run import sweep_evaluate
+    from compdesign.sweep.scheduler import Execution
 
     phi = load_problem("phi")
     comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference(

@@ -1,5 +1,5 @@
 """``python -m compdesign``."""
 
-from .cli import entry
+from compdesign.cli import entry
 
 entry()

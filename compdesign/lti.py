@@ -3,7 +3,7 @@
 Systems are stacks of matrices with the batch axis first: ``a`` (P, n, n),
 ``b`` (P, n, m), ``c`` (P, p, n), ``d`` (P, p, m). Frequency responses are
 evaluated pointwise, never through transfer-function polynomials, so closing a
-high-order loop never multiplies and cancels polynomials (facts.md §1).
+high-order loop never multiplies and cancels polynomials (docs/references.md §1).
 """
 
 from __future__ import annotations

@@ -1,17 +1,23 @@
-"""Per-axis problems calibrated to the seed's experiments (issue 4)."""
+"""Per-axis problems calibrated to the thesis's experiments."""
 
 import json
-from pathlib import Path
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from compdesign import ProblemError, load_problem
-from compdesign.calibrate import GM_TOL_DB, PM_TOL_DEG, calibrate, meets_requirement, report_cases, \
-    update_problem_text
-from compdesign.problem import from_dict
+from compdesign.model.problem import from_dict
+from compdesign.studies.calibrate import (
+    GM_TOL_DB,
+    PM_TOL_DEG,
+    calibrate,
+    meets_requirement,
+    report_cases,
+    update_problem_text,
+)
 
 AXES = ("x", "y", "z")
 

@@ -1,14 +1,9 @@
 """The command line: outputs, exit codes, one-line errors, nothing written on failure."""
 
 import json
-import subprocess
-import sys
 
 import pytest
-
-
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "compdesign", *args], capture_output=True, text=True, cwd=cwd)
+from helpers import run
 
 
 def test_reproduce_table_and_json():

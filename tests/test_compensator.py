@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compdesign import Compensator, ProblemError
-from compdesign import compensator as cm
+from compdesign.model import compensator as cm
 
 roots = st.floats(0.1, 2000.0)
 

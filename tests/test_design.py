@@ -1,17 +1,16 @@
 """Design: every backend on the shared reference problems, constraints, determinism, CLI."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import run
 
-from compdesign import Compensator, evaluate
+from compdesign import evaluate
 from compdesign.optimize import design
 from compdesign.optimize.spec import DesignSpec
 
-#: best bands of six long differential-evolution runs (issue 3), phi axis, default constraints
+#: best bands of six long differential-evolution runs, phi axis, default constraints
 BEST_KNOWN_HZ = {"open": 11.25, "closed": 59.4}
 
 
@@ -57,7 +56,7 @@ def test_cvxpy_backend_meets_its_constraints(phi, arch):
 
 def test_scipy_backend_short_run_meets_its_constraints(phi):
     from compdesign.optimize import result as result_mod
-    from compdesign.optimize import scipy_backend
+    from compdesign.optimize.backends import scipy as scipy_backend
 
     spec = DesignSpec.from_problem(phi, "closed")
     theta, stats = scipy_backend.run(phi, spec, popsize=10, maxiter=20)
@@ -122,8 +121,6 @@ def test_result_json_holds_what_the_issue_lists(phi):
     json.dumps(d, allow_nan=False)
 
 
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "compdesign", *args], capture_output=True, text=True, cwd=cwd)
 
 
 def test_cli_design_writes_result_and_plot(tmp_path):
@@ -143,7 +140,9 @@ def test_cli_infeasible_exits_3_and_writes_unverified(tmp_path):
     assert out.returncode == 3
     assert "no design meets the constraints" in out.stderr and "stable" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
-    assert json.loads((tmp_path / "phi-closed.json").read_text())["verified"] is False
+    (written,) = tmp_path.glob("phi-closed-*.json")  # named by the modified problem's hash
+    assert json.loads(written.read_text())["verified"] is False
+    assert not (tmp_path / "phi-closed.json").exists()
 
 
 @pytest.mark.parametrize("args, message", [

@@ -5,12 +5,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compdesign import Compensator, evaluate, evaluate_batch
-from compdesign.evaluation import Evaluator
-from compdesign.reproduce import SEED_CASES, reproduce
+from compdesign import evaluate, evaluate_batch
+from compdesign.analysis.evaluation import Evaluator
+from compdesign.studies.reproduce import THESIS_CASES, reproduce
 
-# Our figures for the seed's cases (physical plant; see test_plant's D note), and the
-# figures facts.md §1 quotes: band 1.3/4.6/4.5/35.6 Hz, PM 50.7/85/91.3/119.2°
+# Our figures for the thesis's cases (physical plant; see test_plant's D note), and the
+# figures docs/references.md §1 quotes: band 1.3/4.6/4.5/35.6 Hz, PM 50.7/85/91.3/119.2°
 # (with the printed D) and discrete GM 46.7/46.6/46.1/42.7 dB.
 PINNED = {
     #     band_hz (cont.), pm_deg (cont.), gm_db (discrete)
@@ -35,7 +35,7 @@ def test_seed_cases_reproduce_within_tolerance(phi):
 
 def test_seed_text_facts(phi):
     """Infinite continuous GM in every case; discrete PM equal to continuous within 0.5°."""
-    for case in SEED_CASES:
+    for case in THESIS_CASES:
         comp = phi.reference(case.arch) if case.compensated else None
         ev = evaluate(phi, case.arch, comp)
         assert np.isinf(ev.loops["continuous"].gm_db[0])

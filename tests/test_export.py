@@ -3,54 +3,29 @@
 import json
 import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 import scipy.signal as sig
+from helpers import run
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compdesign import Compensator, CompdesignError, InfeasibleError, load_problem
-from compdesign import coefficients as co
-from compdesign.compensator import discrete_response, discretize
-from compdesign.export import export_result, realise, read_design
-from compdesign.loops import HapticLoop
+from compdesign import CompdesignError, Compensator, InfeasibleError, load_problem
+from compdesign._util import to_json
+from compdesign.analysis.loops import HapticLoop
+from compdesign.export import coefficients as co
+from compdesign.export.formats import export_result, realise
+from compdesign.model.compensator import discrete_response, discretize
 from compdesign.optimize.result import finalize
 from compdesign.optimize.spec import DesignSpec
-from compdesign.report import to_json
+from compdesign.optimize.stored import read_design
 
 T = 1e-3
 #: the whole unit circle, ω·T in [0, 2π), Nyquist included
 OMEGA = np.linspace(0.0, 2 * np.pi / T, 8192, endpoint=False)
 
 
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "compdesign", *args], capture_output=True, text=True, cwd=cwd)
-
-
-#: the default phi designs (`compdesign design --axis phi --arch ARCH`, seed 0), pinned so that these
-#: tests do not follow the optimiser; both hold the peak-gain constraint 1e-4 dB below its 20 dB
-DESIGNS = {
-    "open": Compensator(0.9664904644122607, (3.4674219866771048, 1999.9999626047806),
-                        (96.82543584844578, 96.82543584844578)),
-    "closed": Compensator(3.907002144294552, (17.38959416128779, 1806.7115238256022),
-                          (360.57782580180316, 360.57782576663027)),
-}
-
-
-@pytest.fixture(scope="session")
-def results(phi, tmp_path_factory):
-    """The pinned designs as result files, built by the optimiser's own finalisation: arch → path."""
-    folder = tmp_path_factory.mktemp("results")
-    paths = {}
-    for arch, comp in DESIGNS.items():
-        spec = DesignSpec.from_problem(phi, arch)
-        result = finalize(phi, "phi", spec, "auto", spec.theta(comp), {}, {})
-        assert result.verified
-        paths[arch] = folder / f"phi-{arch}.json"
-        paths[arch].write_text(to_json(result.to_dict()) + "\n")
-    return paths
 
 
 def copy_result(results, arch, tmp_path, edit=None):
@@ -144,7 +119,7 @@ def test_round_float32_keeps_double_real_roots_real(rng):
 
 
 def test_first_order_stages_hold_a_low_frequency_lag_in_float32(phi):
-    """The seed's open compensator has a pole at 0.95 rad/s: as one float32 biquad its DC gain moves by
+    """The thesis's open compensator has a pole at 0.95 rad/s: as one float32 biquad its DC gain moves by
     about 3 %, as first-order stages by about 4e-5."""
     comp = phi.reference("open")
     zpk = co.discrete_zpk(comp, T, "tustin")
@@ -433,7 +408,7 @@ def test_not_a_result_file_exits_2(tmp_path):
     out = run("export", str(bad), "--format", "json")
     assert out.returncode == 2 and "not a JSON result file" in out.stderr
     out = run("export", str(tmp_path / "missing.json"), "--format", "json")
-    assert out.returncode == 2 and "missing.json: cannot read" in out.stderr
+    assert out.returncode == 2 and "missing.json: file not found" in out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["phi-open.json"]
 
 

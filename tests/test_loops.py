@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from compdesign import Compensator, evaluate_batch, to_control
-from compdesign.loops import HapticLoop, exact_hold, pade_hold, pade_hold_ss
+from compdesign.analysis.loops import HapticLoop, exact_hold, pade_hold, pade_hold_ss
 from compdesign.lti import FrequencyResponse
-from compdesign.plant import force_input_plant, PlantParameters
+from compdesign.model.plant import PlantParameters, force_input_plant
 
 NEIGHBOURHOOD = dict(Ma=3.25, ba=93.0, ka=4.3, bf=9.8, kf=46.0)
 
@@ -98,7 +98,7 @@ def test_pade_hold_state_space_and_accuracy():
 
 
 def test_pade_loop_approximates_the_exact_discrete_gm(phi):
-    """facts.md: the Padé hold lands within about 0.3 dB of the exact discrete GMs."""
+    """docs/references.md §1: the Padé hold lands within about 0.3 dB of the exact discrete GMs."""
     for arch in ("open", "closed"):
         for comp in (None, phi.reference(arch)):
             arrays = (comp or Compensator(1.0)).arrays()

@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from compdesign.grid import build_grid
-from compdesign.metrics import LoopFactors, coarse_bounds, loop_margins, refine_roots, transparency_band
+from compdesign.analysis.grid import build_grid
+from compdesign.analysis.metrics import (
+    LoopFactors,
+    coarse_bounds,
+    loop_margins,
+    refine_roots,
+    transparency_band,
+)
 
 NO_SECTIONS = np.zeros((1, 0))
 
@@ -24,7 +30,7 @@ def factors_for(fun, f_lo=1e-3, f_hi=1e3, ppd=16, m=6):
 
 
 def exact_of(fun, gain, zeros, poles):
-    from compdesign.compensator import response
+    from compdesign.model.compensator import response
 
     def ev(rows, w):
         return response(1j * w[:, None], gain[rows], zeros[rows], poles[rows])[:, 0] * fun(w)
@@ -92,7 +98,7 @@ def test_interval_bounds_contain_the_dense_response(rng):
     gain = 10 ** rng.uniform(-1, 1, 30)
     zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
     bounds = coarse_bounds(fac, gain, zeros, poles)
-    from compdesign.compensator import response
+    from compdesign.model.compensator import response
     c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
     m2 = np.abs(c) ** 2
     assert np.all(m2 <= bounds.mag2[..., 1:2] * (1 + 1e-12))

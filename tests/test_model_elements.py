@@ -1,13 +1,13 @@
-"""Actuator lag, transport delay and force gain: consistent on every loop (issue 4)."""
+"""Actuator lag, transport delay and force gain: consistent on every loop."""
 
 import numpy as np
 import pytest
 import scipy.linalg
 
 from compdesign import Compensator, ProblemError, evaluate_batch
-from compdesign.loops import HapticLoop
+from compdesign.analysis.loops import HapticLoop
 from compdesign.lti import FrequencyResponse, delay_line
-from compdesign.plant import PlantParameters, force_input_plant
+from compdesign.model.plant import PlantParameters, force_input_plant
 
 W = 2 * np.pi * np.logspace(-1, np.log10(450), 80)[None]
 

@@ -1,4 +1,4 @@
-"""The state-space plant against the seed's printed transfer functions (eqs. 2-5 to 2-7)."""
+"""The state-space plant against the thesis's printed transfer functions (eqs. 2-5 to 2-7)."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compdesign.lti import FrequencyResponse, _solve_response
-from compdesign.plant import FORCE, POSITION, PlantParameters, human_admittance, human_manipulator
+from compdesign.model.plant import (
+    FORCE,
+    POSITION,
+    PlantParameters,
+    human_admittance,
+    human_manipulator,
+)
 
 S = 1j * 2 * np.pi * np.logspace(-2, 3, 400)
 
@@ -55,7 +61,7 @@ def test_state_space_equals_seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm):
 def test_seed_den_coefficient_D_typo():
     """The printed D of eq. 2-6 has ka·Ma where the equations of motion give ka·Mm.
 
-    The difference is ka·(Ma − Mm) = 6.02 on phi; the seed's own loop figures are
+    The difference is ka·(Ma − Mm) = 6.02 on phi; the thesis's own loop figures are
     matched either way (PM 50.4° with the physical D, 50.7° with the printed one).
     """
     Ma, ba, ka, bf, kf, Mm, bm = PHI.values()

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from compdesign import ProblemError, load_problem
-from compdesign.problem import from_dict
+from compdesign.model.problem import from_dict
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -6,11 +6,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compdesign import CompdesignError, load_problem
-from compdesign.loops import SWEEPABLE
-from compdesign.ranges import ParameterRange, SampleSpace, default_ranges_path, load_ranges, parse_grid
+from compdesign.model.problem import SWEEPABLE
+from compdesign.model.ranges import (
+    ParameterRange,
+    SampleSpace,
+    default_ranges_path,
+    load_ranges,
+    parse_grid,
+)
 
 HUMAN = ("Ma", "ba", "ka", "bf", "kf")
-#: facts.md §3, suggested named ranges, literature row
+#: docs/references.md §3, suggested named ranges, literature row
 LITERATURE = {"Ma": (0.02, 4.0), "ba": (3.0, 120.0), "ka": (2.0, 600.0), "bf": (0.5, 25.0), "kf": (20.0, 1100.0)}
 
 

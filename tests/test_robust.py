@@ -1,15 +1,14 @@
-"""Robust (multi-human) design: constraints on every scenario, verified on fresh humans (issue 6)."""
+"""Robust (multi-human) design: constraints on every scenario, verified on fresh humans."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import run
 
-from compdesign.loops import SWEEPABLE
+from compdesign.model.problem import SWEEPABLE
+from compdesign.model.ranges import SampleSpace, load_ranges
 from compdesign.optimize import design
-from compdesign.ranges import SampleSpace, load_ranges
 
 
 def request(problem, scenarios, samples=1000, seed=0, objective="worst"):
@@ -48,8 +47,6 @@ def test_robust_requirement_on_phi_closed(phi, seed):
     assert fresh["fraction_meeting_constraints"] >= 0.99
 
 
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "compdesign", *args], capture_output=True, text=True, cwd=cwd)
 
 
 @pytest.mark.parametrize("args, message", [

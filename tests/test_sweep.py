@@ -11,20 +11,18 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from helpers import DESIGNS, run, write_result
 
 from compdesign import evaluate_batch, load_problem
-from compdesign.loops import SWEEPABLE
-from compdesign.ranges import SampleSpace, load_ranges
-from compdesign.scheduler import Execution
-from compdesign.sweep import assignments, sweep_evaluate
+from compdesign.model.problem import SWEEPABLE
+from compdesign.model.ranges import SampleSpace, load_ranges
+from compdesign.sweep.run import assignments, sweep_evaluate
+from compdesign.sweep.scheduler import Execution
 
 #: the band-optimal nominal design for closed on phi (compdesign design --axis phi --arch closed)
-NOMINAL_CLOSED = {"gain": 3.907002144294552, "zeros": [17.38959416128779, 1806.7115238256022],
-                  "poles": [360.57782580180316, 360.57782576663027]}
+NOMINAL_CLOSED = DESIGNS["closed"].to_dict()
 
 
-def run(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "compdesign", *args], capture_output=True, text=True, cwd=cwd)
 
 
 def columns(path) -> dict:
@@ -47,7 +45,7 @@ def sweep(tmp, name, problem, execution, samples=600, arch="closed", comp="refer
 
 @pytest.fixture(scope="module")
 def in_process(tmp_path_factory, phi):
-    """600 humans, the seed's C_h2 on closed, in this process, chunks of 100."""
+    """600 humans, the thesis's C_h2 on closed, in this process, chunks of 100."""
     return sweep(tmp_path_factory.mktemp("sweep"), "in-process", phi, Execution(workers=1))
 
 
@@ -143,8 +141,7 @@ def test_resume_after_a_kill_gives_exactly_the_uninterrupted_rows(tmp_path):
 
 # --------------------------------------------------------------------------- CLI
 def test_cli_writes_table_summary_and_figures_with_progress(tmp_path):
-    design = {"arch": "closed", "compensator": NOMINAL_CLOSED, "constraints": {"min_gm_db": 10.0, "min_pm_deg": 90.0}}
-    (tmp_path / "d.json").write_text(json.dumps(design))
+    write_result(tmp_path / "d.json", "closed", min_pm_deg=90.0)
     out = run("sweep", "evaluate", "--axis", "phi", "--arch", "closed", "--design", "d.json", "--ranges",
               "literature", "--samples", "300", "--sampler", "lhs", "--chunk-size", "100", "--out", "o/s.parquet",
               cwd=tmp_path)
@@ -180,7 +177,7 @@ def _malformed_ranges(tmp_path):
 
 
 def _open_design(tmp_path):
-    (tmp_path / "open.json").write_text(json.dumps({"arch": "open", "compensator": NOMINAL_CLOSED}))
+    write_result(tmp_path / "open.json", "open")
 
 
 def _other_sweep(tmp_path):

@@ -10,14 +10,21 @@ Heavy solver modules are imported inside the backends.
 from __future__ import annotations
 
 import time
-from importlib import import_module
+from collections.abc import Callable
 
-from ..errors import ProblemError
-from .result import DesignResult, finalize
-from .spec import DesignSpec
+from compdesign.errors import ProblemError
+from compdesign.optimize.result import DesignResult, finalize
+from compdesign.optimize.spec import DesignSpec
 
 BACKENDS = ("auto", "casadi", "scipy", "cvxpy")
-_MODULES = {"auto": "auto", "casadi": "casadi_backend", "scipy": "scipy_backend", "cvxpy": "cvxpy_backend"}
+
+
+def _backend_run(name: str) -> Callable:
+    """The ``run(problem, spec) -> (theta, solver)`` of a backend (imported on demand)."""
+    from compdesign.optimize.backends import auto, casadi, cvxpy, scipy
+
+    runs: dict[str, Callable] = {"auto": auto.run, "casadi": casadi.run, "scipy": scipy.run, "cvxpy": cvxpy.run}
+    return runs[name]
 
 
 def design(problem, arch: str, backend: str = "auto", axis: str | None = None, spec: DesignSpec | None = None,
@@ -43,9 +50,9 @@ def design(problem, arch: str, backend: str = "auto", axis: str | None = None, s
     spec = spec or DesignSpec.from_problem(problem, arch, **overrides)
     t0 = time.perf_counter()
     if robust is None:
-        theta, solver = import_module(f".{_MODULES[backend]}", __name__).run(problem, spec)
+        theta, solver = _backend_run(backend)(problem, spec)
     else:
-        from . import robust as robust_mod
+        from compdesign.optimize import robust as robust_mod
 
         if robust.get("objective", "worst") not in robust_mod.OBJECTIVES:
             raise ProblemError(f"--robust-objective {robust['objective']}: unknown (known: worst, p5)")
@@ -63,7 +70,7 @@ def design(problem, arch: str, backend: str = "auto", axis: str | None = None, s
 
 def _robust_report(result: DesignResult, robust: dict) -> dict:
     """Every design scenario and a fresh population on the exact discrete loop; the verdict."""
-    from .robust import population_check
+    from compdesign.optimize.robust import population_check
 
     scen = population_check(result.problem, result.spec, result.compensator, robust["scenarios"])
     pop = population_check(result.problem, result.spec, result.compensator, robust["population"])

@@ -10,20 +10,20 @@ success.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import platform
-import subprocess
-import sys
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from pathlib import Path
 
 import numpy as np
 
-from ..compensator import Compensator, peak_gain
-from ..evaluation import VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, Evaluation, evaluate, evaluator
-from .spec import DesignSpec, assess, design_evaluator
+from compdesign._util import content_hash, provenance
+from compdesign.analysis.evaluation import (
+    VERIFY_POINTS_PER_DECADE,
+    VERIFY_SUBDIVISIONS,
+    Evaluation,
+    evaluate,
+    evaluator,
+)
+from compdesign.model.compensator import Compensator, peak_gain
+from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 
 #: schema of the result JSON (bumped on incompatible changes)
 RESULT_SCHEMA_VERSION = 1
@@ -51,7 +51,7 @@ class DesignResult:
     active : the constraints and bounds that bind
     solver : backend statistics (starts, iterations, evaluations, stages)
     timings : wall times [s]
-    reference : the problem's own compensator for this architecture (the seed's) verified
+    reference : the problem's own compensator for this architecture (the thesis's) verified
         the same way, for comparison; ``None`` if the problem has none
     robust : for a robust design, its objective, range and the checks on every design
         scenario and on a fresh sample of humans (:mod:`.robust`)
@@ -189,8 +189,8 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
     feasible = design["violation"] <= 0 and verification["passed"]
     reference = None
     if any(arch == spec.arch for arch, _ in problem.references):
-        seed = problem.reference(spec.arch)
-        reference = {"compensator": seed.to_dict(), **verify(problem, spec, seed)}
+        own = problem.reference(spec.arch)
+        reference = {"compensator": own.to_dict(), **verify(problem, spec, own)}
     return DesignResult(
         axis=axis, problem=problem, spec=spec, backend=backend,
         status="optimal" if feasible else "infeasible", compensator=comp,
@@ -200,44 +200,6 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
     )
 
 
-def provenance() -> dict:
-    """Versions and revision that produced a result."""
-    from .. import __version__
-
-    versions = {}
-    for name in ("numpy", "scipy", "control", "casadi", "cvxpy"):
-        mod = sys.modules.get(name)
-        versions[name] = getattr(mod, "__version__", None) if mod else _dist_version(name)
-    return {
-        "compdesign": __version__, "git_revision": _git_revision(), "python": platform.python_version(),
-        "platform": platform.platform(), "dependencies": versions,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
-
-
-def _dist_version(name: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(name)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _git_revision() -> str | None:
-    here = Path(__file__).resolve().parents[2]
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if out.returncode != 0:
-        return None
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                           capture_output=True, text=True, timeout=5).stdout.strip()
-    return out.stdout.strip() + ("-dirty" if dirty else "")
-
-
 def result_hash(data: dict) -> str:
     """sha256 of a result JSON without its provenance and timings (which change run to run)."""
-    core = {k: v for k, v in data.items() if k not in ("provenance", "timings_s")}
-    return hashlib.sha256(json.dumps(core, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return content_hash({k: v for k, v in data.items() if k not in ("provenance", "timings_s")})

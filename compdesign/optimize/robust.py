@@ -1,4 +1,4 @@
-"""Robust (multi-human) design: the widest band that every sampled human keeps (issue 6).
+"""Robust (multi-human) design: the widest band that every sampled human keeps.
 
 People differ far more than one nominal model: a band-optimal nominal design can
 leave most humans with a narrow band. A robust design takes S scenarios (sampled
@@ -9,7 +9,7 @@ unchanged.
 
 It screens the equal-section family on every scenario and a general sample on a
 space-filling subset of them, then polishes the best with the scenario-exchange NLP of
-:meth:`~compdesign.optimize.casadi_backend.CasadiDesigner.polish_robust`. The
+:meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust`. The
 result is verified like any design (nominal, exact discrete loop), on every
 design scenario, and on a fresh, independent sample of humans.
 """
@@ -20,11 +20,15 @@ import time
 
 import numpy as np
 
-from ..evaluation import Evaluator
-from ..loops import HapticLoop
-from .casadi_backend import CasadiDesigner, robust_band, robust_merit
-from .search import equal_sections, screen
-from .spec import DesignSpec, assess
+from compdesign.analysis.evaluation import Evaluator
+from compdesign.analysis.loops import HapticLoop
+from compdesign.optimize.backends.casadi import (
+    CasadiDesigner,
+    robust_band,
+    robust_merit,
+)
+from compdesign.optimize.search import equal_sections, screen
+from compdesign.optimize.spec import DesignSpec, assess
 
 OBJECTIVES = ("worst", "p5")
 #: NLP plant slots, screening subset and sample, starts polished on all scenarios (equal-section ones first)
@@ -133,3 +137,35 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
                   "gm_db": finite(gm[worst]), "pm_deg": finite(pm[worst]), "stable": bool(stable[worst]),
                   "meets_constraints": bool(meets[worst])},
     }
+
+
+#: the fresh verification sample of a robust design uses this seed offset
+FRESH_SEED_OFFSET = 1_000_003
+
+
+def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: int, seed: int,
+                     objective: str = "worst") -> dict:
+    """The ``robust`` request of :func:`compdesign.optimize.design` from a named range.
+
+    Scenarios: the nominal first, then ``scenarios − 1`` scrambled Sobol draws of the
+    range; the population: ``verify_samples`` draws of another scramble (an
+    independent sample). Arrays (S,) and (N,) per swept key.
+    """
+    from compdesign._util import repo_relative
+    from compdesign.errors import CompdesignError
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+
+    if scenarios < 2:
+        raise CompdesignError(f"--scenarios {scenarios}: need at least 2 (the nominal and one more)")
+    if verify_samples < 1000:
+        raise CompdesignError(f"--verify-samples {verify_samples}: at least 1000 humans verify a robust design")
+    rng = load_ranges(range_spec, SWEEPABLE)
+    draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
+    nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
+    table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
+    population = SampleSpace(rng.name, rng.parameters, "sobol", samples=verify_samples,
+                             seed=seed + FRESH_SEED_OFFSET).table()
+    return {"scenarios": table, "population": population, "objective": objective,
+            "range": rng.name, "range_file": repo_relative(rng.path), "sampler": "sobol", "seed": seed,
+            "fresh_seed": seed + FRESH_SEED_OFFSET}

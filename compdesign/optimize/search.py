@@ -14,12 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..compensator import peak_gain
-from .spec import Assessment, DesignSpec, assess, design_evaluator
+from compdesign.model.compensator import peak_gain
+from compdesign.model.sampling import halton
+from compdesign.optimize.spec import Assessment, DesignSpec, assess, design_evaluator
 
 #: default screening sample
 SCREEN_SAMPLES = 1024
-PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47)
 #: starts closer than this in θ (sections sorted by zero) count as one
 MIN_START_DISTANCE = 0.5
 #: grid of the equal-section family per axis, and how many of them always start
@@ -75,21 +75,6 @@ def canonical(theta: np.ndarray) -> np.ndarray:
     n = (theta.size - 1) // 2
     order = np.argsort(theta[1 : 1 + n])
     return np.concatenate([theta[:1], theta[1 : 1 + n][order], theta[1 + n :][order]])
-
-
-def halton(count: int, dim: int, seed: int) -> np.ndarray:
-    """Halton points in [0, 1)^dim with a seeded Cranley–Patterson shift: (count, dim)."""
-    if dim > len(PRIMES):
-        raise ValueError(f"halton: at most {len(PRIMES)} dimensions")
-    idx = np.arange(1, count + 1)
-    out = np.zeros((count, dim))
-    for j, base in enumerate(PRIMES[:dim]):
-        k, f = idx.copy(), 1.0
-        while np.any(k > 0):
-            f /= base
-            out[:, j] += f * (k % base)
-            k //= base
-    return (out + np.random.default_rng(seed).random(dim)) % 1.0
 
 
 def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:

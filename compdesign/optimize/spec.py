@@ -3,7 +3,7 @@
 A compensator of n sections is a parameter vector θ = ln[K, z_1…z_n, p_1…p_n]
 (natural logarithms, so that bounds are boxes and the optimisers see scale-free
 steps). Every backend is judged by the same exact figures from
-:func:`assess`: band, margins and stability from :mod:`compdesign.evaluation`
+:func:`assess`: band, margins and stability from :mod:`compdesign.analysis.evaluation`
 and the exact peak gain.
 
 Guards. The design loop (by default the continuous loop times the exact ZOH)
@@ -20,9 +20,9 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from ..compensator import Compensator, peak_gain
-from ..evaluation import BatchEvaluation, Evaluator, evaluator
-from ..errors import ProblemError
+from compdesign.analysis.evaluation import BatchEvaluation, Evaluator, evaluator
+from compdesign.errors import ProblemError
+from compdesign.model.compensator import Compensator, peak_gain
 
 #: loops a design can be computed on
 DESIGN_LOOPS = ("zoh", "discrete")

@@ -1,0 +1,249 @@
+"""Evaluation: transparency band, margins and stability of compensators on a problem.
+
+:func:`evaluate_batch` is the vectorised kernel behind design and sweeps: the
+plant response is computed once per problem and loop, and B compensators are
+evaluated on it together. :func:`evaluate` gives the full report of one
+compensator on every reported loop, verified on a refined grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compdesign.analysis.grid import POINTS_PER_DECADE, SUBDIVISIONS
+from compdesign.analysis.loops import REPORTED_LOOPS, HapticLoop
+from compdesign.analysis.metrics import (
+    Crossings,
+    LoopFactors,
+    coarse_bounds,
+    loop_margins,
+    transparency_band,
+)
+from compdesign.model import compensator as comp_mod
+from compdesign.model.compensator import Compensator
+
+#: the margins grid starts this factor below the band's f_min
+MARGIN_GRID_LOW = 0.1
+#: the DC transparency is evaluated at this frequency [Hz]
+DC_HZ = 1e-7
+#: the verification grid: coarse intervals per decade and their subdivision (~4000 points/decade)
+VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS = 64, 64
+
+
+@dataclass(frozen=True)
+class BatchEvaluation:
+    """Metrics of B compensators on one loop; every array has shape (B,).
+
+    Attributes
+    ----------
+    loop : loop kind (``continuous``, ``zoh``, ``pade`` or ``discrete``)
+    band_hz : transparency band [Hz]
+    capped : the band reached the Nyquist cap
+    dc_db : DC transparency [dB]
+    gm_db, gm_hz : worst gain margin [dB] (signed; ``inf`` if none) and its frequency [Hz]
+    pm_deg, pm_hz : worst phase margin [deg] (``inf`` if none) and its frequency [Hz]
+    stable : closed-loop stability from eigenvalues
+    abscissa : spectral abscissa [1/s] (continuous) or spectral radius (discrete)
+    crossings : every gain and phase crossover
+    grid_points : dense frequency points per row of the grid used
+    """
+
+    loop: str
+    band_hz: np.ndarray
+    capped: np.ndarray
+    dc_db: np.ndarray
+    gm_db: np.ndarray
+    gm_hz: np.ndarray
+    pm_deg: np.ndarray
+    pm_hz: np.ndarray
+    stable: np.ndarray
+    abscissa: np.ndarray
+    crossings: Crossings = field(repr=False)
+    grid_points: int = 0
+
+    def row(self, b: int) -> dict:
+        """JSON-ready metrics of row ``b``; infinite margins become ``None``."""
+        return {
+            "band_hz": float(self.band_hz[b]),
+            "capped": bool(self.capped[b]),
+            "dc_db": float(self.dc_db[b]),
+            "gm_db": _finite(self.gm_db[b]),
+            "gm_hz": _finite(self.gm_hz[b]),
+            "pm_deg": _finite(self.pm_deg[b]),
+            "pm_hz": _finite(self.pm_hz[b]),
+            "stable": bool(self.stable[b]),
+            "crossings": self.crossings.for_row(b),
+        }
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+class Evaluator:
+    """A :class:`HapticLoop` with its interval grid and compensator-independent factors cached."""
+
+    def __init__(self, loop: HapticLoop, f_min_hz: float, band_db: float,
+                 points_per_decade: int = POINTS_PER_DECADE, subdivisions: int = SUBDIVISIONS):
+        self.loop, self.f_min_hz, self.band_db = loop, f_min_hz, band_db
+        self.grid = loop.grid(MARGIN_GRID_LOW * f_min_hz, points_per_decade, subdivisions, include_hz=(f_min_hz,))
+        omega = self.grid.omega
+        flat = omega.reshape(omega.shape[0], -1)
+        t0, l0 = (x.reshape(omega.shape) for x in loop.factors(flat))
+        self.factors = LoopFactors.build(omega, loop.compensator_frequency(omega), t0, l0)
+        dc_omega = np.full((omega.shape[0], 1), 2 * np.pi * DC_HZ)
+        self.dc0 = loop.factors(dc_omega)[0][:, 0]
+
+    @classmethod
+    def for_problem(cls, problem, arch: str, loop: str, points_per_decade: int = POINTS_PER_DECADE,
+                    subdivisions: int = SUBDIVISIONS) -> "Evaluator":
+        return cls(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, problem.band_db,
+                   points_per_decade, subdivisions)
+
+    @classmethod
+    def for_values(cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None) -> "Evaluator":
+        """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
+
+        See :meth:`HapticLoop.from_values`; an empty ``values`` is the problem itself.
+        """
+        return cls(HapticLoop.from_values(problem, arch, loop, values), problem.f_min_hz,
+                   problem.band_db if band_db is None else band_db)
+
+    def population(self, comp: Compensator) -> BatchEvaluation:
+        """One compensator on every plant of the batch: arrays (P,)."""
+        n = self.loop.batch
+        gain, zeros, poles = comp.arrays()
+        return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0))
+
+    def __call__(self, gain, zeros, poles) -> BatchEvaluation:
+        """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s]."""
+        gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
+        loop = self.loop
+        bounds = coarse_bounds(self.factors, gain, zeros, poles)
+        dc = comp_mod.dc_gain(gain, zeros, poles) * self.dc0
+        band = transparency_band(self.factors, bounds, gain, zeros, poles, loop.exact(gain, zeros, poles, 0),
+                                 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db, dc)
+        margins = loop_margins(self.factors, bounds, gain, zeros, poles, loop.exact(gain, zeros, poles, 1),
+                               loop.nyquist if loop.is_discrete else None)
+        stable, abscissa = loop.stability(gain, zeros, poles)
+        return BatchEvaluation(loop.kind, band.band_hz, band.capped, band.dc_db, margins.gm_db, margins.gm_hz,
+                               margins.pm_deg, margins.pm_hz, stable, abscissa, margins.crossings,
+                               self.grid.points)
+
+
+_CACHE: dict[tuple, Evaluator] = {}
+_CACHE_SIZE = 64
+
+
+def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int = POINTS_PER_DECADE,
+              subdivisions: int = SUBDIVISIONS, band_db: float | None = None) -> Evaluator:
+    """A cached :class:`Evaluator` for (problem, arch, loop, grid, corridor half-width [dB])."""
+    band_db = problem.band_db if band_db is None else band_db
+    key = (problem.hash, arch, loop, points_per_decade, subdivisions, band_db)
+    ev = _CACHE.get(key)
+    if ev is None:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        ev = _CACHE[key] = Evaluator(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, band_db,
+                                     points_per_decade, subdivisions)
+    return ev
+
+
+def evaluate_batch(problem, arch: str, gain, zeros, poles, loop: str = "discrete",
+                   points_per_decade: int = POINTS_PER_DECADE) -> BatchEvaluation:
+    """Band, margins and stability of B compensators on one loop of a problem.
+
+    Parameters
+    ----------
+    problem : Problem
+    arch : ``"open"`` or ``"closed"``
+    gain : (B,) [-]
+    zeros, poles : (B, n) [rad/s], positive (roots at −z_i, −p_i)
+    loop : ``"continuous"``, ``"zoh"``, ``"pade"`` or ``"discrete"``
+    points_per_decade : density of the base frequency grid
+
+    Returns
+    -------
+    BatchEvaluation with arrays of shape (B,)
+    """
+    return evaluator(problem, arch, loop, points_per_decade)(gain, zeros, poles)
+
+
+# --------------------------------------------------------------------------- full report
+#: a refined figure may differ from the default grid's by at most this much
+VERIFY_TOL = {"band_hz": 1e-6, "gm_db": 1e-6, "pm_deg": 1e-6}
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One compensator (or none) on every reported loop, with grid verification.
+
+    Attributes
+    ----------
+    arch : ``open`` or ``closed``
+    compensator : the compensator, ``None`` for the uncompensated architecture
+    loops : loop kind → :class:`BatchEvaluation` of batch one
+    verification : loop kind → largest change of band [rel.], GM [dB] and PM [deg]
+        between the default grid and a grid of ``VERIFY_POINTS_PER_DECADE``
+    """
+
+    arch: str
+    compensator: Compensator | None
+    loops: dict[str, BatchEvaluation]
+    verification: dict[str, dict]
+
+    @property
+    def verified(self) -> bool:
+        return all(v["ok"] for v in self.verification.values())
+
+    def to_dict(self, axis: str) -> dict:
+        """The ``--json`` object of ``compdesign evaluate``."""
+        disc = self.loops["discrete"].row(0)
+        return {
+            "axis": axis,
+            "arch": self.arch,
+            "compensator": self.compensator.to_dict() if self.compensator else None,
+            "transparency": {"loop": "discrete", "band_hz": disc["band_hz"], "dc_db": disc["dc_db"],
+                             "capped": disc["capped"]},
+            "loops": {kind: {**ev.row(0), "verification": self.verification[kind]} for kind, ev in self.loops.items()},
+            "verified": self.verified,
+        }
+
+
+def evaluate(problem, arch: str, compensator: Compensator | None, loops=REPORTED_LOOPS,
+             verify: bool = True) -> Evaluation:
+    """Full report of one compensator (``None``: uncompensated) on each loop.
+
+    With ``verify``, every figure is recomputed on a grid about 40× denser, and
+    the change is reported; refinement must change nothing that is reported.
+    """
+    comp = compensator or Compensator(1.0)
+    arrays = comp.arrays()
+    results, checks = {}, {}
+    for kind in loops:
+        ev = evaluate_batch(problem, arch, *arrays, loop=kind)
+        results[kind] = ev
+        if verify:
+            dense = Evaluator.for_problem(problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(*arrays)
+            checks[kind] = compare(ev, dense)
+    return Evaluation(arch, compensator, results, checks)
+
+
+def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
+    """Largest change between two evaluations of the same batch, and whether it is within tolerance."""
+
+    def diff(a, b):
+        same_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
+        with np.errstate(invalid="ignore"):
+            d = np.where(same_inf, 0.0, np.abs(a - b))
+        return float(np.max(np.where(np.isnan(d), np.inf, d), initial=0.0))
+
+    band = diff(coarse.band_hz, dense.band_hz) / max(float(np.max(dense.band_hz, initial=0.0)), 1e-12)
+    gm, pm = diff(coarse.gm_db, dense.gm_db), diff(coarse.pm_deg, dense.pm_deg)
+    same_stability = bool(np.all(coarse.stable == dense.stable))
+    ok = band <= VERIFY_TOL["band_hz"] and gm <= VERIFY_TOL["gm_db"] and pm <= VERIFY_TOL["pm_deg"] and same_stability
+    return {"grid_points": dense.grid_points, "band_rel_change": band, "gm_db_change": gm, "pm_deg_change": pm,
+            "ok": ok}

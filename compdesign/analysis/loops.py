@@ -1,0 +1,457 @@
+"""The four architectures (Figure 2-5 of the thesis) on four loop kinds, batched.
+
+For ``arch`` in {open, closed} and a compensator C (K = 1 and no sections for the
+uncompensated cases):
+
+* transparency G_transp = C·G_m (eq. 2-13) or C·G_m' (eq. 2-19),
+  G_m' = C_m·G_m/(1 + C_m·G_m) (eq. 2-18);
+* loop L = Z_e·C·G_m·Y_h (eq. 2-14) or Z_e·C·G_m'·Y_h (eq. 2-20), closed with
+  negative feedback (the thesis's G_stab = −L, docs/references.md §1).
+
+G_m·Y_h is the plant's X_m/F_m, so L = Z_e·C·P_x (open) or
+Z_e·C·C_m·P_x/(1 + C_m·P_f) (closed), with P_f = F_h/F_m and P_x = X_m/F_m
+evaluated pointwise from the state space: no polynomial is multiplied or cancelled.
+
+Loop kinds:
+
+``continuous``
+    s = jω.
+``zoh``
+    continuous × the exact hold (1 − e^{−sT})/(sT) (eq. 2-22) at the plant input.
+``pade``
+    continuous × the hold with e^{−sT} replaced by its (4, 4) Padé approximant
+    (eq. 2-23; MATLAB's ``pade(T, 4)``, which is what the thesis simulated).
+``discrete``
+    the exact sampled-data loop: the force command passes a ZOH into the plant,
+    [F_h, X_m] are sampled, C and C_m are discrete (Tustin).
+    Responses are evaluated on the unit circle up to Nyquist.
+
+The hold sits at the plant input, where the digital command enters the
+continuous plant, so inside the PI loop for ``closed``; this is the placement the
+exact discrete loop has. Closed-loop stability comes from the eigenvalues of the
+interconnected state space (for ``zoh`` and ``pade``, with the Padé hold).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import numpy as np
+
+from compdesign.analysis import grid as grid_mod
+from compdesign.errors import ProblemError
+from compdesign.lti import (
+    FrequencyResponse,
+    StateSpaceBatch,
+    closed_loop_matrix,
+    delay_line,
+    is_stable,
+    series,
+    zoh_discretize,
+    zoh_discretize_delayed,
+)
+from compdesign.model import compensator as comp_mod
+from compdesign.model.plant import (
+    FORCE,
+    POSITION,
+    PlantParameters,
+    force_input_plant,
+    human_zeros,
+)
+from compdesign.model.problem import check_swept
+
+Arch = Literal["open", "closed"]
+LoopKind = Literal["continuous", "zoh", "pade", "discrete"]
+LOOP_KINDS: tuple[str, ...] = ("continuous", "zoh", "pade", "discrete")
+#: the loops every evaluation reports
+REPORTED_LOOPS: tuple[str, ...] = ("continuous", "pade", "discrete")
+#: continuous loops are gridded up to this multiple of the Nyquist frequency
+CONTINUOUS_SPAN = 10.0
+#: the discrete grid stops this close below Nyquist (the Nyquist point is handled exactly)
+NYQUIST_GAP = 1e-6
+
+# (4, 4) Padé approximant of e^{−x}: denominator Σ c_k x^k; numerator is D(−x)
+PADE4 = np.array([1.0, 1 / 2, 3 / 28, 1 / 84, 1 / 1680])
+
+
+def pade_hold(x: np.ndarray) -> np.ndarray:
+    """(1 − P(x))/x with P the (4, 4) Padé approximant of e^{−x}, x = sT.
+
+    D(x) − D(−x) = 2x·(c1 + c3·x²), so the hold is (1 + x²/42)/D(x): no cancellation.
+    """
+    den = PADE4[4]
+    for coef in PADE4[3::-1]:  # Horner, so that symbolic complex values work too
+        den = den * x + coef
+    return 2 * (PADE4[1] + PADE4[3] * x * x) / den
+
+
+def exact_hold(x: np.ndarray) -> np.ndarray:
+    """(1 − e^{−x})/x (eq. 2-22) with x = sT, accurate as x → 0."""
+    return -np.expm1(-x) / x
+
+
+def pade_delay(x: np.ndarray) -> np.ndarray:
+    """(4, 4) Padé approximant of e^{−x}: D(−x)/D(x), x = sτ."""
+    num, den = PADE4[4], PADE4[4]
+    for coef in PADE4[3::-1]:
+        den = den * x + coef
+        num = num * (-x) + coef
+    return num / den
+
+
+def pade_delay_ss(tau: np.ndarray) -> StateSpaceBatch:
+    """State space of :func:`pade_delay` in s for delays τ (P,) [s], realised in x = sτ.
+
+    A row with τ = 0 is the identity (D = 1, with decoupled stable states).
+    """
+    tau = np.asarray(tau, float)
+    p = tau.size
+    den = PADE4[::-1] / PADE4[4]
+    num = np.array([PADE4[k] * (-1) ** k for k in range(4, -1, -1)]) / PADE4[4]
+    a_x = np.zeros((4, 4))
+    a_x[0, :] = -den[1:]
+    a_x[1:, :-1] = np.eye(3)
+    c_x = num[1:] - num[0] * den[1:]
+    safe = np.where(tau > 0, tau, 1.0)
+    a = np.where((tau > 0)[:, None, None], a_x / safe[:, None, None], -np.eye(4))
+    b = np.zeros((p, 4, 1))
+    b[tau > 0, 0, 0] = 1.0 / tau[tau > 0]
+    c = np.where((tau > 0)[:, None, None], c_x[None, None, :], 0.0)
+    d = np.where((tau > 0)[:, None, None], num[0], 1.0)
+    return StateSpaceBatch(a, b, np.broadcast_to(c, (p, 1, 4)).copy(), np.broadcast_to(d, (p, 1, 1)).copy())
+
+
+def pade_hold_ss(T: float) -> StateSpaceBatch:
+    """State space of :func:`pade_hold` in s, a batch of one.
+
+    Realised in the scaled variable x = sT (controllable canonical form), then
+    A = A_x/T, B = B_x/T.
+    """
+    den = PADE4[::-1] / PADE4[4]  # monic in x, highest power first
+    num = np.array([0.0, 0.0, 2 * PADE4[3], 0.0, 2 * PADE4[1]]) / PADE4[4]
+    a = np.zeros((4, 4))
+    a[0, :] = -den[1:]
+    a[1:, :-1] = np.eye(3)
+    b = np.zeros((4, 1))
+    b[0, 0] = 1.0
+    c = (num[1:] - num[0] * den[1:])[None, :]
+    d = np.array([[num[0]]])
+    return StateSpaceBatch(a[None] / T, b[None] / T, c[None], d[None])
+
+
+def combine(arch: str, pf, px, cm, ze):
+    """G_transp/C and L/C from P_f = F_h/F_m, P_x = X_m/F_m and C_m.
+
+    ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
+    Z_e·G_m'·Y_h with G_m' = C_m·G_m/(1 + C_m·G_m) (eqs. 2-18 to 2-20). Works on
+    numpy arrays and on the symbolic complex values of the casadi backend.
+    """
+    if arch == "open":
+        return pf, ze * px
+    sens = 1.0 / (1.0 + cm * pf)
+    return cm * pf * sens, ze * cm * px * sens
+
+
+def force_controller(kp, ki, x, T: float, discrete: bool):
+    """C_m = Kp + Ki/s (eq. 2-15) at s = x, or its Tustin form Kp + Ki·(T/2)(z + 1)/(z − 1) at z = x."""
+    return kp + ki * (T / 2) * (x + 1.0) / (x - 1.0) if discrete else kp + ki / x
+
+
+@dataclass(frozen=True)
+class LoopConstants:
+    """Per-plant constants of the loop, arrays of shape (P,)."""
+
+    Ze: np.ndarray  #: environment stiffness [N/m]
+    Kp: np.ndarray  #: PI proportional gain [N/N]
+    Ki: np.ndarray  #: PI integral gain [N/(N·s)]
+
+
+class HapticLoop:
+    """One architecture on one loop kind for a batch of P plants.
+
+    Build it with :meth:`from_problem` or :meth:`from_problems`. It holds the
+    plant's pointwise evaluator; compensators come as arrays ``gain`` (B,),
+    ``zeros`` (B, n), ``poles`` (B, n) with B = P, or any B when P = 1.
+    """
+
+    def __init__(self, params: PlantParameters, constants: LoopConstants, T: float, arch: str, kind: str):
+        if arch not in ("open", "closed"):
+            raise ProblemError(f"--arch {arch}: unknown architecture (known: open, closed)")
+        if kind not in LOOP_KINDS:
+            raise ProblemError(f"--loop {kind}: unknown loop (known: {', '.join(LOOP_KINDS)})")
+        if arch == "closed" and np.any((constants.Kp == 0) & (constants.Ki == 0)):
+            raise ProblemError("force_control: Kp and Ki are both 0, so the closed architecture has no force loop")
+        self.params, self.constants, self.T = params, constants, float(T)
+        self.arch, self.kind = arch, kind
+        self.continuous_plant = force_input_plant(params)
+        self.delayed = bool(np.any(params.delay_s > 0))
+        self.delay_samples = np.zeros(params.batch, int)
+        if kind != "discrete":
+            self.plant = self.continuous_plant
+        elif self.delayed:  # exact: whole samples plus the fractional part in the hold (lti docs)
+            self.plant, self.delay_samples = zoh_discretize_delayed(self.continuous_plant, T, params.delay_s)
+        else:
+            self.plant = zoh_discretize(self.continuous_plant, T)
+        self._response = FrequencyResponse(self.plant)
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_problem(cls, problem, arch: str, kind: str) -> "HapticLoop":
+        return cls.from_problems([problem], arch, kind)
+
+    @classmethod
+    def from_problems(cls, problems, arch: str, kind: str) -> "HapticLoop":
+        """One loop over several problems that share the sampling period."""
+        problems = list(problems)
+        first = problems[0]
+        if any(prob.T != first.T for prob in problems[1:]):
+            raise ProblemError("a batch of problems must share sampling.T")
+        constants = LoopConstants(*(np.array([getattr(p, k) for p in problems], float) for k in ("Ze", "Kp", "Ki")))
+        return cls(PlantParameters.from_problems(problems), constants, first.T, arch, kind)
+
+    @classmethod
+    def from_values(cls, problem, arch: str, kind: str, values: dict) -> "HapticLoop":
+        """A batch of N plants: ``problem`` with some values replaced by arrays.
+
+        ``values`` maps dotted keys (``human.kf``, ``manipulator.Mm``,
+        ``environment.Ze``, ``force_control.Ki``, ``actuator.delay_s``, …) to
+        arrays (N,); each entry is checked like the problem file's.
+        """
+        n = len(next(iter(values.values()))) if values else 1
+        base = PlantParameters.from_problems([problem])
+        cols = {f.name: np.full(n, getattr(base, f.name)[0]) for f in fields(PlantParameters)}
+        consts = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki}
+        consts = {k: np.full(n, float(v)) for k, v in consts.items()}
+        for dotted, arr in values.items():
+            arr = np.asarray(arr, float)
+            if arr.shape != (n,):
+                raise ProblemError(f"{dotted}: every swept value needs the same number of samples ({n})")
+            field = check_swept(dotted, arr)
+            (consts if field in consts else cols)[field] = arr
+        return cls(PlantParameters(**cols), LoopConstants(consts["Ze"], consts["Kp"], consts["Ki"]), problem.T,
+                   arch, kind)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def is_discrete(self) -> bool:
+        return self.kind == "discrete"
+
+    @property
+    def nyquist(self) -> float:
+        """Nyquist frequency [rad/s]."""
+        return np.pi / self.T
+
+    @property
+    def batch(self) -> int:
+        return self.params.batch
+
+    def grid(self, f_lo_hz: float, points_per_decade: int = grid_mod.POINTS_PER_DECADE,
+             subdivisions: int = grid_mod.SUBDIVISIONS, include_hz: tuple[float, ...] = ()) -> grid_mod.IntervalGrid:
+        """Interval grid for this loop, one row per plant.
+
+        It runs from ``f_lo_hz`` to just below Nyquist (discrete) or to
+        ``CONTINUOUS_SPAN`` × Nyquist (Nyquist itself a coarse point), with clusters
+        at lightly damped plant poles and zeros and, for ``closed``, PI-loop poles.
+        """
+        f_nyq = 0.5 / self.T
+        if self.is_discrete:
+            f_hi, extra = f_nyq * (1 - NYQUIST_GAP), ()
+        else:
+            f_hi, extra = CONTINUOUS_SPAN * f_nyq, (f_nyq,)
+        modes = [np.linalg.eigvals(self.continuous_plant.a), human_zeros(self.params)]
+        if self.arch == "closed":
+            modes.append(self.force_loop_poles())
+        include = tuple(f for f in (*include_hz, *extra) if f_lo_hz <= f <= f_hi)
+        return grid_mod.build_grid(f_lo_hz, f_hi, np.concatenate(modes, axis=1), points_per_decade, subdivisions,
+                                   include)
+
+    def force_loop_poles(self) -> np.ndarray:
+        """Continuous poles of the PI force loop closed around G_m: (P, 5) [rad/s]."""
+        c = self.constants
+        ctrl = _controller(self.continuous_plant.batch, self.arch, _no_sections(1), np.ones(1), c, None, pi_only=True)
+        return np.linalg.eigvals(closed_loop_matrix(self.continuous_plant, ctrl))
+
+    # ------------------------------------------------------------------ responses
+    def _variable(self, omega: np.ndarray) -> np.ndarray:
+        """s = jω, or z = e^{jωT} for the discrete loop."""
+        return np.exp(1j * omega * self.T) if self.is_discrete else 1j * omega
+
+    def plant_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
+                       x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """P_f = F_h/F_m and P_x = X_m/F_m, hold and transport delay included: each (R, F).
+
+        The delay τ is e^{−jωτ} on the continuous and zoh loops, its (4, 4) Padé
+        approximant on the pade loop, and exact on the discrete loop: z^{−k} times
+        the fractional hold (Γ0 + Γ1·z⁻¹) of :func:`~compdesign.lti.zoh_discretize_delayed`.
+        """
+        r = self._plant_rows(omega.shape[0], rows)
+        x = self._variable(omega) if x is None else x
+        h = self._response(x, r)  # (R, 2, m, F)
+        if self.is_discrete:
+            resp = h[:, :, 0, :]
+            if self.delayed:
+                resp = (resp + h[:, :, 1, :] / x[:, None, :]) * x[:, None, :] ** -self.delay_samples[r][:, None, None]
+            return resp[:, FORCE], resp[:, POSITION]
+        resp = h[:, :, 0, :]
+        if self.kind in ("zoh", "pade"):
+            resp = resp * (exact_hold if self.kind == "zoh" else pade_hold)(1j * omega * self.T)[:, None, :]
+        if self.delayed:
+            tau = self.params.delay_s[r][:, None]
+            delay = pade_delay(1j * omega * tau) if self.kind == "pade" else np.exp(-1j * omega * tau)
+            resp = resp * delay[:, None, :]
+        return resp[:, FORCE], resp[:, POSITION]
+
+    def _plant_rows(self, count: int, rows: np.ndarray | None) -> np.ndarray:
+        if rows is not None:
+            return rows if self.batch > 1 else np.zeros_like(rows)
+        return np.zeros(count, int) if self.batch == 1 else np.arange(count)
+
+    def compensator_frequency(self, omega: np.ndarray) -> np.ndarray:
+        """The compensator's frequency variable Ω [rad/s]: C is evaluated at s = jΩ.
+
+        Ω = ω on continuous loops. On the discrete loop the Tustin map
+        s = (2/T)(z − 1)/(z + 1) sends z = e^{jωT} to s = j(2/T)·tan(ωT/2), so the
+        discrete compensator is exactly C(jΩ) with Ω = (2/T)·tan(ωT/2).
+        """
+        return (2.0 / self.T) * np.tan(omega * self.T / 2) if self.is_discrete else omega
+
+    def compensator_response(self, omega: np.ndarray, gain, zeros, poles) -> np.ndarray:
+        """C(jω), or the Tustin-discretised C(e^{jωT}): (R, F)."""
+        return comp_mod.response(1j * self.compensator_frequency(omega), gain, zeros, poles)
+
+    def force_controller_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
+                                  x: np.ndarray | None = None) -> np.ndarray:
+        """C_m = Kp + Ki/s (eq. 2-15), Tustin on the discrete loop: (R, F)."""
+        r = self._plant_rows(omega.shape[0], rows)
+        kp, ki = self.constants.Kp[r][:, None], self.constants.Ki[r][:, None]
+        x = self._variable(omega) if x is None else x
+        return force_controller(kp, ki, x, self.T, self.is_discrete)
+
+    def factors(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The compensator-independent parts: G_transp/C and L/C, each (R, F).
+
+        ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
+        Z_e·G_m'·Y_h with G_m' = C_m·G_m/(1 + C_m·G_m) (eqs. 2-18 to 2-20).
+        """
+        x = self._variable(omega)
+        pf, px = self.plant_response(omega, rows, x)
+        ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
+        cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
+        return combine(self.arch, pf, px, cm, ze)
+
+    def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None):
+        """Transparency G_transp and loop L at ``omega``.
+
+        Parameters
+        ----------
+        omega : (R, F) [rad/s]
+            Row r is evaluated with compensator ``rows[r]`` (default r); a single
+            row broadcasts against every compensator when the loop has one plant.
+        gain : (B,); zeros, poles : (B, n) [rad/s]
+        rows : (R,) int, optional
+            Batch index of each row of ``omega``.
+
+        Returns
+        -------
+        transparency, loop : (max(R, B), F) complex
+        """
+        if rows is not None:
+            gain, zeros, poles = gain[rows], zeros[rows], poles[rows]
+        if self.batch > 1 and rows is None:
+            rows_plant = np.arange(max(omega.shape[0], gain.shape[0]))
+            omega = np.broadcast_to(omega, (rows_plant.size, omega.shape[1]))
+        else:
+            rows_plant = rows
+        t0, l0 = self.factors(omega, rows_plant)
+        c = self.compensator_response(omega, gain, zeros, poles)
+        return c * t0, c * l0
+
+    def exact(self, gain, zeros, poles, which: int):
+        """An evaluator ``(rows (M,), omega (M,)) -> (M,)`` of G_transp (0) or L (1)."""
+
+        def evaluate(rows: np.ndarray, omega: np.ndarray) -> np.ndarray:
+            if rows.size == 0:
+                return np.zeros(0, complex)
+            return self.responses(omega[:, None], gain, zeros, poles, rows)[which][:, 0]
+
+        return evaluate
+
+    # ------------------------------------------------------------------ stability
+    def stability(self, gain, zeros, poles) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-loop stability from the eigenvalues of the interconnection.
+
+        Returns ``stable`` (B,) and the spectral abscissa max Re λ [1/s] (continuous)
+        or spectral radius max |λ| (discrete), (B,).
+        """
+        c = self.constants
+        if self.is_discrete:
+            sections = comp_mod.discrete_sections(zeros, poles, self.T)
+            plant = delay_line(self.plant, self.delay_samples) if self.delayed else self.plant
+        else:
+            sections = comp_mod.continuous_sections(zeros, poles)
+            plant = self.continuous_plant
+            if self.kind in ("zoh", "pade"):
+                plant = series(pade_hold_ss(self.T), plant)
+            if self.delayed:
+                plant = series(pade_delay_ss(self.params.delay_s), plant)
+        ctrl = _controller(plant.batch, self.arch, sections, gain, c, self.T if self.is_discrete else None)
+        return is_stable(closed_loop_matrix(plant, ctrl), self.T if self.is_discrete else None)
+
+
+def _no_sections(batch: int):
+    empty = np.zeros((batch, 0))
+    return empty, empty, empty
+
+
+def _controller(n_plant: int, arch: str, sections, gain: np.ndarray, c: LoopConstants, dt: float | None,
+                pi_only: bool = False) -> StateSpaceBatch:
+    """The digital side as one state space from y = [F_h, X_m] to u = F_m.
+
+    ``sections`` = (α, β, δ), each (B, n): section i is x' = α x + u_i,
+    y_i = β x + δ u_i, fed in a chain from K·X_m. The outer loop is
+    F_d = −Z_e·C(X_m); for ``closed`` the PI loop gives F_m = C_m(F_d − F_h)
+    (eqs. 2-15, 2-18), with C_m continuous (x' = v, u = Ki x + Kp v) or Tustin
+    (x⁺ = x + v, u = Ki·T·x + (Kp + Ki·T/2)·v). ``pi_only`` drops the outer loop.
+    """
+    alpha, beta, delta = sections
+    nb = max(alpha.shape[0], gain.shape[0], n_plant)
+    n = alpha.shape[1]
+    # chain from X_m: rows r (coefficients on chain states) and feedthrough d
+    a_c = np.zeros((nb, n, n))
+    b_c = np.zeros((nb, n))
+    r = np.zeros((nb, n))
+    d = np.broadcast_to(gain, (nb,)).astype(float).copy()
+    for i in range(n):
+        a_c[:, i, :] = r
+        a_c[:, i, i] += alpha[:, i]
+        b_c[:, i] = d
+        r = r * delta[:, i : i + 1]
+        r[:, i] += beta[:, i]
+        d = d * delta[:, i]
+    ze = np.broadcast_to(c.Ze, (nb,))
+    if arch == "open":
+        a = a_c
+        b = np.stack([np.zeros((nb, n)), b_c], axis=2)
+        cc = (-ze[:, None] * r)[:, None, :]
+        dd = np.stack([np.zeros(nb), -ze * d], axis=1)[:, None, :]
+        return StateSpaceBatch(a, b, cc, dd, dt)
+    kp, ki = np.broadcast_to(c.Kp, (nb,)), np.broadcast_to(c.Ki, (nb,))
+    if dt is None:
+        a_i, b_i, d_i = np.zeros(nb), ki, kp
+    else:
+        a_i, b_i, d_i = np.ones(nb), ki * dt, kp + ki * dt / 2
+    outer = 0.0 if pi_only else 1.0
+    a = np.zeros((nb, n + 1, n + 1))
+    a[:, :n, :n] = a_c
+    a[:, n, :n] = outer * ze[:, None] * r
+    a[:, n, n] = a_i
+    b = np.zeros((nb, n + 1, 2))
+    b[:, :n, 1] = outer * b_c
+    b[:, n, 0] = 1.0
+    b[:, n, 1] = outer * ze * d
+    cc = np.zeros((nb, 1, n + 1))
+    cc[:, 0, :n] = -outer * (d_i * ze)[:, None] * r
+    cc[:, 0, n] = -b_i
+    dd = np.stack([-d_i, -outer * d_i * ze * d], axis=1)[:, None, :]
+    return StateSpaceBatch(a, b, cc, dd, dt)

@@ -1,0 +1,382 @@
+"""Transparency band and stability margins on interval grids, with certified bounds.
+
+The response of a compensated loop is C·X, where X (G_m, G_m', Z_e·G_m·Y_h, …)
+does not depend on the compensator and C = K·∏(jΩ + z_i)/(jΩ + p_i) with Ω = ω
+on continuous loops and the bilinear warp Ω = (2/T)·tan(ωT/2) on discrete ones.
+
+On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.IntervalGrid`:
+
+* each root factor |jΩ + r| is monotone in Ω, so |C|² lies between the products
+  of the per-section endpoint extremes;
+* each root factor's phase atan(Ω/r) rises by atan((Ω_b − Ω_a)·r/(r² + Ω_aΩ_b))
+  ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), which bounds how far ∠C can move;
+* |X| and ∠X are bounded by their dense samples, computed once per problem.
+
+An interval whose bounds clear the ±3 dB corridor, |L| = 1 or ∠L = −180° holds
+no crossing. Only the others are evaluated on their dense points, and crossings
+found there are refined by root-finding on the exact response, so figures do not
+depend on the grid once its dense points resolve X.
+
+Conventions (docs/references.md §1, MATLAB ``allmargin``):
+
+* L is closed with negative feedback;
+* at each gain crossover |L| = 1: PM = 180° + ∠L, wrapped to (−180°, 180°];
+* at each phase crossover ∠L = −180°: GM = −20·log10|L| [dB], signed, so that a
+  gain-reduction margin shows as negative;
+* the summary is the smallest PM and the GM of smallest magnitude.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from compdesign.model import compensator as comp_mod
+
+#: ``exact(rows (M,), omega (M,)) -> (M,) complex``: the response at arbitrary points
+Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+#: iterations of the bracketing root refinement (Illinois); converges to ~1e-13
+REFINE_ITERATIONS = 40
+REFINE_RTOL = 1e-13
+
+
+def refine_roots(h: Callable[[np.ndarray, np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray,
+                 h_lo: np.ndarray, h_hi: np.ndarray) -> np.ndarray:
+    """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
+
+    Illinois (modified regula falsi) in log-frequency: superlinear, and it never
+    leaves the bracket. ``h(sel, omega)`` evaluates the functions with indices
+    ``sel`` (K,) at ``omega`` (K,) [rad/s]. Returns (M,) [rad/s].
+    """
+    a, b = np.log(lo), np.log(hi)
+    fa, fb = np.array(h_lo, float), np.array(h_hi, float)
+    for _ in range(REFINE_ITERATIONS):
+        active = np.flatnonzero((np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0))
+        if not active.size:
+            break
+        aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
+        x = np.clip(bb - ffb * (bb - aa) / (ffb - ffa), np.minimum(aa, bb), np.maximum(aa, bb))
+        fx = h(active, np.exp(x))
+        flip = fx * ffb < 0
+        a[active] = np.where(flip, bb, aa)
+        fa[active] = np.where(flip, ffb, 0.5 * ffa)
+        b[active], fb[active] = x, fx
+    return np.exp(b)
+
+
+# --------------------------------------------------------------------------- factors
+@dataclass(frozen=True)
+class LoopFactors:
+    """Compensator-independent data on an interval grid, computed once per problem.
+
+    Attributes
+    ----------
+    omega : (G, K, m+1) dense points [rad/s]
+    comp_omega : (G, K, m+1) the compensator's frequency variable Ω [rad/s]
+    transparency : (G, K, m+1) complex, G_transp/C
+    loop : (G, K, m+1) complex, L/C
+    transparency_mag2 : (G, K, 2) min and max of |G_transp/C|² over each interval
+    loop_mag2 : (G, K, 2) min and max of |L/C|² over each interval
+    loop_phase_var : (G, K) max |∠(L/C) − ∠(L/C)(ω_k)| over each interval [rad]
+    """
+
+    omega: np.ndarray
+    comp_omega: np.ndarray
+    transparency: np.ndarray
+    loop: np.ndarray
+    transparency_mag2: np.ndarray
+    loop_mag2: np.ndarray
+    loop_phase_var: np.ndarray
+
+    @classmethod
+    def build(cls, omega, comp_omega, transparency, loop) -> "LoopFactors":
+        t2, l2 = np.abs(transparency) ** 2, np.abs(loop) ** 2
+        flat = np.concatenate([loop[:, :, :-1].reshape(loop.shape[0], -1), loop[:, -1:, -1]], axis=1)
+        phase = np.unwrap(np.angle(flat), axis=1)
+        k, m1 = loop.shape[1], loop.shape[2]
+        idx = np.arange(k)[:, None] * (m1 - 1) + np.arange(m1)[None, :]
+        ph = phase[:, idx]  # (G, K, m+1)
+        var = _reduce_last(np.maximum, np.abs(ph - ph[:, :, :1]))
+        return cls(omega, comp_omega, transparency, loop,
+                   np.stack([_reduce_last(np.minimum, t2), _reduce_last(np.maximum, t2)], axis=-1),
+                   np.stack([_reduce_last(np.minimum, l2), _reduce_last(np.maximum, l2)], axis=-1), var)
+
+    @property
+    def coarse_omega(self) -> np.ndarray:
+        return np.concatenate([self.omega[:, :, 0], self.omega[:, -1:, -1]], axis=1)
+
+
+def _reduce_last(ufunc, x: np.ndarray) -> np.ndarray:
+    """``ufunc`` over a short last axis, slice by slice (4× faster than ``axis=-1`` here)."""
+    out = x[..., 0].copy()
+    for j in range(1, x.shape[-1]):
+        ufunc(out, x[..., j], out=out)
+    return out
+
+
+@dataclass(frozen=True)
+class CoarseBounds:
+    """The compensator on the coarse points and its bounds over each interval.
+
+    Attributes
+    ----------
+    c : (B, K+1) complex, C at the coarse points
+    mag2 : (B, K, 2) min and max of |C|² over each interval
+    phase_var : (B, K) bound on |∠C − ∠C(ω_k)| over each interval [rad]
+    """
+
+    c: np.ndarray
+    mag2: np.ndarray
+    phase_var: np.ndarray
+
+
+def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
+    """C at the coarse points and its interval bounds, in real arithmetic.
+
+    Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
+    and |·|² = (w² + z²)/(w² + p²), monotone in w.
+    """
+    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
+    w2 = w * w
+    dw = w[:, 1:] - w[:, :-1]
+    prod = w[:, 1:] * w[:, :-1]
+    re = np.broadcast_to(gain[:, None], (gain.shape[0], w.shape[1])).astype(float)
+    im = np.zeros_like(re)
+    g2 = (gain**2)[:, None]
+    lo, hi = g2.copy(), g2.copy()
+    var = np.zeros((gain.shape[0], dw.shape[1]))
+    for i in range(zeros.shape[1]):
+        z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
+        inv = 1.0 / (w2 + p * p)
+        nr, ni = (z * p + w2) * inv, w * (p - z) * inv
+        re, im = re * nr - im * ni, re * ni + im * nr
+        m2 = (w2 + z * z) * inv
+        lo = lo * np.minimum(m2[:, :-1], m2[:, 1:])
+        hi = hi * np.maximum(m2[:, :-1], m2[:, 1:])
+        var = var + dw * (z / (z * z + prod) + p / (p * p + prod))
+    return CoarseBounds(re + 1j * im, np.stack(np.broadcast_arrays(lo, hi), axis=-1), var)
+
+
+def _gather(factors: LoopFactors, rows: np.ndarray, k: np.ndarray, gain, zeros, poles, which: str):
+    """Dense points (R, m+1) [rad/s] and the response there for intervals (rows, k)."""
+    g = rows if factors.omega.shape[0] > 1 else np.zeros_like(rows)
+    c = comp_mod.response(1j * factors.comp_omega[g, k], gain[rows], zeros[rows], poles[rows])
+    return factors.omega[g, k], c * getattr(factors, which)[g, k]
+
+
+def _per_row(arr: np.ndarray, nb: int) -> np.ndarray:
+    return np.broadcast_to(arr, (nb,) + arr.shape[1:])
+
+
+# --------------------------------------------------------------------------- band
+@dataclass(frozen=True)
+class Band:
+    """Transparency band of a batch (arrays of shape (B,)).
+
+    Attributes
+    ----------
+    band_hz : highest f_b with |20·log10|G(j2πf)|| ≤ band_db on [f_min, f_b] [Hz]
+    capped : the corridor holds up to the cap (Nyquist) and the band was cut there
+    dc_db : transparency at DC [dB]
+    exit_db : +band_db or −band_db, the side the response leaves through (0 if capped)
+    """
+
+    band_hz: np.ndarray
+    capped: np.ndarray
+    dc_db: np.ndarray
+    exit_db: np.ndarray
+
+
+def transparency_band(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact,
+                      omega_min: float, omega_cap: float, band_db: float, dc: np.ndarray) -> Band:
+    """±``band_db`` band of G_transp (the thesis's ±3 dB band, §II).
+
+    ``omega_min`` [rad/s] must be a coarse point; the band is capped at
+    ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
+    """
+    nb = gain.shape[0]
+    lim_hi = 10 ** (band_db / 10)
+    lim_lo = 1.0 / lim_hi
+    t_m2 = _per_row(factors.transparency_mag2, nb)
+    inside = (bounds.mag2[..., 1] * t_m2[..., 1] <= lim_hi) & (bounds.mag2[..., 0] * t_m2[..., 0] >= lim_lo)
+    start = _per_row(factors.omega[:, :, 0], nb)
+    candidate = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    band = np.full(nb, omega_cap)
+    exit_db = np.zeros(nb)
+    capped = np.ones(nb, bool)
+    limit = band_db * np.log(10) / 20
+    pending = candidate.any(axis=1)
+    brackets = []  # per pass: rows, side, bracket ends and function values
+    while pending.any():
+        # each pending row examines its first interval that the bounds did not clear
+        rows = np.flatnonzero(pending)
+        k = np.argmax(candidate[rows], axis=1)
+        omega, g = _gather(factors, rows, k, gain, zeros, poles, "transparency")
+        lg = np.log(np.abs(g))
+        out = np.abs(lg) > limit
+        hit = out.any(axis=1)
+        candidate[rows[~hit], k[~hit]] = False
+        r, j, w, lgh = rows[hit], np.argmax(out[hit], axis=1), omega[hit], lg[hit]
+        i = np.arange(r.size)
+        side = np.sign(lgh[i, j])
+        capped[r] = False
+        exit_db[r] = side * band_db
+        # a left end outside the corridor can only be the band's start: band 0
+        edge = j == 0
+        band[r[edge]] = np.where(w[edge, 0] <= omega_min * (1 + 1e-12), 0.0, w[edge, 0])
+        i, j, r, side = i[~edge], j[~edge], r[~edge], side[~edge]
+        brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
+        pending[rows[hit]] = False
+        pending &= candidate.any(axis=1)
+    if brackets:
+        r, side, a, b, ha, hb = (np.concatenate(x) for x in zip(*brackets))
+        band[r] = refine_roots(lambda sel, w: side[sel] * np.log(np.abs(exact(r[sel], w))) - limit, a, b, ha, hb)
+    return Band(band / (2 * np.pi), capped, 20 * np.log10(np.abs(dc)), exit_db)
+
+
+# --------------------------------------------------------------------------- margins
+@dataclass(frozen=True)
+class Crossings:
+    """Every gain and phase crossover of a batch, flattened (arrays of shape (N,)).
+
+    Attributes
+    ----------
+    row : batch index of each crossing
+    kind : ``"gain"`` (|L| = 1, carries a PM) or ``"phase"`` (∠L = −180°, carries a GM)
+    freq_hz : crossing frequency [Hz]
+    value : PM [deg] for gain crossings, GM [dB] for phase crossings
+    delay_margin_s : PM/ω_c for gain crossings with PM > 0 [s] (NaN otherwise)
+    """
+
+    row: np.ndarray
+    kind: np.ndarray
+    freq_hz: np.ndarray
+    value: np.ndarray
+    delay_margin_s: np.ndarray
+
+    def for_row(self, b: int) -> list[dict]:
+        """The crossings of row ``b`` as dicts, sorted by frequency."""
+        sel = np.flatnonzero(self.row == b)
+        sel = sel[np.argsort(self.freq_hz[sel], kind="stable")]
+        out = []
+        for k in sel:
+            if self.kind[k] == "gain":
+                dm = self.delay_margin_s[k]
+                out.append({"type": "gain", "freq_hz": float(self.freq_hz[k]), "pm_deg": float(self.value[k]),
+                            "delay_margin_s": float(dm) if np.isfinite(dm) else None})
+            else:
+                out.append({"type": "phase", "freq_hz": float(self.freq_hz[k]), "gm_db": float(self.value[k])})
+        return out
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Worst margins of a batch (arrays of shape (B,)); ``inf`` where there is no crossing.
+
+    Attributes
+    ----------
+    gm_db : signed GM of smallest magnitude [dB]
+    gm_hz : its phase-crossover frequency [Hz] (NaN if none)
+    pm_deg : smallest PM [deg]
+    pm_hz : its gain-crossover frequency [Hz] (NaN if none)
+    crossings : every crossing
+    """
+
+    gm_db: np.ndarray
+    gm_hz: np.ndarray
+    pm_deg: np.ndarray
+    pm_hz: np.ndarray
+    crossings: Crossings
+
+
+def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(interval, j) where ``values`` (R, m+1) changes sign between dense points j and j + 1.
+
+    A zero at a dense point belongs to the bracket on its left only, so a root on
+    a coarse point shared by two intervals is counted once.
+    """
+    s = np.sign(values)
+    hit = (s[:, :-1] != 0) & (s[:, :-1] * s[:, 1:] <= 0)
+    return np.nonzero(hit)
+
+
+def loop_margins(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact,
+                 nyquist: float | None = None) -> Margins:
+    """All gain and phase crossovers of L with refined frequencies, and the worst margins.
+
+    ``nyquist`` [rad/s] marks a discrete loop whose grid stops just short of
+    Nyquist: L(z = −1) is real, and a negative value is a phase crossover there
+    (as MATLAB's ``allmargin`` reports it).
+    """
+    nb = gain.shape[0]
+    l_m2 = _per_row(factors.loop_mag2, nb)
+    # gain crossovers: intervals where |L|² may reach 1
+    maybe = (bounds.mag2[..., 1] * l_m2[..., 1] >= 1) & (bounds.mag2[..., 0] * l_m2[..., 0] <= 1)
+    rows, k = np.nonzero(maybe)
+    omega, lo = _gather(factors, rows, k, gain, zeros, poles, "loop")
+    lg = np.log(np.abs(lo))
+    q, j = _dense_brackets(lg)
+    rows_g = rows[q]
+    wg = refine_roots(lambda sel, w: np.log(np.abs(exact(rows_g[sel], w))), omega[q, j], omega[q, j + 1],
+                      lg[q, j], lg[q, j + 1])
+    l_gain = exact(rows_g, wg)
+    pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
+    pm = np.where(pm == -180.0, 180.0, pm)
+    dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
+
+    # phase crossovers: intervals whose phase may reach ±180°
+    l0c = np.concatenate([factors.loop[:, :, 0], factors.loop[:, -1:, -1]], axis=1)
+    lc = bounds.c * l0c
+    distance = np.pi - np.abs(np.angle(lc[:, :-1]))
+    maybe = distance <= bounds.phase_var + _per_row(factors.loop_phase_var, nb)
+    rows, k = np.nonzero(maybe)
+    omega, lo = _gather(factors, rows, k, gain, zeros, poles, "loop")
+    im = lo.imag / np.abs(lo)
+    q, j = _dense_brackets(im)
+    neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
+    q, j = q[neg], j[neg]
+    rows_p = rows[q]
+
+    def h_phase(sel, w):
+        v = exact(rows_p[sel], w)
+        return v.imag / np.abs(v)
+
+    wp = refine_roots(h_phase, omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
+    l_phase = exact(rows_p, wp)
+    if nyquist is not None:
+        all_rows = np.arange(nb)
+        l_nyq = exact(all_rows, np.full(nb, nyquist)).real
+        at_nyq = l_nyq < 0
+        rows_p = np.concatenate([rows_p, all_rows[at_nyq]])
+        wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
+        l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
+    keep = l_phase.real < 0
+    rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
+    gm = -20 * np.log10(np.abs(l_phase))
+
+    crossings = Crossings(
+        row=np.concatenate([rows_g, rows_p]),
+        kind=np.array(["gain"] * rows_g.size + ["phase"] * rows_p.size, dtype=object),
+        freq_hz=np.concatenate([wg, wp]) / (2 * np.pi),
+        value=np.concatenate([pm, gm]),
+        delay_margin_s=np.concatenate([dm, np.full(rows_p.size, np.nan)]),
+    )
+    pm_deg, pm_hz = _worst(nb, rows_g, pm, wg, key=pm)
+    gm_db, gm_hz = _worst(nb, rows_p, gm, wp, key=np.abs(gm))
+    return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
+
+
+def _worst(nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key: np.ndarray):
+    """Per row, the value (and its frequency [Hz]) with the smallest ``key``."""
+    best_key = np.full(nb, np.inf)
+    np.minimum.at(best_key, rows, key)
+    out = np.full(nb, np.inf)
+    freq = np.full(nb, np.nan)
+    if rows.size:
+        match = key == best_key[rows]
+        out[rows[match]] = values[match]
+        freq[rows[match]] = omega[match] / (2 * np.pi)
+    return out, freq

@@ -1,0 +1,106 @@
+"""What every command shares: the one-line-error parser, problem and compensator flags."""
+
+from __future__ import annotations
+
+import argparse
+from typing import TYPE_CHECKING
+
+from compdesign.errors import CompdesignError
+
+if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
+
+EPILOG = """\
+Problems live in problems/<axis>.toml (SI units; see problems/phi.toml).
+Exit codes: 0 success, 1 a check failed, 2 bad input, 3 infeasible or unsafe result.
+"""
+
+RAW = argparse.RawDescriptionHelpFormatter
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def float_list(flag: str):
+    """argparse type: comma-separated numbers for ``flag``."""
+
+    def parse(text: str) -> list[float]:
+        if text.strip() == "":
+            return []
+        try:
+            return [float(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects comma-separated numbers, got {text!r}") from None
+
+    return parse
+
+
+def max_gain_db(text: str) -> float | str:
+    """argparse type of ``--max-gain-db``: a number [dB] or ``none``."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'--max-gain-db expects a number [dB] or "none", got {text!r}') from None
+
+
+def add_problem_args(p: argparse.ArgumentParser, arch: bool = True) -> None:
+    """``--axis`` | ``--problem``, ``--set`` and (optionally) ``--arch``."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--axis", default=None,
+                       help="device axis: loads problems/AXIS.toml (default: phi, the thesis's simulation model)")
+    group.add_argument("--problem", metavar="PATH", help="load any problem file instead of --axis")
+    p.add_argument("--set", dest="overrides", metavar="TABLE.KEY=VALUE", action="append", default=[],
+                   help="override a problem value, validated like the file (repeatable), e.g. human.kf=120")
+    if arch:
+        p.add_argument("--arch", choices=("open", "closed"), required=True,
+                       help="open- or closed-loop force control (Figure 2-5 of the thesis)")
+
+
+def add_compensator_args(p: argparse.ArgumentParser, design: bool = False) -> None:
+    """``--compensator none|reference``, ``--gain/--zeros/--poles`` and (optionally) ``--design``."""
+    p.add_argument("--compensator", choices=("none", "reference"), default="none",
+                   help="none: C = 1 (default); reference: the problem's [reference.ARCH] (the thesis's)")
+    p.add_argument("--gain", type=float, help="compensator gain K (overrides --compensator)")
+    p.add_argument("--zeros", type=float_list("--zeros"), default=[], metavar="Z1,Z2",
+                   help="zeros z_i [rad/s]: roots at s = -z_i")
+    p.add_argument("--poles", type=float_list("--poles"), default=[], metavar="P1,P2",
+                   help="poles p_i [rad/s]: roots at s = -p_i")
+    if design:
+        p.add_argument("--design", metavar="RESULT.json", help="the compensator of a design result (same --arch)")
+
+
+def load_from_args(args: argparse.Namespace) -> Problem:
+    from compdesign.model.problem import load_problem
+
+    return load_problem(args.problem or args.axis or "phi", args.overrides)
+
+
+def axis_name(args: argparse.Namespace, problem: Problem) -> str:
+    return args.axis or problem.name
+
+
+def compensator_from_args(args: argparse.Namespace, problem: Problem) -> tuple[Compensator | None, str]:
+    """The compensator the flags of :func:`add_compensator_args` name, and a label for it."""
+    from compdesign.model.compensator import Compensator
+
+    design = getattr(args, "design", None)
+    if args.gain is not None:
+        if design:
+            raise CompdesignError("--gain/--zeros/--poles and --design: give one compensator")
+        return Compensator.from_values(args.gain, args.zeros, args.poles, "--gain/--zeros/--poles"), "flags"
+    if args.zeros or args.poles:
+        raise CompdesignError("--zeros/--poles need --gain")
+    if design:
+        from compdesign.optimize.stored import design_compensator
+
+        return design_compensator(design, args.arch), f"design {design}"
+    if args.compensator == "reference":
+        return problem.reference(args.arch), "reference"
+    return None, "none"

@@ -1,0 +1,104 @@
+"""``compdesign design``: the widest verified band under the margins, then verification."""
+
+from __future__ import annotations
+
+import argparse
+
+from compdesign.cli.common import RAW, add_problem_args, axis_name, load_from_args, max_gain_db
+from compdesign.errors import CompdesignError
+
+
+def add_parser(sub) -> None:
+    from compdesign.cli.export import format_list
+
+    p = sub.add_parser("design", help="optimise the lead/lag compensator for the widest verified band",
+                       description="Maximise the ±3 dB transparency band over C(s) = K·∏(s+z_i)/(s+p_i) subject "
+                                   "to GM/PM, closed-loop stability and a peak-gain limit, then verify on the exact "
+                                   "discrete loop on a refined grid. Defaults come from the problem's [design] "
+                                   "table; flags override them.",
+                       epilog="example: compdesign design --axis phi --arch closed --backend auto --seed 0\n"
+                              "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible",
+                       formatter_class=RAW)
+    add_problem_args(p)
+    p.add_argument("--backend", choices=("auto", "casadi", "scipy", "cvxpy"), default="auto",
+                   help="auto (default): screening + multistart IPOPT + discrete polish; casadi: IPOPT only; "
+                        "scipy: differential evolution; cvxpy: convex numerator design")
+    p.add_argument("--seed", type=int, default=0, help="random seed of every random choice (default 0)")
+    p.add_argument("--sections", type=int, help="number of lead/lag sections n (default: [design].sections)")
+    p.add_argument("--min-gm", type=float, metavar="DB", help="minimum |GM| [dB] at every phase crossover")
+    p.add_argument("--min-pm", type=float, metavar="DEG", help="minimum PM [deg] at every gain crossover")
+    p.add_argument("--max-gain-db", type=max_gain_db, metavar="DB|none", help="peak |C(jω)| [dB], or none")
+    p.add_argument("--loop", choices=("zoh", "discrete"), default="zoh",
+                   help="design loop: zoh = continuous × exact ZOH (default) or the exact discrete loop")
+    p.add_argument("--robust", metavar="RANGE",
+                   help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
+                        "or FILE:NAME): the band every scenario keeps, margins on all of them")
+    p.add_argument("--scenarios", type=int, default=64,
+                   help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
+    p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
+                   help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
+                        "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)")
+    p.add_argument("--verify-samples", type=int, default=1000,
+                   help="fresh, independent humans that verify a --robust design (default 1000)")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing); with --set the "
+                        "names end in the modified problem's hash, <axis>-<arch>-<hash8>.json, so a result of the "
+                        "unmodified problem is never overwritten")
+    p.add_argument("--json", action="store_true", help="print the result JSON instead of the summary")
+    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
+                   help="write the Bode/Nyquist figure next to the JSON (default on)")
+    p.add_argument("--export", type=format_list, default=[], metavar="json,csv,c",
+                   help="once verified, also export the coefficients next to the JSON (compdesign export)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from compdesign._util import to_json, write_atomic
+    from compdesign.errors import InfeasibleError
+    from compdesign.optimize import design
+    from compdesign.report.text import format_design
+
+    if args.export and args.out == "-":
+        raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
+    problem = load_from_args(args)
+    overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
+                 "seed": args.seed}
+    if args.max_gain_db is not None:  # "none" lifts the limit
+        overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
+    axis = axis_name(args, problem)
+    robust = None
+    if args.robust:
+        from compdesign.optimize.robust import scenario_request
+
+        robust = scenario_request(problem, args.robust, args.scenarios, args.verify_samples, args.seed,
+                                  args.robust_objective)
+    result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
+    data = result.to_dict()
+    paths = []
+    if args.out != "-":
+        from pathlib import Path
+
+        out = Path(args.out)
+        stem = f"{axis}-{args.arch}" + (f"-robust-{data['robust']['range']}" if args.robust else "")
+        if args.overrides:  # a modified problem never overwrites the result of the unmodified one
+            stem += f"-{problem.hash[:8]}"
+        paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
+        if args.plot:
+            from compdesign.report.plots import plot_design
+
+            paths.append(str(plot_design(result, out / f"{stem}.png")))
+    print(to_json(data) if args.json else format_design(data, paths))
+    if not result.verified or result.status != "optimal":
+        failed = [k for k, v in data["verification"]["checks"].items() if not v]
+        v = data["verification"]
+        raise InfeasibleError(
+            f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
+            f"infeasible design: band {v['band_hz']:.3f} Hz, GM {v['gm_db']} dB, PM {v['pm_deg']}°, "
+            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'} (written with verified: false)")
+    if args.export:
+        from compdesign.export.formats import export_result
+
+        for path in export_result(paths[0], args.export):
+            if not args.json:
+                print(f"  wrote {path}")
+    return 0

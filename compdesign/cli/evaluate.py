@@ -1,0 +1,34 @@
+"""``compdesign evaluate``: band, margins and stability of one compensator on every loop."""
+
+from __future__ import annotations
+
+import argparse
+
+from compdesign.cli.common import RAW, add_compensator_args, add_problem_args, axis_name, compensator_from_args, \
+    load_from_args
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("evaluate", help="band, margins and stability of one compensator on every loop",
+                       description="Evaluate one compensator (or none) on the continuous, Padé-ZOH and exact "
+                                   "discrete loops: ±3 dB transparency band, every gain and phase crossover "
+                                   "(GM/PM/delay margin), and closed-loop stability from eigenvalues. Every "
+                                   "figure is re-checked on a 40× denser grid.",
+                       epilog="example: compdesign evaluate --axis phi --arch closed --compensator reference",
+                       formatter_class=RAW)
+    add_problem_args(p)
+    add_compensator_args(p, design=True)
+    p.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from compdesign._util import to_json
+    from compdesign.analysis.evaluation import evaluate
+    from compdesign.report.text import format_evaluation
+
+    problem = load_from_args(args)
+    comp, _ = compensator_from_args(args, problem)
+    result = evaluate(problem, args.arch, comp).to_dict(axis_name(args, problem))
+    print(to_json(result) if args.json else format_evaluation(result))
+    return 0

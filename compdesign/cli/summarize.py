@@ -1,0 +1,27 @@
+"""``compdesign summarize``: the results folder's README."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("summarize", help="tabulate the design results of a folder into its README.md",
+                       description="Read DIR/<axis>-<arch>.json design results and sweep summaries and write "
+                                   "DIR/README.md: one table of our designs against each problem's own "
+                                   "(the thesis's) compensator.")
+    p.add_argument("dir", nargs="?", default="results", help="results folder (default results/)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from compdesign._util import write_atomic
+    from compdesign.report.summary import collect, summary_markdown
+
+    folder = Path(args.dir)
+    results, sweeps = collect(folder)
+    path = write_atomic(folder / "README.md", summary_markdown(results, sweeps))
+    print(f"wrote {path} ({len(results)} designs)")
+    return 0

@@ -1,0 +1,1 @@
+"""Time-domain virtual experiments and the estimators that turn logs into frequency responses."""

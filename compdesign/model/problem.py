@@ -1,0 +1,464 @@
+"""Problem files: loading, validation and the frozen :class:`Problem`.
+
+A problem is one device axis with its human operator, environment, force loop and
+sampling, in SI units. It is a TOML file validated once, at load time: unknown
+keys, out-of-range values and malformed tables are rejected with a message that
+names the file, the key and the reason.
+
+``--axis NAME`` resolves ``problems/NAME.toml`` in the current repository first,
+then in the copy shipped with the package, so the CLI works from any directory.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from compdesign._util import content_hash
+from compdesign.errors import ProblemError
+from compdesign.model.compensator import Compensator
+
+ARCHITECTURES = ("open", "closed")
+
+
+# --------------------------------------------------------------------------- schema
+@dataclass(frozen=True)
+class Field:
+    """One key of a problem table: its check, default (``None`` = required) and unit."""
+
+    check: Callable[[Any], str | None]
+    default: Any = None
+    unit: str = ""
+    doc: str = ""
+
+
+def _positive(v):
+    return None if _is_number(v) and v > 0 and math.isfinite(v) else "must be a positive finite number"
+
+
+def _non_negative(v):
+    return None if _is_number(v) and v >= 0 and math.isfinite(v) else "must be a non-negative finite number"
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _positive_int(v):
+    return None if isinstance(v, int) and not isinstance(v, bool) and v >= 0 else "must be a non-negative integer"
+
+
+def _positive_or_none(v):
+    return None if v == "none" else _positive(v)
+
+
+def _bounds(v):
+    ok = (
+        isinstance(v, list)
+        and len(v) == 2
+        and all(_is_number(x) and x > 0 and math.isfinite(x) for x in v)
+        and v[0] < v[1]
+    )
+    return None if ok else "must be [low, high] with 0 < low < high"
+
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "human": {  # Figure 2-2 and Table 2-1
+        "Ma": Field(_positive, unit="kg", doc="arm inertia"),
+        "ba": Field(_positive, unit="N·s/m", doc="arm damping"),
+        "ka": Field(_positive, unit="N/m", doc="arm stiffness"),
+        "bf": Field(_positive, unit="N·s/m", doc="finger (grasp) damping"),
+        "kf": Field(_positive, unit="N/m", doc="finger (grasp) stiffness"),
+    },
+    "manipulator": {
+        "Mm": Field(_positive, unit="kg", doc="manipulator inertia"),
+        "bm": Field(_positive, unit="N·s/m", doc="manipulator damping"),
+    },
+    "environment": {
+        "Ze": Field(_positive, unit="N/m", doc="virtual environment stiffness"),
+    },
+    "force_control": {  # eq. 2-15
+        "Kp": Field(_non_negative, unit="N/N", doc="proportional gain of the PI force loop"),
+        "Ki": Field(_non_negative, unit="N/(N·s)", doc="integral gain of the PI force loop"),
+    },
+    "sampling": {
+        "T": Field(_positive, unit="s", doc="sampling period of the digital loop"),
+    },
+    "analysis": {
+        "f_min_hz": Field(_positive, 0.01, "Hz", "lower edge of the transparency band"),
+        "band_db": Field(_positive, 3.0, "dB", "half-width of the transparency corridor"),
+    },
+    "actuator": {  # optional model elements: all default to an ideal actuator
+        "bandwidth_hz": Field(_positive_or_none, "none", "Hz", "first-order actuator/amplifier bandwidth"),
+        "delay_s": Field(_non_negative, 0.0, "s", "transport delay of the force command (whole or fractional T)"),
+        "force_gain": Field(_positive, 1.0, "-", "static gain from commanded to applied force"),
+    },
+    "design": {
+        "sections": Field(_positive_int, 2, "", "number of lead/lag sections n"),
+        "min_gm_db": Field(_non_negative, 10.0, "dB", "minimum gain margin"),
+        "min_pm_deg": Field(_non_negative, 45.0, "deg", "minimum phase margin"),
+        "max_gain_db": Field(lambda v: None if v == "none" or _is_number(v) and math.isfinite(v) else
+                             'must be a number [dB] or "none"', 20.0, "dB", "peak compensator gain"),
+        "gain_bounds": Field(_bounds, [0.01, 100.0], "-", "box bounds on K"),
+        "root_bounds_rad_s": Field(_bounds, [0.1, 2000.0], "rad/s", "box bounds on every z_i and p_i"),
+    },
+}
+#: problem values that may differ across a batch of plants, and their field
+SWEEPABLE = {
+    **{f"human.{k}": k for k in ("Ma", "ba", "ka", "bf", "kf")},
+    "manipulator.Mm": "Mm", "manipulator.bm": "bm",
+    "environment.Ze": "Ze", "force_control.Kp": "Kp", "force_control.Ki": "Ki",
+    "actuator.bandwidth_hz": "actuator_bandwidth_hz", "actuator.delay_s": "delay_s",
+    "actuator.force_gain": "force_gain",
+}
+
+
+
+def check_swept(dotted: str, values: np.ndarray) -> str:
+    """Check an array (N,) of values for the sweepable key ``dotted`` like the file's
+    values; return the plant or loop field it sets."""
+    field = SWEEPABLE.get(dotted)
+    if field is None:
+        raise ProblemError(f"{dotted}: cannot be varied across a batch (known: {', '.join(SWEEPABLE)})")
+    table, _, key = dotted.partition(".")
+    check = SCHEMA[table][key].check
+    ok = np.isfinite(values) & ((values > 0) if check(0.0) else (values >= 0))  # positive or non-negative fields
+    if not ok.all():
+        bad = float(values[~ok][0])
+        raise ProblemError(f"{dotted}: {check(bad)}, got {bad!r}")
+    return field
+
+
+REFERENCE_KEYS = ("gain", "zeros", "poles")
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class Human:
+    """Human operator (Figure 2-2 of the thesis): arm mass-spring-damper in series with the finger."""
+
+    Ma: float  #: arm inertia [kg]
+    ba: float  #: arm damping [N·s/m]
+    ka: float  #: arm stiffness [N/m]
+    bf: float  #: finger damping [N·s/m]
+    kf: float  #: finger stiffness [N/m]
+
+
+@dataclass(frozen=True)
+class Manipulator:
+    """Manipulator as a mass-damper (eq. 2-2)."""
+
+    Mm: float  #: inertia [kg]
+    bm: float  #: damping [N·s/m]
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """Unmodelled dynamics of the force path, as explicit model elements."""
+
+    bandwidth_hz: float = np.inf  #: first-order lag bandwidth [Hz]; inf = ideal
+    delay_s: float = 0.0  #: transport delay [s]
+    force_gain: float = 1.0  #: applied/commanded force [-]
+
+
+#: the thesis's experimental cases (Figure 2-6 architectures, chapter IV) and their measured figures
+CALIBRATION_CASES = ("A", "B", "C", "D")
+TARGET_KEYS = ("pm_deg", "pm_hz", "gm_db", "gm_hz", "band_hz")
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The ``[calibration]`` table: free parameters with bounds, and measured targets per case."""
+
+    starts: int
+    bounds: dict  #: "table.key" → (low, high)
+    targets: dict  #: case → {pm_deg, pm_hz, gm_db, gm_hz, band_hz} (any subset)
+
+    def to_dict(self) -> dict:
+        return {"starts": self.starts, "bounds": {k: list(v) for k, v in self.bounds.items()},
+                "targets": {k: dict(v) for k, v in self.targets.items()}}
+
+
+@dataclass(frozen=True)
+class DesignSettings:
+    """The ``[design]`` table: constraints and box bounds of the optimiser."""
+
+    sections: int
+    min_gm_db: float
+    min_pm_deg: float
+    max_gain_db: float | None  #: ``None`` disables the peak-gain constraint
+    gain_bounds: tuple[float, float]
+    root_bounds_rad_s: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated, immutable problem. Build it with :func:`load_problem`.
+
+    All quantities are SI: kg, N/m, N·s/m, s.
+    """
+
+    name: str
+    source: str
+    human: Human
+    manipulator: Manipulator
+    Ze: float  #: environment stiffness [N/m]
+    Kp: float  #: PI proportional gain [N/N] (eq. 2-15)
+    Ki: float  #: PI integral gain [N/(N·s)] (eq. 2-15)
+    T: float  #: sampling period [s]
+    actuator: Actuator
+    f_min_hz: float
+    band_db: float
+    design: DesignSettings
+    references: tuple[tuple[str, Compensator], ...] = ()
+    calibration: CalibrationSettings | None = field(default=None, compare=False, repr=False)
+    data: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def nyquist_hz(self) -> float:
+        return 0.5 / self.T
+
+    def reference(self, arch: str) -> Compensator:
+        """The thesis's compensator for ``arch`` (``[reference.<arch>]``)."""
+        for key, comp in self.references:
+            if key == arch:
+                return comp
+        raise ProblemError(f"{self.source}: no [reference.{arch}] compensator in this problem")
+
+    def to_dict(self) -> dict:
+        """A JSON-ready echo of the validated problem, defaults filled in."""
+        return copy.deepcopy(self.data)
+
+    @property
+    def hash(self) -> str:
+        """sha256 of the canonical JSON echo: identifies the problem in results."""
+        return content_hash(self.data)
+
+    def with_overrides(self, assignments: list[str]) -> "Problem":
+        """A new problem with ``TABLE.KEY=VALUE`` overrides, validated like the file.
+
+        An invalid override is reported as ``--set TABLE.KEY=VALUE: <reason>``.
+        """
+        data = copy.deepcopy(self.data)
+        for text in assignments:
+            apply_assignment(data, text)
+            from_dict(data, f"--set {text}", self.name)
+        return from_dict(data, self.source, self.name)
+
+
+# --------------------------------------------------------------------------- loading
+def problems_dirs() -> list[Path]:
+    """Where ``--axis`` looks: ./problems, the repository's problems/, the package copy."""
+    here = Path(__file__).resolve().parent
+    dirs = [Path.cwd() / "problems", here.parents[1] / "problems"]
+    dirs.append(Path(str(resources.files("compdesign") / "problems")))
+    unique = []
+    for d in dirs:
+        if d not in unique:
+            unique.append(d)
+    return unique
+
+
+def available_axes() -> list[str]:
+    names = set()
+    for d in problems_dirs():
+        if d.is_dir():
+            names.update(p.stem for p in d.glob("*.toml") if p.stem != "human-ranges")
+    return sorted(names)
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """Turn an axis name or a path into an existing problem file."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or path.parent != Path("."):
+        if not path.is_file():
+            raise ProblemError(f"{text}: problem file not found")
+        return path
+    for d in problems_dirs():
+        candidate = d / f"{text}.toml"
+        if candidate.is_file():
+            return candidate
+    known = ", ".join(available_axes()) or "none"
+    raise ProblemError(f"--axis {text}: unknown axis (known: {known})")
+
+
+def load_problem(name_or_path: str | Path, overrides: list[str] | None = None) -> Problem:
+    """Load and validate a problem by axis name (``"phi"``) or path.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        An axis name found in ``problems/`` or a path to a TOML file.
+    overrides : list of str, optional
+        ``TABLE.KEY=VALUE`` assignments applied before validation.
+    """
+    path = resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{path}: malformed TOML: {exc}") from None
+    except OSError as exc:
+        raise ProblemError(f"{path}: cannot read: {exc.strerror}") from None
+    problem = from_dict(data, str(path), path.stem)
+    return problem.with_overrides(overrides) if overrides else problem
+
+
+def apply_assignment(data: dict, text: str) -> None:
+    """Apply one ``TABLE.KEY=VALUE`` (``--set``) to a raw problem dict in place."""
+    where = f"--set {text}"
+    if "=" not in text:
+        raise ProblemError(f"{where}: expected TABLE.KEY=VALUE")
+    dotted, value_text = (part.strip() for part in text.split("=", 1))
+    keys = dotted.split(".")
+    if len(keys) < 2 or not all(keys):
+        raise ProblemError(f"{where}: expected TABLE.KEY=VALUE, e.g. human.kf=120")
+    try:
+        value = tomllib.loads(f"v = {value_text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = value_text  # a bare word such as tustin or none
+    node = data
+    for key in keys[:-1]:
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise ProblemError(f"{where}: {key} is not a table")
+    node[keys[-1]] = value
+
+
+def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Problem:
+    """Validate a raw problem dict (as parsed from TOML) into a :class:`Problem`."""
+    raw = copy.deepcopy(raw)
+    known_tables = set(SCHEMA) | {"reference", "calibration"}
+    for table in raw:
+        if table not in known_tables:
+            raise ProblemError(f"{source}: [{table}]: unknown table (known: {', '.join(sorted(known_tables))})")
+    data: dict[str, Any] = {}
+    for table, fields in SCHEMA.items():
+        given = raw.get(table, {})
+        if not isinstance(given, dict):
+            raise ProblemError(f"{source}: {table}: must be a table")
+        for key in given:
+            if key not in fields:
+                raise ProblemError(f"{source}: {table}.{key}: unknown key (known: {', '.join(fields)})")
+        out = {}
+        for key, spec in fields.items():
+            if key not in given:
+                if spec.default is None:
+                    raise ProblemError(f"{source}: {table}.{key}: missing ({spec.doc} [{spec.unit}])")
+                out[key] = copy.deepcopy(spec.default)
+                continue
+            reason = spec.check(given[key])
+            if reason:
+                raise ProblemError(f"{source}: {table}.{key}: {reason}, got {given[key]!r}")
+            value = given[key]
+            out[key] = float(value) if _is_number(value) and not isinstance(spec.default, int) else value
+        data[table] = out
+
+    references = []
+    ref_raw = raw.get("reference", {})
+    if not isinstance(ref_raw, dict):
+        raise ProblemError(f"{source}: reference: must be a table")
+    data["reference"] = {}
+    for arch, table in ref_raw.items():
+        where = f"{source}: reference.{arch}"
+        if arch not in ARCHITECTURES:
+            raise ProblemError(f"{where}: unknown architecture (known: {', '.join(ARCHITECTURES)})")
+        if not isinstance(table, dict):
+            raise ProblemError(f"{where}: must be a table with gain, zeros and poles")
+        for key in table:
+            if key not in REFERENCE_KEYS:
+                raise ProblemError(f"{where}.{key}: unknown key (known: {', '.join(REFERENCE_KEYS)})")
+        for key in REFERENCE_KEYS:
+            if key not in table:
+                raise ProblemError(f"{where}.{key}: missing")
+        comp = Compensator.from_values(table["gain"], table["zeros"], table["poles"], where)
+        references.append((arch, comp))
+        data["reference"][arch] = comp.to_dict()
+
+    calibration = None
+    if "calibration" in raw:
+        calibration = _calibration(raw["calibration"], data, source)
+        data["calibration"] = calibration.to_dict()
+    design = data["design"]
+    return Problem(
+        name=name,
+        source=source,
+        human=Human(**data["human"]),
+        manipulator=Manipulator(**data["manipulator"]),
+        Ze=data["environment"]["Ze"],
+        Kp=data["force_control"]["Kp"],
+        Ki=data["force_control"]["Ki"],
+        T=data["sampling"]["T"],
+        actuator=Actuator(
+            bandwidth_hz=np.inf if data["actuator"]["bandwidth_hz"] == "none" else float(data["actuator"]["bandwidth_hz"]),
+            delay_s=float(data["actuator"]["delay_s"]), force_gain=float(data["actuator"]["force_gain"])),
+        f_min_hz=data["analysis"]["f_min_hz"],
+        band_db=data["analysis"]["band_db"],
+        design=DesignSettings(
+            sections=int(design["sections"]),
+            min_gm_db=float(design["min_gm_db"]),
+            min_pm_deg=float(design["min_pm_deg"]),
+            max_gain_db=None if design["max_gain_db"] == "none" else float(design["max_gain_db"]),
+            gain_bounds=tuple(float(v) for v in design["gain_bounds"]),
+            root_bounds_rad_s=tuple(float(v) for v in design["root_bounds_rad_s"]),
+        ),
+        references=tuple(references),
+        calibration=calibration,
+        data=data,
+    )
+
+
+def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
+    """Validate ``[calibration]``: starts, free-parameter bounds and the thesis's targets."""
+    where = f"{source}: calibration"
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{where}: must be a table")
+    for key in raw:
+        if key not in ("starts", "bounds", "targets"):
+            raise ProblemError(f"{where}.{key}: unknown key (known: starts, bounds, targets)")
+    starts = raw.get("starts", 8)
+    if not (isinstance(starts, int) and not isinstance(starts, bool) and starts >= 1):
+        raise ProblemError(f"{where}.starts: must be a positive integer, got {starts!r}")
+    bounds_raw = raw.get("bounds")
+    if not isinstance(bounds_raw, dict) or not bounds_raw:
+        raise ProblemError(f"{where}.bounds: missing (a table of \"table.key\" = [low, high] free parameters)")
+    bounds = {}
+    for dotted, pair in bounds_raw.items():
+        parts = dotted.split(".")
+        spec = SCHEMA.get(parts[0], {}).get(parts[1]) if len(parts) == 2 else None
+        if spec is None:
+            raise ProblemError(f"{where}.bounds.{dotted}: not a problem value (expected table.key, e.g. manipulator.Mm)")
+        ok = (isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) and math.isfinite(v) for v in pair)
+              and 0 <= pair[0] < pair[1])
+        if not ok:
+            raise ProblemError(f"{where}.bounds.{dotted}: must be [low, high] with 0 <= low < high, got {pair!r}")
+        value = data[parts[0]][parts[1]]
+        if not _is_number(value) or not pair[0] <= value <= pair[1]:
+            raise ProblemError(f"{where}.bounds.{dotted}: current value {value!r} is outside [{pair[0]}, {pair[1]}]")
+        bounds[dotted] = (float(pair[0]), float(pair[1]))
+    targets_raw = raw.get("targets")
+    if not isinstance(targets_raw, dict) or not targets_raw:
+        raise ProblemError(f"{where}.targets: missing (tables targets.A … targets.D of the thesis's measurements)")
+    targets = {}
+    for case, table in targets_raw.items():
+        if case not in CALIBRATION_CASES:
+            raise ProblemError(f"{where}.targets.{case}: unknown case (known: {', '.join(CALIBRATION_CASES)})")
+        if not isinstance(table, dict):
+            raise ProblemError(f"{where}.targets.{case}: must be a table")
+        for key, value in table.items():
+            if key not in TARGET_KEYS:
+                raise ProblemError(f"{where}.targets.{case}.{key}: unknown key (known: {', '.join(TARGET_KEYS)})")
+            if not (_is_number(value) and math.isfinite(value) and value >= 0):
+                raise ProblemError(f"{where}.targets.{case}.{key}: must be a non-negative number, got {value!r}")
+        targets[case] = {k: float(v) for k, v in table.items()}
+    for case in ("A", "C"):
+        if not {"pm_deg", "gm_db"} <= set(targets.get(case, {})):
+            raise ProblemError(f"{where}.targets.{case}: the fitted cases A and C need pm_deg and gm_db")
+    return CalibrationSettings(int(starts), bounds, targets)

@@ -1,0 +1,113 @@
+"""Figures (matplotlib, imported lazily with the Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from compdesign._util import pyplot, save_figure
+from compdesign.analysis.loops import HapticLoop
+from compdesign.model.compensator import Compensator
+
+#: frequency axis of every Bode plot [Hz]
+PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
+
+
+def responses(problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ):
+    """G_transp and L of one compensator on ``freq_hz`` (F,) [Hz]: two (F,) complex arrays."""
+    comp = comp or Compensator(1.0)
+    loop = HapticLoop.from_problem(problem, arch, kind)
+    gt, lo = loop.responses(2 * np.pi * freq_hz[None], *comp.arrays())
+    return gt[0], lo[0]
+
+
+def plot_thesis_cases(problem, rows: list[dict], path: str | Path) -> Path:
+    """The thesis's Figure 2-25/2-26 redrawn: transparency of cases A–D with the ±3 dB corridor."""
+    plt = pyplot()
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    for r in rows:
+        comp = Compensator(**r["compensator"]) if r["compensator"] else None
+        gt, _ = responses(problem, r["arch"], comp, "discrete")
+        label = f"{r['case']}: {r['description']} (band {r['ours']['discrete_band_hz']:.2f} Hz)"
+        line, = ax_m.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt)), label=label)
+        ax_m.axvline(r["ours"]["discrete_band_hz"], color=line.get_color(), ls=":", lw=1)
+        ax_p.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(gt))), color=line.get_color())
+    ax_m.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB corridor")
+    ax_m.set_ylabel("|G_transp| [dB]")
+    ax_m.set_ylim(-30, 15)
+    ax_m.legend(fontsize=8, loc="lower left")
+    ax_m.set_title(f"Transparency on the exact discrete loop, {problem.name} axis (T = {problem.T * 1e3:g} ms)")
+    ax_p.set_ylabel("∠G_transp [deg]")
+    ax_p.set_xlabel("frequency [Hz]")
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    return save_figure(fig, path)
+
+
+def plot_design(result, path: str | Path) -> Path:
+    """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist.
+
+    Everything on the exact discrete loop, the uncompensated loop for comparison.
+    """
+    plt = pyplot()
+    problem, arch, comp = result.problem, result.spec.arch, result.compensator
+    ver = result.verification
+    gt_c, lo_c = responses(problem, arch, comp)
+    gt_u, lo_u = responses(problem, arch, None)
+    fig = plt.figure(figsize=(12, 8))
+    ax_t = fig.add_subplot(2, 2, 1)
+    ax_lm = fig.add_subplot(2, 2, 2)
+    ax_lp = fig.add_subplot(2, 2, 4, sharex=ax_lm)
+    ax_n = fig.add_subplot(2, 2, 3)
+    band = ver["band_hz"]
+    ax_t.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB")
+    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
+    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
+    ax_t.axvspan(problem.f_min_hz, band, color="C0", alpha=0.08)
+    ax_t.axvline(band, color="C0", ls="--", lw=1)
+    ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points",
+                  color="C0")
+    ax_t.set_ylim(-20, 10)
+    ax_t.set_ylabel("|G_transp| [dB]")
+    ax_t.set_xlabel("frequency [Hz]")
+    ax_t.set_title("Transparency (exact discrete loop)")
+    ax_t.legend(fontsize=8, loc="lower left")
+
+    for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
+        ax_lm.semilogx(PLOT_HZ, 20 * np.log10(np.abs(lo)), color=color, label=label)
+        ax_lp.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(lo))), color=color)
+    ax_lm.axhline(0, color="k", lw=0.6)
+    ax_lp.axhline(-180, color="k", lw=0.6)
+    disc = result.evaluation.loops["discrete"]
+    for c in disc.crossings.for_row(0):
+        if c["type"] == "gain":
+            ax_lp.plot(c["freq_hz"], c["pm_deg"] - 180, "v", color="C1")
+            ax_lp.annotate(f"PM {c['pm_deg']:.1f}°", (c["freq_hz"], c["pm_deg"] - 180), xytext=(5, 5),
+                           textcoords="offset points", fontsize=8)
+        else:
+            ax_lm.plot(c["freq_hz"], -c["gm_db"], "^", color="C1")
+            ax_lm.annotate(f"GM {c['gm_db']:.1f} dB", (c["freq_hz"], -c["gm_db"]), xytext=(5, -12),
+                           textcoords="offset points", fontsize=8)
+    ax_lm.set_ylabel("|L| [dB]")
+    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
+    ax_lm.legend(fontsize=8)
+    ax_lp.set_ylabel("∠L [deg]")
+    ax_lp.set_xlabel("frequency [Hz]")
+
+    theta = np.linspace(0, 2 * np.pi, 200)
+    ax_n.plot(np.cos(theta), np.sin(theta), color="0.7", lw=0.8)
+    for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
+        ax_n.plot(lo.real, lo.imag, color=color, label=label)
+        ax_n.plot(lo.real, -lo.imag, color=color, ls=":", lw=0.8)
+    ax_n.plot(-1, 0, "r+", ms=12)
+    ax_n.set_xlim(-2.5, 1.5)
+    ax_n.set_ylim(-2, 2)
+    ax_n.set_aspect("equal")
+    ax_n.set_title("Nyquist near −1")
+    ax_n.legend(fontsize=8, loc="lower right")
+    for ax in (ax_t, ax_lm, ax_lp, ax_n):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -1,0 +1,67 @@
+"""The results folder's README: every design against each problem's own compensator."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from compdesign._util import fmt
+from compdesign.errors import CompdesignError
+
+#: axes first in the table, in this order
+AXIS_ORDER = {"phi": 0, "x": 1, "y": 2, "z": 3}
+
+
+def collect(folder: Path) -> tuple[list[dict], list[tuple[str, dict]]]:
+    """The design results (``<axis>-<arch>*.json``) and sweep summaries of a folder."""
+    results = []
+    for path in sorted(folder.glob("*-*.json")):
+        if path.name.startswith(("calibration-", "sweep-")) or path.name.endswith(".coeffs.json"):
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CompdesignError(f"{path}: not a result JSON ({exc})") from None
+        if "verification" in data and "arch" in data:
+            results.append(data)
+    if not results:
+        raise CompdesignError(f"{folder}: no design results (<axis>-<arch>.json) to summarise")
+    results.sort(key=lambda r: (AXIS_ORDER.get(r["axis"], 9), r["axis"], r["arch"] != "open", bool(r.get("robust"))))
+    sweeps = []
+    for path in sorted(folder.glob("*.summary.json")):
+        try:
+            sweeps.append((path.name.removesuffix(".summary.json"), json.loads(path.read_text(encoding="utf-8"))))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CompdesignError(f"{path}: not a sweep summary ({exc})") from None
+    return results, sweeps
+
+
+def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = ()) -> str:
+    """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
+    lines = ["# Reference designs", "",
+             "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
+             "constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable) and is verified on the exact "
+             "discrete loop. \"thesis\" is the thesis's own compensator for that case evaluated on the same "
+             "model (for x, y, z the calibrated models, see `calibration-<axis>.md`). Band on the exact "
+             "discrete loop, ±3 dB.", "",
+             "| axis | arch | ours: band Hz | GM dB | PM ° | peak dB | verified | thesis: band Hz | GM dB | PM ° "
+             "| peak dB | thesis's meets constraints |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        v, s = r["verification"], r.get("reference")
+        own = (f"{s['band_hz']:.2f} | {fmt(s['gm_db'])} | {fmt(s['pm_deg'])} | {s['peak_gain_db']:.2f} | "
+                f"{'yes' if s['passed'] else 'no (' + ', '.join(k for k, ok in s['checks'].items() if not ok) + ')'}"
+                if s else "- | - | - | - | -")
+        arch = r["arch"] + (f" (robust, {r['robust']['range']})" if r.get("robust") else "")
+        lines.append(f"| {r['axis']} | {arch} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
+                     f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {own} |")
+    lines += ["", "Figures: `<axis>-<arch>.png` (transparency, loop Bode with margins, Nyquist)."]
+    if sweeps:
+        lines += ["", "## Sweeps", "", "`compdesign sweep evaluate` on the exact discrete loop, one row per human "
+                  "(`<name>.parquet`, `<name>.summary.json`, `<name>.png`).", "",
+                  "| sweep | compensator | humans | band p5 Hz | median Hz | min Hz | meeting constraints |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, s in sweeps:
+            b = s["metrics"]["band_hz"]
+            lines.append(f"| {name} | {s.get('compensator_source') or 'none'} | {s['rows']} ({s['definition']['sampling']['name']}) "
+                         f"| {b['p5']:.2f} | {b['median']:.2f} | {b['min']:.2f} | {s['fraction']['meets_constraints']:.1%} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,200 @@
+"""Plain-text and JSON rendering shared by the commands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from compdesign._util import fmt
+
+if TYPE_CHECKING:
+    from compdesign.export.formats import CoefficientExport
+
+
+def loops_table(loops: dict[str, dict]) -> str:
+    """One line per loop: band, DC, GM, PM and stability (``loops`` as in the JSON)."""
+    lines = [f"  {'loop':11s} {'band Hz':>9s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} {'PM deg':>8s} "
+             f"{'@ Hz':>7s}  stable"]
+    for kind, m in loops.items():
+        band = fmt(m["band_hz"], ".3f") + ("*" if m.get("capped") else " ")
+        lines.append(
+            f"  {kind:11s} {band:>9s} {fmt(m['dc_db'], '+.2f'):>7s} {fmt(m['gm_db']):>8s} "
+            f"{fmt(m['gm_hz'] if m['gm_hz'] is not None else float('nan'), '.2f'):>8s} "
+            f"{fmt(m['pm_deg']):>8s} {fmt(m['pm_hz'] if m['pm_hz'] is not None else float('nan'), '.2f'):>7s}  "
+            f"{'yes' if m['stable'] else 'NO (margins meaningless)'}"
+        )
+    if any(m.get("capped") for m in loops.values()):
+        lines.append("  * band capped at the Nyquist frequency")
+    return "\n".join(lines)
+
+
+def crossings_lines(crossings: list[dict], indent: str = "    ") -> list[str]:
+    out = []
+    for c in crossings:
+        if c["type"] == "gain":
+            dm = c.get("delay_margin_s")
+            dm_txt = f", delay margin {dm * 1e3:.2f} ms" if dm is not None else ""
+            out.append(f"{indent}|L| = 1   at {c['freq_hz']:9.4f} Hz: PM {c['pm_deg']:+8.2f}°{dm_txt}")
+        else:
+            out.append(f"{indent}∠L = -180° at {c['freq_hz']:9.4f} Hz: GM {c['gm_db']:+8.2f} dB")
+    return out or [f"{indent}(no crossings)"]
+
+
+def format_evaluation(result: dict) -> str:
+    """The readable report of ``compdesign evaluate``."""
+    comp = result["compensator"]
+    from compdesign.model.compensator import Compensator
+
+    lines = [f"axis {result['axis']} · arch {result['arch']}"]
+    if comp:
+        c = Compensator(**comp)
+        lines.append(f"  C(s) = {c.zpk_string()}")
+        lines += [f"    {s}" for s in c.describe_sections()]
+    else:
+        lines.append("  no compensator (C = 1)")
+    lines.append("")
+    lines.append(loops_table(result["loops"]))
+    lines.append("")
+    for kind, m in result["loops"].items():
+        lines.append(f"  crossings, {kind} loop:")
+        lines += crossings_lines(m["crossings"])
+    lines.append("")
+    ver = {k: m["verification"] for k, m in result["loops"].items()}
+    worst = max(ver.values(), key=lambda v: v["grid_points"])
+    state = "ok" if result["verified"] else "FAILED"
+    lines.append(f"  grid verification ({worst['grid_points']} points): {state}; largest change "
+                 f"band {max(v['band_rel_change'] for v in ver.values()):.1e} rel, "
+                 f"GM {max(v['gm_db_change'] for v in ver.values()):.1e} dB, "
+                 f"PM {max(v['pm_deg_change'] for v in ver.values()):.1e}°")
+    return "\n".join(lines)
+
+
+def format_design(result: dict, paths: list[str] = ()) -> str:
+    """The readable summary of ``compdesign design`` (from the result JSON)."""
+    from compdesign.model.compensator import Compensator
+
+    c = Compensator(**result["compensator"])
+    ver, des = result["verification"], result["design_loop"]
+    cons = result["constraints"]
+    peak = "none" if cons["max_gain_db"] is None else f"{cons['max_gain_db']:g} dB"
+    lines = [
+        f"axis {result['axis']} · arch {result['arch']} · backend {result['solver']['backend']} · "
+        f"seed {result['solver']['seed']}",
+        f"  constraints: GM ≥ {cons['min_gm_db']:g} dB, PM ≥ {cons['min_pm_deg']:g}°, peak |C| ≤ {peak}, "
+        f"stable; design loop {des['loop']} (corridor ±{des['corridor_db']:g} dB)",
+        "",
+        f"  C(s) = {c.zpk_string()}",
+        *[f"    {s}" for s in c.describe_sections()],
+        f"    peak gain {ver['peak_gain_db']:.2f} dB",
+        "",
+        loops_table(result["loops"]),
+        "",
+        "  active: " + ("; ".join(result["active_constraints"]) or "none"),
+        f"  verification (exact discrete loop, T = {ver['sample_period_s'] * 1e3:g} ms, {ver['grid_points']} "
+        f"points): {'PASS' if ver['passed'] else 'FAIL'} — band {ver['band_hz']:.3f} Hz, GM {fmt(ver['gm_db'])} dB,"
+        f" PM {fmt(ver['pm_deg'])}°, {'stable' if ver['stable'] else 'UNSTABLE'}"
+        + ("" if ver["passed"] else " — failed: " + ", ".join(k for k, v in ver["checks"].items() if not v)),
+        f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
+        f" s",
+    ]
+    rob = result.get("robust")
+    if rob:
+        scen, pop = rob["design_scenarios"], rob["fresh_sample"]
+        lines.append(f"  robust ({rob['objective']}) over {scen['samples']} humans of {rob['range']}: band p5 "
+                     f"{scen['band_p5_hz']:.2f} Hz, min {scen['band_min_hz']:.2f} Hz, meeting the constraints "
+                     f"{scen['fraction_meeting_constraints']:.1%}")
+        w = pop["worst"]
+        lines.append(f"  fresh sample of {pop['samples']} humans: band p5 {pop['band_p5_hz']:.2f} Hz, median "
+                     f"{pop['band_median_hz']:.2f} Hz, min {pop['band_min_hz']:.2f} Hz, meeting the constraints "
+                     f"{pop['fraction_meeting_constraints']:.1%}; worst human: "
+                     + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
+                     + f" (band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints)")
+    ref = result.get("reference")
+    if ref:
+        rc = Compensator(**ref["compensator"])
+        lines.append(f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz, "
+                     f"GM {fmt(ref['gm_db'])} dB, PM {fmt(ref['pm_deg'])}°, peak {ref['peak_gain_db']:.2f} dB, "
+                     + ("meets the constraints" if ref["passed"] else
+                        "fails: " + ", ".join(k for k, v in ref["checks"].items() if not v)))
+    lines += [f"  wrote {p}" for p in paths]
+    return "\n".join(lines)
+
+
+def _stat_line(name: str, s: dict) -> str:
+    return (f"  {name:9s} min {fmt(s['min'], '.3f'):>8s}   p5 {fmt(s['p5'], '.3f'):>8s}   "
+            f"median {fmt(s['median'], '.3f'):>8s}   max {fmt(s['max'], '.3f'):>8s}")
+
+
+def format_sweep_summary(summary: dict) -> str:
+    """The readable report of ``compdesign sweep evaluate|design``."""
+    d = summary["definition"]
+    s = d["sampling"]
+    how = (f"{s['name']}, {s['method']}, seed {s['seed']}" if s["method"] != "grid" else
+           "grid " + " × ".join(f"{p['key']} {p['low']:g}..{p['high']:g} ({n})"
+                                for p, n in zip(s["parameters"], s["points"])))
+    lines = [f"{summary['command']} · axis {d['axis']} · arch {d['arch']} · {summary['rows']} rows ({how})"]
+    names = {"band_hz": "band Hz", "gm_abs_db": "|GM| dB", "pm_deg": "PM deg"}
+    if summary["command"] == "sweep evaluate":
+        from compdesign.model.compensator import Compensator
+
+        comp, source = d["compensator"], summary["compensator_source"]
+        lines.append("  compensator: " + (source if comp is None else f"{Compensator(**comp).zpk_string()} ({source})"))
+    lines += [_stat_line(names[k], v) for k, v in summary["metrics"].items()]
+    frac = summary["fraction"]
+    if "meets_constraints" in frac:
+        c = d["constraints"]
+        lines.append(f"  stable {frac['stable']:.1%} · |GM| ≥ {c['min_gm_db']:g} dB {frac['gm_ok']:.1%} · "
+                     f"PM ≥ {c['min_pm_deg']:g}° {frac['pm_ok']:.1%} · "
+                     f"all constraints {frac['meets_constraints']:.1%}")
+    else:
+        lines.append(f"  verified designs {frac['verified']:.1%}")
+    worst = summary["worst"]["band_hz"]
+    params = ", ".join(f"{k}={v:.4g}" for k, v in worst["parameters"].items())
+    lines.append(f"  narrowest band {worst['band_hz']:.3f} Hz at sample {worst['sample']}: {params}")
+    chunks = summary["chunks"]
+    reused = f", {chunks['reused']} reused (--resume)" if chunks["reused"] else ""
+    lines.append(f"  {summary['execution']}, {chunks['count']} chunks{reused}, {summary['timings_s']['total']:.2f} s")
+    lines += [f"  wrote {p}" for p in (summary["table"], summary["summary"], *summary["figures"])]
+    return "\n".join(lines)
+
+
+def format_export_summary(export: CoefficientExport, paths: list[Path]) -> str:
+    """What ``compdesign export`` prints: realisation, float64/float32 figures, files."""
+    d, ver = export.design, export.verification
+    cons = ver["constraints"]
+    peak = "none" if cons["max_gain_db"] is None else f"{cons['max_gain_db']:g} dB"
+    lines = [
+        f"{d.name}: C(s) = {d.compensator.zpk_string()}",
+        f"  {export.method} at T = {d.problem.T * 1e3:g} ms, {len(export.sos)} {export.stages} stage(s)"
+        + (", PI force controller: 1 stage (integrator)" if export.pi_sos is not None else ""),
+        f"  verified on the exact discrete loop ({ver['float64']['grid_points']} frequencies; |GM| >= "
+        f"{cons['min_gm_db']:g} dB, PM >= {cons['min_pm_deg']:g} deg, peak <= {peak}, stable):",
+        f"    {'':8s} {'band Hz':>10s} {'GM dB':>10s} {'PM deg':>10s} {'peak dB':>10s}  stable",
+    ]
+    for label in ("float64", "float32"):
+        v = ver[label]
+        lines.append(f"    {label:8s} {v['band_hz']:10.5f} {fmt(v['gm_db'], '.5f'):>10s} {fmt(v['pm_deg'], '.5f'):>10s} "
+                     f"{v['peak_gain_db']:10.5f}  {'yes' if v['stable'] else 'NO'}")
+    lines += [f"  wrote {p}" for p in paths]
+    return "\n".join(lines)
+
+
+def format_reproduction(rows: list[dict]) -> str:
+    """``compdesign reproduce``: the thesis's cases beside ours."""
+    from compdesign.studies.reproduce import BAND_REL_TOL, GM_TOL_DB, PM_TOL_DEG
+
+    head = (f"{'case':4s} {'architecture':34s} {'band Hz (cont.)':>24s} {'PM deg (cont.)':>22s} "
+            f"{'GM dB (discrete)':>22s}  ok")
+    sub = f"{'':4s} {'':34s} {'thesis':>7s} {'ours':>7s} {'dev':>8s} {'thesis':>6s} {'ours':>7s} {'dev':>7s} " \
+          f"{'thesis':>6s} {'ours':>7s} {'dev':>7s}"
+    lines = ["Simulation results of the thesis (chapter II, Tables 2-2, 2-3) vs compdesign, phi axis", "", head, sub]
+    for r in rows:
+        s, o, d = r["thesis"], r["ours"], r["deviation"]
+        lines.append(
+            f"{r['case']:4s} {r['description']:34s} {s['band_hz']:7.2f} {o['band_hz']:7.3f} {d['band_rel']:+7.1%} "
+            f"{s['pm_deg']:6.1f} {o['pm_deg']:7.2f} {d['pm_deg']:+7.2f} "
+            f"{s['gm_db']:6.1f} {o['gm_db']:7.2f} {d['gm_db']:+7.2f}  {'yes' if r['pass'] else 'NO'}"
+        )
+    lines += ["", f"tolerances: band ±{BAND_REL_TOL:.0%}, PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB; "
+              f"band and PM on the continuous loop, GM on the exact discrete loop"]
+    return "\n".join(lines)

@@ -1,0 +1,153 @@
+"""Figures of sweeps: distributions of band and margins, band against the swept values.
+
+Every function takes the sweep table as columns (name → (rows,) array) and the
+swept :class:`~compdesign.model.ranges.ParameterRange` objects, and writes one PNG
+atomically (matplotlib with the Agg backend, imported lazily). A sweep has one
+figure, so that a 10,000-sample sweep pays for one layout and one render.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from compdesign._util import pyplot, save_figure
+
+#: marker size of one sample in the band-vs-parameter panels [points]
+MARKER_SIZE = 2
+#: panels per row
+COLUMNS = 3
+
+
+def _log(ax, axis: str = "x") -> None:
+    """A log axis with plain tick labels (2, 5, 20 rather than 2×10⁰)."""
+    from matplotlib.ticker import LogFormatter
+
+    target = ax.xaxis if axis == "x" else ax.yaxis
+    (ax.set_xscale if axis == "x" else ax.set_yscale)("log")
+    target.set_major_formatter(LogFormatter())
+    target.set_minor_formatter(LogFormatter(labelOnlyBase=False))
+
+
+def _log_axis(ax, parameter, axis: str = "x") -> None:
+    """A log axis for a log-uniform parameter."""
+    if parameter.distribution == "log-uniform":
+        _log(ax, axis)
+
+
+def _bins(values: np.ndarray, count: int = 50) -> np.ndarray:
+    """Histogram bins: logarithmic when the finite values span more than a decade."""
+    lo, hi = float(values.min()), float(values.max())
+    if lo > 0 and hi / lo > 10:
+        return np.geomspace(lo, hi, count + 1)
+    return np.linspace(lo, hi if hi > lo else lo + 1.0, count + 1)
+
+
+def _histogram(ax, values: np.ndarray, label: str, floor: float | None) -> None:
+    """One histogram; infinite values (no crossover) are left out and counted in the legend."""
+    finite = values[np.isfinite(values)]
+    if finite.size:
+        bins = _bins(finite)
+        ax.hist(finite, bins=bins, color="C0", alpha=0.8, label=f"{finite.size} samples")
+        if bins[0] > 0 and bins[-1] / bins[0] > 10:
+            _log(ax)
+    if finite.size < values.size:
+        ax.plot([], [], " ", label=f"{values.size - finite.size} without crossover")
+    if floor is not None:
+        ax.axvline(floor, color="C3", ls="--", lw=1, label=f"required ≥ {floor:g}")
+    ax.set_xlabel(label)
+    ax.set_ylabel("samples")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _band_against(ax, x: np.ndarray, band: np.ndarray, ok: np.ndarray, parameter, ok_label: str,
+                  ms: float = MARKER_SIZE) -> None:
+    """Band [Hz] against one swept value; rows failing ``ok`` in red; markers of ``ms`` points."""
+    ax.plot(x[ok], band[ok], ".", ms=ms, color="C0", alpha=0.6, label=ok_label)
+    if not ok.all():
+        ax.plot(x[~ok], band[~ok], ".", ms=ms, color="C3", alpha=0.8, label=f"fails ({int((~ok).sum())})")
+    _log_axis(ax, parameter)
+    ax.set_xlabel(parameter.key)
+    ax.set_ylabel("band [Hz]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, markerscale=4)
+
+
+def _panels(plt, count: int, title: str):
+    """A figure of ``count`` panels, COLUMNS per row; the spare ones hidden."""
+    ncol = min(count, COLUMNS)
+    nrow = -(-count // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow), squeeze=False)
+    for ax in axes.flat[count:]:
+        ax.set_visible(False)
+    fig.suptitle(title, fontsize=10)
+    return fig, list(axes.flat[:count])
+
+
+def plot_evaluate_sweep(columns: dict, parameters, constraints: dict, path: str | Path, title: str) -> Path:
+    """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
+    (first row), then band against each swept value with the rows failing a constraint in red."""
+    plt = pyplot()
+    fig, axes = _panels(plt, COLUMNS * (1 + -(-len(parameters) // COLUMNS)), title)
+    _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
+    _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
+    _histogram(axes[2], np.asarray(columns["pm_deg"], float), "PM [deg]", constraints["min_pm_deg"])
+    band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
+    for ax, parameter in zip(axes[COLUMNS:], parameters):
+        _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
+    for ax in axes[COLUMNS + len(parameters):]:
+        ax.set_visible(False)
+    fig.subplots_adjust(wspace=0.3, hspace=0.35, top=0.94)  # fixed: tight_layout would measure every tick label
+    return save_figure(fig, path)
+
+
+def plot_design_sweep(columns: dict, parameters, points: tuple[int, ...], path: str | Path, title: str) -> Path:
+    """``sweep design``: the verified band of the optimal design over the grid.
+
+    Two parameters: a heat map (first parameter on x), cells annotated with the
+    band, unverified designs starred. Otherwise: band against each parameter,
+    unverified designs in red.
+    """
+    plt = pyplot()
+    band = np.asarray(columns["band_hz"], float)
+    verified = np.asarray(columns["verified"], bool)
+    if len(parameters) != 2:
+        fig, axes = _panels(plt, len(parameters), title)
+        for ax, parameter in zip(axes, parameters):
+            _band_against(ax, np.asarray(columns[parameter.key], float), band, verified, parameter, "verified",
+                          ms=3 * MARKER_SIZE)
+        fig.tight_layout()
+        return save_figure(fig, path)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    px, py = parameters
+    grid = band.reshape(points)  # (n_x, n_y): the first parameter varies slowest
+    xs = np.asarray(columns[px.key], float).reshape(points)[:, 0]
+    ys = np.asarray(columns[py.key], float).reshape(points)[0, :]
+    mesh = ax.pcolormesh(_edges(xs, px), _edges(ys, py), grid.T, cmap="viridis", shading="flat")
+    fig.colorbar(mesh, ax=ax, label="verified band [Hz]")
+    ok = verified.reshape(points)
+    middle = (np.nanmin(grid) + np.nanmax(grid)) / 2  # dark text on the light half of viridis
+    for i, xv in enumerate(xs):
+        for j, yv in enumerate(ys):
+            ax.annotate(f"{grid[i, j]:.3g}" + ("" if ok[i, j] else "*"), (xv, yv), ha="center", va="center",
+                        fontsize=7, color="k" if grid[i, j] > middle else "w")
+    _log_axis(ax, px, "x")
+    _log_axis(ax, py, "y")
+    ax.set_xlabel(px.key)
+    ax.set_ylabel(py.key)
+    if not ok.all():
+        ax.set_title("* not verified", fontsize=8, loc="right")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _edges(centres: np.ndarray, parameter) -> np.ndarray:
+    """Cell edges around grid centres (n,) → (n + 1,), midpoints in the parameter's spacing."""
+    log = parameter.distribution == "log-uniform"
+    c = np.log(centres) if log else centres
+    mid = (c[1:] + c[:-1]) / 2
+    edges = np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+    return np.exp(edges) if log else edges

@@ -1,0 +1,440 @@
+"""``compdesign sweep``: batch sweeps over human-operator (or any problem) values.
+
+People differ by far more than one nominal model (docs/references.md §3), so a compensator
+is judged over ranges of them:
+
+``sweep evaluate``
+    one compensator (a design result's, the problem's reference, or none) on
+    every row of a sample table (:mod:`compdesign.model.ranges`), on the exact
+    discrete loop. Each chunk of rows is one batch of plants
+    (:meth:`~compdesign.analysis.loops.HapticLoop.from_values`) under the batched
+    :class:`~compdesign.analysis.evaluation.Evaluator`: the plant response is computed
+    per sample and vectorised over frequency.
+``sweep design``
+    one :func:`compdesign.optimize.design` per grid point: the optimal
+    compensator and its band as functions of the swept values (gain scheduling).
+
+Chunks run in-process, on a local process pool or on a Dask cluster, and are
+written as they finish so that ``--resume`` continues an interrupted sweep
+(:mod:`compdesign.sweep.scheduler`). Outputs next to ``--out X.parquet``:
+
+* ``X.parquet``: one row per sample: ``sample`` (row index), the swept values
+  (columns named by their dotted keys, in the problem file's units), the
+  figures; the sweep's definition, hash and provenance as JSON under the
+  schema-metadata key ``compdesign``;
+* ``X.summary.json``: min, 5th percentile, median (and max, mean) of band and
+  margins, the fraction meeting each constraint, the worst samples;
+* ``X.png``: histograms of band and margins and band against each swept
+  value (``sweep design``: the band over the grid, a heat map for two values).
+
+Percentiles are empirical (numpy's ``inverted_cdf``): the q-th percentile is
+the smallest sample value with at least q % of the samples at or below it, so it
+is always one of the samples, and defined when a margin is infinite (no crossover).
+
+"Constraints met" means stable, |GM| ≥ min_gm_db at every phase crossover and
+PM ≥ min_pm_deg at every gain crossover, with the design result's constraints
+(or else the problem's ``[design]`` table) and the verification tolerance of
+:mod:`compdesign.optimize.result`.
+
+Nothing heavy is imported at module level: ``compdesign --help`` loads this module.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from compdesign._util import content_hash
+from compdesign.errors import CompdesignError
+from compdesign.model.ranges import SampleSpace
+from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
+
+if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
+
+#: rows per chunk of ``sweep evaluate`` (measured fastest per row at 150-300 rows: bigger batches build bigger
+#: temporaries and get slower, smaller ones repeat the per-batch set-up)
+EVALUATE_CHUNK_ROWS = 250
+#: grid points per chunk of ``sweep design`` (each design takes about a second)
+DESIGN_CHUNK_ROWS = 1
+#: rows of ``sweep evaluate --ranges`` unless ``--samples`` says otherwise
+DEFAULT_SAMPLES = 1024
+PERCENTILE_METHOD = "inverted_cdf"
+#: schema of the summary JSON (bumped on incompatible changes)
+SUMMARY_SCHEMA_VERSION = 1
+
+
+# --------------------------------------------------------------------------- plain task values
+@dataclass(frozen=True)
+class ProblemData:
+    """A problem as plain values, rebuilt in each worker: its validated echo, source and name."""
+
+    data: dict
+    source: str
+    name: str
+
+    @classmethod
+    def of(cls, problem) -> "ProblemData":
+        return cls(problem.to_dict(), problem.source, problem.name)
+
+    def load(self):
+        from compdesign.model.problem import from_dict
+
+        return from_dict(self.data, self.source, self.name)
+
+
+@dataclass(frozen=True)
+class EvaluateTask:
+    """One chunk of ``sweep evaluate``.
+
+    Attributes
+    ----------
+    problem : the base problem
+    arch : ``open`` or ``closed``
+    compensator : the compensator evaluated on every row (``Compensator(1.0)`` for none)
+    min_gm_db, min_pm_deg : the constraints [dB], [deg]
+    start : index of the chunk's first row in the sample table
+    values : dotted key → (rows,) swept values [the key's unit]
+    """
+
+    problem: ProblemData
+    arch: str
+    compensator: Compensator
+    min_gm_db: float
+    min_pm_deg: float
+    start: int
+    values: dict
+
+
+@dataclass(frozen=True)
+class DesignTask:
+    """One chunk of ``sweep design``: a design per row of ``values``."""
+
+    problem: ProblemData
+    arch: str
+    axis: str
+    backend: str
+    seed: int
+    start: int
+    values: dict
+
+
+def _rows(values: dict) -> int:
+    return len(next(iter(values.values())))
+
+
+def evaluate_chunk(task: EvaluateTask) -> dict:
+    """Figures of one compensator on every row of a chunk: column → (rows,) array.
+
+    Columns: ``sample``, the swept values, ``band_hz`` [Hz], ``capped``,
+    ``dc_db`` [dB], ``gm_db`` (signed, inf if no phase crossover) [dB], ``gm_hz``
+    [Hz], ``pm_deg`` (inf if no gain crossover) [deg], ``pm_hz`` [Hz], ``stable``,
+    ``spectral_radius``, ``gm_ok``, ``pm_ok``, ``meets_constraints``.
+    """
+    import numpy as np
+
+    from compdesign.analysis.evaluation import Evaluator
+    from compdesign.optimize.result import VERIFY_TOL
+
+    problem = task.problem.load()
+    n = _rows(task.values)
+    m = Evaluator.for_values(problem, task.arch, "discrete", task.values).population(task.compensator)
+    gm_ok = np.abs(m.gm_db) >= task.min_gm_db - VERIFY_TOL
+    pm_ok = m.pm_deg >= task.min_pm_deg - VERIFY_TOL
+    return {"sample": np.arange(task.start, task.start + n), **task.values,
+            "band_hz": m.band_hz, "capped": m.capped, "dc_db": m.dc_db, "gm_db": m.gm_db, "gm_hz": m.gm_hz,
+            "pm_deg": m.pm_deg, "pm_hz": m.pm_hz, "stable": m.stable, "spectral_radius": m.abscissa,
+            "gm_ok": gm_ok, "pm_ok": pm_ok, "meets_constraints": m.stable & gm_ok & pm_ok}
+
+
+def assignments(values: dict, row: int) -> list[str]:
+    """``TABLE.KEY=VALUE`` overrides of one row (shortest round-trip repr: the exact float)."""
+    return [f"{key}={float(v[row])!r}" for key, v in values.items()]
+
+
+def design_chunk(task: DesignTask) -> dict:
+    """One design per row: column → (rows,) array.
+
+    Columns: ``sample``, the swept values, ``gain``, ``z1``…``zn``, ``p1``…``pn``
+    [rad/s], then the verified figures on the exact discrete loop: ``band_hz``
+    [Hz], ``gm_db`` [dB], ``pm_deg`` [deg] (inf if no crossover),
+    ``peak_gain_db`` [dB], ``stable``, ``verified``, ``status``.
+    """
+    import numpy as np
+
+    from compdesign.optimize import design
+
+    problem = task.problem.load()
+    out = []
+    for row in range(_rows(task.values)):
+        result = design(problem.with_overrides(assignments(task.values, row)), task.arch, backend=task.backend,
+                        axis=task.axis, seed=task.seed)
+        c, ver = result.compensator, result.verification
+        out.append({"gain": c.gain, **{f"z{i + 1}": z for i, z in enumerate(c.zeros)},
+                    **{f"p{i + 1}": p for i, p in enumerate(c.poles)},
+                    "band_hz": ver["band_hz"], "gm_db": _inf(ver["gm_db"]), "pm_deg": _inf(ver["pm_deg"]),
+                    "peak_gain_db": ver["peak_gain_db"], "stable": ver["stable"], "verified": result.verified,
+                    "status": result.status})
+    columns = {k: np.array([r[k] for r in out]) for k in out[0]}
+    return {"sample": np.arange(task.start, task.start + len(out)), **task.values, **columns}
+
+
+def _inf(value) -> float:
+    return float("inf") if value is None else float(value)
+
+
+# --------------------------------------------------------------------------- outputs
+@dataclass(frozen=True)
+class SweepPaths:
+    """The files of a sweep, all next to the Parquet table."""
+
+    table: Path
+
+    @classmethod
+    def of(cls, out: str | Path) -> "SweepPaths":
+        path = Path(out)
+        if path.suffix != ".parquet":
+            raise CompdesignError(f"--out {out}: must name a .parquet file")
+        if path.is_dir():
+            raise CompdesignError(f"--out {out}: is a folder")
+        return cls(path)
+
+    @property
+    def summary(self) -> Path:
+        return self.table.with_suffix(".summary.json")
+
+    @property
+    def chunks(self) -> Path:
+        return self.table.with_suffix(".chunks")
+
+    @property
+    def figure(self) -> Path:
+        return self.table.with_suffix(".png")
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    """A sweep whose table is written: its columns, and what the summary needs.
+
+    Attributes
+    ----------
+    definition : what defines the rows (hashed; chunk size included)
+    digest : sha256 of ``definition``
+    space : the sample table's definition
+    columns : the table, column → (rows,) array
+    paths, store, execution : where its files are and where it ran
+    reused : chunks taken from an interrupted run (``--resume``)
+    provenance : versions and revision that produced the table
+    started : ``time.perf_counter()`` at the start [s]
+    """
+
+    definition: dict
+    digest: str
+    space: SampleSpace
+    columns: dict
+    paths: SweepPaths
+    store: ChunkStore
+    execution: Execution
+    reused: int
+    provenance: dict
+    started: float
+
+
+def _execute(definition: dict, space: SampleSpace, make_task, fn, paths: SweepPaths, execution: Execution,
+             resume: bool, chunk_rows: int, label: str, started: float) -> SweepRun:
+    """Run every chunk (skipping finished ones) and write the table.
+
+    The chunk store is left in place: :func:`_finish` removes it once summary and
+    figures are written, so a failure before then can still be resumed.
+    """
+    from compdesign._util import provenance, write_atomic
+
+    if chunk_rows < 1:
+        raise CompdesignError(f"--chunk-size {chunk_rows}: need at least one row per chunk")
+    definition = {**definition, "chunk_rows": chunk_rows}
+    digest = content_hash(definition)
+    starts = list(range(0, space.rows, chunk_rows))
+    store = ChunkStore(paths.chunks, digest, definition, len(starts))
+    store.check(resume)
+    table = space.table()
+    tasks, rows = {}, {}
+    for i, start in enumerate(starts):
+        stop = min(start + chunk_rows, space.rows)
+        tasks[i] = make_task(start, {k: v[start:stop] for k, v in table.items()})
+        rows[i] = stop - start
+    reused = run_chunks(fn, tasks, store, execution, rows, label)
+    origin = provenance()
+    arrow = store.table({**definition, "hash": digest, "provenance": origin})
+    write_atomic(paths.table, parquet_bytes(arrow))
+    columns = {name: arrow.column(name).to_numpy() for name in arrow.column_names}
+    return SweepRun(definition, digest, space, columns, paths, store, execution, reused, origin, started)
+
+
+def percentiles(values) -> dict:
+    """min, 5th percentile, median, max and mean of (N,) values (module docstring)."""
+    import numpy as np
+
+    x = np.asarray(values, float)
+    p5, p50 = np.percentile(x, [5, 50], method=PERCENTILE_METHOD)
+    return {"min": float(x.min()), "p5": float(p5), "median": float(p50), "max": float(x.max()),
+            "mean": float(x.mean())}
+
+
+def _sample(columns: dict, keys: list[str], row: int, fields: tuple[str, ...]) -> dict:
+    """One row of the table: its sample index, swept values and ``fields``."""
+    def plain(v):
+        return v.item() if hasattr(v, "item") else v
+
+    return {"sample": int(columns["sample"][row]), "parameters": {k: float(columns[k][row]) for k in keys},
+            **{f: plain(columns[f][row]) for f in fields}}
+
+
+def evaluate_summary(columns: dict, space: SampleSpace) -> dict:
+    """Figures of a ``sweep evaluate`` table: percentiles, fractions, worst samples."""
+    import numpy as np
+
+    metrics = {"band_hz": columns["band_hz"], "gm_abs_db": np.abs(columns["gm_db"]), "pm_deg": columns["pm_deg"]}
+    shown = ("band_hz", "gm_db", "pm_deg", "stable", "meets_constraints")
+    return {
+        "metrics": {name: percentiles(v) for name, v in metrics.items()},
+        "fraction": {k: float(np.mean(columns[k])) for k in ("stable", "gm_ok", "pm_ok", "meets_constraints")},
+        "worst": {name: _sample(columns, space.keys, int(np.argmin(v)), shown) for name, v in metrics.items()},
+    }
+
+
+def design_summary(columns: dict, space: SampleSpace) -> dict:
+    """Figures of a ``sweep design`` table: band percentiles, fraction verified, worst and best points."""
+    import numpy as np
+
+    band = columns["band_hz"]
+    shown = tuple(k for k in columns if k not in ("sample", *space.keys))
+    return {
+        "metrics": {"band_hz": percentiles(band)},
+        "fraction": {"verified": float(np.mean(columns["verified"]))},
+        "worst": {"band_hz": _sample(columns, space.keys, int(np.argmin(band)), shown)},
+        "best": {"band_hz": _sample(columns, space.keys, int(np.argmax(band)), shown)},
+    }
+
+
+def _finish(run: SweepRun, summary: dict, draw) -> dict:
+    """Write the figure (``draw(run)`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
+
+    Returns the summary.
+    """
+    from compdesign._util import to_json, write_atomic
+
+    written = [draw(run)] if draw else []
+    summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "command": run.definition["command"],
+               "rows": run.space.rows, **summary, "definition": run.definition, "hash": run.digest,
+               "table": str(run.paths.table), "summary": str(run.paths.summary),
+               "figures": [str(f) for f in written],
+               "execution": run.execution.describe(),
+               "chunks": {"count": run.store.chunks, "rows": run.definition["chunk_rows"], "reused": run.reused},
+               "timings_s": {"total": round(time.perf_counter() - run.started, 3)}, "provenance": run.provenance}
+    write_atomic(run.paths.summary, to_json(summary) + "\n")
+    run.store.remove()
+    return summary
+
+
+def _base_definition(kind: str, problem, arch: str, axis: str, space: SampleSpace) -> dict:
+    """What every sweep's rows depend on; an unknown arch or a missing PI loop fails here, before any file."""
+    from compdesign import __version__
+    from compdesign.analysis.loops import HapticLoop
+
+    HapticLoop.from_problem(problem, arch, "discrete")
+
+    return {"command": f"sweep {kind}", "compdesign": __version__, "axis": axis, "arch": arch,
+            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+            "sampling": space.to_dict()}
+
+
+def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: SampleSpace, out: str | Path, *,
+                   axis: str | None = None, label: str = "", constraints: dict | None = None,
+                   execution: Execution = Execution(), chunk_rows: int = EVALUATE_CHUNK_ROWS, resume: bool = False,
+                   plot: bool = True) -> dict:
+    """Evaluate one compensator on every row of ``space``; write table, summary and figures.
+
+    Parameters
+    ----------
+    problem : the base Problem; the swept values replace its own
+    arch : ``open`` or ``closed``
+    compensator : the compensator, ``None`` for the uncompensated architecture
+    space : the sample table; its keys must be in :data:`compdesign.model.problem.SWEEPABLE`
+    out : the Parquet table ``X.parquet`` (see the module docstring for the other files)
+    axis : name recorded in the outputs (default: the problem's name)
+    label : where the compensator came from (``none``, ``reference``, ``design FILE``), for the summary
+    constraints : ``min_gm_db`` [dB] and ``min_pm_deg`` [deg] (default: the problem's ``[design]``)
+    execution, chunk_rows, resume : where chunks run, their size, and whether to reuse finished ones
+    plot : write the figures
+
+    Returns
+    -------
+    the summary, as written to ``X.summary.json``
+    """
+    from compdesign.model.compensator import Compensator
+
+    started = time.perf_counter()
+    paths = SweepPaths.of(out)
+    axis = axis or problem.name
+    cons = constraints or {"min_gm_db": problem.design.min_gm_db, "min_pm_deg": problem.design.min_pm_deg}
+    min_gm_db, min_pm_deg = float(cons["min_gm_db"]), float(cons["min_pm_deg"])
+    definition = {**_base_definition("evaluate", problem, arch, axis, space), "loop": "discrete",
+                  "compensator": compensator.to_dict() if compensator else None,
+                  "constraints": {"min_gm_db": min_gm_db, "min_pm_deg": min_pm_deg, "stable": True}}
+    data, comp = ProblemData.of(problem), compensator or Compensator(1.0)
+
+    def make_task(start, values):
+        return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values)
+
+    run = _execute(definition, space, make_task, evaluate_chunk, paths, execution, resume, chunk_rows,
+                   f"sweep {axis}/{arch}", started)
+    what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
+    title = f"{axis} · {arch} · {what} · {space.rows} samples ({space.name}, {space.method})"
+
+    def draw(run: SweepRun) -> Path:
+        from compdesign.sweep.plots import plot_evaluate_sweep
+
+        return plot_evaluate_sweep(run.columns, space.parameters, definition["constraints"], paths.figure, title)
+
+    summary = {"compensator_source": label or ("none" if compensator is None else "given"),
+               **evaluate_summary(run.columns, space)}
+    return _finish(run, summary, draw if plot else None)
+
+
+def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axis: str | None = None,
+                 backend: str = "auto", seed: int = 0, execution: Execution = Execution(),
+                 chunk_rows: int = DESIGN_CHUNK_ROWS, resume: bool = False, plot: bool = True) -> dict:
+    """One design per row of ``space`` (a grid); write table, summary and the band map.
+
+    Every grid point's problem is built and validated before anything runs, so
+    bad values write nothing. Design settings come from the problem's ``[design]``
+    table (``--set design.KEY=…``); ``backend`` and ``seed`` as in :func:`compdesign.optimize.design`.
+    """
+    from compdesign.optimize import BACKENDS
+
+    started = time.perf_counter()
+    paths = SweepPaths.of(out)
+    axis = axis or problem.name
+    if backend not in BACKENDS:
+        raise CompdesignError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
+    table = space.table()
+    for row in range(space.rows):
+        problem.with_overrides(assignments(table, row))
+    definition = {**_base_definition("design", problem, arch, axis, space), "backend": backend, "seed": seed}
+    data = ProblemData.of(problem)
+
+    def make_task(start, values):
+        return DesignTask(data, arch, axis, backend, seed, start, values)
+
+    run = _execute(definition, space, make_task, design_chunk, paths, execution, resume, chunk_rows,
+                   f"design {axis}/{arch}", started)
+    title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
+
+    def draw(run: SweepRun) -> Path:
+        from compdesign.sweep.plots import plot_design_sweep
+
+        return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
+
+    return _finish(run, design_summary(run.columns, space), draw if plot else None)
