@@ -1,0 +1,63 @@
+"""``compdesign regenerate``: every file in results/ from a clean tree, by the commands that make it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from compdesign.cli.common import RAW
+
+#: the recipe: each step is the argument list of one compdesign command, DIR standing for the
+#: output folder; steps that read an earlier step's output come after it
+STEPS: tuple[tuple[str, ...], ...] = (
+    ("reproduce", "--plot", "DIR/reproduce-phi.png"),
+    *(("calibrate", "--axis", axis, "--out", "DIR") for axis in ("x", "y", "z")),
+    *(("design", "--axis", axis, "--arch", arch, "--out", "DIR", "--export", "json,csv,c")
+      for axis in ("phi", "x", "y", "z") for arch in ("open", "closed")),
+    ("design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "64",
+     "--out", "DIR"),
+    *(("sweep", "evaluate", "--axis", "phi", "--arch", "closed", *which, "--ranges", "thesis-neighbourhood",
+       "--samples", "10000", "--seed", "1", "--out", f"DIR/sweep-phi-closed{suffix}.parquet", "--quiet")
+      for which, suffix in ((("--compensator", "none"), "-none"), (("--design", "DIR/phi-closed.json"), ""),
+                            (("--design", "DIR/phi-closed-robust-thesis-neighbourhood.json"), "-robust"))),
+    ("summarize", "DIR"),
+)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("regenerate", help="rebuild every file of results/ with the commands that make it",
+                       description="Run, in order, every command whose output is committed in results/: the "
+                                   "reproduction of the thesis's simulation cases, the calibration reports, the "
+                                   "nominal designs of every axis and architecture with their coefficient "
+                                   "exports, the robust design, the sweeps and the summary README. Stops at the "
+                                   "first command that fails and exits with its code.",
+                       epilog="example: compdesign regenerate            # about 2 minutes on 2 cores\n"
+                              "         compdesign regenerate --dry-run  # print the commands only",
+                       formatter_class=RAW)
+    p.add_argument("dir", nargs="?", default="results", help="output folder (default results/)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands without running them")
+    p.set_defaults(func=run)
+
+
+def commands(folder: str) -> list[list[str]]:
+    """The recipe with DIR replaced by ``folder``."""
+    return [[arg.replace("DIR", folder) for arg in step] for step in STEPS]
+
+
+def run(args: argparse.Namespace) -> int:
+    from compdesign.cli import main
+
+    steps = commands(args.dir)
+    for i, argv in enumerate(steps, 1):
+        line = "compdesign " + " ".join(argv)
+        print(f"[{i}/{len(steps)}] {line}", file=sys.stderr if not args.dry_run else sys.stdout, flush=True)
+        if args.dry_run:
+            continue
+        t0 = time.perf_counter()
+        code = main(argv)
+        if code not in (0,):
+            print(f"compdesign: regenerate: step {i} failed with exit {code}: {line}", file=sys.stderr)
+            return code
+        print(f"      {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return 0
