@@ -78,7 +78,7 @@ def canonical(theta: np.ndarray) -> np.ndarray:
 
 
 def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
-    """Assess a seeded Sobol sample of the box (plus the reference designs) on the design loop."""
+    """Assess a seeded Halton sample of the box (plus the reference designs) on the design loop."""
     lo, hi = spec.log_bounds()
     theta = lo + halton(samples, spec.dim, spec.seed) * (hi - lo)
     if spec.max_gain_db is not None:

@@ -79,7 +79,7 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
     peak = "none" if cons["max_gain_db"] is None else f"{cons['max_gain_db']:g} dB"
     lines = [
         f"axis {result['axis']} · arch {result['arch']} · backend {result['solver']['backend']} · "
-        f"seed {result['solver']['seed']}",
+        f"random seed {result['solver']['seed']}",
         f"  constraints: GM ≥ {cons['min_gm_db']:g} dB, PM ≥ {cons['min_pm_deg']:g}°, peak |C| ≤ {peak}, "
         f"stable; design loop {des['loop']} (corridor ±{des['corridor_db']:g} dB)",
         "",

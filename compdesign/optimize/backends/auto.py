@@ -1,6 +1,6 @@
 """``auto``: screening, multistart IPOPT, discrete-loop polish, and fallbacks.
 
-1. Screen a Sobol sample of the box exactly on the design loop (one batch).
+1. Screen a Halton sample of the box exactly on the design loop (one batch).
 2. Polish the best distinct candidates with the casadi band-edge NLP.
 3. Verify the best on the exact discrete loop. If a constraint fails there, or
    the verified band falls short of the design-loop band, polish it again with
