@@ -13,14 +13,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compdesign.analysis.grid import POINTS_PER_DECADE, SUBDIVISIONS
-from compdesign.analysis.loops import REPORTED_LOOPS, HapticLoop
+from compdesign.analysis.loops import REPORTED_LOOPS, TRANSPARENCY_DEFINITIONS, HapticLoop
 from compdesign.analysis.metrics import (
+    Band,
     Crossings,
     LoopFactors,
     coarse_bounds,
     loop_margins,
     transparency_band,
 )
+from compdesign.errors import ProblemError
 from compdesign.model import compensator as comp_mod
 from compdesign.model.compensator import Compensator
 
@@ -48,6 +50,10 @@ class BatchEvaluation:
     abscissa : spectral abscissa [1/s] (continuous) or spectral radius (discrete)
     crossings : every gain and phase crossover
     grid_points : dense frequency points per row of the grid used
+    transparency : the definition ``band_hz``, ``capped`` and ``dc_db`` follow (``thesis``
+        or ``impedance``, docs/transparency.md)
+    bands : definition → :class:`~compdesign.metrics.Band` for every definition evaluated
+        (the chosen one always; both for a full report)
     """
 
     loop: str
@@ -62,10 +68,15 @@ class BatchEvaluation:
     abscissa: np.ndarray
     crossings: Crossings = field(repr=False)
     grid_points: int = 0
+    transparency: str = "thesis"
+    bands: dict = field(default_factory=dict, repr=False)
 
     def row(self, b: int) -> dict:
         """JSON-ready metrics of row ``b``; infinite margins become ``None``."""
         return {
+            "definition": self.transparency,
+            "bands": {name: {"band_hz": float(v.band_hz[b]), "dc_db": float(v.dc_db[b]), "capped": bool(v.capped[b])}
+                      for name, v in self.bands.items()},
             "band_hz": float(self.band_hz[b]),
             "capped": bool(self.capped[b]),
             "dc_db": float(self.dc_db[b]),
@@ -84,54 +95,92 @@ def _finite(x) -> float | None:
 
 
 class Evaluator:
-    """A :class:`HapticLoop` with its interval grid and compensator-independent factors cached."""
+    """A :class:`HapticLoop` with its interval grid and compensator-independent factors cached.
+
+    ``transparency`` names the definition whose band the evaluation reports as
+    ``band_hz`` (``thesis`` or ``impedance``, docs/transparency.md); the other
+    definition's factors are built on first use (:meth:`band`).
+    """
 
     def __init__(self, loop: HapticLoop, f_min_hz: float, band_db: float,
-                 points_per_decade: int = POINTS_PER_DECADE, subdivisions: int = SUBDIVISIONS):
-        self.loop, self.f_min_hz, self.band_db = loop, f_min_hz, band_db
+                 points_per_decade: int = POINTS_PER_DECADE, subdivisions: int = SUBDIVISIONS,
+                 transparency: str = "thesis"):
+        if transparency not in TRANSPARENCY_DEFINITIONS:
+            raise ProblemError(f"--transparency {transparency}: unknown definition "
+                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+        self.loop, self.f_min_hz, self.band_db, self.transparency = loop, f_min_hz, band_db, transparency
         self.grid = loop.grid(MARGIN_GRID_LOW * f_min_hz, points_per_decade, subdivisions, include_hz=(f_min_hz,))
-        omega = self.grid.omega
-        flat = omega.reshape(omega.shape[0], -1)
-        t0, l0 = (x.reshape(omega.shape) for x in loop.factors(flat))
-        self.factors = LoopFactors.build(omega, loop.compensator_frequency(omega), t0, l0)
-        dc_omega = np.full((omega.shape[0], 1), 2 * np.pi * DC_HZ)
-        self.dc0 = loop.factors(dc_omega)[0][:, 0]
+        self._factors: dict[str, tuple[LoopFactors, np.ndarray, np.ndarray | None]] = {}
+        self.factors, self.dc0, self.dc_offset = self._definition(transparency)
+
+    def _definition(self, definition: str) -> tuple[LoopFactors, np.ndarray, np.ndarray | None]:
+        """Interval factors of one transparency definition, and its DC factor and offset (P,)."""
+        if definition not in self._factors:
+            loop, omega = self.loop, self.grid.omega
+            flat = omega.reshape(omega.shape[0], -1)
+            t0, l0, b = loop.transparency_factors(definition, flat)
+            shape = omega.shape
+            factors = LoopFactors.build(omega, loop.compensator_frequency(omega), t0.reshape(shape),
+                                        l0.reshape(shape), None if b is None else b.reshape(shape))
+            dc_omega = np.full((omega.shape[0], 1), 2 * np.pi * DC_HZ)
+            dc0, _, dc_b = loop.transparency_factors(definition, dc_omega)
+            self._factors[definition] = (factors, dc0[:, 0], None if dc_b is None else dc_b[:, 0])
+        return self._factors[definition]
+
+    def band(self, definition: str, gain, zeros, poles, bounds=None) -> Band:
+        """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.metrics.Band`."""
+        factors, dc0, dc_b = self._definition(definition)
+        gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
+        bounds = coarse_bounds(factors, gain, zeros, poles) if bounds is None else bounds
+        dc = comp_mod.dc_gain(gain, zeros, poles) * dc0 + (0.0 if dc_b is None else dc_b)
+        return transparency_band(factors, bounds, gain, zeros, poles,
+                                 self.loop.exact(gain, zeros, poles, 0, definition),
+                                 2 * np.pi * self.f_min_hz, self.loop.nyquist, self.band_db, dc)
 
     @classmethod
     def for_problem(cls, problem, arch: str, loop: str, points_per_decade: int = POINTS_PER_DECADE,
-                    subdivisions: int = SUBDIVISIONS) -> "Evaluator":
+                    subdivisions: int = SUBDIVISIONS, transparency: str = "thesis") -> "Evaluator":
         return cls(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, problem.band_db,
-                   points_per_decade, subdivisions)
+                   points_per_decade, subdivisions, transparency)
 
     @classmethod
-    def for_values(cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None) -> "Evaluator":
+    def for_values(cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None,
+                   transparency: str = "thesis") -> "Evaluator":
         """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
 
         See :meth:`HapticLoop.from_values`; an empty ``values`` is the problem itself.
         """
         return cls(HapticLoop.from_values(problem, arch, loop, values), problem.f_min_hz,
-                   problem.band_db if band_db is None else band_db)
+                   problem.band_db if band_db is None else band_db, transparency=transparency)
 
-    def population(self, comp: Compensator) -> BatchEvaluation:
+    def population(self, comp: Compensator, both: bool = False) -> BatchEvaluation:
         """One compensator on every plant of the batch: arrays (P,)."""
         n = self.loop.batch
         gain, zeros, poles = comp.arrays()
-        return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0))
+        return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0), both)
 
-    def __call__(self, gain, zeros, poles) -> BatchEvaluation:
-        """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s]."""
+    def __call__(self, gain, zeros, poles, both: bool = False) -> BatchEvaluation:
+        """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s].
+
+        ``band_hz`` follows the evaluator's transparency definition; with ``both``
+        the other definition's band is computed too (``bands``).
+        """
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
         loop = self.loop
         bounds = coarse_bounds(self.factors, gain, zeros, poles)
-        dc = comp_mod.dc_gain(gain, zeros, poles) * self.dc0
-        band = transparency_band(self.factors, bounds, gain, zeros, poles, loop.exact(gain, zeros, poles, 0),
-                                 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db, dc)
+        band = self.band(self.transparency, gain, zeros, poles, bounds)
+        bands = {self.transparency: band}
+        if both:
+            for other in TRANSPARENCY_DEFINITIONS:
+                if other != self.transparency:
+                    bands[other] = self.band(other, gain, zeros, poles, bounds)
+            bands = {name: bands[name] for name in TRANSPARENCY_DEFINITIONS}
         margins = loop_margins(self.factors, bounds, gain, zeros, poles, loop.exact(gain, zeros, poles, 1),
                                loop.nyquist if loop.is_discrete else None)
         stable, abscissa = loop.stability(gain, zeros, poles)
         return BatchEvaluation(loop.kind, band.band_hz, band.capped, band.dc_db, margins.gm_db, margins.gm_hz,
                                margins.pm_deg, margins.pm_hz, stable, abscissa, margins.crossings,
-                               self.grid.points)
+                               self.grid.points, self.transparency, bands)
 
 
 _CACHE: dict[tuple, Evaluator] = {}
@@ -139,21 +188,23 @@ _CACHE_SIZE = 64
 
 
 def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int = POINTS_PER_DECADE,
-              subdivisions: int = SUBDIVISIONS, band_db: float | None = None) -> Evaluator:
-    """A cached :class:`Evaluator` for (problem, arch, loop, grid, corridor half-width [dB])."""
+              subdivisions: int = SUBDIVISIONS, band_db: float | None = None,
+              transparency: str = "thesis") -> Evaluator:
+    """A cached :class:`Evaluator` for (problem, arch, loop, grid, corridor half-width [dB], definition)."""
     band_db = problem.band_db if band_db is None else band_db
-    key = (problem.hash, arch, loop, points_per_decade, subdivisions, band_db)
+    key = (problem.hash, arch, loop, points_per_decade, subdivisions, band_db, transparency)
     ev = _CACHE.get(key)
     if ev is None:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
         ev = _CACHE[key] = Evaluator(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, band_db,
-                                     points_per_decade, subdivisions)
+                                     points_per_decade, subdivisions, transparency)
     return ev
 
 
 def evaluate_batch(problem, arch: str, gain, zeros, poles, loop: str = "discrete",
-                   points_per_decade: int = POINTS_PER_DECADE) -> BatchEvaluation:
+                   points_per_decade: int = POINTS_PER_DECADE, transparency: str = "thesis",
+                   both: bool = False) -> BatchEvaluation:
     """Band, margins and stability of B compensators on one loop of a problem.
 
     Parameters
@@ -164,12 +215,14 @@ def evaluate_batch(problem, arch: str, gain, zeros, poles, loop: str = "discrete
     zeros, poles : (B, n) [rad/s], positive (roots at −z_i, −p_i)
     loop : ``"continuous"``, ``"zoh"``, ``"pade"`` or ``"discrete"``
     points_per_decade : density of the base frequency grid
+    transparency : ``"thesis"`` or ``"impedance"``: the definition ``band_hz`` follows
+    both : also compute the other definition's band (``bands``)
 
     Returns
     -------
     BatchEvaluation with arrays of shape (B,)
     """
-    return evaluator(problem, arch, loop, points_per_decade)(gain, zeros, poles)
+    return evaluator(problem, arch, loop, points_per_decade, transparency=transparency)(gain, zeros, poles, both)
 
 
 # --------------------------------------------------------------------------- full report
@@ -186,14 +239,16 @@ class Evaluation:
     arch : ``open`` or ``closed``
     compensator : the compensator, ``None`` for the uncompensated architecture
     loops : loop kind → :class:`BatchEvaluation` of batch one
-    verification : loop kind → largest change of band [rel.], GM [dB] and PM [deg]
-        between the default grid and a grid of ``VERIFY_POINTS_PER_DECADE``
+    verification : loop kind → largest change of band [rel.] (either definition), GM [dB]
+        and PM [deg] between the default grid and a grid of ``VERIFY_POINTS_PER_DECADE``
+    transparency : the definition every ``band_hz`` follows (both are in ``bands``)
     """
 
     arch: str
     compensator: Compensator | None
     loops: dict[str, BatchEvaluation]
     verification: dict[str, dict]
+    transparency: str = "thesis"
 
     @property
     def verified(self) -> bool:
@@ -206,30 +261,33 @@ class Evaluation:
             "axis": axis,
             "arch": self.arch,
             "compensator": self.compensator.to_dict() if self.compensator else None,
-            "transparency": {"loop": "discrete", "band_hz": disc["band_hz"], "dc_db": disc["dc_db"],
-                             "capped": disc["capped"]},
+            "transparency": {"loop": "discrete", "definition": self.transparency, "band_hz": disc["band_hz"],
+                             "dc_db": disc["dc_db"], "capped": disc["capped"], "bands": disc["bands"]},
             "loops": {kind: {**ev.row(0), "verification": self.verification[kind]} for kind, ev in self.loops.items()},
             "verified": self.verified,
         }
 
 
 def evaluate(problem, arch: str, compensator: Compensator | None, loops=REPORTED_LOOPS,
-             verify: bool = True) -> Evaluation:
+             verify: bool = True, transparency: str = "thesis") -> Evaluation:
     """Full report of one compensator (``None``: uncompensated) on each loop.
 
-    With ``verify``, every figure is recomputed on a grid about 40× denser, and
-    the change is reported; refinement must change nothing that is reported.
+    ``band_hz`` follows ``transparency`` (``thesis`` or ``impedance``); both
+    definitions' bands are computed. With ``verify``, every figure is recomputed on
+    a grid about 40× denser, and the change is reported; refinement must change
+    nothing that is reported.
     """
     comp = compensator or Compensator(1.0)
     arrays = comp.arrays()
     results, checks = {}, {}
     for kind in loops:
-        ev = evaluate_batch(problem, arch, *arrays, loop=kind)
+        ev = evaluate_batch(problem, arch, *arrays, loop=kind, transparency=transparency, both=True)
         results[kind] = ev
         if verify:
-            dense = Evaluator.for_problem(problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(*arrays)
+            dense = Evaluator.for_problem(problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS,
+                                          transparency)(*arrays, both=True)
             checks[kind] = compare(ev, dense)
-    return Evaluation(arch, compensator, results, checks)
+    return Evaluation(arch, compensator, results, checks, transparency)
 
 
 def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
@@ -241,7 +299,9 @@ def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
             d = np.where(same_inf, 0.0, np.abs(a - b))
         return float(np.max(np.where(np.isnan(d), np.inf, d), initial=0.0))
 
-    band = diff(coarse.band_hz, dense.band_hz) / max(float(np.max(dense.band_hz, initial=0.0)), 1e-12)
+    band = max((diff(b.band_hz, dense.bands[name].band_hz)
+                / max(float(np.max(dense.bands[name].band_hz, initial=0.0)), 1e-12)
+                for name, b in coarse.bands.items() if name in dense.bands), default=0.0)
     gm, pm = diff(coarse.gm_db, dense.gm_db), diff(coarse.pm_deg, dense.pm_deg)
     same_stability = bool(np.all(coarse.stable == dense.stable))
     ok = band <= VERIFY_TOL["band_hz"] and gm <= VERIFY_TOL["gm_db"] and pm <= VERIFY_TOL["pm_deg"] and same_stability

@@ -8,6 +8,11 @@ uncompensated cases):
 * loop L = Z_e·C·G_m·Y_h (eq. 2-14) or Z_e·C·G_m'·Y_h (eq. 2-20), closed with
   negative feedback (the thesis's G_stab = −L, docs/references.md §1).
 
+The impedance transparency Z_t/Z_e (``transparency="impedance"``, docs/transparency.md) is
+what a force/position measurement sees: with the human's voluntary motion X_hv as the
+excitation, Z_t = −F_h/X_m. It is affine in the compensator, a·C + b
+(:func:`impedance_factors`); the thesis's G_transp is the special case C·X.
+
 G_m·Y_h is the plant's X_m/F_m, so L = Z_e·C·P_x (open) or
 Z_e·C·C_m·P_x/(1 + C_m·P_f) (closed), with P_f = F_h/F_m and P_x = X_m/F_m
 evaluated pointwise from the state space: no polynomial is multiplied or cancelled.
@@ -57,6 +62,7 @@ from compdesign.model.plant import (
     POSITION,
     PlantParameters,
     force_input_plant,
+    human_manipulator,
     human_zeros,
 )
 from compdesign.model.problem import check_swept
@@ -64,6 +70,9 @@ from compdesign.model.problem import check_swept
 Arch = Literal["open", "closed"]
 LoopKind = Literal["continuous", "zoh", "pade", "discrete"]
 LOOP_KINDS: tuple[str, ...] = ("continuous", "zoh", "pade", "discrete")
+#: the two definitions of transparency (docs/transparency.md): the thesis's G_transp (eq. 2-13,
+#: 2-19) and the impedance a force/position measurement sees, Z_t/Z_e
+TRANSPARENCY_DEFINITIONS: tuple[str, ...] = ("thesis", "impedance")
 #: the loops every evaluation reports
 REPORTED_LOOPS: tuple[str, ...] = ("continuous", "pade", "discrete")
 #: continuous loops are gridded up to this multiple of the Nyquist frequency
@@ -153,6 +162,29 @@ def combine(arch: str, pf, px, cm, ze):
     return cm * pf * sens, ze * cm * px * sens
 
 
+def impedance_factors(arch: str, pf, px, gf, gx, cm, ze):
+    """The impedance transparency Z_t/Z_e = a·C + b: returns (a, b), compensator-independent.
+
+    Z_t = −F_h/X_m with the voluntary motion X_hv as the excitation (docs/transparency.md).
+    ``pf``, ``px``: F_h/F_m and X_m/F_m of the loop's command path (hold and delay
+    included; on the discrete loop at z = e^{jωT}); ``gf``, ``gx``: F_h/X_hv and
+    X_m/X_hv of the continuous plant at s = jω; ``cm``: C_m (closed); ``ze``: Z_e.
+    With Δ = P_f·G_x − P_x·G_f,
+
+        open:   a = Δ/G_x,                b = −G_f/(Z_e·G_x)
+        closed: a = C_m·Δ/(G_x + C_m·Δ),  b = −G_f/(Z_e·(G_x + C_m·Δ))
+
+    On a continuous loop G_f = −Z_m·G_x and P_f = A − Z_m·P_x (eq. 2-2, A the actuator
+    path, Z_m = M_m s² + b_m s), so a = A, b = Z_m/Z_e (open) and the human drops out.
+    Works on numpy arrays and on the symbolic complex values of the casadi backend.
+    """
+    delta = pf * gx - px * gf
+    if arch == "open":
+        return delta / gx, -gf / (ze * gx)
+    den = gx + cm * delta
+    return cm * delta / den, -gf / (ze * den)
+
+
 def force_controller(kp, ki, x, T: float, discrete: bool):
     """C_m = Kp + Ki/s (eq. 2-15) at s = x, or its Tustin form Kp + Ki·(T/2)(z + 1)/(z − 1) at z = x."""
     return kp + ki * (T / 2) * (x + 1.0) / (x - 1.0) if discrete else kp + ki / x
@@ -194,6 +226,7 @@ class HapticLoop:
         else:
             self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
+        self._voluntary: FrequencyResponse | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -340,7 +373,68 @@ class HapticLoop:
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
         return combine(self.arch, pf, px, cm, ze)
 
-    def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None):
+    @property
+    def voluntary_plant(self) -> StateSpaceBatch:
+        """The continuous plant from the voluntary motion X_hv to [F_h, X_m] (eqs. 2-1 to 2-3)."""
+        sys = human_manipulator(self.params)
+        return StateSpaceBatch(sys.a, sys.b[:, :, 1:], sys.c, sys.d[:, :, 1:])
+
+    def voluntary_response(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """G_f = F_h/X_hv and G_x = X_m/X_hv of the continuous plant at s = jω, each (R, F).
+
+        The voluntary motion is a continuous signal on every loop kind: on the discrete
+        loop a sinusoid X_hv = e^{jωt} adds G·e^{jωnT} to the samples, exactly.
+        """
+        if self._voluntary is None:
+            self._voluntary = FrequencyResponse(self.voluntary_plant)
+        h = self._voluntary(1j * omega, self._plant_rows(omega.shape[0], rows))[:, :, 0, :]
+        return h[:, FORCE], h[:, POSITION]
+
+    def transparency_factors(self, definition: str, omega: np.ndarray, rows: np.ndarray | None = None):
+        """Compensator-independent parts of either transparency definition and of L.
+
+        Returns (a, L/C, b), each (R, F): the transparency is a·C + b, with
+        ``thesis``: a = G_transp/C and b = None (:meth:`factors`); ``impedance``:
+        Z_t/Z_e = a·C + b (:func:`impedance_factors`).
+        """
+        if definition not in TRANSPARENCY_DEFINITIONS:
+            raise ProblemError(f"--transparency {definition}: unknown definition "
+                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+        x = self._variable(omega)
+        pf, px = self.plant_response(omega, rows, x)
+        ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
+        cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
+        t0, l0 = combine(self.arch, pf, px, cm, ze)
+        if definition == "thesis":
+            return t0, l0, None
+        gf, gx = self.voluntary_response(omega, rows)
+        a, b = impedance_factors(self.arch, pf, px, gf, gx, cm, ze)
+        return a, l0, b
+
+    def transparency_response(self, definition: str, omega: np.ndarray, gain, zeros, poles,
+                              rows: np.ndarray | None = None) -> np.ndarray:
+        """The transparency of either definition at ``omega``: (max(R, B), F) complex.
+
+        ``thesis``: G_transp = C·G_m (eq. 2-13) or C·G_m' (eq. 2-19); ``impedance``:
+        Z_t/Z_e with Z_t = −F_h/X_m under voluntary motion (docs/transparency.md), on the
+        discrete loop the exact ratio of the sampled signals. Arguments as :meth:`responses`.
+        """
+        return self.responses(omega, gain, zeros, poles, rows, definition)[0]
+
+    def force_position_ratio(self, omega: np.ndarray, gain, zeros, poles,
+                             rows: np.ndarray | None = None) -> np.ndarray:
+        """F_h/X_m [N/m] under voluntary motion, (max(R, B), F): what S_xF/S_xx of the logs estimates.
+
+        It is −Z_t: F_h is the handle's force on the finger (eq. 2-1), so a spring
+        rendered perfectly gives −Z_e. Arguments as :meth:`responses`.
+        """
+        t = self.transparency_response("impedance", omega, gain, zeros, poles, rows)
+        ze = self.constants.Ze
+        ze = ze[:1] if self.batch == 1 else (ze[rows] if rows is not None else ze[: t.shape[0]])
+        return -ze[:, None] * t
+
+    def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None,
+                  transparency: str = "thesis"):
         """Transparency G_transp and loop L at ``omega``.
 
         Parameters
@@ -351,6 +445,7 @@ class HapticLoop:
         gain : (B,); zeros, poles : (B, n) [rad/s]
         rows : (R,) int, optional
             Batch index of each row of ``omega``.
+        transparency : ``thesis`` (G_transp) or ``impedance`` (Z_t/Z_e)
 
         Returns
         -------
@@ -363,17 +458,17 @@ class HapticLoop:
             omega = np.broadcast_to(omega, (rows_plant.size, omega.shape[1]))
         else:
             rows_plant = rows
-        t0, l0 = self.factors(omega, rows_plant)
+        t0, l0, offset = self.transparency_factors(transparency, omega, rows_plant)
         c = self.compensator_response(omega, gain, zeros, poles)
-        return c * t0, c * l0
+        return (c * t0 if offset is None else c * t0 + offset), c * l0
 
-    def exact(self, gain, zeros, poles, which: int):
-        """An evaluator ``(rows (M,), omega (M,)) -> (M,)`` of G_transp (0) or L (1)."""
+    def exact(self, gain, zeros, poles, which: int, transparency: str = "thesis"):
+        """An evaluator ``(rows (M,), omega (M,)) -> (M,)`` of the transparency (0) or L (1)."""
 
         def evaluate(rows: np.ndarray, omega: np.ndarray) -> np.ndarray:
             if rows.size == 0:
                 return np.zeros(0, complex)
-            return self.responses(omega[:, None], gain, zeros, poles, rows)[which][:, 0]
+            return self.responses(omega[:, None], gain, zeros, poles, rows, transparency)[which][:, 0]
 
         return evaluate
 

@@ -12,6 +12,10 @@ On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.Int
   ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), which bounds how far ∠C can move;
 * |X| and ∠X are bounded by their dense samples, computed once per problem.
 
+A transparency that is affine in C, a·C + b (the impedance definition,
+:func:`~compdesign.loops.impedance_factors`), is bounded by the triangle inequality:
+| |a||C| − |b| | ≤ |a·C + b| ≤ |a||C| + |b|, each factor by its own interval bounds.
+
 An interval whose bounds clear the ±3 dB corridor, |L| = 1 or ∠L = −180° holds
 no crossing. Only the others are evaluated on their dense points, and crossings
 found there are refined by root-finding on the exact response, so figures do not
@@ -81,6 +85,9 @@ class LoopFactors:
     transparency_mag2 : (G, K, 2) min and max of |G_transp/C|² over each interval
     loop_mag2 : (G, K, 2) min and max of |L/C|² over each interval
     loop_phase_var : (G, K) max |∠(L/C) − ∠(L/C)(ω_k)| over each interval [rad]
+    offset : (G, K, m+1) complex or None, b of a transparency a·C + b (``transparency`` is a);
+        None for the thesis definition (b = 0)
+    offset_mag2 : (G, K, 2) min and max of |b|² over each interval, or None
     """
 
     omega: np.ndarray
@@ -90,9 +97,11 @@ class LoopFactors:
     transparency_mag2: np.ndarray
     loop_mag2: np.ndarray
     loop_phase_var: np.ndarray
+    offset: np.ndarray | None = None
+    offset_mag2: np.ndarray | None = None
 
     @classmethod
-    def build(cls, omega, comp_omega, transparency, loop) -> "LoopFactors":
+    def build(cls, omega, comp_omega, transparency, loop, offset=None) -> "LoopFactors":
         t2, l2 = np.abs(transparency) ** 2, np.abs(loop) ** 2
         flat = np.concatenate([loop[:, :, :-1].reshape(loop.shape[0], -1), loop[:, -1:, -1]], axis=1)
         phase = np.unwrap(np.angle(flat), axis=1)
@@ -100,13 +109,17 @@ class LoopFactors:
         idx = np.arange(k)[:, None] * (m1 - 1) + np.arange(m1)[None, :]
         ph = phase[:, idx]  # (G, K, m+1)
         var = _reduce_last(np.maximum, np.abs(ph - ph[:, :, :1]))
-        return cls(omega, comp_omega, transparency, loop,
-                   np.stack([_reduce_last(np.minimum, t2), _reduce_last(np.maximum, t2)], axis=-1),
-                   np.stack([_reduce_last(np.minimum, l2), _reduce_last(np.maximum, l2)], axis=-1), var)
+        return cls(omega, comp_omega, transparency, loop, _extremes(t2), _extremes(l2), var, offset,
+                   None if offset is None else _extremes(np.abs(offset) ** 2))
 
     @property
     def coarse_omega(self) -> np.ndarray:
         return np.concatenate([self.omega[:, :, 0], self.omega[:, -1:, -1]], axis=1)
+
+
+def _extremes(x: np.ndarray) -> np.ndarray:
+    """Min and max over each interval's dense points: (G, K, m+1) → (G, K, 2)."""
+    return np.stack([_reduce_last(np.minimum, x), _reduce_last(np.maximum, x)], axis=-1)
 
 
 def _reduce_last(ufunc, x: np.ndarray) -> np.ndarray:
@@ -164,7 +177,28 @@ def _gather(factors: LoopFactors, rows: np.ndarray, k: np.ndarray, gain, zeros, 
     """Dense points (R, m+1) [rad/s] and the response there for intervals (rows, k)."""
     g = rows if factors.omega.shape[0] > 1 else np.zeros_like(rows)
     c = comp_mod.response(1j * factors.comp_omega[g, k], gain[rows], zeros[rows], poles[rows])
-    return factors.omega[g, k], c * getattr(factors, which)[g, k]
+    out = c * getattr(factors, which)[g, k]
+    if which == "transparency" and factors.offset is not None:
+        out = out + factors.offset[g, k]
+    return factors.omega[g, k], out
+
+
+def transparency_mag2_bounds(factors: LoopFactors, bounds: CoarseBounds) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of |transparency|² over each interval: each (B, K).
+
+    |C|²·|a|² for the thesis definition; for a·C + b the triangle inequality on the
+    per-interval bounds of |a·C| and |b|.
+    """
+    nb = bounds.mag2.shape[0]
+    t_m2 = _per_row(factors.transparency_mag2, nb)
+    lo, hi = bounds.mag2[..., 0] * t_m2[..., 0], bounds.mag2[..., 1] * t_m2[..., 1]
+    if factors.offset is None:
+        return lo, hi
+    assert factors.offset_mag2 is not None  # built with the offset
+    b_m2 = _per_row(factors.offset_mag2, nb)
+    p_lo, p_hi, b_lo, b_hi = np.sqrt(lo), np.sqrt(hi), np.sqrt(b_m2[..., 0]), np.sqrt(b_m2[..., 1])
+    lower = np.maximum(0.0, np.maximum(p_lo - b_hi, b_lo - p_hi))
+    return lower * lower, (p_hi + b_hi) ** 2
 
 
 def _per_row(arr: np.ndarray, nb: int) -> np.ndarray:
@@ -192,7 +226,7 @@ class Band:
 
 def transparency_band(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact,
                       omega_min: float, omega_cap: float, band_db: float, dc: np.ndarray) -> Band:
-    """±``band_db`` band of G_transp (the thesis's ±3 dB band, §II).
+    """±``band_db`` band of the transparency (the thesis's ±3 dB band, §II), either definition.
 
     ``omega_min`` [rad/s] must be a coarse point; the band is capped at
     ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
@@ -200,15 +234,15 @@ def transparency_band(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, p
     nb = gain.shape[0]
     lim_hi = 10 ** (band_db / 10)
     lim_lo = 1.0 / lim_hi
-    t_m2 = _per_row(factors.transparency_mag2, nb)
-    inside = (bounds.mag2[..., 1] * t_m2[..., 1] <= lim_hi) & (bounds.mag2[..., 0] * t_m2[..., 0] >= lim_lo)
+    t_lo, t_hi = transparency_mag2_bounds(factors, bounds)
+    inside: np.ndarray = (t_hi <= lim_hi) & (t_lo >= lim_lo)
     start = _per_row(factors.omega[:, :, 0], nb)
-    candidate = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    candidate: np.ndarray = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
     limit = band_db * np.log(10) / 20
-    pending = candidate.any(axis=1)
+    pending = np.asarray(candidate.any(axis=1))
     brackets = []  # per pass: rows, side, bracket ends and function values
     while pending.any():
         # each pending row examines its first interval that the bounds did not clear

@@ -113,7 +113,8 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     The figures come from the verification grid (``VERIFY_POINTS_PER_DECADE`` ×
     ``VERIFY_SUBDIVISIONS``); the peak gain is exact (Tustin preserves it).
     """
-    ev = evaluator(problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(*comp.arrays())
+    ev = evaluator(problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS,
+                   transparency=spec.transparency)(*comp.arrays(), both=True)
     peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
     gm, pm = float(ev.gm_db[0]), float(ev.pm_deg[0])
     checks = {
@@ -124,7 +125,8 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     }
     return {
         "loop": "discrete", "sample_period_s": problem.T, "grid_points": ev.grid_points,
-        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]),
+        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "transparency": spec.transparency,
+        "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
         "gm_db": gm if np.isfinite(gm) else None, "pm_deg": pm if np.isfinite(pm) else None,
         "peak_gain_db": peak_db, "stable": bool(ev.stable[0]), "spectral_radius": float(ev.abscissa[0]),
         "checks": checks, "passed": all(checks.values()),
@@ -157,7 +159,7 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
     a = assess(ev_obj, spec, theta[None])
     g, z, p = spec.unpack(theta)
     omega = ev_obj.grid.flat()
-    lg = 20 * np.log10(np.abs(ev_obj.loop.responses(omega, g, z, p)[0][0]))
+    lg = 20 * np.log10(np.abs(ev_obj.loop.transparency_response(spec.transparency, omega, g, z, p)[0]))
     w = omega[0] / (2 * np.pi)
     half = problem.band_db - spec.band_guard_db
     inside = (w >= problem.f_min_hz) & (w <= a.band_hz[0])
@@ -171,7 +173,7 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
             if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= half - 0.01:
                 touches.append({"freq_hz": float(w[i]), "side_db": side * half})
     return {
-        "loop": spec.loop, "corridor_db": half, "band_hz": float(a.band_hz[0]),
+        "loop": spec.loop, "transparency": spec.transparency, "corridor_db": half, "band_hz": float(a.band_hz[0]),
         "gm_db": float(a.gm_db[0]) if np.isfinite(a.gm_db[0]) else None,
         "pm_deg": float(a.pm_deg[0]) if np.isfinite(a.pm_deg[0]) else None,
         "stable": bool(a.stable[0]), "peak_gain_db": float(a.peak_db[0]), "violation": float(a.violation[0]),
@@ -194,7 +196,8 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
     return DesignResult(
         axis=axis, problem=problem, spec=spec, backend=backend,
         status="optimal" if feasible else "infeasible", compensator=comp,
-        evaluation=evaluate(problem, spec.arch, comp), design_loop=design, verification=verification,
+        evaluation=evaluate(problem, spec.arch, comp, transparency=spec.transparency), design_loop=design,
+        verification=verification,
         active=active_constraints(problem, spec, theta, design), solver=solver, timings=timings,
         reference=reference,
     )

@@ -67,7 +67,8 @@ def run(problem, spec: DesignSpec, scenarios: dict, objective: str = "worst"):
     # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
     t0 = time.perf_counter()
     per_scenario = [Evaluator.for_values(problem, spec.arch, spec.loop, {k: v[s : s + 1] for k, v in scenarios.items()},
-                                         problem.band_db - spec.band_guard_db) for s in range(nsc)]
+                                         problem.band_db - spec.band_guard_db, spec.transparency)
+                    for s in range(nsc)]
     equal = equal_sections(spec)
     shortlist = np.array(_best(equal, per_scenario[:EQUAL_SCENARIOS], spec, 0, EQUAL_SHORTLIST))
     general = screen(problem, spec, SCREEN_SAMPLES).theta
@@ -120,7 +121,7 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
     band, gm, pm, stable = (np.zeros(n) for _ in range(4))
     for s in range(0, n, chunk):
         part = {k: np.asarray(v)[s : s + chunk] for k, v in values.items()}
-        r = Evaluator.for_values(problem, spec.arch, "discrete", part).population(comp)
+        r = Evaluator.for_values(problem, spec.arch, "discrete", part, transparency=spec.transparency).population(comp)
         m = r.band_hz.size
         band[s : s + m], gm[s : s + m], pm[s : s + m], stable[s : s + m] = r.band_hz, r.gm_db, r.pm_deg, r.stable
     meets = (stable > 0) & (np.abs(gm) >= spec.min_gm_db) & (pm >= spec.min_pm_deg)

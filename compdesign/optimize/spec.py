@@ -21,11 +21,17 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from compdesign.analysis.evaluation import BatchEvaluation, Evaluator, evaluator
+from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator, peak_gain
 
 #: loops a design can be computed on
-DESIGN_LOOPS = ("zoh", "discrete")
+DESIGN_LOOPS = ("zoh", "discrete", "continuous")
+#: the default design loop of each transparency definition. The impedance transparency
+#: a·C + b cancels the manipulator's mass term b with C, so the hold's half-sample lag
+#: moves it by up to ~0.3 dB near the band edge (docs/transparency.md): it is designed
+#: on the continuous loop whose band it reports, and verified on the exact discrete loop.
+DEFAULT_DESIGN_LOOP = {"thesis": "zoh", "impedance": "continuous"}
 
 
 @dataclass(frozen=True)
@@ -35,7 +41,8 @@ class DesignSpec:
     Attributes
     ----------
     arch : ``open`` or ``closed``
-    loop : design loop, ``zoh`` (continuous × exact ZOH) or ``discrete``
+    loop : design loop, ``zoh`` (continuous × exact ZOH), ``discrete`` or ``continuous``
+        (default: :data:`DEFAULT_DESIGN_LOOP` of the transparency definition)
     sections : number of lead/lag sections n
     min_gm_db : every phase crossover needs |GM| ≥ this [dB]
     min_pm_deg : every gain crossover needs PM ≥ this [deg]
@@ -44,6 +51,8 @@ class DesignSpec:
     root_bounds_rad_s : box on every z_i and p_i [rad/s]
     band_guard_db, gm_guard_db, pm_guard_deg : design guards (module docstring)
     seed : seed of every random choice
+    transparency : the band maximised: ``thesis`` (G_transp, eqs. 2-13, 2-19) or
+        ``impedance`` (Z_t/Z_e, docs/transparency.md)
     """
 
     arch: str
@@ -58,6 +67,7 @@ class DesignSpec:
     gm_guard_db: float = 0.5
     pm_guard_deg: float = 0.5
     seed: int = 0
+    transparency: str = "thesis"
 
     @classmethod
     def from_problem(cls, problem, arch: str, **overrides) -> "DesignSpec":
@@ -65,6 +75,8 @@ class DesignSpec:
         base = cls(arch=arch, sections=d.sections, min_gm_db=d.min_gm_db, min_pm_deg=d.min_pm_deg,
                    max_gain_db=d.max_gain_db, gain_bounds=d.gain_bounds, root_bounds_rad_s=d.root_bounds_rad_s)
         spec = replace(base, **{k: v for k, v in overrides.items() if v is not None})
+        if overrides.get("loop") is None:
+            spec = replace(spec, loop=DEFAULT_DESIGN_LOOP.get(spec.transparency, spec.loop))
         spec.validate(problem)
         return spec
 
@@ -73,6 +85,9 @@ class DesignSpec:
             raise ProblemError(f"--loop {self.loop}: unknown design loop (known: {', '.join(DESIGN_LOOPS)})")
         if self.sections < 1:
             raise ProblemError(f"--sections {self.sections}: need at least one lead/lag section")
+        if self.transparency not in TRANSPARENCY_DEFINITIONS:
+            raise ProblemError(f"--transparency {self.transparency}: unknown definition "
+                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
         if self.band_guard_db >= problem.band_db:
             raise ProblemError(f"band guard {self.band_guard_db} dB must be below analysis.band_db")
 
@@ -153,4 +168,5 @@ def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: b
 
 def design_evaluator(problem, spec: DesignSpec, loop: str | None = None) -> Evaluator:
     """The (cached) evaluator of the design loop, whose band uses the guarded corridor."""
-    return evaluator(problem, spec.arch, loop or spec.loop, band_db=problem.band_db - spec.band_guard_db)
+    return evaluator(problem, spec.arch, loop or spec.loop, band_db=problem.band_db - spec.band_guard_db,
+                     transparency=spec.transparency)

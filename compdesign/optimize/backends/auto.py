@@ -5,8 +5,9 @@
 3. Verify the best on the exact discrete loop. If a constraint fails there, or
    the verified band falls short of the design-loop band, polish it again with
    the discrete loop as the design loop and keep the better verified design.
-4. If no start is feasible, seed IPOPT from the cvxpy convex initialiser, and as
-   a last resort run a short differential evolution (the scipy backend).
+4. If no start is feasible, seed IPOPT from the cvxpy convex initialiser (thesis
+   transparency only), and as a last resort run a short differential evolution
+   (the scipy backend).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def run(problem, spec: DesignSpec):
     best = casadi_backend.best_of(results)
     stages["casadi"] = {**stats, "seconds": round(time.perf_counter() - t0, 4)}
 
-    if not best.assessment.feasible[0]:
+    if not best.assessment.feasible[0] and spec.transparency == "thesis":  # the convex program is G_transp's
         t0 = time.perf_counter()
         seeds = cvxpy_backend.initial_points(problem, spec, scr)
         more = casadi_backend.designer(problem, spec).polish(seeds) if len(seeds) else []

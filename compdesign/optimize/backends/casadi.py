@@ -36,8 +36,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
-from compdesign.analysis.loops import HapticLoop, combine, force_controller
+from compdesign.analysis.loops import HapticLoop, combine, force_controller, impedance_factors
 from compdesign.errors import CompdesignError
+from compdesign.lti import FrequencyResponse
 from compdesign.model.compensator import peak_gain
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 
@@ -121,31 +122,62 @@ class SymbolicLoop:
     The plant enters through its modal form; its poles, residues and loop
     constants are a parameter vector (:meth:`parameters`, one row per plant of the
     batch), so one NLP serves any plant of the same structure: the nominal one, or
-    any scenario of a robust design.
+    any scenario of a robust design. For the impedance transparency the continuous
+    voluntary-motion path X_hv → [F_h, X_m] enters the same way (its poles,
+    residues and feedthrough appended to the parameters).
     """
 
     def __init__(self, loop: HapticLoop, spec: DesignSpec):
         self.loop, self.spec, self.T = loop, spec, loop.T
         resp = loop._response
-        if not resp.modal.all():
+        self.impedance = spec.transparency == "impedance"
+        voluntary = FrequencyResponse(loop.voluntary_plant) if self.impedance else None
+        if not resp.modal.all() or (voluntary is not None and not voluntary.modal.all()):
             raise CompdesignError("the plant is nearly defective (repeated modes): the casadi backend needs its "
                                   "modal form; use --backend scipy")
         self.poles, self.residues = resp.poles, resp.residues  # (S, n), (S, 2, m, n)
         self.n, self.m = self.poles.shape[1], self.residues.shape[2]
+        self.voluntary = voluntary
+        self.n_hv = 0 if voluntary is None else voluntary.poles.shape[1]
 
     def parameters(self) -> np.ndarray:
-        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples]: (S, n_par)."""
+        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples]: (S, n_par).
+
+        For the impedance transparency, then the voluntary path's poles, residues
+        (Re, Im) and feedthrough [F_h, X_m].
+        """
         c, s = self.loop.constants, self.poles.shape[0]
         res = self.residues.reshape(s, -1)
-        return np.column_stack([self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
-                                self.loop.params.delay_s, self.loop.delay_samples])
+        cols: list = [self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
+                self.loop.params.delay_s, self.loop.delay_samples]
+        if self.voluntary is not None:
+            hv = self.voluntary
+            res_hv = hv.residues.reshape(s, -1)
+            cols += [hv.poles.real, hv.poles.imag, res_hv.real, res_hv.imag, hv.sys.d.reshape(s, -1)]
+        return np.column_stack(cols)
 
     @property
     def n_par(self) -> int:
-        return 2 * self.n + 4 * self.m * self.n + 5
+        return 2 * self.n + 4 * self.m * self.n + 5 + (6 * self.n_hv + 2 if self.impedance else 0)
+
+    def impedance_factors(self, ca, w, par):
+        """a and b of the impedance transparency a·C + b at ω = w [rad/s], as :func:`impedance_factors`."""
+        pf, px, cm, ze = self._command_path(ca, w, par)
+        n_hv, base = self.n_hv, 2 * self.n + 4 * self.m * self.n + 5
+        lam = [SymComplex(par[base + i], par[base + n_hv + i]) for i in range(n_hv)]
+        res = [SymComplex(par[base + 2 * n_hv + j], par[base + 4 * n_hv + j]) for j in range(2 * n_hv)]
+        s = SymComplex(0.0, w)  # the voluntary motion is continuous on every loop kind
+        gf, gx = (sum((res[out * n_hv + i] / (s - lam[i]) for i in range(n_hv)),
+                      SymComplex(par[base + 6 * n_hv + out])) for out in (0, 1))
+        return impedance_factors(self.spec.arch, pf, px, gf, gx, cm, ze)
 
     def factors(self, ca, w, par):
         """G_transp/C and L/C at ω = w [rad/s] for plant data ``par``, as :meth:`HapticLoop.factors`."""
+        pf, px, cm, ze = self._command_path(ca, w, par)
+        return combine(self.spec.arch, pf, px, cm, ze)
+
+    def _command_path(self, ca, w, par):
+        """P_f, P_x (hold and delay included), C_m (or None) and Z_e at ω = w for plant data ``par``."""
         n, m, T, discrete = self.n, self.m, self.T, self.loop.is_discrete
         lam = [SymComplex(par[i], par[n + i]) for i in range(n)]
         k = 2 * n
@@ -169,13 +201,19 @@ class SymbolicLoop:
             delay = SymComplex(ca.cos(w * tau), -ca.sin(w * tau))
             pf, px = pf * delay, px * delay
         cm = force_controller(SymComplex(kp), SymComplex(ki), x, T, discrete) if self.spec.arch == "closed" else None
-        return combine(self.spec.arch, pf, px, cm, SymComplex(ze))
+        return pf, px, cm, SymComplex(ze)
 
     def function(self, ca):
         """casadi Function (ω, plant data) → [ln|G_transp/C|², Re L/C, Im L/C, Ω] at ω [rad/s]."""
         w, par = ca.SX.sym("w"), ca.SX.sym("plant", self.n_par)
         t0, l0 = self.factors(ca, w, par)
         return ca.Function("loop_factors", [w, par], [ca.log(t0.abs2()), l0.re, l0.im, self.comp_omega(ca, w)])
+
+    def impedance_function(self, ca):
+        """casadi Function (ω, plant data) → [Re a, Im a, Re b, Im b] of Z_t/Z_e = a·C + b at ω [rad/s]."""
+        w, par = ca.SX.sym("w"), ca.SX.sym("plant", self.n_par)
+        a, b = self.impedance_factors(ca, w, par)
+        return ca.Function("impedance_factors", [w, par], [a.re, a.im, b.re, b.im])
 
     def comp_omega(self, ca, w):
         """The compensator's frequency variable Ω: ω, or the Tustin warp (2/T)·tan(ωT/2)."""
@@ -253,7 +291,8 @@ class CasadiDesigner:
             self.evaluator = design_evaluator(problem, spec)
             loop = self.evaluator.loop
         else:
-            self.evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db)
+            self.evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db,
+                                       transparency=spec.transparency)
         self.sym = SymbolicLoop(loop, spec)
         self.plants = self.sym.parameters()
         self.lw_min = np.log(2 * np.pi * problem.f_min_hz)
@@ -269,6 +308,7 @@ class CasadiDesigner:
         ca, spec, sym = self.ca, self.spec, self.sym
         n = spec.sections
         loop_fn, comp_fn = sym.function(ca), compensator_function(ca, n)
+        imp_fn = sym.impedance_function(ca) if sym.impedance else None
         theta, u, vk = ca.SX.sym("theta", 1 + 2 * n), ca.SX.sym("u"), ca.SX.sym("vk", 1)
         w_extra = ca.SX.sym("w_extra", PEAK_SLOTS)
         g, lbg, ubg, rows = [], [], [], {}
@@ -302,7 +342,11 @@ class CasadiDesigner:
 
             def transparency(logw, par=par):
                 log_t0, _, _, w_c = loop_fn(ca.exp(logw), par)
-                return comp_fn(theta, w_c)[0] + log_t0
+                if imp_fn is None:
+                    return comp_fn(theta, w_c)[0] + log_t0
+                a_re, a_im, b_re, b_im = imp_fn(ca.exp(logw), par)  # ln|a·C + b|²
+                _, c_re, c_im, _ = comp_fn(theta, w_c)
+                return ca.log((SymComplex(c_re, c_im) * SymComplex(a_re, a_im) + SymComplex(b_re, b_im)).abs2())
 
             def loop_at(logw, par=par):
                 _, re0, im0, w_c = loop_fn(ca.exp(logw), par)
@@ -421,7 +465,8 @@ class CasadiDesigner:
         """Crossovers and transparency extrema of each row of θ (B, d), assessed on the design loop."""
         gain, zeros, poles = self.spec.unpack(theta)
         omega = self.evaluator.grid.flat()
-        lg = np.log(np.abs(self.evaluator.loop.responses(omega, gain, zeros, poles)[0]) ** 2)
+        lg = np.log(np.abs(self.evaluator.loop.transparency_response(self.spec.transparency, omega, gain, zeros,
+                                                                      poles)) ** 2)
         # on the discrete loop a crossover at Nyquist is pinned there (L(−1) is real)
         nyq_hz = 0.5 / self.problem.T * (1 - 1e-9) if self.nyquist_possible else np.inf
         gm_floor = self.spec.min_gm_db + self.spec.gm_guard_db

@@ -26,6 +26,7 @@ import warnings
 import numpy as np
 
 from compdesign.analysis.loops import HapticLoop
+from compdesign.errors import ProblemError
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 
 #: band points of the moving grid, loop and peak-gain grid sizes
@@ -168,6 +169,9 @@ def run(problem, spec: DesignSpec, pole_sets: int = POLE_SETS):
     """The cvxpy backend on its own: best exact design over the screened pole sets."""
     from compdesign.optimize.search import screen
 
+    if spec.transparency != "thesis":
+        raise ProblemError(f"--backend cvxpy: designs for the thesis transparency only, not --transparency "
+                           f"{spec.transparency} (use auto, casadi or scipy)")
     scr = screen(problem, spec)
     cands = from_screen(problem, spec, scr, pole_sets)
     if not cands:
