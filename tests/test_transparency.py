@@ -306,3 +306,16 @@ def test_certified_impedance_band_matches_a_dense_scan(phi, arch, rng):
         step = f[1] / f[0]
         assert scan / step <= band * (1 + 1e-9) and band <= scan * (1 + 1e-9), (comp, band, scan)
         assert band > 0 or scan == 0
+
+
+def test_problem_level_responses_match_the_loop(phi):
+    from compdesign.analysis.transparency import force_position_ratio, transparency_response
+
+    comp = phi.reference("closed")
+    f = np.array([0.3, 3.0, 30.0])
+    for definition in ("thesis", "impedance"):
+        loop = HapticLoop.from_problem(phi, "closed", "discrete")
+        expected = loop.transparency_response(definition, 2 * np.pi * f[None], *comp.arrays())[0]
+        np.testing.assert_array_equal(transparency_response(phi, "closed", "discrete", definition, f, comp), expected)
+    imp = transparency_response(phi, "closed", "discrete", "impedance", f, comp)
+    np.testing.assert_allclose(force_position_ratio(phi, "closed", "discrete", f, comp), -phi.Ze * imp, rtol=1e-14)
