@@ -76,6 +76,14 @@ def add_compensator_args(p: argparse.ArgumentParser, design: bool = False) -> No
         p.add_argument("--design", metavar="RESULT.json", help="the compensator of a design result (same --arch)")
 
 
+def add_transparency_arg(p: argparse.ArgumentParser, what: str = "reported as band_hz") -> None:
+    """``--transparency thesis|impedance``: the definition of the band (docs/transparency.md)."""
+    p.add_argument("--transparency", choices=("thesis", "impedance"), default="thesis",
+                   help=f"the transparency whose ±3 dB band is {what}: thesis = G_transp = C·G_m (eqs. 2-13, "
+                        "2-19; default), impedance = Z_t/Z_e, the impedance a force/position measurement sees "
+                        "(Z_t = -F_h/x_m under the human's voluntary motion). Both bands are always reported")
+
+
 def load_from_args(args: argparse.Namespace) -> Problem:
     from compdesign.model.problem import load_problem
 

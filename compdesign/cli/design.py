@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_problem_args, axis_name, load_from_args, max_gain_db
+from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args, \
+    max_gain_db
 from compdesign.errors import CompdesignError
 
 
@@ -17,7 +18,8 @@ def add_parser(sub) -> None:
                                    "discrete loop on a refined grid. Defaults come from the problem's [design] "
                                    "table; flags override them.",
                        epilog="example: compdesign design --axis phi --arch closed --backend auto --seed 0\n"
-                              "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible",
+                              "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible;\n"
+                              "with --transparency impedance DIR/<axis>-<arch>-impedance.json",
                        formatter_class=RAW)
     add_problem_args(p)
     p.add_argument("--backend", choices=("auto", "casadi", "scipy", "cvxpy"), default="auto",
@@ -28,8 +30,12 @@ def add_parser(sub) -> None:
     p.add_argument("--min-gm", type=float, metavar="DB", help="minimum |GM| [dB] at every phase crossover")
     p.add_argument("--min-pm", type=float, metavar="DEG", help="minimum PM [deg] at every gain crossover")
     p.add_argument("--max-gain-db", type=max_gain_db, metavar="DB|none", help="peak |C(jω)| [dB], or none")
-    p.add_argument("--loop", choices=("zoh", "discrete"), default="zoh",
-                   help="design loop: zoh = continuous × exact ZOH (default) or the exact discrete loop")
+    add_transparency_arg(p, "maximised (the objective)")
+    p.add_argument("--loop", choices=("zoh", "discrete", "continuous"), default=None,
+                   help="design loop: zoh = continuous × exact ZOH, the exact discrete loop, or the continuous loop "
+                        "(default: zoh for --transparency thesis, continuous for impedance, whose band the hold's "
+                        "half-sample lag moves; see docs/transparency.md). Every design is verified on the exact "
+                        "discrete loop")
     p.add_argument("--robust", metavar="RANGE",
                    help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
                         "or FILE:NAME): the band every scenario keeps, margins on all of them")
@@ -62,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
     problem = load_from_args(args)
     overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
-                 "seed": args.seed}
+                 "seed": args.seed, "transparency": args.transparency}
     if args.max_gain_db is not None:  # "none" lifts the limit
         overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
     axis = axis_name(args, problem)
@@ -80,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
 
         out = Path(args.out)
         stem = f"{axis}-{args.arch}" + (f"-robust-{data['robust']['range']}" if args.robust else "")
+        if args.transparency != "thesis":  # never overwrites the thesis-objective result
+            stem += f"-{args.transparency}"
         if args.overrides:  # a modified problem never overwrites the result of the unmodified one
             stem += f"-{problem.hash[:8]}"
         paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_compensator_args, add_problem_args, axis_name, compensator_from_args, \
-    load_from_args
+from compdesign.cli.common import RAW, add_compensator_args, add_problem_args, add_transparency_arg, axis_name, \
+    compensator_from_args, load_from_args
 
 
 def add_parser(sub) -> None:
@@ -18,6 +18,9 @@ def add_parser(sub) -> None:
                        formatter_class=RAW)
     add_problem_args(p)
     add_compensator_args(p, design=True)
+    add_transparency_arg(p)
+    p.add_argument("--plot", metavar="PNG",
+                   help="also draw both transparencies (thesis and impedance, compensated and uncompensated) to PNG")
     p.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the table")
     p.set_defaults(func=run)
 
@@ -29,6 +32,13 @@ def run(args: argparse.Namespace) -> int:
 
     problem = load_from_args(args)
     comp, _ = compensator_from_args(args, problem)
-    result = evaluate(problem, args.arch, comp).to_dict(axis_name(args, problem))
+    axis = axis_name(args, problem)
+    result = evaluate(problem, args.arch, comp, transparency=args.transparency).to_dict(axis)
     print(to_json(result) if args.json else format_evaluation(result))
+    if args.plot:
+        from compdesign.report.plots import plot_transparencies
+
+        path = plot_transparencies(problem, args.arch, comp, result, args.plot, axis)
+        if not args.json:
+            print(f"figure: {path}")
     return 0

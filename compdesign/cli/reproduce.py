@@ -12,6 +12,10 @@ def add_parser(sub) -> None:
                                    "a case is outside tolerance (band 10 %, PM 2°, GM 1.5 dB).")
     p.add_argument("--set", dest="overrides", metavar="TABLE.KEY=VALUE", action="append", default=[],
                    help="override a value of problems/phi.toml")
+    p.add_argument("--transparency", choices=("thesis", "impedance"), default="thesis",
+                   help="the band in the 'ours' column: thesis = G_transp (default, checked against the thesis), "
+                        "impedance = Z_t/Z_e (docs/transparency.md; not checked: the thesis published G_transp only). "
+                        "Both bands are always listed")
     p.add_argument("--json", action="store_true", help="print one strict-JSON object")
     p.add_argument("--plot", metavar="PNG", help="also draw the four transparencies (Figure 2-26 of the thesis)")
     p.set_defaults(func=run)
@@ -24,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from compdesign.studies.reproduce import reproduce
 
     problem = load_problem("phi", args.overrides)
-    rows = reproduce(problem)
+    rows = reproduce(problem, args.transparency)
     print(to_json({"axis": "phi", "cases": rows}) if args.json else format_reproduction(rows))
     if args.plot:
         from compdesign.report.plots import plot_thesis_cases

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from compdesign.cli.common import RAW, add_problem_args, axis_name, load_from_args
+from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args
 from compdesign.errors import CompdesignError
 
 if TYPE_CHECKING:
@@ -65,7 +65,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     out = args.out or f"results/sweep-{axis}-{args.arch}.parquet"
     summary = sweep_evaluate(problem, args.arch, comp, space, out, axis=axis, label=label, constraints=constraints,
                              execution=_execution(args), chunk_rows=args.chunk_size,
-                             resume=args.resume, plot=args.plot)
+                             resume=args.resume, plot=args.plot, transparency=args.transparency)
     _print(args, summary)
     return 0
 
@@ -80,7 +80,7 @@ def run_design(args: argparse.Namespace) -> int:
     out = args.out or f"results/sweep-design-{axis}-{args.arch}.parquet"
     summary = sweep_design(problem, args.arch, space, out, axis=axis, backend=args.backend, seed=args.seed,
                            execution=_execution(args), chunk_rows=args.chunk_size,
-                           resume=args.resume, plot=args.plot)
+                           resume=args.resume, plot=args.plot, transparency=args.transparency)
     _print(args, summary)
     return 0
 
@@ -143,6 +143,7 @@ def add_parser(sub) -> None:
     p.add_argument("--samples", type=int, help=f"rows drawn from --ranges (default {DEFAULT_SAMPLES})")
     p.add_argument("--seed", type=int, help="seed of the sampler (default 0)")
     p.add_argument("--sampler", choices=SAMPLERS, help="sobol: scrambled Sobol (default); lhs: Latin hypercube")
+    add_transparency_arg(p, "band_hz (both are tabulated)")
     _run_args(p, EVALUATE_CHUNK_ROWS, "results/sweep-AXIS-ARCH.parquet")
     p.set_defaults(func=run_evaluate)
 
@@ -161,5 +162,6 @@ def add_parser(sub) -> None:
                    help="a grid axis over any problem value (repeatable; the first varies slowest)")
     p.add_argument("--backend", default="auto", help="design backend (default auto; see compdesign design)")
     p.add_argument("--seed", type=int, default=0, help="seed of every design (default 0)")
+    add_transparency_arg(p, "maximised at every grid point (both are tabulated)")
     _run_args(p, DESIGN_CHUNK_ROWS, "results/sweep-design-AXIS-ARCH.parquet")
     p.set_defaults(func=run_design)

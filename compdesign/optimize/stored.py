@@ -133,6 +133,10 @@ def _read_problem(block, source: str):
     return from_dict(echo, f"{source}: problem.echo", str(block["name"]))
 
 
+#: spec keys newer than the first results: their value when a stored result has none
+SPEC_DEFAULTS = {"transparency": "thesis"}
+
+
 def _read_spec(raw, arch, problem, source: str):
     """The :class:`~compdesign.optimize.spec.DesignSpec` stored in ``spec``, checked field by field."""
     import math
@@ -145,6 +149,7 @@ def _read_spec(raw, arch, problem, source: str):
     for key in raw:
         if key not in names:
             raise CompdesignError(f"{source}: spec.{key}: unknown key (known: {', '.join(names)})")
+    raw = {**SPEC_DEFAULTS, **raw}
     for key in names:
         if key not in raw:
             raise CompdesignError(f"{source}: spec.{key}: missing")
@@ -157,6 +162,8 @@ def _read_spec(raw, arch, problem, source: str):
         bad.append(("arch", f"must be the result's arch {arch!r}, one of {', '.join(ARCHITECTURES)}"))
     bad += [(key, "must be a finite number") for key in ("min_gm_db", "min_pm_deg", "band_guard_db", "gm_guard_db",
                                                        "pm_guard_deg") if not number(raw[key])]
+    if not isinstance(raw["transparency"], str):
+        bad.append(("transparency", "must be a definition name (thesis or impedance)"))
     if raw["max_gain_db"] is not None and not number(raw["max_gain_db"]):
         bad.append(("max_gain_db", "must be a finite number [dB] or null"))
     bad += [(key, "must be an integer") for key in ("sections", "seed")

@@ -14,12 +14,53 @@ from compdesign.model.compensator import Compensator
 PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
 
 
-def responses(problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ):
-    """G_transp and L of one compensator on ``freq_hz`` (F,) [Hz]: two (F,) complex arrays."""
+def responses(problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ,
+              transparency: str = "thesis"):
+    """The transparency (``thesis`` or ``impedance``) and L of one compensator on ``freq_hz`` (F,) [Hz]:
+    two (F,) complex arrays."""
     comp = comp or Compensator(1.0)
     loop = HapticLoop.from_problem(problem, arch, kind)
-    gt, lo = loop.responses(2 * np.pi * freq_hz[None], *comp.arrays())
+    gt, lo = loop.responses(2 * np.pi * freq_hz[None], *comp.arrays(), transparency=transparency)
     return gt[0], lo[0]
+
+
+#: line styles of the two transparency definitions
+DEFINITION_STYLE = {"thesis": "-", "impedance": "--"}
+DEFINITION_LABEL = {"thesis": "thesis G_transp", "impedance": "impedance Z_t/Z_e"}
+
+
+def plot_transparencies(problem, arch: str, comp: Compensator | None, evaluation: dict, path: str | Path,
+                        axis: str) -> Path:
+    """Both transparency definitions of one compensator (and of none) on the continuous loop, magnitude and phase.
+
+    ``evaluation`` is the ``compdesign evaluate`` JSON of ``comp``: its continuous bands are marked.
+    """
+    plt = pyplot()
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    ax_m.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB")
+    bands = evaluation["loops"]["continuous"]["bands"]  # of comp (C = 1 if None)
+    curves = [(None, "0.55", "uncompensated")] + ([(comp, None, "compensated")] if comp is not None else [])
+    for name, color in (("thesis", "C0"), ("impedance", "C3")):
+        for c, shade, what in curves:
+            t, _ = responses(problem, arch, c, "continuous", transparency=name)
+            label = f"{DEFINITION_LABEL[name]}, {what}"
+            if c is comp:  # the evaluated compensator: its band
+                label += f" (band {bands[name]['band_hz']:.2f} Hz)"
+            ax_m.semilogx(PLOT_HZ, 20 * np.log10(np.abs(t)), color=shade or color, ls=DEFINITION_STYLE[name],
+                          label=label)
+            ax_p.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(t))), color=shade or color,
+                          ls=DEFINITION_STYLE[name])
+        ax_m.axvline(bands[name]["band_hz"], color=color, ls=":", lw=1)
+    what = "no compensator" if comp is None else f"C(s) = {comp.zpk_string()}"
+    ax_m.set_title(f"Two transparencies, continuous loop: {axis} · {arch} · {what}", fontsize=9)
+    ax_m.set_ylabel("magnitude [dB]")
+    ax_m.set_ylim(-20, 15)
+    ax_m.legend(fontsize=8, loc="lower left")
+    ax_p.set_ylabel("phase [deg]")
+    ax_p.set_xlabel("frequency [Hz]")
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    return save_figure(fig, path)
 
 
 def plot_thesis_cases(problem, rows: list[dict], path: str | Path) -> Path:
@@ -53,8 +94,11 @@ def plot_design(result, path: str | Path) -> Path:
     plt = pyplot()
     problem, arch, comp = result.problem, result.spec.arch, result.compensator
     ver = result.verification
-    gt_c, lo_c = responses(problem, arch, comp)
-    gt_u, lo_u = responses(problem, arch, None)
+    chosen = result.spec.transparency
+    other = "impedance" if chosen == "thesis" else "thesis"
+    gt_c, lo_c = responses(problem, arch, comp, transparency=chosen)
+    gt_u, lo_u = responses(problem, arch, None, transparency=chosen)
+    gt_o, _ = responses(problem, arch, comp, transparency=other)
     fig = plt.figure(figsize=(12, 8))
     ax_t = fig.add_subplot(2, 2, 1)
     ax_lm = fig.add_subplot(2, 2, 2)
@@ -64,14 +108,18 @@ def plot_design(result, path: str | Path) -> Path:
     ax_t.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB")
     ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
     ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
+    other_band = ver.get("bands_hz", {}).get(other)
+    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_o)), color="C3", ls="--", lw=1,
+                  label=f"compensated, {DEFINITION_LABEL[other]}" + (f" (band {other_band:.2f} Hz)"
+                                                                     if other_band is not None else ""))
     ax_t.axvspan(problem.f_min_hz, band, color="C0", alpha=0.08)
     ax_t.axvline(band, color="C0", ls="--", lw=1)
     ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points",
                   color="C0")
     ax_t.set_ylim(-20, 10)
-    ax_t.set_ylabel("|G_transp| [dB]")
+    ax_t.set_ylabel(f"|{DEFINITION_LABEL[chosen].split()[-1]}| [dB]")
     ax_t.set_xlabel("frequency [Hz]")
-    ax_t.set_title("Transparency (exact discrete loop)")
+    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[chosen]} (exact discrete loop)")
     ax_t.legend(fontsize=8, loc="lower left")
 
     for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):

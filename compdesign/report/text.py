@@ -12,18 +12,30 @@ if TYPE_CHECKING:
 
 
 def loops_table(loops: dict[str, dict]) -> str:
-    """One line per loop: band, DC, GM, PM and stability (``loops`` as in the JSON)."""
-    lines = [f"  {'loop':11s} {'band Hz':>9s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} {'PM deg':>8s} "
-             f"{'@ Hz':>7s}  stable"]
+    """One line per loop: both transparency bands, DC, GM, PM and stability (``loops`` as in the JSON).
+
+    The band of the row's chosen definition (``definition``, the objective) is marked with ``<``.
+    """
+    lines = [f"  {'loop':11s} {'thesis Hz':>10s} {'imped. Hz':>10s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} "
+             f"{'PM deg':>8s} {'@ Hz':>7s}  stable"]
+    chosen = "thesis"
     for kind, m in loops.items():
-        band = fmt(m["band_hz"], ".3f") + ("*" if m.get("capped") else " ")
+        chosen = m.get("definition", "thesis")
+        bands = m.get("bands") or {chosen: {"band_hz": m["band_hz"], "capped": m.get("capped")}}
+        cells = []
+        for name in ("thesis", "impedance"):
+            b = bands.get(name)
+            cell = "-" if b is None else fmt(b["band_hz"], ".3f") + ("*" if b.get("capped") else "")
+            cells.append(cell + ("<" if name == chosen and len(bands) > 1 else " "))
         lines.append(
-            f"  {kind:11s} {band:>9s} {fmt(m['dc_db'], '+.2f'):>7s} {fmt(m['gm_db']):>8s} "
+            f"  {kind:11s} {cells[0]:>10s} {cells[1]:>10s} {fmt(m['dc_db'], '+.2f'):>7s} {fmt(m['gm_db']):>8s} "
             f"{fmt(m['gm_hz'] if m['gm_hz'] is not None else float('nan'), '.2f'):>8s} "
             f"{fmt(m['pm_deg']):>8s} {fmt(m['pm_hz'] if m['pm_hz'] is not None else float('nan'), '.2f'):>7s}  "
             f"{'yes' if m['stable'] else 'NO (margins meaningless)'}"
         )
-    if any(m.get("capped") for m in loops.values()):
+    lines.append(f"  bands ±3 dB: thesis = G_transp (eqs. 2-13, 2-19), impedance = Z_t/Z_e under voluntary motion "
+                 f"(docs/transparency.md); < the one reported as band_hz ({chosen})")
+    if any(b.get("capped") for m in loops.values() for b in (m.get("bands") or {"": m}).values()):
         lines.append("  * band capped at the Nyquist frequency")
     return "\n".join(lines)
 
@@ -69,6 +81,13 @@ def format_evaluation(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _other_band(ver: dict) -> str:
+    """``; impedance 1.234 Hz``: the other definition's band of a verification, if it has one."""
+    chosen = ver.get("transparency", "thesis")
+    other = {k: v for k, v in (ver.get("bands_hz") or {}).items() if k != chosen}
+    return "".join(f"; {k} {v:.3f} Hz" for k, v in other.items())
+
+
 def format_design(result: dict, paths: list[str] = ()) -> str:
     """The readable summary of ``compdesign design`` (from the result JSON)."""
     from compdesign.model.compensator import Compensator
@@ -81,7 +100,8 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
         f"axis {result['axis']} · arch {result['arch']} · backend {result['solver']['backend']} · "
         f"random seed {result['solver']['seed']}",
         f"  constraints: GM ≥ {cons['min_gm_db']:g} dB, PM ≥ {cons['min_pm_deg']:g}°, peak |C| ≤ {peak}, "
-        f"stable; design loop {des['loop']} (corridor ±{des['corridor_db']:g} dB)",
+        f"stable; design loop {des['loop']} (corridor ±{des['corridor_db']:g} dB); objective: the "
+        f"{des.get('transparency', 'thesis')} transparency's band",
         "",
         f"  C(s) = {c.zpk_string()}",
         *[f"    {s}" for s in c.describe_sections()],
@@ -91,7 +111,8 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
         "",
         "  active: " + ("; ".join(result["active_constraints"]) or "none"),
         f"  verification (exact discrete loop, T = {ver['sample_period_s'] * 1e3:g} ms, {ver['grid_points']} "
-        f"points): {'PASS' if ver['passed'] else 'FAIL'} — band {ver['band_hz']:.3f} Hz, GM {fmt(ver['gm_db'])} dB,"
+        f"points): {'PASS' if ver['passed'] else 'FAIL'} — band {ver['band_hz']:.3f} Hz "
+        f"({ver.get('transparency', 'thesis')}{_other_band(ver)}), GM {fmt(ver['gm_db'])} dB,"
         f" PM {fmt(ver['pm_deg'])}°, {'stable' if ver['stable'] else 'UNSTABLE'}"
         + ("" if ver["passed"] else " — failed: " + ", ".join(k for k, v in ver["checks"].items() if not v)),
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
@@ -112,7 +133,8 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
     ref = result.get("reference")
     if ref:
         rc = Compensator(**ref["compensator"])
-        lines.append(f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz, "
+        lines.append(f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz"
+                     f"{_other_band(ref)}, "
                      f"GM {fmt(ref['gm_db'])} dB, PM {fmt(ref['pm_deg'])}°, peak {ref['peak_gain_db']:.2f} dB, "
                      + ("meets the constraints" if ref["passed"] else
                         "fails: " + ", ".join(k for k, v in ref["checks"].items() if not v)))
@@ -133,13 +155,16 @@ def format_sweep_summary(summary: dict) -> str:
            "grid " + " × ".join(f"{p['key']} {p['low']:g}..{p['high']:g} ({n})"
                                 for p, n in zip(s["parameters"], s["points"])))
     lines = [f"{summary['command']} · axis {d['axis']} · arch {d['arch']} · {summary['rows']} rows ({how})"]
-    names = {"band_hz": "band Hz", "gm_abs_db": "|GM| dB", "pm_deg": "PM deg"}
+    names = {"band_hz": "band Hz", "band_thesis_hz": "thesis Hz", "band_impedance_hz": "imped. Hz",
+             "gm_abs_db": "|GM| dB", "pm_deg": "PM deg"}
     if summary["command"] == "sweep evaluate":
         from compdesign.model.compensator import Compensator
 
         comp, source = d["compensator"], summary["compensator_source"]
         lines.append("  compensator: " + (source if comp is None else f"{Compensator(**comp).zpk_string()} ({source})"))
-    lines += [_stat_line(names[k], v) for k, v in summary["metrics"].items()]
+    lines.append(f"  band Hz is the {d.get('transparency', 'thesis')} transparency's; thesis Hz and imped. Hz: both "
+                 f"definitions (docs/transparency.md)")
+    lines += [_stat_line(names.get(k, k), v) for k, v in summary["metrics"].items()]
     frac = summary["fraction"]
     if "meets_constraints" in frac:
         c = d["constraints"]
@@ -183,18 +208,25 @@ def format_reproduction(rows: list[dict]) -> str:
     """``compdesign reproduce``: the thesis's cases beside ours."""
     from compdesign.studies.reproduce import BAND_REL_TOL, GM_TOL_DB, PM_TOL_DEG
 
+    definition = rows[0].get("definition", "thesis") if rows else "thesis"
     head = (f"{'case':4s} {'architecture':34s} {'band Hz (cont.)':>24s} {'PM deg (cont.)':>22s} "
-            f"{'GM dB (discrete)':>22s}  ok")
+            f"{'GM dB (discrete)':>22s}  ok   {'both bands, cont.':>18s}")
     sub = f"{'':4s} {'':34s} {'thesis':>7s} {'ours':>7s} {'dev':>8s} {'thesis':>6s} {'ours':>7s} {'dev':>7s} " \
-          f"{'thesis':>6s} {'ours':>7s} {'dev':>7s}"
+          f"{'thesis':>6s} {'ours':>7s} {'dev':>7s}      {'thesis':>8s} {'imped.':>8s}"
     lines = ["Simulation results of the thesis (chapter II, Tables 2-2, 2-3) vs compdesign, phi axis", "", head, sub]
     for r in rows:
         s, o, d = r["thesis"], r["ours"], r["deviation"]
+        both = o.get("bands", {})
         lines.append(
             f"{r['case']:4s} {r['description']:34s} {s['band_hz']:7.2f} {o['band_hz']:7.3f} {d['band_rel']:+7.1%} "
             f"{s['pm_deg']:6.1f} {o['pm_deg']:7.2f} {d['pm_deg']:+7.2f} "
-            f"{s['gm_db']:6.1f} {o['gm_db']:7.2f} {d['gm_db']:+7.2f}  {'yes' if r['pass'] else 'NO'}"
+            f"{s['gm_db']:6.1f} {o['gm_db']:7.2f} {d['gm_db']:+7.2f}  {'yes' if r['pass'] else 'NO ':3s}  "
+            f"{fmt(both.get('thesis', {}).get('continuous'), '.3f'):>8s} "
+            f"{fmt(both.get('impedance', {}).get('continuous'), '.3f'):>8s}"
         )
     lines += ["", f"tolerances: band ±{BAND_REL_TOL:.0%}, PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB; "
               f"band and PM on the continuous loop, GM on the exact discrete loop"]
+    if definition != "thesis":
+        lines.append(f"'ours' band: the {definition} transparency. The thesis published bands of G_transp only, so the "
+                     f"band is not checked (ok: PM and GM).")
     return "\n".join(lines)

@@ -37,16 +37,21 @@ THESIS_CASES = (
 )
 
 
-def reproduce(problem) -> list[dict]:
-    """Our figures for each case of the thesis, with deviations and pass flags."""
+def reproduce(problem, transparency: str = "thesis") -> list[dict]:
+    """Our figures for each case of the thesis, with deviations and pass flags.
+
+    ``ours.band_hz`` follows ``transparency``; ``ours.bands`` holds both definitions
+    on both loops. The thesis's bands are G_transp's, so the band is checked only for
+    ``transparency="thesis"`` (``checks.band`` is ``None`` otherwise).
+    """
     rows = []
     for case in THESIS_CASES:
         comp = problem.reference(case.arch) if case.compensated else None
-        ev = evaluate(problem, case.arch, comp, loops=("continuous", "discrete"))
+        ev = evaluate(problem, case.arch, comp, loops=("continuous", "discrete"), transparency=transparency)
         cont, disc = ev.loops["continuous"].row(0), ev.loops["discrete"].row(0)
         band, pm, gm = cont["band_hz"], cont["pm_deg"], disc["gm_db"]
         checks = {
-            "band": abs(band - case.band_hz) <= BAND_REL_TOL * case.band_hz,
+            "band": abs(band - case.band_hz) <= BAND_REL_TOL * case.band_hz if transparency == "thesis" else None,
             "pm": pm is not None and abs(pm - case.pm_deg) <= PM_TOL_DEG,
             "gm": gm is not None and abs(gm - case.gm_db) <= GM_TOL_DB,
         }
@@ -56,12 +61,15 @@ def reproduce(problem) -> list[dict]:
             "arch": case.arch,
             "compensator": comp.to_dict() if comp else None,
             "thesis": {"band_hz": case.band_hz, "pm_deg": case.pm_deg, "gm_db": case.gm_db},
+            "definition": transparency,
             "ours": {"band_hz": band, "pm_deg": pm, "gm_db": gm,
-                     "discrete_band_hz": disc["band_hz"], "discrete_pm_deg": disc["pm_deg"]},
+                     "discrete_band_hz": disc["band_hz"], "discrete_pm_deg": disc["pm_deg"],
+                     "bands": {name: {"continuous": cont["bands"][name]["band_hz"],
+                                      "discrete": disc["bands"][name]["band_hz"]} for name in cont["bands"]}},
             "deviation": {"band_rel": (band - case.band_hz) / case.band_hz,
                           "pm_deg": None if pm is None else pm - case.pm_deg,
                           "gm_db": None if gm is None else gm - case.gm_db},
-            "pass": all(checks.values()),
+            "pass": all(v for v in checks.values() if v is not None),
             "checks": checks,
             "verified": ev.verified,
         })

@@ -97,6 +97,7 @@ class EvaluateTask:
     min_gm_db, min_pm_deg : the constraints [dB], [deg]
     start : index of the chunk's first row in the sample table
     values : dotted key → (rows,) swept values [the key's unit]
+    transparency : the definition of ``band_hz`` (``thesis`` or ``impedance``)
     """
 
     problem: ProblemData
@@ -106,6 +107,7 @@ class EvaluateTask:
     min_pm_deg: float
     start: int
     values: dict
+    transparency: str = "thesis"
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,7 @@ class DesignTask:
     seed: int
     start: int
     values: dict
+    transparency: str = "thesis"
 
 
 def _rows(values: dict) -> int:
@@ -128,8 +131,9 @@ def _rows(values: dict) -> int:
 def evaluate_chunk(task: EvaluateTask) -> dict:
     """Figures of one compensator on every row of a chunk: column → (rows,) array.
 
-    Columns: ``sample``, the swept values, ``band_hz`` [Hz], ``capped``,
-    ``dc_db`` [dB], ``gm_db`` (signed, inf if no phase crossover) [dB], ``gm_hz``
+    Columns: ``sample``, the swept values, ``band_hz`` [Hz] (of the task's
+    transparency definition), ``band_thesis_hz`` and ``band_impedance_hz`` [Hz] (both
+    definitions), ``capped``, ``dc_db`` [dB], ``gm_db`` (signed, inf if no phase crossover) [dB], ``gm_hz``
     [Hz], ``pm_deg`` (inf if no gain crossover) [deg], ``pm_hz`` [Hz], ``stable``,
     ``spectral_radius``, ``gm_ok``, ``pm_ok``, ``meets_constraints``.
     """
@@ -140,11 +144,13 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
 
     problem = task.problem.load()
     n = _rows(task.values)
-    m = Evaluator.for_values(problem, task.arch, "discrete", task.values).population(task.compensator)
+    m = Evaluator.for_values(problem, task.arch, "discrete", task.values,
+                             transparency=task.transparency).population(task.compensator, both=True)
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - VERIFY_TOL
     pm_ok = m.pm_deg >= task.min_pm_deg - VERIFY_TOL
     return {"sample": np.arange(task.start, task.start + n), **task.values,
-            "band_hz": m.band_hz, "capped": m.capped, "dc_db": m.dc_db, "gm_db": m.gm_db, "gm_hz": m.gm_hz,
+            "band_hz": m.band_hz, **{f"band_{name}_hz": b.band_hz for name, b in m.bands.items()},
+            "capped": m.capped, "dc_db": m.dc_db, "gm_db": m.gm_db, "gm_hz": m.gm_hz,
             "pm_deg": m.pm_deg, "pm_hz": m.pm_hz, "stable": m.stable, "spectral_radius": m.abscissa,
             "gm_ok": gm_ok, "pm_ok": pm_ok, "meets_constraints": m.stable & gm_ok & pm_ok}
 
@@ -159,7 +165,7 @@ def design_chunk(task: DesignTask) -> dict:
 
     Columns: ``sample``, the swept values, ``gain``, ``z1``…``zn``, ``p1``…``pn``
     [rad/s], then the verified figures on the exact discrete loop: ``band_hz``
-    [Hz], ``gm_db`` [dB], ``pm_deg`` [deg] (inf if no crossover),
+    [Hz] (the objective's definition), ``band_thesis_hz`` and ``band_impedance_hz``, ``gm_db`` [dB], ``pm_deg`` [deg] (inf if no crossover),
     ``peak_gain_db`` [dB], ``stable``, ``verified``, ``status``.
     """
     import numpy as np
@@ -170,11 +176,12 @@ def design_chunk(task: DesignTask) -> dict:
     out = []
     for row in range(_rows(task.values)):
         result = design(problem.with_overrides(assignments(task.values, row)), task.arch, backend=task.backend,
-                        axis=task.axis, seed=task.seed)
+                        axis=task.axis, seed=task.seed, transparency=task.transparency)
         c, ver = result.compensator, result.verification
         out.append({"gain": c.gain, **{f"z{i + 1}": z for i, z in enumerate(c.zeros)},
                     **{f"p{i + 1}": p for i, p in enumerate(c.poles)},
-                    "band_hz": ver["band_hz"], "gm_db": _inf(ver["gm_db"]), "pm_deg": _inf(ver["pm_deg"]),
+                    "band_hz": ver["band_hz"], **{f"band_{k}_hz": v for k, v in ver["bands_hz"].items()},
+                    "gm_db": _inf(ver["gm_db"]), "pm_deg": _inf(ver["pm_deg"]),
                     "peak_gain_db": ver["peak_gain_db"], "stable": ver["stable"], "verified": result.verified,
                     "status": result.status})
     columns = {k: np.array([r[k] for r in out]) for k in out[0]}
@@ -295,8 +302,10 @@ def evaluate_summary(columns: dict, space: SampleSpace) -> dict:
     """Figures of a ``sweep evaluate`` table: percentiles, fractions, worst samples."""
     import numpy as np
 
-    metrics = {"band_hz": columns["band_hz"], "gm_abs_db": np.abs(columns["gm_db"]), "pm_deg": columns["pm_deg"]}
-    shown = ("band_hz", "gm_db", "pm_deg", "stable", "meets_constraints")
+    bands = {k: columns[k] for k in ("band_thesis_hz", "band_impedance_hz") if k in columns}
+    metrics = {"band_hz": columns["band_hz"], **bands, "gm_abs_db": np.abs(columns["gm_db"]),
+               "pm_deg": columns["pm_deg"]}
+    shown = ("band_hz", *bands, "gm_db", "pm_deg", "stable", "meets_constraints")
     return {
         "metrics": {name: percentiles(v) for name, v in metrics.items()},
         "fraction": {k: float(np.mean(columns[k])) for k in ("stable", "gm_ok", "pm_ok", "meets_constraints")},
@@ -310,8 +319,9 @@ def design_summary(columns: dict, space: SampleSpace) -> dict:
 
     band = columns["band_hz"]
     shown = tuple(k for k in columns if k not in ("sample", *space.keys))
+    bands = {k: percentiles(columns[k]) for k in ("band_thesis_hz", "band_impedance_hz") if k in columns}
     return {
-        "metrics": {"band_hz": percentiles(band)},
+        "metrics": {"band_hz": percentiles(band), **bands},
         "fraction": {"verified": float(np.mean(columns["verified"]))},
         "worst": {"band_hz": _sample(columns, space.keys, int(np.argmin(band)), shown)},
         "best": {"band_hz": _sample(columns, space.keys, int(np.argmax(band)), shown)},
@@ -350,10 +360,18 @@ def _base_definition(kind: str, problem, arch: str, axis: str, space: SampleSpac
             "sampling": space.to_dict()}
 
 
+def _check_definition(transparency: str) -> None:
+    from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
+
+    if transparency not in TRANSPARENCY_DEFINITIONS:
+        raise CompdesignError(f"--transparency {transparency}: unknown definition "
+                              f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+
+
 def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: SampleSpace, out: str | Path, *,
                    axis: str | None = None, label: str = "", constraints: dict | None = None,
                    execution: Execution = Execution(), chunk_rows: int = EVALUATE_CHUNK_ROWS, resume: bool = False,
-                   plot: bool = True) -> dict:
+                   plot: bool = True, transparency: str = "thesis") -> dict:
     """Evaluate one compensator on every row of ``space``; write table, summary and figures.
 
     Parameters
@@ -368,6 +386,7 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
     constraints : ``min_gm_db`` [dB] and ``min_pm_deg`` [deg] (default: the problem's ``[design]``)
     execution, chunk_rows, resume : where chunks run, their size, and whether to reuse finished ones
     plot : write the figures
+    transparency : the definition of ``band_hz`` (``thesis`` or ``impedance``); both bands are tabulated
 
     Returns
     -------
@@ -380,13 +399,15 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
     axis = axis or problem.name
     cons = constraints or {"min_gm_db": problem.design.min_gm_db, "min_pm_deg": problem.design.min_pm_deg}
     min_gm_db, min_pm_deg = float(cons["min_gm_db"]), float(cons["min_pm_deg"])
+    _check_definition(transparency)
     definition = {**_base_definition("evaluate", problem, arch, axis, space), "loop": "discrete",
+                  "transparency": transparency,
                   "compensator": compensator.to_dict() if compensator else None,
                   "constraints": {"min_gm_db": min_gm_db, "min_pm_deg": min_pm_deg, "stable": True}}
     data, comp = ProblemData.of(problem), compensator or Compensator(1.0)
 
     def make_task(start, values):
-        return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values)
+        return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values, transparency)
 
     run = _execute(definition, space, make_task, evaluate_chunk, paths, execution, resume, chunk_rows,
                    f"sweep {axis}/{arch}", started)
@@ -405,12 +426,14 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
 
 def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axis: str | None = None,
                  backend: str = "auto", seed: int = 0, execution: Execution = Execution(),
-                 chunk_rows: int = DESIGN_CHUNK_ROWS, resume: bool = False, plot: bool = True) -> dict:
+                 chunk_rows: int = DESIGN_CHUNK_ROWS, resume: bool = False, plot: bool = True,
+                 transparency: str = "thesis") -> dict:
     """One design per row of ``space`` (a grid); write table, summary and the band map.
 
     Every grid point's problem is built and validated before anything runs, so
     bad values write nothing. Design settings come from the problem's ``[design]``
-    table (``--set design.KEY=…``); ``backend`` and ``seed`` as in :func:`compdesign.optimize.design`.
+    table (``--set design.KEY=…``); ``backend``, ``seed`` and ``transparency`` (the objective) as in
+    :func:`compdesign.optimize.design`.
     """
     from compdesign.optimize import BACKENDS
 
@@ -422,11 +445,13 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
     table = space.table()
     for row in range(space.rows):
         problem.with_overrides(assignments(table, row))
-    definition = {**_base_definition("design", problem, arch, axis, space), "backend": backend, "seed": seed}
+    _check_definition(transparency)
+    definition = {**_base_definition("design", problem, arch, axis, space), "backend": backend, "seed": seed,
+                  "transparency": transparency}
     data = ProblemData.of(problem)
 
     def make_task(start, values):
-        return DesignTask(data, arch, axis, backend, seed, start, values)
+        return DesignTask(data, arch, axis, backend, seed, start, values, transparency)
 
     run = _execute(definition, space, make_task, design_chunk, paths, execution, resume, chunk_rows,
                    f"design {axis}/{arch}", started)
