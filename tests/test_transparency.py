@@ -11,6 +11,8 @@ simulation is then run from its fixed point. The ratio of the single-bin DFTs of
 the sampled F_h and x_m over that period is what a spectral estimate converges to.
 """
 
+import json
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -319,3 +321,63 @@ def test_problem_level_responses_match_the_loop(phi):
         np.testing.assert_array_equal(transparency_response(phi, "closed", "discrete", definition, f, comp), expected)
     imp = transparency_response(phi, "closed", "discrete", "impedance", f, comp)
     np.testing.assert_allclose(force_position_ratio(phi, "closed", "discrete", f, comp), -phi.Ze * imp, rtol=1e-14)
+
+
+# --------------------------------------------------------------------------- interfaces
+def test_evaluate_impedance_json_keeps_the_keys_and_names_the_definition(tmp_path):
+    from helpers import run
+
+    thesis = json.loads(run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference",
+                            "--json", cwd=tmp_path).stdout)
+    out = run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--transparency",
+              "impedance", "--json", "--plot", str(tmp_path / "t.png"), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert set(thesis) == set(data) and set(thesis["transparency"]) == set(data["transparency"])
+    assert set(thesis["loops"]["discrete"]) == set(data["loops"]["discrete"])
+    assert data["transparency"]["definition"] == "impedance" and thesis["transparency"]["definition"] == "thesis"
+    for kind, m in data["loops"].items():
+        assert m["band_hz"] == m["bands"]["impedance"]["band_hz"]
+        assert thesis["loops"][kind]["band_hz"] == m["bands"]["thesis"]["band_hz"]
+    assert data["transparency"]["band_hz"] == pytest.approx(1.19238, abs=1e-4)
+    assert data["loops"]["continuous"]["band_hz"] == pytest.approx(IMPEDANCE_BANDS_HZ[("closed", "reference")],
+                                                                   abs=1e-5)
+    assert (tmp_path / "t.png").stat().st_size > 0
+    text = run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--transparency",
+               "impedance", cwd=tmp_path).stdout
+    assert "thesis Hz" in text and "imped. Hz" in text and "1.191<" in text
+
+
+def test_symbolic_impedance_factors_match_the_numeric_ones():
+    casadi = pytest.importorskip("casadi")
+    from compdesign.optimize.backends.casadi import SymbolicLoop
+    from compdesign.optimize.spec import DesignSpec
+
+    for axis in ("phi", "y"):
+        problem = load_problem(axis)
+        for arch in ("open", "closed"):
+            for kind in ("continuous", "zoh", "discrete"):
+                spec = DesignSpec.from_problem(problem, arch, loop=kind, transparency="impedance")
+                loop = HapticLoop.from_problem(problem, arch, kind)
+                sym = SymbolicLoop(loop, spec)
+                fn, par = sym.impedance_function(casadi), sym.parameters()[0]
+                omega = 2 * np.pi * np.array([0.1, 3.0, 40.0, 300.0])
+                a, _, b = loop.transparency_factors("impedance", omega[None])
+                values = np.array([[float(v) for v in fn(w, par)] for w in omega])
+                np.testing.assert_allclose(values[:, 0] + 1j * values[:, 1], a[0], rtol=1e-10)
+                np.testing.assert_allclose(values[:, 2] + 1j * values[:, 3], b[0], rtol=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch,target_hz", [("closed", 6.3), ("open", 2.4)])
+def test_impedance_design_reaches_the_target_and_is_verified(phi, arch, target_hz):
+    from compdesign.optimize import design
+
+    result = design(phi, arch, transparency="impedance")
+    assert result.verified and result.status == "optimal"
+    assert result.spec.loop == "continuous"
+    cont = result.evaluation.loops["continuous"]
+    assert cont.transparency == "impedance"
+    assert cont.band_hz[0] >= target_hz
+    assert result.band_hz >= target_hz  # the exact discrete loop, verification grid
+    assert result.verification["bands_hz"]["thesis"] < 1.0  # the objectives pull apart
