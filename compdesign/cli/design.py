@@ -33,9 +33,9 @@ def add_parser(sub) -> None:
     add_transparency_arg(p, "maximised (the objective)")
     p.add_argument("--loop", choices=("zoh", "discrete", "continuous"), default=None,
                    help="design loop: zoh = continuous × exact ZOH, the exact discrete loop, or the continuous loop "
-                        "(default: zoh for --transparency thesis, continuous for impedance, whose band the hold's "
-                        "half-sample lag moves; see docs/transparency.md). Every design is verified on the exact "
-                        "discrete loop")
+                        "(default: zoh for --transparency thesis and for --robust, continuous for impedance, whose "
+                        "band the hold's half-sample lag moves; see docs/transparency.md). Every design is verified "
+                        "on the exact discrete loop")
     p.add_argument("--robust", metavar="RANGE",
                    help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
                         "or FILE:NAME): the band every scenario keeps, margins on all of them")

@@ -47,6 +47,10 @@ def design(problem, arch: str, backend: str = "auto", axis: str | None = None, s
     """
     if backend not in BACKENDS:
         raise ProblemError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
+    if robust is not None and overrides.get("loop") is None:
+        # the scenarios' margins are met on the design loop with no discrete polish after it: the zoh loop,
+        # whose margins are the discrete loop's to the guards (the continuous loop's are up to ~1 dB higher)
+        overrides = {**overrides, "loop": "zoh"}
     spec = spec or DesignSpec.from_problem(problem, arch, **overrides)
     t0 = time.perf_counter()
     if robust is None:
