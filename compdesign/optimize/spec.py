@@ -29,7 +29,7 @@ from compdesign.model.compensator import Compensator, peak_gain
 DESIGN_LOOPS = ("zoh", "discrete", "continuous")
 #: the default design loop of each transparency definition. The impedance transparency
 #: a·C + b cancels the manipulator's mass term b with C, so the hold's half-sample lag
-#: moves it by up to ~0.3 dB near the band edge (docs/transparency.md): it is designed
+#: moves it by up to ~0.1 dB near the band edge (docs/transparency.md): it is designed
 #: on the continuous loop whose band it reports, and verified on the exact discrete loop (robust
 #: designs, which have no discrete polish, use the zoh loop: :func:`compdesign.optimize.design`).
 DEFAULT_DESIGN_LOOP = {"thesis": "zoh", "impedance": "continuous"}
