@@ -27,9 +27,22 @@ from compdesign.analysis.loops import HapticLoop
 
 def _values(problem) -> dict:
     h, m, a = problem.human, problem.manipulator, problem.actuator
-    return {"Ma": h.Ma, "ba": h.ba, "ka": h.ka, "bf": h.bf, "kf": h.kf, "Mm": m.Mm, "bm": m.bm,
-            "bandwidth_hz": a.bandwidth_hz, "delay_s": a.delay_s, "force_gain": a.force_gain,
-            "Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki, "T": problem.T}
+    return {
+        "Ma": h.Ma,
+        "ba": h.ba,
+        "ka": h.ka,
+        "bf": h.bf,
+        "kf": h.kf,
+        "Mm": m.Mm,
+        "bm": m.bm,
+        "bandwidth_hz": a.bandwidth_hz,
+        "delay_s": a.delay_s,
+        "force_gain": a.force_gain,
+        "Ze": problem.Ze,
+        "Kp": problem.Kp,
+        "Ki": problem.Ki,
+        "T": problem.T,
+    }
 
 
 def _plant(p: dict, omega: float):
@@ -108,13 +121,13 @@ def sampled_data_ratio(p: dict, arch: str, comp: Compensator, f_hz: float) -> tu
             out = bp[0] / ap[0] * e + X[n_p + n_s]
             X[n_p + n_s] = bp[1] / ap[0] * e - ap[1] / ap[0] * out
             u = out
-        hist = np.concatenate([u[None], X[n_p + n_s + n_i:]])  # hist[j] = u[n − j]
+        hist = np.concatenate([u[None], X[n_p + n_s + n_i :]])  # hist[j] = u[n − j]
         xp = X[:n_p]
         if first is not None:  # u[n−k−1] until the fractional delay has passed, then u[n−k]
             xp = first[0] @ xp + first[1] @ hist[k + 1][None]
         xp = last[0] @ xp + last[1] @ hist[k][None]
         X[:n_p] = xp
-        X[n_p + n_s + n_i:] = hist[: k + 1]
+        X[n_p + n_s + n_i :] = hist[: k + 1]
         return X, (y_f, y_x)
 
     monodromy = np.eye(dim)
@@ -141,16 +154,19 @@ def continuous_ratio(p: dict, arch: str, comp: Compensator, f_hz: float) -> tupl
     omega = 2 * np.pi * f_hz
     a, b, f_h, pos, osc = _plant(p, omega)
     num, den = np.poly([-z for z in comp.zeros]) * comp.gain, np.poly([-q for q in comp.poles])
-    ac, bc, cc, dc = scipy.signal.tf2ss(num, den) if comp.zeros else (np.zeros((0, 0)), np.zeros((0, 1)),
-                                                                         np.zeros((1, 0)), np.array([[comp.gain]]))
+    ac, bc, cc, dc = (
+        scipy.signal.tf2ss(num, den)
+        if comp.zeros
+        else (np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[comp.gain]]))
+    )
     n_p, n_c = a.shape[0], ac.shape[0]
     n_i = 1 if arch == "closed" else 0
     dim = n_p + n_c + n_i
     acl = np.zeros((dim, dim))
     acl[:n_p, :n_p] = a
     # v = C(Z_e·x_m): xc' = ac xc + bc Ze x_m, v = cc xc + dc Ze x_m; F_d = −v
-    acl[n_p:n_p + n_c, :n_p] = bc @ (p["Ze"] * pos[None])
-    acl[n_p:n_p + n_c, n_p:n_p + n_c] = ac
+    acl[n_p : n_p + n_c, :n_p] = bc @ (p["Ze"] * pos[None])
+    acl[n_p : n_p + n_c, n_p : n_p + n_c] = ac
     v_row = np.concatenate([dc[0, 0] * p["Ze"] * pos, cc[0], np.zeros(n_i)])
     if arch == "open":
         u_row = -v_row
@@ -179,14 +195,20 @@ def continuous_ratio(p: dict, arch: str, comp: Compensator, f_hz: float) -> tupl
 def _model(problem, arch, kind, comp, f_hz):
     loop = HapticLoop.from_problem(problem, arch, kind)
     omega = 2 * np.pi * np.array([[f_hz]])
-    return complex(loop.transparency_response("impedance", omega, *comp.arrays())[0, 0]), \
-        complex(loop.force_position_ratio(omega, *comp.arrays())[0, 0])
+    return complex(loop.transparency_response("impedance", omega, *comp.arrays())[0, 0]), complex(
+        loop.force_position_ratio(omega, *comp.arrays())[0, 0]
+    )
 
 
-CASES = [("phi", [], "open", None), ("phi", [], "closed", "reference"), ("phi", [], "open", "reference"),
-         ("y", [], "closed", "reference"), ("y", [], "open", None),
-         ("y", ["actuator.delay_s=0.0064"], "closed", "reference"),  # a fractional-sample delay
-         ("z", [], "open", "reference")]
+CASES = [
+    ("phi", [], "open", None),
+    ("phi", [], "closed", "reference"),
+    ("phi", [], "open", "reference"),
+    ("y", [], "closed", "reference"),
+    ("y", [], "open", None),
+    ("y", ["actuator.delay_s=0.0064"], "closed", "reference"),  # a fractional-sample delay
+    ("z", [], "open", "reference"),
+]
 FREQS_HZ = (0.5, 2.0, 10.0, 50.0, 250.0)  # whole samples per period at 1 kHz
 
 
@@ -201,8 +223,10 @@ def test_sampled_data_impedance_equals_time_domain_simulation(axis, overrides, a
         assert abs(-y_f / y_x / problem.Ze / transparency - 1) < 1e-6
 
 
-@pytest.mark.parametrize("axis,arch,which", [("phi", "open", None), ("phi", "closed", "reference"),
-                                             ("y", "closed", "reference"), ("y", "open", "reference")])
+@pytest.mark.parametrize(
+    "axis,arch,which",
+    [("phi", "open", None), ("phi", "closed", "reference"), ("y", "closed", "reference"), ("y", "open", "reference")],
+)
 def test_continuous_impedance_equals_time_domain_simulation(axis, arch, which):
     problem = load_problem(axis, ["actuator.delay_s=0"])
     comp = problem.reference(arch) if which else Compensator(1.0)
@@ -238,8 +262,13 @@ def test_closed_loop_closed_form(phi):
 
 
 # --------------------------------------------------------------------------- human (in)dependence
-HUMANS = {"human.kf": [460.0, 4.6, 46.0], "human.Ma": [0.3, 3.25, 30.0], "human.ba": [93.0, 9.3, 930.0],
-          "human.bf": [1.0, 98.0, 9.8], "human.ka": [4.3, 43.0, 0.43]}
+HUMANS = {
+    "human.kf": [460.0, 4.6, 46.0],
+    "human.Ma": [0.3, 3.25, 30.0],
+    "human.ba": [93.0, 9.3, 930.0],
+    "human.bf": [1.0, 98.0, 9.8],
+    "human.ka": [4.3, 43.0, 0.43],
+}
 
 
 @pytest.mark.parametrize("arch", ["open", "closed"])
@@ -247,8 +276,9 @@ def test_impedance_transparency_is_human_independent_on_continuous_loops(phi, ar
     comp = phi.reference(arch)
     omega = 2 * np.pi * np.logspace(-2, np.log10(499), 300)
     for kind in ("continuous", "zoh", "pade"):
-        nominal = HapticLoop.from_problem(phi, arch, kind).transparency_response("impedance", omega[None],
-                                                                                 *comp.arrays())
+        nominal = HapticLoop.from_problem(phi, arch, kind).transparency_response(
+            "impedance", omega[None], *comp.arrays()
+        )
         people = HapticLoop.from_values(phi, arch, kind, {k: np.array(v) for k, v in HUMANS.items()})
         grid = np.broadcast_to(omega, (3, omega.size))
         imp = people.transparency_response("impedance", grid, *(np.repeat(x, 3, axis=0) for x in comp.arrays()))
@@ -273,8 +303,12 @@ def test_sampled_data_impedance_depends_on_the_human_only_through_aliasing(phi, 
 
 # --------------------------------------------------------------------------- bands
 # phi, continuous loop, ±3 dB (certified band machinery)
-IMPEDANCE_BANDS_HZ = {("open", None): 0.63357, ("open", "reference"): 1.38372,
-                      ("closed", None): 1.31483, ("closed", "reference"): 1.19102}
+IMPEDANCE_BANDS_HZ = {
+    ("open", None): 0.63357,
+    ("open", "reference"): 1.38372,
+    ("closed", None): 1.31483,
+    ("closed", "reference"): 1.19102,
+}
 
 
 @pytest.mark.parametrize("arch,which", list(IMPEDANCE_BANDS_HZ))
@@ -327,10 +361,26 @@ def test_problem_level_responses_match_the_loop(phi):
 def test_evaluate_impedance_json_keeps_the_keys_and_names_the_definition(tmp_path):
     from helpers import run
 
-    thesis = json.loads(run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference",
-                            "--json", cwd=tmp_path).stdout)
-    out = run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--transparency",
-              "impedance", "--json", "--plot", str(tmp_path / "t.png"), cwd=tmp_path)
+    thesis = json.loads(
+        run(
+            "evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--json", cwd=tmp_path
+        ).stdout
+    )
+    out = run(
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--compensator",
+        "reference",
+        "--transparency",
+        "impedance",
+        "--json",
+        "--plot",
+        str(tmp_path / "t.png"),
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert set(thesis) == set(data) and set(thesis["transparency"]) == set(data["transparency"])
@@ -340,11 +390,22 @@ def test_evaluate_impedance_json_keeps_the_keys_and_names_the_definition(tmp_pat
         assert m["band_hz"] == m["bands"]["impedance"]["band_hz"]
         assert thesis["loops"][kind]["band_hz"] == m["bands"]["thesis"]["band_hz"]
     assert data["transparency"]["band_hz"] == pytest.approx(1.19238, abs=1e-4)
-    assert data["loops"]["continuous"]["band_hz"] == pytest.approx(IMPEDANCE_BANDS_HZ[("closed", "reference")],
-                                                                   abs=1e-5)
+    assert data["loops"]["continuous"]["band_hz"] == pytest.approx(
+        IMPEDANCE_BANDS_HZ[("closed", "reference")], abs=1e-5
+    )
     assert (tmp_path / "t.png").stat().st_size > 0
-    text = run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--transparency",
-               "impedance", cwd=tmp_path).stdout
+    text = run(
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--compensator",
+        "reference",
+        "--transparency",
+        "impedance",
+        cwd=tmp_path,
+    ).stdout
     assert "thesis Hz" in text and "imped. Hz" in text and "1.191<" in text
 
 

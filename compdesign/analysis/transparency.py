@@ -15,8 +15,9 @@ from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
 
-def transparency_response(problem, arch: str, loop: str, definition: str, freq_hz,
-                          compensator: Compensator | None = None) -> np.ndarray:
+def transparency_response(
+    problem, arch: str, loop: str, definition: str, freq_hz, compensator: Compensator | None = None
+) -> np.ndarray:
     """The transparency of ``definition`` at ``freq_hz`` (F,) [Hz]: (F,) complex [-].
 
     ``loop``: ``continuous``, ``zoh``, ``pade`` or ``discrete``; ``compensator``

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args, \
-    max_gain_db
+from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args, max_gain_db
 from compdesign.errors import CompdesignError
 
 

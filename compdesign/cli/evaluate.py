@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_compensator_args, add_problem_args, add_transparency_arg, axis_name, \
-    compensator_from_args, load_from_args
+from compdesign.cli.common import (
+    RAW,
+    add_compensator_args,
+    add_problem_args,
+    add_transparency_arg,
+    axis_name,
+    compensator_from_args,
+    load_from_args,
+)
 
 
 def add_parser(sub) -> None:
