@@ -442,3 +442,35 @@ def test_impedance_design_reaches_the_target_and_is_verified(phi, arch, target_h
     assert cont.band_hz[0] >= target_hz
     assert result.band_hz >= target_hz  # the exact discrete loop, verification grid
     assert result.verification["bands_hz"]["thesis"] < 1.0  # the objectives pull apart
+
+
+def test_sweep_tabulates_both_bands_and_the_impedance_band_barely_moves(tmp_path, phi):
+    import pyarrow.parquet as pq
+
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.sweep.run import sweep_evaluate
+    from compdesign.sweep.scheduler import Execution
+
+    rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
+    space = SampleSpace(rng.name, rng.parameters, "sobol", 64, 3)
+    out = tmp_path / "s.parquet"
+    summary = sweep_evaluate(
+        phi,
+        "closed",
+        phi.reference("closed"),
+        space,
+        out,
+        execution=Execution(workers=1),
+        plot=False,
+        transparency="impedance",
+    )
+    table = pq.read_table(out)
+    cols = {name: table.column(name).to_numpy() for name in table.column_names}
+    np.testing.assert_array_equal(cols["band_hz"], cols["band_impedance_hz"])
+    assert summary["definition"]["transparency"] == "impedance"
+    assert {"band_thesis_hz", "band_impedance_hz"} <= set(summary["metrics"])
+    # exact discrete loop: the held command's images are all that reach the human
+    imp, thesis = cols["band_impedance_hz"], cols["band_thesis_hz"]
+    assert np.ptp(imp) / np.median(imp) < 1e-3
+    assert np.ptp(thesis) / np.median(thesis) > 0.5
