@@ -52,7 +52,7 @@ class BatchEvaluation:
     grid_points : dense frequency points per row of the grid used
     transparency : the definition ``band_hz``, ``capped`` and ``dc_db`` follow (``thesis``
         or ``impedance``, docs/transparency.md)
-    bands : definition → :class:`~compdesign.metrics.Band` for every definition evaluated
+    bands : definition → :class:`~compdesign.analysis.metrics.Band` for every definition evaluated
         (the chosen one always; both for a full report)
     """
 
@@ -128,7 +128,7 @@ class Evaluator:
         return self._factors[definition]
 
     def band(self, definition: str, gain, zeros, poles, bounds=None) -> Band:
-        """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.metrics.Band`."""
+        """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.analysis.metrics.Band`."""
         factors, dc0, dc_b = self._definition(definition)
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
         bounds = coarse_bounds(factors, gain, zeros, poles) if bounds is None else bounds

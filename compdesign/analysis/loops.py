@@ -367,11 +367,8 @@ class HapticLoop:
         ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
         Z_e·G_m'·Y_h with G_m' = C_m·G_m/(1 + C_m·G_m) (eqs. 2-18 to 2-20).
         """
-        x = self._variable(omega)
-        pf, px = self.plant_response(omega, rows, x)
-        ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
-        cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
-        return combine(self.arch, pf, px, cm, ze)
+        t0, l0, _ = self.transparency_factors("thesis", omega, rows)
+        return t0, l0
 
     @property
     def voluntary_plant(self) -> StateSpaceBatch:

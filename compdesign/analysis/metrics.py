@@ -13,7 +13,7 @@ On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.Int
 * |X| and ∠X are bounded by their dense samples, computed once per problem.
 
 A transparency that is affine in C, a·C + b (the impedance definition,
-:func:`~compdesign.loops.impedance_factors`), is bounded by the triangle inequality:
+:func:`~compdesign.analysis.loops.impedance_factors`), is bounded by the triangle inequality:
 | |a||C| − |b| | ≤ |a·C + b| ≤ |a||C| + |b|, each factor by its own interval bounds.
 
 An interval whose bounds clear the ±3 dB corridor, |L| = 1 or ∠L = −180° holds
