@@ -23,6 +23,10 @@ the set of crossovers or extrema moves them into or out of their variable slots
 (by bounds: the NLP is built once); then the NLP is solved again, warm-started,
 from where it stopped. A design is returned with its exact figures only.
 
+For the impedance transparency (docs/transparency.md) the band points constrain
+ln|a·C + b|² instead of ln|C·G_transp/C|², with a and b built from the same modal plant
+data and the voluntary-motion path's.
+
 Robust designs use the same NLP with several plant slots sharing θ and ω_b, each
 filled with one scenario's plant data, exchanged until every scenario keeps the
 band and the margins (:meth:`CasadiDesigner.polish_robust`).
