@@ -26,7 +26,7 @@ def to_control(problem, arch: str, compensator: Compensator | None = None) -> di
     approximant), ``Ghv`` (F_h/X_hv, eq. 2-6, with X_hv positive in the direction of
     x_m), ``Yh`` (X_m/F_h, eq. 2-7), ``C`` (eq. 2-12), ``Cm`` (eq. 2-15, closed only),
     ``Gm_closed`` (G_m', eq. 2-18, closed only), ``transparency`` and ``loop`` (L,
-    closed with negative feedback).
+    closed with negative feedback; the environment Ze + Be·s).
     """
     import control as ct
 
@@ -52,7 +52,10 @@ def to_control(problem, arch: str, compensator: Compensator | None = None) -> di
         transparency, to_position = closed[FORCE, 0], closed[POSITION, 0]
         out["Gm_closed"] = transparency
     out["transparency"] = c_sys * transparency
-    out["loop"] = problem.Ze * c_sys * to_position
+    # Z_e = Ze + Be·s; s·X_m is the state-space derivative C·A (X_m does not see the input directly)
+    to_velocity = ct.ss(to_position.A, to_position.B, to_position.C @ to_position.A, to_position.C @ to_position.B)
+    out["loop"] = c_sys * (problem.Ze * to_position + problem.Be * to_velocity) if problem.Be else \
+        problem.Ze * c_sys * to_position
     return out
 
 

@@ -34,7 +34,8 @@ interconnected state space (for ``zoh`` and ``pade``, with the Padé hold).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+import copy
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -153,6 +154,16 @@ def combine(arch: str, pf, px, cm, ze):
     return cm * pf * sens, ze * cm * px * sens
 
 
+def environment_response(ze, be, x, T: float, discrete: bool):
+    """The virtual environment Z_e = Ze + Be·s at s = x, or Ze + Be·(1 − z⁻¹)/T at z = x [N/m].
+
+    The spring of eq. 2-14 with a virtual damper; sampled, the damper acts on the
+    backward-difference velocity (Colgate & Schenkel 1997). Works on numpy arrays and on
+    the symbolic complex values of the casadi backend.
+    """
+    return ze + be * (x - 1.0) / (x * T) if discrete else ze + be * x
+
+
 def force_controller(kp, ki, x, T: float, discrete: bool):
     """C_m = Kp + Ki/s (eq. 2-15) at s = x, or its Tustin form Kp + Ki·(T/2)(z + 1)/(z − 1) at z = x."""
     return kp + ki * (T / 2) * (x + 1.0) / (x - 1.0) if discrete else kp + ki / x
@@ -165,6 +176,11 @@ class LoopConstants:
     Ze: np.ndarray  #: environment stiffness [N/m]
     Kp: np.ndarray  #: PI proportional gain [N/N]
     Ki: np.ndarray  #: PI integral gain [N/(N·s)]
+    Be: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: environment damping [N·s/m]; empty is 0
+
+    def __post_init__(self):
+        be = np.asarray(self.Be, float)
+        object.__setattr__(self, "Be", np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be)
 
 
 class HapticLoop:
@@ -207,7 +223,8 @@ class HapticLoop:
         first = problems[0]
         if any(prob.T != first.T for prob in problems[1:]):
             raise ProblemError("a batch of problems must share sampling.T")
-        constants = LoopConstants(*(np.array([getattr(p, k) for p in problems], float) for k in ("Ze", "Kp", "Ki")))
+        constants = LoopConstants(*(np.array([getattr(p, k) for p in problems], float)
+                                    for k in ("Ze", "Kp", "Ki", "Be")))
         return cls(PlantParameters.from_problems(problems), constants, first.T, arch, kind)
 
     @classmethod
@@ -221,7 +238,7 @@ class HapticLoop:
         n = len(next(iter(values.values()))) if values else 1
         base = PlantParameters.from_problems([problem])
         cols = {f.name: np.full(n, getattr(base, f.name)[0]) for f in fields(PlantParameters)}
-        consts = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki}
+        consts = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki, "Be": problem.Be}
         consts = {k: np.full(n, float(v)) for k, v in consts.items()}
         for dotted, arr in values.items():
             arr = np.asarray(arr, float)
@@ -229,10 +246,16 @@ class HapticLoop:
                 raise ProblemError(f"{dotted}: every swept value needs the same number of samples ({n})")
             field = check_swept(dotted, arr)
             (consts if field in consts else cols)[field] = arr
-        return cls(PlantParameters(**cols), LoopConstants(consts["Ze"], consts["Kp"], consts["Ki"]), problem.T,
+        return cls(PlantParameters(**cols), LoopConstants(**consts), problem.T,
                    arch, kind)
 
     # ------------------------------------------------------------------ properties
+    def with_environment(self, ze: np.ndarray, be: np.ndarray) -> HapticLoop:
+        """The same plants with the environment Ze [N/m], Be [N·s/m] (P,) replaced; nothing is rebuilt."""
+        out = copy.copy(self)
+        out.constants = replace(self.constants, Ze=np.asarray(ze, float), Be=np.asarray(be, float))
+        return out
+
     @property
     def is_discrete(self) -> bool:
         return self.kind == "discrete"
@@ -336,9 +359,16 @@ class HapticLoop:
         """
         x = self._variable(omega)
         pf, px = self.plant_response(omega, rows, x)
-        ze = self.constants.Ze[self._plant_rows(pf.shape[0], rows)][:, None]
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
-        return combine(self.arch, pf, px, cm, ze)
+        return combine(self.arch, pf, px, cm, self.environment_response(omega, rows, x))
+
+    def environment_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
+                             x: np.ndarray | None = None) -> np.ndarray:
+        """Z_e = Ze + Be·s, backward difference on the discrete loop (:func:`environment_response`): (R, F) [N/m]."""
+        r = self._plant_rows(omega.shape[0], rows)
+        x = self._variable(omega) if x is None else x
+        c = self.constants
+        return environment_response(c.Ze[r][:, None], c.Be[r][:, None], x, self.T, self.is_discrete)
 
     def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None):
         """Transparency G_transp and loop L at ``omega``.
@@ -395,8 +425,42 @@ class HapticLoop:
                 plant = series(pade_hold_ss(self.T), plant)
             if self.delayed:
                 plant = series(pade_delay_ss(self.params.delay_s), plant)
+        if np.any(c.Be != 0):  # the environment's dynamics become part of the plant's output
+            plant = environment_plant(plant, c)
+            c = replace(c, Ze=np.ones_like(c.Ze))
         ctrl = _controller(plant.batch, self.arch, sections, gain, c, self.T if self.is_discrete else None)
         return is_stable(closed_loop_matrix(plant, ctrl), self.T if self.is_discrete else None)
+
+
+def environment_plant(plant: StateSpaceBatch, c: LoopConstants) -> StateSpaceBatch:
+    """``plant`` with its X_m output replaced by the environment's force Z_e(X_m) [N].
+
+    Continuous: Ze·X_m + Be·Ẋ_m, with Ẋ_m = C_x A x since X_m does not see the input
+    directly (C_x B = 0). Discrete: Ze·X_m[n] + Be·(X_m[n] − X_m[n−1])/T, with one
+    state w[n+1] = X_m[n] holding the previous sample. Strictly proper, as before.
+    """
+    batch = max(plant.batch, c.Ze.shape[0])
+    ze, be = np.broadcast_to(c.Ze, (batch,))[:, None], np.broadcast_to(c.Be, (batch,))[:, None]
+    _, n, m = plant.b.shape
+    a_p, b_p, c_p = (np.broadcast_to(x, (batch,) + x.shape[1:]) for x in (plant.a, plant.b, plant.c))
+    d = np.broadcast_to(plant.d, (batch,) + plant.d.shape[1:])
+    cx = c_p[:, POSITION, :]
+    if plant.dt is None:
+        if np.any(np.einsum("pn,pnm->pm", cx, b_p) != 0):
+            raise ValueError("environment_plant: the position output must not see the input directly")
+        out_c = c_p.copy()
+        out_c[:, POSITION, :] = ze * cx + be * np.einsum("pn,pnk->pk", cx, a_p)
+        return StateSpaceBatch(a_p, b_p, out_c, d)
+    a = np.zeros((batch, n + 1, n + 1))
+    a[:, :n, :n] = a_p
+    a[:, n, :n] = cx
+    b = np.zeros((batch, n + 1, m))
+    b[:, :n] = b_p
+    out_c = np.zeros((batch, c_p.shape[1], n + 1))
+    out_c[:, :, :n] = c_p
+    out_c[:, POSITION, :n] = (ze + be / plant.dt) * cx
+    out_c[:, POSITION, n] = -be[:, 0] / plant.dt
+    return StateSpaceBatch(a, b, out_c, d, plant.dt)
 
 
 def _no_sections(batch: int):

@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from compdesign.errors import InfeasibleError
     from compdesign.optimize import design
     from compdesign.report.text import format_design
+    from compdesign.studies.zwidth import report_summary
 
     if args.export and args.out == "-":
         raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
                                   args.robust_objective)
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()
+    data["zwidth"] = report_summary(problem, args.arch, result.compensator)
     paths = []
     if args.out != "-":
         from pathlib import Path

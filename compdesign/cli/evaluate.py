@@ -26,9 +26,11 @@ def run(args: argparse.Namespace) -> int:
     from compdesign._util import to_json
     from compdesign.analysis.evaluation import evaluate
     from compdesign.report.text import format_evaluation
+    from compdesign.studies.zwidth import report_summary
 
     problem = load_from_args(args)
     comp, _ = compensator_from_args(args, problem)
     result = evaluate(problem, args.arch, comp).to_dict(axis_name(args, problem))
+    result["zwidth"] = report_summary(problem, args.arch, comp)
     print(to_json(result) if args.json else format_evaluation(result))
     return 0

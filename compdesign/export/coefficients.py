@@ -249,3 +249,18 @@ def pi_gains(sos: np.ndarray, T: float) -> tuple[float, float]:
     """Kp [N/N] and Ki [N/(N·s)] realised by a PI section of :func:`pi_sos`: Kp = (b0 − b1)/2, Ki = (b0 + b1)/T."""
     b0, b1 = float(sos[0, 0]), float(sos[0, 1])
     return (b0 - b1) / 2, (b0 + b1) / T
+
+
+def environment_fir(ze: float, be: float, T: float) -> np.ndarray:
+    """The sampled virtual environment as two taps: F_e[n] = b0·x[n] + b1·x[n−1].
+
+    Z_e(z) = Ze + Be·(1 − z⁻¹)/T (backward-difference damper), so b0 = Ze + Be/T and
+    b1 = −Be/T. Parameters Ze [N/m], Be [N·s/m], T [s]; returns (2,) [N/m].
+    """
+    return np.array([ze + be / T, -be / T])
+
+
+def environment_values(taps: np.ndarray, T: float) -> tuple[float, float]:
+    """Ze [N/m] and Be [N·s/m] realised by the taps of :func:`environment_fir`: Ze = b0 + b1, Be = −b1·T."""
+    b0, b1 = float(taps[0]), float(taps[1])
+    return b0 + b1, -b1 * T

@@ -42,6 +42,10 @@ sos : (S, 6) C(z) alone, rows [b0, b1, b2, a0 = 1, a1, a2]: a0·y[n] = Σ b_k·x
 cmsis_df2t_f32 : (5·S,) {b0, b1, b2, −a1, −a2} per stage, the float32 values exactly
     (docs/references.md §5: CMSIS adds its feedback terms)
 environment_gain : Ze [N/m], the virtual stiffness the controller applies
+environment : the virtual environment Z_e(z) = Ze + Be·(1 − z⁻¹)/T: Ze [N/m], Be [N·s/m]
+    (0 for a pure spring), ``method`` ``backward-difference``, ``taps`` [b0, b1] [N/m] with
+    F_e[n] = b0·x[n] + b1·x[n−1] (b0 = Ze + Be/T, b1 = −Be/T) and ``taps_f32``, the
+    float32 values exactly (added in compdesign 0.x; ``environment_gain`` is kept)
 force_controller : ``null`` (open) or the PI force loop (closed, eq. 2-15): Kp [N/N],
     Ki [N/(N·s)], method ``tustin``, sos (1, 6) = [[Kp + Ki·T/2, Ki·T/2 − Kp, 0, 1, −1, 0]]
     and its cmsis_df2t_f32 (5,). A marginally stable integrator (pole at z = 1).
@@ -108,8 +112,18 @@ class CoefficientExport:
     verification: dict
     provenance: dict
 
+    @property
+    def environment_taps(self) -> np.ndarray:
+        """[b0, b1] [N/m] of the sampled environment (:func:`~compdesign.coefficients.environment_fir`)."""
+        from .coefficients import environment_fir
+
+        p = self.design.problem
+        return environment_fir(p.Ze, p.Be, p.T)
+
     def to_dict(self) -> dict:
         """The coeffs.json object."""
+        import numpy as np
+
         d, problem = self.design, self.design.problem
         pi = None
         if self.pi_sos is not None:
@@ -122,6 +136,9 @@ class CoefficientExport:
             "method": self.method, "stages": self.stages, "continuous": d.compensator.to_dict(),
             "num_stages": len(self.sos), "sos": self.sos.tolist(), "cmsis_df2t_f32": self.cmsis_f32.tolist(),
             "environment_gain": problem.Ze, "force_controller": pi,
+            "environment": {"Ze": problem.Ze, "Be": problem.Be, "method": "backward-difference",
+                            "taps": self.environment_taps.tolist(),
+                            "taps_f32": self.environment_taps.astype(np.float32).astype(float).tolist()},
             "verification": self.verification, "provenance": self.provenance,
         }
 
@@ -167,7 +184,9 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     except ValueError as exc:
         raise refusal("float32", f"is not verifiable: {exc}") from None
     echo32 = problem.to_dict()
-    echo32["environment"]["Ze"] = float(np.float32(problem.Ze))
+    # the environment as the controller holds it: two float32 taps (Ze alone when Be = 0)
+    echo32["environment"]["Ze"], echo32["environment"]["Be"] = co.environment_values(
+        co.environment_fir(problem.Ze, problem.Be, T).astype(np.float32), T)
     if closed:
         echo32["force_control"]["Kp"], echo32["force_control"]["Ki"] = co.pi_gains(pi32, T)
     problem32 = from_dict(echo32, f"{design.source}: float32 problem", problem.name)
@@ -176,6 +195,7 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     for label, prob, comp in (("float64", problem, realised64), ("float32", problem32, realised32)):
         figures = verify(prob, spec, comp)
         figures["realised"] = {"compensator": comp.to_dict(), "environment_gain": prob.Ze,
+                               "environment_damping": prob.Be,
                                "force_controller": {"Kp": prob.Kp, "Ki": prob.Ki} if closed else None}
         verification[label] = figures
         if not figures["passed"]:
@@ -260,6 +280,10 @@ def render_header(export: CoefficientExport, prefix: str = DEFAULT_PREFIX) -> st
         f"#define {prefix}_NUM_STAGES {n}",
         f"#define {prefix}_SAMPLE_PERIOD_S {_c_float(problem.T)} /* T [s] */",
         f"#define {prefix}_ENVIRONMENT_GAIN {_c_float(problem.Ze)} /* Ze [N/m] */",
+        f"#define {prefix}_ENVIRONMENT_DAMPING {_c_float(problem.Be)} /* Be [N*s/m] */",
+        "/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */",
+        *[f"#define {prefix}_ENVIRONMENT_B{i} {_c_float(v)} /* [N/m] */"
+          for i, v in enumerate(export.environment_taps)],
         "",
         f"static const float {prefix}_COEFFS[5*{prefix}_NUM_STAGES] = {{",
         *[f"    {', '.join(_c_float(v) for v in export.cmsis_f32[5 * s:5 * s + 5])}," for s in range(n)],

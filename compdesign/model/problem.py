@@ -47,6 +47,10 @@ def _non_negative(v):
     return None if _is_number(v) and v >= 0 and math.isfinite(v) else "must be a non-negative finite number"
 
 
+def _finite(v):
+    return None if _is_number(v) and math.isfinite(v) else "must be a finite number"
+
+
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -83,6 +87,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "environment": {
         "Ze": Field(_positive, unit="N/m", doc="virtual environment stiffness"),
+        "Be": Field(_finite, 0.0, "N·s/m", "virtual environment damping: Ze + Be·s, backward difference when sampled"),
     },
     "force_control": {  # eq. 2-15
         "Kp": Field(_non_negative, unit="N/N", doc="proportional gain of the PI force loop"),
@@ -114,7 +119,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
 SWEEPABLE = {
     **{f"human.{k}": k for k in ("Ma", "ba", "ka", "bf", "kf")},
     "manipulator.Mm": "Mm", "manipulator.bm": "bm",
-    "environment.Ze": "Ze", "force_control.Kp": "Kp", "force_control.Ki": "Ki",
+    "environment.Ze": "Ze", "environment.Be": "Be", "force_control.Kp": "Kp", "force_control.Ki": "Ki",
     "actuator.bandwidth_hz": "actuator_bandwidth_hz", "actuator.delay_s": "delay_s",
     "actuator.force_gain": "force_gain",
 }
@@ -129,7 +134,8 @@ def check_swept(dotted: str, values: np.ndarray) -> str:
         raise ProblemError(f"{dotted}: cannot be varied across a batch (known: {', '.join(SWEEPABLE)})")
     table, _, key = dotted.partition(".")
     check = SCHEMA[table][key].check
-    ok = np.isfinite(values) & ((values > 0) if check(0.0) else (values >= 0))  # positive or non-negative fields
+    # positive, non-negative or any finite value, as the field's check says
+    ok = np.isfinite(values) & ((values > 0) if check(0.0) else (values >= 0) if check(-1.0) else True)
     if not ok.all():
         bad = float(values[~ok][0])
         raise ProblemError(f"{dotted}: {check(bad)}, got {bad!r}")
@@ -217,6 +223,7 @@ class Problem:
     f_min_hz: float
     band_db: float
     design: DesignSettings
+    Be: float = 0.0  #: environment damping [N·s/m]: Z_e = Ze + Be·s (Ze + Be·(1 − z⁻¹)/T sampled)
     references: tuple[tuple[str, Compensator], ...] = ()
     calibration: CalibrationSettings | None = field(default=None, compare=False, repr=False)
     data: dict = field(default_factory=dict, compare=False, repr=False)
@@ -393,6 +400,7 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         human=Human(**data["human"]),
         manipulator=Manipulator(**data["manipulator"]),
         Ze=data["environment"]["Ze"],
+        Be=data["environment"]["Be"],
         Kp=data["force_control"]["Kp"],
         Ki=data["force_control"]["Ki"],
         T=data["sampling"]["T"],

@@ -111,3 +111,33 @@ def plot_design(result, path: str | Path) -> Path:
     fig.suptitle(f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_zwidth(results: list, path: str | Path, title: str = "") -> Path:
+    """Z-width regions in the K–B plane, one outline per compensator.
+
+    ``results`` are :class:`~compdesign.studies.zwidth.ZWidth` of one criterion and human on the
+    same damping grid; each region {0 ≤ K ≤ K_max(B)} is drawn with its outline, a
+    marker where K_max is only the search ceiling (nothing failed below it).
+    """
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    for i, r in enumerate(results):
+        color = f"C{i}"
+        b, k = r.damping_n_s_per_m, r.k_max_n_per_m
+        head = "none" if not np.isfinite(r.k_max_at_zero_damping) else f"{r.k_max_at_zero_damping:.4g} N/m"
+        ax.plot(b, k, color=color, lw=1.8, label=f"{r.label}: K_max(B=0) {head}, area {r.area:.3g} N²·s/m²")
+        ax.fill_between(b, np.nan_to_num(k, nan=0.0), 0.0, where=np.isfinite(k), color=color, alpha=0.08, lw=0)
+        ceiling = np.isfinite(k) & ~r.bounded
+        if ceiling.any():
+            ax.plot(b[ceiling], k[ceiling], "^", color=color, ms=4, label=f"{r.label}: search ceiling, no failure")
+    first = results[0]
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel("virtual damping B [N·s/m]")
+    ax.set_ylabel("largest stiffness K_max [N/m]")
+    ax.axvline(0.0, color="0.6", lw=0.8)
+    ax.grid(True, which="both", alpha=0.3)
+    humans = f"{first.human} ({first.humans} human{'s' if first.humans != 1 else ''})"
+    ax.set_title(title or f"Z-width, criterion {first.criterion}, human {humans}")
+    ax.legend(fontsize=8, loc="upper left")
+    return save_figure(fig, path)

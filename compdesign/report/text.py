@@ -66,7 +66,16 @@ def format_evaluation(result: dict) -> str:
                  f"band {max(v['band_rel_change'] for v in ver.values()):.1e} rel, "
                  f"GM {max(v['gm_db_change'] for v in ver.values()):.1e} dB, "
                  f"PM {max(v['pm_deg_change'] for v in ver.values()):.1e}°")
+    if result.get("zwidth"):
+        lines.append(zwidth_line(result["zwidth"]))
     return "\n".join(lines)
+
+
+def zwidth_line(z: dict) -> str:
+    """``Z-width: …``, the largest stable stiffness at B = 0 (``compdesign zwidth`` for the whole region)."""
+    k = z["k_max_at_zero_damping"]
+    value = "none (unstable at every stiffness)" if k is None else f"{k:.6g} N/m"
+    return f"  Z-width: largest stable stiffness at B = 0 with the nominal human {value} (exact discrete loop)"
 
 
 def format_design(result: dict, paths: list[str] = ()) -> str:
@@ -97,6 +106,8 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
         f" s",
     ]
+    if result.get("zwidth"):
+        lines.append(zwidth_line(result["zwidth"]))
     rob = result.get("robust")
     if rob:
         scen, pop = rob["design_scenarios"], rob["fresh_sample"]

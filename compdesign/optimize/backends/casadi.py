@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
-from compdesign.analysis.loops import HapticLoop, combine, force_controller
+from compdesign.analysis.loops import HapticLoop, combine, environment_response, force_controller
 from compdesign.errors import CompdesignError
 from compdesign.model.compensator import peak_gain
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
@@ -134,15 +134,15 @@ class SymbolicLoop:
         self.n, self.m = self.poles.shape[1], self.residues.shape[2]
 
     def parameters(self) -> np.ndarray:
-        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples]: (S, n_par)."""
+        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples], Be: (S, n_par)."""
         c, s = self.loop.constants, self.poles.shape[0]
         res = self.residues.reshape(s, -1)
         return np.column_stack([self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
-                                self.loop.params.delay_s, self.loop.delay_samples])
+                                self.loop.params.delay_s, self.loop.delay_samples, c.Be])
 
     @property
     def n_par(self) -> int:
-        return 2 * self.n + 4 * self.m * self.n + 5
+        return 2 * self.n + 4 * self.m * self.n + 6
 
     def factors(self, ca, w, par):
         """G_transp/C and L/C at ω = w [rad/s] for plant data ``par``, as :meth:`HapticLoop.factors`."""
@@ -151,7 +151,7 @@ class SymbolicLoop:
         k = 2 * n
         size = 2 * m * n
         res = [SymComplex(par[k + j], par[k + size + j]) for j in range(size)]  # (2, m, n) flattened
-        ze, kp, ki, tau, lag = (par[k + 2 * size + j] for j in range(5))
+        ze, kp, ki, tau, lag, be = (par[k + 2 * size + j] for j in range(6))
         x = SymComplex(ca.cos(w * T), ca.sin(w * T)) if discrete else SymComplex(0.0, w)
 
         def modal(out, inp):
@@ -169,7 +169,8 @@ class SymbolicLoop:
             delay = SymComplex(ca.cos(w * tau), -ca.sin(w * tau))
             pf, px = pf * delay, px * delay
         cm = force_controller(SymComplex(kp), SymComplex(ki), x, T, discrete) if self.spec.arch == "closed" else None
-        return combine(self.spec.arch, pf, px, cm, SymComplex(ze))
+        env = environment_response(SymComplex(ze), SymComplex(be), x, T, discrete)
+        return combine(self.spec.arch, pf, px, cm, env)
 
     def function(self, ca):
         """casadi Function (ω, plant data) → [ln|G_transp/C|², Re L/C, Im L/C, Ω] at ω [rad/s]."""
