@@ -1,9 +1,12 @@
 """Z-width against its oracles: Colgate & Schenkel's passivity bound, an independent
 stability bisection on python-control's sampled-data loop, and monotonicity in physical damping."""
 
+import json
+
 import control as ct
 import numpy as np
 import pytest
+from helpers import run
 
 from compdesign import Compensator
 from compdesign.analysis.loops import HapticLoop, LoopConstants
@@ -109,3 +112,63 @@ def test_default_damping_changes_nothing(phi):
     damped = loop.with_environment(np.array([phi.Ze]), np.array([1e-9]))
     g, z, p = phi.reference("closed").arrays()
     np.testing.assert_allclose(damped.stability(g, z, p)[1], loop.stability(g, z, p)[1], rtol=1e-9)
+
+
+def test_cli_json_schema_and_files(tmp_path):
+    out = run("zwidth", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--compare", "none",
+              "--damping", "-5:50:12", "--out", str(tmp_path), "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert data["criterion"] == "stable" and data["human"] == "nominal" and data["humans"] == 1
+    assert [p["damping"] for p in data["boundary"]] == pytest.approx(list(np.linspace(-5, 50, 12)))
+    assert all(isinstance(p["k_max"], float) for p in data["boundary"])
+    assert data["k_max_at_zero_damping"] == pytest.approx(data["boundary"][1]["k_max"])
+    assert data["area"] > 0 and data["verified"]
+    assert len(data["compare"]) == 1 and data["compare"][0]["label"] == "no compensator"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["zwidth-phi-closed-stable-nominal.json",
+                                                         "zwidth-phi-closed-stable-nominal.png"]
+    assert json.loads((tmp_path / "zwidth-phi-closed-stable-nominal.json").read_text()) == data
+
+
+def test_cli_device_alone_is_colgate_schenkel(tmp_path):
+    out = run("zwidth", "--axis", "phi", "--arch", "open", "--set", "manipulator.bm=2", "--human", "none",
+              "--criterion", "passive", "--damping", "-3:3:7", "--out", "-", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    k = {p["damping"]: p["k_max"] for p in data["boundary"]}
+    assert k[-3.0] is None and k[3.0] is None and k[2.0] is None
+    assert k[1.0] == pytest.approx(2000.0, rel=1e-4) and k[0.0] == pytest.approx(4000.0, rel=1e-4)
+    assert data["human"] == "none"
+
+
+def test_cli_population_reports_how_many_humans():
+    out = run("zwidth", "--axis", "phi", "--arch", "closed", "--human", "thesis-neighbourhood", "--samples", "8",
+              "--damping", "0:10:3", "--out", "-", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    nominal = json.loads(run("zwidth", "--axis", "phi", "--arch", "closed", "--damping", "0:10:3", "--out", "-",
+                             "--json").stdout)
+    assert data["humans"] == 8 and data["human"] == "thesis-neighbourhood"
+    assert data["k_max_at_zero_damping"] <= nominal["k_max_at_zero_damping"]  # the nominal is one of the 8
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--damping", "5:1:3"), "--damping 5:1:3: needs finite LOW < HIGH"),
+    (("--damping", "x"), "--damping x: expected LOW:HIGH:N"),
+    (("--criterion", "passive"), "--criterion passive: needs --arch open"),
+    (("--human", "nobody"), "nobody"),
+    (("--k-range", "5:1"), "--k-range 5:1: needs 0 < FLOOR < CEILING"),
+    (("--compare", "missing.json"), "--compare missing.json: file not found"),
+])
+def test_cli_bad_input_exits_2(tmp_path, args, message):
+    out = run("zwidth", "--axis", "phi", "--arch", "closed", *args, "--out", str(tmp_path))
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_evaluate_and_design_report_the_stable_stiffness_limit(phi):
+    out = run("evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference")
+    assert out.returncode == 0, out.stderr
+    expected = zwidth(phi, "closed", phi.reference("closed"), np.array([0.0])).k_max_at_zero_damping
+    assert f"largest stable stiffness at B = 0 with the nominal human {expected:.6g} N/m" in out.stdout

@@ -254,7 +254,7 @@ def stable_check(loop: HapticLoop, comp: Compensator, humans: int) -> Check:
     def check(k: np.ndarray, b: np.ndarray) -> np.ndarray:
         env = loop.with_environment(np.repeat(k, humans), np.repeat(b, humans))
         stable, _ = env.stability(*_repeat(comp, k.size * humans))
-        return np.asarray(stable).reshape(k.size, humans).all(axis=1)
+        return np.asarray(np.asarray(stable).reshape(k.size, humans).all(axis=1))
 
     return check
 
