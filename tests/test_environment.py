@@ -97,3 +97,29 @@ def test_export_writes_the_environment_taps(damped, tmp_path):
     assert env["taps_f32"] == [float(np.float32(v)) for v in env["taps"]]
     assert co.environment_values(np.array(env["taps"]), T) == pytest.approx((damped.Ze, 3.5), rel=1e-12)
     assert export.verification["float32"]["realised"]["environment_damping"] == pytest.approx(3.5, rel=1e-6)
+
+
+def test_virtual_walls_range_spans_stiffness_and_damping(phi):
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
+
+    rng = load_ranges("virtual-walls", SWEEPABLE)
+    params = {p.key: p for p in rng.parameters}
+    assert set(params) == {"environment.Ze", "environment.Be"}
+    assert params["environment.Ze"].low <= phi.Ze < params["environment.Ze"].high
+    assert params["environment.Be"].distribution == "uniform" and params["environment.Be"].low == 0.0
+    assert all(p.source for p in rng.parameters)
+
+
+@pytest.mark.slow
+def test_design_for_a_range_of_virtual_walls(tmp_path):
+    """One compensator for every wall of virtual-walls: margins and stability on each, fresh walls verified."""
+    out = run("design", "--axis", "phi", "--arch", "closed", "--robust", "virtual-walls", "--scenarios", "32",
+              "--out", str(tmp_path), "--no-plot", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    rob = data["robust"]
+    assert rob["range"] == "virtual-walls" and data["verified"]
+    assert rob["design_scenarios"]["fraction_meeting_constraints"] == 1.0
+    assert rob["fresh_sample"]["fraction_meeting_constraints"] == 1.0
+    assert data["zwidth"]["k_max_at_zero_damping"] > 1000.0  # the stiffest wall of the range, with margin

@@ -1,11 +1,13 @@
 """Z-width: the virtual environments K + B·s a device and its compensator render.
 
 Z-width (Colgate & Brown 1994) is the range of virtual impedances a haptic device
-renders stably. Here the environment is a spring K [N/m] with a damper B [N·s/m],
-Z_e = K + B·s on continuous loops and K + B·(1 − z⁻¹)/T on the exact sampled-data
-loop (:func:`~compdesign.analysis.loops.environment_response`). For each damping B of a grid,
-:func:`zwidth` finds K_max(B), the largest stiffness for which the criterion holds on
-every stiffness from the search floor up to it:
+renders stably. Here the environment Z_e of the loop (eqs. 2-14 and 2-20 of the thesis)
+is a spring K [N/m] with a damper B [N·s/m], K + B·s on continuous loops and
+K + B·(1 − z⁻¹)/T on the exact sampled-data loop
+(:func:`~compdesign.analysis.loops.environment_response`). For each damping B of a grid,
+:func:`zwidth` finds K_max(B), the edge of the stiffnesses that meet the criterion
+starting from the search floor: the first failure of a geometric scan (``SCAN_POINTS``
+over the search range, a factor of about 1.8 per step), closed by bisection. Criteria:
 
 ``stable``
     the exact sampled-data loop's closed-loop eigenvalues lie inside the unit circle;
@@ -16,9 +18,8 @@ every stiffness from the search floor up to it:
     the device side alone (no human) is passive: its sampled driving-point impedance
     Z_s(z) = b + T·H(z)/(z − 1) has Re Z_s ≥ 0 on the unit circle up to Nyquist, with H
     the digital force law per sampled position and b the manipulator damping
-    (Colgate & Schenkel 1997; docs/references.md, "Passivity of sampled virtual
-    environments"). For a pure virtual wall H = K + B·(1 − z⁻¹)/T this is
-    b ≥ K·T/2 + |B|.
+    (Colgate & Schenkel 1997; docs/references.md §6). For a pure virtual wall
+    H = K + B·(1 − z⁻¹)/T this is b ≥ K·T/2 + |B|.
 
 Each boundary point is bracketed on a geometric scan of K and then bisected to a
 relative width of ``BISECT_RTOL``; it is verified just inside (K_max·(1 − δ) passes)
