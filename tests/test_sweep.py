@@ -190,7 +190,7 @@ EVALUATE = ("sweep", "evaluate", "--arch", "closed")
 
 
 @pytest.mark.parametrize("args, prepare, message", [
-    ((*EVALUATE, "--ranges", "nope"), None, "no range 'nope' (known: thesis-neighbourhood, literature)"),
+    ((*EVALUATE, "--ranges", "nope"), None, "no range 'nope' (known: thesis-neighbourhood, literature, virtual-walls)"),
     ((*EVALUATE, "--ranges", "bad.toml:r"), _bad_ranges,
      "bad.toml: r.design.min_pm_deg: design.min_pm_deg cannot be swept"),
     ((*EVALUATE, "--ranges", "bad.toml:r"), _malformed_ranges, "bad.toml: malformed TOML"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 from pathlib import Path
 
 from compdesign.cli.common import (
@@ -86,9 +87,13 @@ def run(args: argparse.Namespace) -> int:
                         if item.strip()]
     spec = main[2]
     humans, human = _humans(args, problem)
-    results = [zwidth(problem, args.arch, c, damping, args.criterion, humans, human, label,
-                      spec.min_gm_db if spec else None, spec.min_pm_deg if spec else None, k_range)
-               for c, label, _ in entries]
+    from tqdm import tqdm
+
+    with tqdm(unit="check", desc="zwidth", file=sys.stderr, disable=args.json, dynamic_ncols=True, delay=1.0) as bar:
+        results = [zwidth(problem, args.arch, c, damping, args.criterion, humans, human, label,
+                          spec.min_gm_db if spec else None, spec.min_pm_deg if spec else None, k_range,
+                          progress=bar.update)
+                   for c, label, _ in entries]
     axis = axis_name(args, problem)
     data = {"axis": axis, "arch": args.arch, **results[0].to_dict(),
             "compare": [r.to_dict() for r in results[1:]], "files": []}

@@ -48,8 +48,9 @@ K_FLOOR_N_PER_M, K_CEILING_N_PER_M = 1e-2, 1e6
 SCAN_POINTS, BISECT_RTOL = 33, 1e-7
 #: relative step of the verification just inside and just outside each boundary point
 VERIFY_STEP = 1e-5
-#: frequency points of the passivity check on (0, π/T], and golden-section steps at its minimum
-PASSIVE_POINTS, PASSIVE_REFINE = 4097, 60
+#: the passivity check's grid on (0, π/T]: this many even and this many logarithmic points
+#: (from ``PASSIVE_LOWEST`` × Nyquist), and golden-section steps at its minimum
+PASSIVE_POINTS, PASSIVE_LOWEST, PASSIVE_REFINE = 2048, 1e-7, 60
 #: ``humans`` value for the device alone (no human holds the handle)
 NO_HUMAN = "none"
 
@@ -137,7 +138,8 @@ def damping_grid(text: str) -> np.ndarray:
 def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_m, criterion: str = "stable",
            humans: dict | str | None = None, human: str = "nominal", label: str = "",
            min_gm_db: float | None = None, min_pm_deg: float | None = None,
-           k_search_n_per_m: tuple[float, float] = (K_FLOOR_N_PER_M, K_CEILING_N_PER_M)) -> ZWidth:
+           k_search_n_per_m: tuple[float, float] = (K_FLOOR_N_PER_M, K_CEILING_N_PER_M),
+           progress: Callable[[], None] | None = None) -> ZWidth:
     """K_max(B) over a damping grid for one compensator (module docstring).
 
     Parameters
@@ -152,6 +154,7 @@ def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_
     human : how to name ``humans`` in the result
     min_gm_db, min_pm_deg : floors of ``margins`` [dB, deg]; default the problem's ``[design]``
     k_search_n_per_m : (floor, ceiling) of the stiffness search [N/m]
+    progress : called after every evaluation of the criterion on all rows (a progress bar)
     """
     if criterion not in CRITERIA:
         raise ProblemError(f"--criterion {criterion}: unknown (known: {', '.join(CRITERIA)})")
@@ -174,6 +177,14 @@ def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_
         check = margins_check(loop, comp, n_humans, problem.f_min_hz, problem.band_db,
                               d.min_gm_db if min_gm_db is None else min_gm_db,
                               d.min_pm_deg if min_pm_deg is None else min_pm_deg)
+    if progress is not None:
+        inner, report = check, progress
+
+        def check(k: np.ndarray, b: np.ndarray) -> np.ndarray:
+            ok = inner(k, b)
+            report()
+            return ok
+
     k_max, bounded, verified = boundary(check, rows_b, floor, ceiling)
     zero = int(np.flatnonzero(rows_b == 0)[0])
     keep = slice(0, damping.size)
@@ -298,15 +309,17 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
     T = loop.T
 
     def coefficients(omega: np.ndarray):
-        """a (P, F) [s/N·N/m → s], c (P, F) [-] at ω (P, F) [rad/s]."""
+        """a (P, F) [s] and c (P, F) [-] at ω (P, F) [rad/s]."""
         z = np.exp(1j * omega * T)
+        z_minus_1 = 2j * np.sin(omega * T / 2) * np.exp(0.5j * omega * T)  # e^{jωT} − 1 without cancellation
         h1 = loop.compensator_response(omega, g, zeros, poles) * np.asarray(p.force_gain)[:, None] * z ** -delay[:, None]
-        return (T * h1 / (z - 1)).real, (h1 / z).real
+        return (T * h1 / z_minus_1).real, (h1 / z).real
 
-    omega = np.broadcast_to(np.pi / T * np.linspace(0.0, 1.0, PASSIVE_POINTS)[1:], (p.batch, PASSIVE_POINTS - 1))
-    a, c = coefficients(omega)
+    nyquist = np.pi / T
+    grid = nyquist * np.unique(np.concatenate([np.linspace(0.0, 1.0, PASSIVE_POINTS + 1)[1:],
+                                               np.geomspace(PASSIVE_LOWEST, 1.0, PASSIVE_POINTS)]))
+    a, c = coefficients(np.broadcast_to(grid, (p.batch, grid.size)))
     bm = p.bm[:, None]
-    step = omega[0, 1] - omega[0, 0]
 
     def re_z(k: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Re Z_s at ω = w (D, P) [rad/s] for the rows' K (D,), B (D,): (D, P) [N·s/m]."""
@@ -315,10 +328,11 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
 
     def check(k: np.ndarray, b: np.ndarray) -> np.ndarray:
         re = bm[None] + k[:, None, None] * a[None] + b[:, None, None] * c[None]  # (D, P, F)
-        worst = omega[0, np.argmin(re, axis=2)]  # (D, P)
+        worst = np.argmin(re, axis=2)  # (D, P)
         best = re.min(axis=2)
         # golden-section search for the minimum between the neighbours of the worst grid point
-        lo, hi = np.maximum(worst - step, step * 1e-6), np.minimum(worst + step, np.pi / T)
+        lo = np.where(worst > 0, grid[np.maximum(worst - 1, 0)], 0.5 * grid[0])
+        hi = grid[np.minimum(worst + 1, grid.size - 1)]
         ratio = (np.sqrt(5.0) - 1) / 2
         for _ in range(PASSIVE_REFINE):
             x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
