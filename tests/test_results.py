@@ -14,7 +14,8 @@ from compdesign.report.summary import collect, summary_markdown
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 DESIGN_FILES = sorted(p for p in RESULTS.glob("*-*.json")
-                      if not p.name.startswith(("calibration-", "sweep-")) and not p.name.endswith(".coeffs.json"))
+                      if not p.name.startswith(("calibration-", "sweep-", "zwidth-"))
+                      and not p.name.endswith(".coeffs.json"))
 REL = 1e-9
 
 

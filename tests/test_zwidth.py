@@ -2,6 +2,7 @@
 stability bisection on python-control's sampled-data loop, and monotonicity in physical damping."""
 
 import json
+from pathlib import Path
 
 import control as ct
 import numpy as np
@@ -172,3 +173,28 @@ def test_evaluate_and_design_report_the_stable_stiffness_limit(phi):
     assert out.returncode == 0, out.stderr
     expected = zwidth(phi, "closed", phi.reference("closed"), np.array([0.0])).k_max_at_zero_damping
     assert f"largest stable stiffness at B = 0 with the nominal human {expected:.6g} N/m" in out.stdout
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+
+@pytest.mark.parametrize("path", sorted(RESULTS.glob("zwidth-*.json")), ids=lambda p: p.stem)
+def test_committed_zwidth_results_are_what_the_code_computes(phi, path):
+    """Every outline of a committed Z-width file, recomputed (humans of a range: the nominal only, for speed)."""
+    from compdesign.optimize.stored import read_design_file
+
+    data = json.loads(path.read_text(encoding="utf-8"))
+    assert data["provenance"]["code_modified"] is False
+    assert not any(marker in path.read_text(encoding="utf-8") for marker in ("/home/", "/root/", "/tmp/", "/work/"))
+    damping = np.array([p["damping"] for p in data["boundary"]])
+    for run_ in [data, *data["compare"]]:
+        comp = run_["compensator"]
+        stem = run_["label"]
+        if (RESULTS / f"{stem}.json").is_file():
+            assert read_design_file(RESULTS / f"{stem}.json", "closed").compensator.to_dict() == comp
+        comp = Compensator(**comp) if comp else None
+        if data["humans"] == 1:
+            fresh = zwidth(phi, data["arch"], comp, damping, data["criterion"])
+            stored = np.array([np.nan if p["k_max"] is None else p["k_max"] for p in run_["boundary"]])
+            np.testing.assert_allclose(fresh.k_max_n_per_m, stored, rtol=1e-6)
+        assert run_["verified"]

@@ -21,6 +21,9 @@ STEPS: tuple[tuple[str, ...], ...] = (
        "--samples", "10000", "--seed", "1", "--out", f"DIR/sweep-phi-closed{suffix}.parquet", "--quiet")
       for which, suffix in ((("--compensator", "none"), "-none"), (("--design", "DIR/phi-closed.json"), ""),
                             (("--design", "DIR/phi-closed-robust-thesis-neighbourhood.json"), "-robust"))),
+    *(("zwidth", "--axis", "phi", "--arch", "closed", "--compensator", "none", "--compare",
+       "reference,DIR/phi-closed.json,DIR/phi-closed-robust-thesis-neighbourhood.json", *human, "--out", "DIR")
+      for human in ((), ("--human", "thesis-neighbourhood"))),
     ("summarize", "DIR"),
 )
 

@@ -70,7 +70,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from compdesign._util import to_json, write_atomic
+    from compdesign._util import provenance, to_json, write_atomic
     from compdesign.studies.zwidth import NO_HUMAN, damping_grid, zwidth
 
     problem = load_from_args(args)
@@ -96,7 +96,11 @@ def run(args: argparse.Namespace) -> int:
                    for c, label, _ in entries]
     axis = axis_name(args, problem)
     data = {"axis": axis, "arch": args.arch, **results[0].to_dict(),
-            "compare": [r.to_dict() for r in results[1:]], "files": []}
+            "compare": [r.to_dict() for r in results[1:]], "files": [],
+            "sampling": None if humans is None or isinstance(humans, str) else
+            {"sampler": "sobol", "samples": args.samples, "seed": args.seed, "nominal_first": True},
+            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+            "provenance": provenance()}
     if human == NO_HUMAN:
         data["note"] = "the device alone: no human holds the handle"
     if args.out != "-":
