@@ -10,7 +10,7 @@ import pytest
 
 from compdesign.optimize.result import verify
 from compdesign.optimize.stored import read_design
-from compdesign.report.summary import collect, summary_markdown
+from compdesign.report.summary import collect, collect_zwidth, summary_markdown
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 DESIGN_FILES = sorted(p for p in RESULTS.glob("*-*.json")
@@ -27,7 +27,8 @@ def close(a, b) -> bool:
 
 def test_results_readme_is_the_summary_of_the_files():
     results, sweeps = collect(RESULTS)
-    assert (RESULTS / "README.md").read_text(encoding="utf-8") == summary_markdown(results, sweeps)
+    assert (RESULTS / "README.md").read_text(encoding="utf-8") == summary_markdown(results, sweeps,
+                                                                                 collect_zwidth(RESULTS))
 
 
 def test_there_are_results_to_check():

@@ -18,10 +18,10 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from compdesign._util import write_atomic
-    from compdesign.report.summary import collect, summary_markdown
+    from compdesign.report.summary import collect, collect_zwidth, summary_markdown
 
     folder = Path(args.dir)
     results, sweeps = collect(folder)
-    path = write_atomic(folder / "README.md", summary_markdown(results, sweeps))
+    path = write_atomic(folder / "README.md", summary_markdown(results, sweeps, collect_zwidth(folder)))
     print(f"wrote {path} ({len(results)} designs)")
     return 0

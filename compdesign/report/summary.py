@@ -36,7 +36,19 @@ def collect(folder: Path) -> tuple[list[dict], list[tuple[str, dict]]]:
     return results, sweeps
 
 
-def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = ()) -> str:
+def collect_zwidth(folder: Path) -> list[tuple[str, dict]]:
+    """The ``compdesign zwidth`` outputs (``zwidth-*.json``) of a folder: (file stem, JSON)."""
+    out = []
+    for path in sorted(folder.glob("zwidth-*.json")):
+        try:
+            out.append((path.stem, json.loads(path.read_text(encoding="utf-8"))))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CompdesignError(f"{path}: not a zwidth result ({exc})") from None
+    return out
+
+
+def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = (),
+                     zwidths: list[tuple[str, dict]] = ()) -> str:
     """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
     lines = ["# Reference designs", "",
              "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
@@ -64,4 +76,15 @@ def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = ()) -
             b = s["metrics"]["band_hz"]
             lines.append(f"| {name} | {s.get('compensator_source') or 'none'} | {s['rows']} ({s['definition']['sampling']['name']}) "
                          f"| {b['p5']:.2f} | {b['median']:.2f} | {b['min']:.2f} | {s['fraction']['meets_constraints']:.1%} |")
+    if zwidths:
+        lines += ["", "## Z-width", "", "`compdesign zwidth`: the largest environment stiffness K_max [N/m] at each "
+                  "virtual damping B; here K_max at B = 0 and the area of the region over the damping grid "
+                  "(`<name>.json`, one outline per compensator in `<name>.png`).", "",
+                  "| Z-width | criterion | humans | compensator | K_max at B = 0 N/m | area N²·s/m² |",
+                  "|---|---|---|---|---|---|"]
+        for name, z in zwidths:
+            for r in [z, *z.get("compare", [])]:
+                k0 = r["k_max_at_zero_damping"]
+                lines.append(f"| [{name}]({name}.png) | {z['criterion']} | {z['humans']} ({z['human']}) | "
+                             f"{r['label']} | {'none' if k0 is None else f'{k0:.0f}'} | {r['area']:.4g} |")
     return "\n".join(lines) + "\n"
