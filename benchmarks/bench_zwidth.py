@@ -62,23 +62,41 @@ def main() -> None:
     print(f"phi closed, {DESIGN.relative_to(ROOT)}, criterion stable, damping -5:50:56 N·s/m")
     print(f"{'case':34s} {'best s':>8s} {'median s':>9s} {'required':>9s}  K_max(B=0) N/m")
     runs = {}
-    for label, pop, limit in (("nominal human, library", None, NOMINAL_S),
-                              ("64 humans, library", humans, POPULATION_S)):
-        best, median, r = best_of(args.repeat, lambda pop=pop: zw.zwidth(problem, "closed", comp, damping,
-                                                                            humans=pop))
+    for label, pop, limit in (
+        ("nominal human, library", None, NOMINAL_S),
+        ("64 humans, library", humans, POPULATION_S),
+    ):
+        best, median, r = best_of(args.repeat, lambda pop=pop: zw.zwidth(problem, "closed", comp, damping, humans=pop))
         runs[label] = (best, r)
         ok = "ok" if best <= limit else "TOO SLOW"
-        print(f"{label:34s} {best:8.2f} {median:9.2f} {limit:8.0f}s  {r.k_max_at_zero_damping:.6g} "
-              f"({'verified' if r.verified.all() else 'NOT verified'}; {ok})")
+        print(
+            f"{label:34s} {best:8.2f} {median:9.2f} {limit:8.0f}s  {r.k_max_at_zero_damping:.6g} "
+            f"({'verified' if r.verified.all() else 'NOT verified'}; {ok})"
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
-        for label, extra, limit in (("nominal human, CLI end to end", [], NOMINAL_S),
-                                    ("64 humans, CLI end to end", ["--human", "thesis-neighbourhood"],
-                                     POPULATION_S)):
-            cmd = [sys.executable, "-m", "compdesign", "zwidth", "--axis", "phi", "--arch", "closed", "--design",
-                   str(DESIGN), "--damping", "-5:50:56", "--out", tmp, *extra]
-            best, median, _ = best_of(args.repeat, lambda cmd=cmd: subprocess.run(cmd, check=True,
-                                                                                  capture_output=True))
+        for label, extra, limit in (
+            ("nominal human, CLI end to end", [], NOMINAL_S),
+            ("64 humans, CLI end to end", ["--human", "thesis-neighbourhood"], POPULATION_S),
+        ):
+            cmd = [
+                sys.executable,
+                "-m",
+                "compdesign",
+                "zwidth",
+                "--axis",
+                "phi",
+                "--arch",
+                "closed",
+                "--design",
+                str(DESIGN),
+                "--damping",
+                "-5:50:56",
+                "--out",
+                tmp,
+                *extra,
+            ]
+            best, median, _ = best_of(args.repeat, lambda cmd=cmd: subprocess.run(cmd, check=True, capture_output=True))
             print(f"{label:34s} {best:8.2f} {median:9.2f} {limit:8.0f}s  {'ok' if best <= limit else 'TOO SLOW'}")
 
     # baseline: one damping value and one human at a time
@@ -99,8 +117,10 @@ def main() -> None:
         if pop is None:
             err = np.max(np.abs(worst / vector.k_max_n_per_m[pick] - 1))
             agree = f"; K_max agrees to {err:.1e} rel"
-        print(f"baseline {label}: {per_point * 1e3:.1f} ms per (damping, human) point one at a time, "
-              f"vectorised {vector_per_point * 1e3:.2f} ms: {per_point / vector_per_point:.0f}x{agree}")
+        print(
+            f"baseline {label}: {per_point * 1e3:.1f} ms per (damping, human) point one at a time, "
+            f"vectorised {vector_per_point * 1e3:.2f} ms: {per_point / vector_per_point:.0f}x{agree}"
+        )
 
 
 if __name__ == "__main__":

@@ -73,9 +73,24 @@ def test_casadi_factors_follow_the_environment(damped):
 
 
 def test_sweep_over_environment_damping(tmp_path):
-    out = run("sweep", "evaluate", "--axis", "phi", "--arch", "closed", "--compensator", "reference",
-              "--grid", "environment.Be=-1:3:5:lin", "--workers", "1", "--no-plot", "--json",
-              "--out", str(tmp_path / "be.parquet"))
+    out = run(
+        "sweep",
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--compensator",
+        "reference",
+        "--grid",
+        "environment.Be=-1:3:5:lin",
+        "--workers",
+        "1",
+        "--no-plot",
+        "--json",
+        "--out",
+        str(tmp_path / "be.parquet"),
+    )
     assert out.returncode == 0, out.stderr
     import pyarrow.parquet as pq
 
@@ -114,8 +129,21 @@ def test_virtual_walls_range_spans_stiffness_and_damping(phi):
 @pytest.mark.slow
 def test_design_for_a_range_of_virtual_walls(tmp_path):
     """One compensator for every wall of virtual-walls: margins and stability on each, fresh walls verified."""
-    out = run("design", "--axis", "phi", "--arch", "closed", "--robust", "virtual-walls", "--scenarios", "32",
-              "--out", str(tmp_path), "--no-plot", "--json")
+    out = run(
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "virtual-walls",
+        "--scenarios",
+        "32",
+        "--out",
+        str(tmp_path),
+        "--no-plot",
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     rob = data["robust"]

@@ -34,8 +34,7 @@ def test_passive_boundary_is_colgate_schenkel(phi, bm):
     assert np.all(np.isnan(r.k_max_n_per_m[~inside]))
     assert r.verified.all() and r.k_max_at_zero_damping == pytest.approx(2 * bm / prob.T, rel=0.01)
     # both sides of the supremum, with the criterion itself
-    check = passive_check(HapticLoop(_no_human(prob), _constants(prob), prob.T, "open", "discrete"),
-                          Compensator(1.0))
+    check = passive_check(HapticLoop(_no_human(prob), _constants(prob), prob.T, "open", "discrete"), Compensator(1.0))
     b = DAMPING[inside]
     assert check(0.99 * bound[inside], b).all()
     assert not check(1.01 * bound[inside], b).any()
@@ -82,8 +81,7 @@ def independent_stability_limit(prob, arch: str, comp: Compensator, damping: flo
         env = ct.tf([k + damping / T, -damping / T], [1.0, 0.0], T)
         # u = −C_m·(F_h + Z_e·C·X_m) closed, u = −Z_e·C·X_m open; one C_m for both inputs
         force_weight = 1.0 if arch == "closed" else 0.0
-        inner = ct.ss([], [], [], [[force_weight, 1.0]], T) * ct.append(ct.ss([], [], [], [[1.0]], T),
-                                                                         ct.ss(env * c_d))
+        inner = ct.ss([], [], [], [[force_weight, 1.0]], T) * ct.append(ct.ss([], [], [], [[1.0]], T), ct.ss(env * c_d))
         loop = ct.feedback(plant, ct.ss(-pi) * inner, sign=1)
         return bool(np.max(np.abs(loop.poles())) < 1)
 
@@ -95,8 +93,10 @@ def independent_stability_limit(prob, arch: str, comp: Compensator, damping: flo
     return lo
 
 
-@pytest.mark.parametrize("arch,which,damping", [("closed", "reference", 0.0), ("closed", "none", 0.0),
-                                                 ("open", "reference", 0.0), ("closed", "reference", 10.0)])
+@pytest.mark.parametrize(
+    "arch,which,damping",
+    [("closed", "reference", 0.0), ("closed", "none", 0.0), ("open", "reference", 0.0), ("closed", "reference", 10.0)],
+)
 def test_stable_limit_matches_an_independent_bisection(phi, arch, which, damping):
     comp = phi.reference(arch) if which == "reference" else Compensator(1.0)
     r = zwidth(phi, arch, comp if which == "reference" else None, np.array([damping]))
@@ -116,8 +116,22 @@ def test_default_damping_changes_nothing(phi):
 
 
 def test_cli_json_schema_and_files(tmp_path):
-    out = run("zwidth", "--axis", "phi", "--arch", "closed", "--compensator", "reference", "--compare", "none",
-              "--damping", "-5:50:12", "--out", str(tmp_path), "--json")
+    out = run(
+        "zwidth",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--compensator",
+        "reference",
+        "--compare",
+        "none",
+        "--damping",
+        "-5:50:12",
+        "--out",
+        str(tmp_path),
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert data["criterion"] == "stable" and data["human"] == "nominal" and data["humans"] == 1
@@ -126,14 +140,32 @@ def test_cli_json_schema_and_files(tmp_path):
     assert data["k_max_at_zero_damping"] == pytest.approx(data["boundary"][1]["k_max"])
     assert data["area"] > 0 and data["verified"]
     assert len(data["compare"]) == 1 and data["compare"][0]["label"] == "no compensator"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["zwidth-phi-closed-stable-nominal.json",
-                                                         "zwidth-phi-closed-stable-nominal.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "zwidth-phi-closed-stable-nominal.json",
+        "zwidth-phi-closed-stable-nominal.png",
+    ]
     assert json.loads((tmp_path / "zwidth-phi-closed-stable-nominal.json").read_text()) == data
 
 
 def test_cli_device_alone_is_colgate_schenkel(tmp_path):
-    out = run("zwidth", "--axis", "phi", "--arch", "open", "--set", "manipulator.bm=2", "--human", "none",
-              "--criterion", "passive", "--damping", "-3:3:7", "--out", "-", "--json")
+    out = run(
+        "zwidth",
+        "--axis",
+        "phi",
+        "--arch",
+        "open",
+        "--set",
+        "manipulator.bm=2",
+        "--human",
+        "none",
+        "--criterion",
+        "passive",
+        "--damping",
+        "-3:3:7",
+        "--out",
+        "-",
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     k = {p["damping"]: p["k_max"] for p in data["boundary"]}
@@ -143,24 +175,42 @@ def test_cli_device_alone_is_colgate_schenkel(tmp_path):
 
 
 def test_cli_population_reports_how_many_humans():
-    out = run("zwidth", "--axis", "phi", "--arch", "closed", "--human", "thesis-neighbourhood", "--samples", "8",
-              "--damping", "0:10:3", "--out", "-", "--json")
+    out = run(
+        "zwidth",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--human",
+        "thesis-neighbourhood",
+        "--samples",
+        "8",
+        "--damping",
+        "0:10:3",
+        "--out",
+        "-",
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
-    nominal = json.loads(run("zwidth", "--axis", "phi", "--arch", "closed", "--damping", "0:10:3", "--out", "-",
-                             "--json").stdout)
+    nominal = json.loads(
+        run("zwidth", "--axis", "phi", "--arch", "closed", "--damping", "0:10:3", "--out", "-", "--json").stdout
+    )
     assert data["humans"] == 8 and data["human"] == "thesis-neighbourhood"
     assert data["k_max_at_zero_damping"] <= nominal["k_max_at_zero_damping"]  # the nominal is one of the 8
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--damping", "5:1:3"), "--damping 5:1:3: needs finite LOW < HIGH"),
-    (("--damping", "x"), "--damping x: expected LOW:HIGH:N"),
-    (("--criterion", "passive"), "--criterion passive: needs --arch open"),
-    (("--human", "nobody"), "nobody"),
-    (("--k-range", "5:1"), "--k-range 5:1: needs 0 < FLOOR < CEILING"),
-    (("--compare", "missing.json"), "--compare missing.json: file not found"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--damping", "5:1:3"), "--damping 5:1:3: needs finite LOW < HIGH"),
+        (("--damping", "x"), "--damping x: expected LOW:HIGH:N"),
+        (("--criterion", "passive"), "--criterion passive: needs --arch open"),
+        (("--human", "nobody"), "nobody"),
+        (("--k-range", "5:1"), "--k-range 5:1: needs 0 < FLOOR < CEILING"),
+        (("--compare", "missing.json"), "--compare missing.json: file not found"),
+    ],
+)
 def test_cli_bad_input_exits_2(tmp_path, args, message):
     out = run("zwidth", "--axis", "phi", "--arch", "closed", *args, "--out", str(tmp_path))
     assert out.returncode == 2, out.stderr

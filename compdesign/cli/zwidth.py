@@ -28,43 +28,73 @@ def add_parser(sub) -> None:
     from compdesign.studies.zwidth import CRITERIA, K_CEILING_N_PER_M, K_FLOOR_N_PER_M
 
     p = sub.add_parser(
-        "zwidth", help="Z-width: the largest stiffness K at each virtual damping B a compensator renders",
+        "zwidth",
+        help="Z-width: the largest stiffness K at each virtual damping B a compensator renders",
         description="For each virtual damping B of a grid, find the largest environment stiffness K_max with "
-                    "which the loop still meets the criterion (environment K + B*s; K + B*(1 - 1/z)/T on the "
-                    "exact sampled-data loop), by bisection on the exact loop, each boundary point verified just "
-                    "inside and just outside. Prints the (B, K_max) table, K_max at B = 0 and the area of the "
-                    "region; writes DIR/zwidth-<axis>-<arch>-<criterion>-<human>.json and .png (one outline per "
-                    "compensator compared).",
+        "which the loop still meets the criterion (environment K + B*s; K + B*(1 - 1/z)/T on the "
+        "exact sampled-data loop), by bisection on the exact loop, each boundary point verified just "
+        "inside and just outside. Prints the (B, K_max) table, K_max at B = 0 and the area of the "
+        "region; writes DIR/zwidth-<axis>-<arch>-<criterion>-<human>.json and .png (one outline per "
+        "compensator compared).",
         epilog="example: compdesign zwidth --axis phi --arch closed --design results/phi-closed.json \\\n"
-               "           --compare none,reference --human thesis-neighbourhood\n"
-               "stable: closed-loop eigenvalues of the exact sampled-data loop; margins: stable and the GM/PM\n"
-               "floors (the design's, else the problem's [design]); passive: the device side alone, Colgate &\n"
-               "Schenkel's sampled driving-point impedance Re Z_s >= 0 up to Nyquist (open architecture).",
-        formatter_class=RAW)
+        "           --compare none,reference --human thesis-neighbourhood\n"
+        "stable: closed-loop eigenvalues of the exact sampled-data loop; margins: stable and the GM/PM\n"
+        "floors (the design's, else the problem's [design]); passive: the device side alone, Colgate &\n"
+        "Schenkel's sampled driving-point impedance Re Z_s >= 0 up to Nyquist (open architecture).",
+        formatter_class=RAW,
+    )
     # a damping grid may start below zero (--damping -5:50:56): such a word is a value, not a flag
     p._negative_number_matcher = re.compile(r"^-\d[\d.eE:+-]*$")
     add_problem_args(p)
     add_compensator_args(p, design=True)
-    p.add_argument("--human", default="nominal", metavar="nominal|none|RANGE",
-                   help="nominal: the problem's human (default); none: the device alone (no human holds it); "
-                        "RANGE: every human of a named range (problems/human-ranges.toml, or FILE:NAME)")
-    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES,
-                   help=f"humans of --human RANGE: the nominal and Sobol draws (default {DEFAULT_SAMPLES})")
+    p.add_argument(
+        "--human",
+        default="nominal",
+        metavar="nominal|none|RANGE",
+        help="nominal: the problem's human (default); none: the device alone (no human holds it); "
+        "RANGE: every human of a named range (problems/human-ranges.toml, or FILE:NAME)",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=DEFAULT_SAMPLES,
+        help=f"humans of --human RANGE: the nominal and Sobol draws (default {DEFAULT_SAMPLES})",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the Sobol draws of --human RANGE (default 0)")
-    p.add_argument("--criterion", choices=CRITERIA, default="stable",
-                   help="stable (default), margins or passive (see below)")
-    p.add_argument("--damping", default=DEFAULT_DAMPING, metavar="LOW:HIGH:N",
-                   help=f"virtual damping grid B [N*s/m], N evenly spaced values (default {DEFAULT_DAMPING})")
-    p.add_argument("--k-range", default=f"{K_FLOOR_N_PER_M:g}:{K_CEILING_N_PER_M:g}", metavar="FLOOR:CEILING",
-                   help="stiffness search range [N/m]: k_max is null if FLOOR fails, CEILING if nothing fails "
-                        f"(default {K_FLOOR_N_PER_M:g}:{K_CEILING_N_PER_M:g})")
-    p.add_argument("--compare", default="", metavar="none,reference,RESULT.json",
-                   help="more compensators, drawn as more outlines: none, reference or design result files")
-    p.add_argument("--out", default="results", metavar="DIR",
-                   help="write DIR/zwidth-<axis>-<arch>-<criterion>-<human>.json and .png (default results/; "
-                        "'-' writes nothing)")
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
-                   help="write the K-B figure next to the JSON (default on)")
+    p.add_argument(
+        "--criterion", choices=CRITERIA, default="stable", help="stable (default), margins or passive (see below)"
+    )
+    p.add_argument(
+        "--damping",
+        default=DEFAULT_DAMPING,
+        metavar="LOW:HIGH:N",
+        help=f"virtual damping grid B [N*s/m], N evenly spaced values (default {DEFAULT_DAMPING})",
+    )
+    p.add_argument(
+        "--k-range",
+        default=f"{K_FLOOR_N_PER_M:g}:{K_CEILING_N_PER_M:g}",
+        metavar="FLOOR:CEILING",
+        help="stiffness search range [N/m]: k_max is null if FLOOR fails, CEILING if nothing fails "
+        f"(default {K_FLOOR_N_PER_M:g}:{K_CEILING_N_PER_M:g})",
+    )
+    p.add_argument(
+        "--compare",
+        default="",
+        metavar="none,reference,RESULT.json",
+        help="more compensators, drawn as more outlines: none, reference or design result files",
+    )
+    p.add_argument(
+        "--out",
+        default="results",
+        metavar="DIR",
+        help="write DIR/zwidth-<axis>-<arch>-<criterion>-<human>.json and .png (default results/; '-' writes nothing)",
+    )
+    p.add_argument(
+        "--plot",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the K-B figure next to the JSON (default on)",
+    )
     p.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the table")
     p.set_defaults(func=run)
 
@@ -83,24 +113,44 @@ def run(args: argparse.Namespace) -> int:
         main = (comp, "C(s) of --gain/--zeros/--poles", None)
     else:
         main = _compensator(args.compensator, problem, args.arch)
-    entries = [main] + [_compensator(item.strip(), problem, args.arch) for item in args.compare.split(",")
-                        if item.strip()]
+    entries = [main] + [
+        _compensator(item.strip(), problem, args.arch) for item in args.compare.split(",") if item.strip()
+    ]
     spec = main[2]
     humans, human = _humans(args, problem)
     from tqdm import tqdm
 
     with tqdm(unit="check", desc="zwidth", file=sys.stderr, disable=args.json, dynamic_ncols=True, delay=1.0) as bar:
-        results = [zwidth(problem, args.arch, c, damping, args.criterion, humans, human, label,
-                          spec.min_gm_db if spec else None, spec.min_pm_deg if spec else None, k_range,
-                          progress=bar.update)
-                   for c, label, _ in entries]
+        results = [
+            zwidth(
+                problem,
+                args.arch,
+                c,
+                damping,
+                args.criterion,
+                humans,
+                human,
+                label,
+                spec.min_gm_db if spec else None,
+                spec.min_pm_deg if spec else None,
+                k_range,
+                progress=bar.update,
+            )
+            for c, label, _ in entries
+        ]
     axis = axis_name(args, problem)
-    data = {"axis": axis, "arch": args.arch, **results[0].to_dict(),
-            "compare": [r.to_dict() for r in results[1:]], "files": [],
-            "sampling": None if humans is None or isinstance(humans, str) else
-            {"sampler": "sobol", "samples": args.samples, "seed": args.seed, "nominal_first": True},
-            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
-            "provenance": provenance()}
+    data = {
+        "axis": axis,
+        "arch": args.arch,
+        **results[0].to_dict(),
+        "compare": [r.to_dict() for r in results[1:]],
+        "files": [],
+        "sampling": None
+        if humans is None or isinstance(humans, str)
+        else {"sampler": "sobol", "samples": args.samples, "seed": args.seed, "nominal_first": True},
+        "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+        "provenance": provenance(),
+    }
     if human == NO_HUMAN:
         data["note"] = "the device alone: no human holds the handle"
     if args.out != "-":
@@ -111,8 +161,10 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             from compdesign.report.plots import plot_zwidth
 
-            title = (f"Z-width, {axis} {args.arch}, criterion {args.criterion}, human {human} "
-                     f"({results[0].humans} human{'s' if results[0].humans != 1 else ''})")
+            title = (
+                f"Z-width, {axis} {args.arch}, criterion {args.criterion}, human {human} "
+                f"({results[0].humans} human{'s' if results[0].humans != 1 else ''})"
+            )
             data["files"].append(str(plot_zwidth(results, json_path.with_suffix(".png"), title)))
         data["files"].insert(0, str(json_path))
         write_atomic(json_path, to_json(data) + "\n")
@@ -163,14 +215,18 @@ def format_zwidth(data: dict) -> str:
     from compdesign._util import fmt
 
     runs = [data, *data["compare"]]
-    lines = [f"Z-width · axis {data['axis']} · arch {data['arch']} · criterion {data['criterion']} · human "
-             f"{data['human']} ({data['humans']} human{'s' if data['humans'] != 1 else ''})",
-             f"  environment K + B·s (K + B·(1 − z⁻¹)/T sampled); stiffness searched over "
-             f"{data['k_search'][0]:g}..{data['k_search'][1]:g} N/m"]
+    lines = [
+        f"Z-width · axis {data['axis']} · arch {data['arch']} · criterion {data['criterion']} · human "
+        f"{data['human']} ({data['humans']} human{'s' if data['humans'] != 1 else ''})",
+        f"  environment K + B·s (K + B·(1 − z⁻¹)/T sampled); stiffness searched over "
+        f"{data['k_search'][0]:g}..{data['k_search'][1]:g} N/m",
+    ]
     for i, r in enumerate(runs):
         k0 = r["k_max_at_zero_damping"]
-        lines.append(f"  [{i + 1}] {r['label']}: K_max at B = 0 {fmt(k0, '.6g') if k0 is not None else 'none'} "
-                     f"N/m, area {r['area']:.4g} N²·s/m², boundary {'verified' if r['verified'] else 'NOT verified'}")
+        lines.append(
+            f"  [{i + 1}] {r['label']}: K_max at B = 0 {fmt(k0, '.6g') if k0 is not None else 'none'} "
+            f"N/m, area {r['area']:.4g} N²·s/m², boundary {'verified' if r['verified'] else 'NOT verified'}"
+        )
     lines.append("")
     lines.append("  " + f"{'B N·s/m':>9s}" + "".join(f"{f'[{i + 1}] K_max N/m':>16s}" for i in range(len(runs))))
     for j, point in enumerate(data["boundary"]):

@@ -109,14 +109,20 @@ class ZWidth:
             return float(x) if np.isfinite(x) else None
 
         return {
-            "criterion": self.criterion, "human": self.human, "humans": self.humans, "label": self.label,
+            "criterion": self.criterion,
+            "human": self.human,
+            "humans": self.humans,
+            "label": self.label,
             "compensator": self.compensator.to_dict() if self.compensator else None,
-            "boundary": [{"damping": float(b), "k_max": num(k), "bounded": bool(bd), "verified": bool(v)}
-                         for b, k, bd, v in zip(self.damping_n_s_per_m, self.k_max_n_per_m, self.bounded,
-                                                self.verified)],
-            "k_max_at_zero_damping": num(self.k_max_at_zero_damping), "area": self.area,
+            "boundary": [
+                {"damping": float(b), "k_max": num(k), "bounded": bool(bd), "verified": bool(v)}
+                for b, k, bd, v in zip(self.damping_n_s_per_m, self.k_max_n_per_m, self.bounded, self.verified)
+            ],
+            "k_max_at_zero_damping": num(self.k_max_at_zero_damping),
+            "area": self.area,
             "units": {"damping": "N*s/m", "k_max": "N/m", "area": "N^2*s/m^2"},
-            "k_search": list(self.k_search_n_per_m), "verified": bool(self.verified.all()),
+            "k_search": list(self.k_search_n_per_m),
+            "verified": bool(self.verified.all()),
             "seconds": round(self.seconds, 4),
         }
 
@@ -135,11 +141,20 @@ def damping_grid(text: str) -> np.ndarray:
     return np.linspace(low, high, count)
 
 
-def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_m, criterion: str = "stable",
-           humans: dict | str | None = None, human: str = "nominal", label: str = "",
-           min_gm_db: float | None = None, min_pm_deg: float | None = None,
-           k_search_n_per_m: tuple[float, float] = (K_FLOOR_N_PER_M, K_CEILING_N_PER_M),
-           progress: Callable[[], None] | None = None) -> ZWidth:
+def zwidth(
+    problem,
+    arch: str,
+    compensator: Compensator | None,
+    damping_n_s_per_m,
+    criterion: str = "stable",
+    humans: dict | str | None = None,
+    human: str = "nominal",
+    label: str = "",
+    min_gm_db: float | None = None,
+    min_pm_deg: float | None = None,
+    k_search_n_per_m: tuple[float, float] = (K_FLOOR_N_PER_M, K_CEILING_N_PER_M),
+    progress: Callable[[], None] | None = None,
+) -> ZWidth:
     """K_max(B) over a damping grid for one compensator (module docstring).
 
     Parameters
@@ -174,9 +189,15 @@ def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_
         check = stable_check(loop, comp, n_humans)
     else:
         d = problem.design
-        check = margins_check(loop, comp, n_humans, problem.f_min_hz, problem.band_db,
-                              d.min_gm_db if min_gm_db is None else min_gm_db,
-                              d.min_pm_deg if min_pm_deg is None else min_pm_deg)
+        check = margins_check(
+            loop,
+            comp,
+            n_humans,
+            problem.f_min_hz,
+            problem.band_db,
+            d.min_gm_db if min_gm_db is None else min_gm_db,
+            d.min_pm_deg if min_pm_deg is None else min_pm_deg,
+        )
     if progress is not None:
         inner, report = check, progress
 
@@ -188,8 +209,20 @@ def zwidth(problem, arch: str, compensator: Compensator | None, damping_n_s_per_
     k_max, bounded, verified = boundary(check, rows_b, floor, ceiling)
     zero = int(np.flatnonzero(rows_b == 0)[0])
     keep = slice(0, damping.size)
-    return ZWidth(criterion, human, n_humans, damping, k_max[keep], bounded[keep], verified[keep],
-                  float(k_max[zero]), (floor, ceiling), label, compensator, time.perf_counter() - t0)
+    return ZWidth(
+        criterion,
+        human,
+        n_humans,
+        damping,
+        k_max[keep],
+        bounded[keep],
+        verified[keep],
+        float(k_max[zero]),
+        (floor, ceiling),
+        label,
+        compensator,
+        time.perf_counter() - t0,
+    )
 
 
 def stable_stiffness_limit(problem, arch: str, compensator: Compensator | None) -> float:
@@ -200,8 +233,12 @@ def stable_stiffness_limit(problem, arch: str, compensator: Compensator | None) 
 def report_summary(problem, arch: str, compensator: Compensator | None) -> dict:
     """The ``zwidth`` entry of the ``design`` and ``evaluate`` JSON: :func:`stable_stiffness_limit`."""
     k = stable_stiffness_limit(problem, arch, compensator)
-    return {"criterion": "stable", "human": "nominal", "damping": 0.0,
-            "k_max_at_zero_damping": float(k) if np.isfinite(k) else None}
+    return {
+        "criterion": "stable",
+        "human": "nominal",
+        "damping": 0.0,
+        "k_max_at_zero_damping": float(k) if np.isfinite(k) else None,
+    }
 
 
 # --------------------------------------------------------------------------- search
@@ -271,8 +308,15 @@ def stable_check(loop: HapticLoop, comp: Compensator, humans: int) -> Check:
     return check
 
 
-def margins_check(loop: HapticLoop, comp: Compensator, humans: int, f_min_hz: float, band_db: float,
-                  min_gm_db: float, min_pm_deg: float) -> Check:
+def margins_check(
+    loop: HapticLoop,
+    comp: Compensator,
+    humans: int,
+    f_min_hz: float,
+    band_db: float,
+    min_gm_db: float,
+    min_pm_deg: float,
+) -> Check:
     """Stable, |GM| ≥ ``min_gm_db`` and PM ≥ ``min_pm_deg`` at every crossover, exact discrete loop, every human."""
 
     def check(k: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -296,11 +340,15 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
     """
     p = loop.params
     if loop.arch != "open":
-        raise ProblemError("--criterion passive: needs --arch open (a sampled force loop on the port force "
-                           "is not passive in the Colgate-Schenkel sense)")
+        raise ProblemError(
+            "--criterion passive: needs --arch open (a sampled force loop on the port force "
+            "is not passive in the Colgate-Schenkel sense)"
+        )
     if p.has_actuator_lag:
-        raise ProblemError("--criterion passive: actuator.bandwidth_hz must be none (the held force must act "
-                           "directly on the manipulator)")
+        raise ProblemError(
+            "--criterion passive: actuator.bandwidth_hz must be none (the held force must act "
+            "directly on the manipulator)"
+        )
     samples = np.asarray(p.delay_s) / loop.T
     if np.any(np.abs(samples - np.round(samples)) > 1e-9):
         raise ProblemError("--criterion passive: actuator.delay_s must be a whole number of samples")
@@ -312,12 +360,17 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
         """a (P, F) [s] and c (P, F) [-] at ω (P, F) [rad/s]."""
         z = np.exp(1j * omega * T)
         z_minus_1 = 2j * np.sin(omega * T / 2) * np.exp(0.5j * omega * T)  # e^{jωT} − 1 without cancellation
-        h1 = loop.compensator_response(omega, g, zeros, poles) * np.asarray(p.force_gain)[:, None] * z ** -delay[:, None]
+        h1 = (
+            loop.compensator_response(omega, g, zeros, poles) * np.asarray(p.force_gain)[:, None] * z ** -delay[:, None]
+        )
         return (T * h1 / z_minus_1).real, (h1 / z).real
 
     nyquist = np.pi / T
-    grid = nyquist * np.unique(np.concatenate([np.linspace(0.0, 1.0, PASSIVE_POINTS + 1)[1:],
-                                               np.geomspace(PASSIVE_LOWEST, 1.0, PASSIVE_POINTS)]))
+    grid = nyquist * np.unique(
+        np.concatenate(
+            [np.linspace(0.0, 1.0, PASSIVE_POINTS + 1)[1:], np.geomspace(PASSIVE_LOWEST, 1.0, PASSIVE_POINTS)]
+        )
+    )
     a, c = coefficients(np.broadcast_to(grid, (p.batch, grid.size)))
     bm = p.bm[:, None]
 
