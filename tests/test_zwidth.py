@@ -248,3 +248,18 @@ def test_committed_zwidth_results_are_what_the_code_computes(phi, path):
             stored = np.array([np.nan if p["k_max"] is None else p["k_max"] for p in run_["boundary"]])
             np.testing.assert_allclose(fresh.k_max_n_per_m, stored, rtol=1e-6)
         assert run_["verified"]
+
+
+def test_margins_boundary_agrees_with_the_evaluator_on_the_problem_itself(phi):
+    """Just inside K_max the problem with that environment meets GM/PM on the exact loop, just outside it fails."""
+    from compdesign import evaluate_batch
+
+    comp = phi.reference("closed")
+    r = zwidth(phi, "closed", comp, np.array([0.0, 2.0]), criterion="margins")
+    assert r.bounded.all() and r.verified.all()
+    for b, k in zip(r.damping_n_s_per_m, r.k_max_n_per_m):
+        for factor, expected in ((0.999, True), (1.001, False)):
+            prob = phi.with_overrides([f"environment.Ze={float(k * factor)!r}", f"environment.Be={float(b)!r}"])
+            ev = evaluate_batch(prob, "closed", *comp.arrays(), loop="discrete")
+            ok = ev.stable[0] and abs(ev.gm_db[0]) >= 10.0 and ev.pm_deg[0] >= 45.0
+            assert ok == expected, (b, k, factor, ev.gm_db[0], ev.pm_deg[0])

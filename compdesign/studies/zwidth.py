@@ -29,6 +29,7 @@ population, are evaluated together: rows are (damping, human) pairs, damping fir
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.loops import HapticLoop, LoopConstants
+from compdesign.analysis.metrics import LoopFactors
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import PlantParameters
@@ -317,14 +319,31 @@ def margins_check(
     min_gm_db: float,
     min_pm_deg: float,
 ) -> Check:
-    """Stable, |GM| ≥ ``min_gm_db`` and PM ≥ ``min_pm_deg`` at every crossover, exact discrete loop, every human."""
+    """Stable, |GM| ≥ ``min_gm_db`` and PM ≥ ``min_pm_deg`` at every crossover, exact discrete loop, every human.
+
+    L/C is linear in the environment and the interval grid depends only on the plant, so
+    the grid and the loop factor are computed once with Z_e = 1 and each check multiplies
+    the factor by Z_e(e^{jωT}) of its rows; crossings are then refined, and stability
+    taken, on the loop with the rows' own environment. Only the margins of these
+    evaluators are read (their transparency band is not the point here).
+    """
+    rows = loop.batch
+    base = Evaluator(loop.with_environment(np.ones(rows), np.zeros(rows)), f_min_hz, band_db)
+    omega = base.factors.omega
+    flat = omega.reshape(rows, -1)
 
     def check(k: np.ndarray, b: np.ndarray) -> np.ndarray:
         env = loop.with_environment(np.repeat(k, humans), np.repeat(b, humans))
-        ev = Evaluator(env, f_min_hz, band_db)(*_repeat(comp, k.size * humans))
+        ev = copy.copy(base)
+        ev.loop = env
+        scale = env.environment_response(flat).reshape(omega.shape)
+        ev.factors = LoopFactors.build(
+            omega, base.factors.comp_omega, base.factors.transparency, base.factors.loop * scale
+        )
+        r = ev(*_repeat(comp, k.size * humans))
         with np.errstate(invalid="ignore"):
-            ok = ev.stable & (np.abs(ev.gm_db) >= min_gm_db) & (ev.pm_deg >= min_pm_deg)
-        return ok.reshape(k.size, humans).all(axis=1)
+            ok = r.stable & (np.abs(r.gm_db) >= min_gm_db) & (r.pm_deg >= min_pm_deg)
+        return np.asarray(ok.reshape(k.size, humans).all(axis=1))
 
     return check
 
