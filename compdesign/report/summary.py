@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 from compdesign._util import fmt
@@ -48,7 +49,7 @@ def collect_zwidth(folder: Path) -> list[tuple[str, dict]]:
 
 
 def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = (),
-                     zwidths: list[tuple[str, dict]] = ()) -> str:
+                     zwidths: Sequence[tuple[str, dict]] = ()) -> str:
     """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
     lines = ["# Reference designs", "",
              "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
