@@ -36,11 +36,13 @@ def run(args: argparse.Namespace) -> int:
     from compdesign._util import to_json
     from compdesign.analysis.evaluation import evaluate
     from compdesign.report.text import format_evaluation
+    from compdesign.studies.zwidth import report_summary
 
     problem = load_from_args(args)
     comp, _ = compensator_from_args(args, problem)
     axis = axis_name(args, problem)
     result = evaluate(problem, args.arch, comp, transparency=args.transparency).to_dict(axis)
+    result["zwidth"] = report_summary(problem, args.arch, comp)
     print(to_json(result) if args.json else format_evaluation(result))
     if args.plot:
         from compdesign.report.plots import plot_transparencies

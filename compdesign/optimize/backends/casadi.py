@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
-from compdesign.analysis.loops import HapticLoop, combine, force_controller, impedance_factors
+from compdesign.analysis.loops import HapticLoop, combine, environment_response, force_controller, impedance_factors
 from compdesign.errors import CompdesignError
 from compdesign.lti import FrequencyResponse
 from compdesign.model.compensator import peak_gain
@@ -145,7 +145,7 @@ class SymbolicLoop:
         self.n_hv = 0 if voluntary is None else voluntary.poles.shape[1]
 
     def parameters(self) -> np.ndarray:
-        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples]: (S, n_par).
+        """Plant data per plant: poles, residues (Re, Im), Ze, Kp, Ki, τ [s], k [samples], Be: (S, n_par).
 
         For the impedance transparency, then the voluntary path's poles, residues
         (Re, Im) and feedthrough [F_h, X_m].
@@ -153,7 +153,7 @@ class SymbolicLoop:
         c, s = self.loop.constants, self.poles.shape[0]
         res = self.residues.reshape(s, -1)
         cols: list = [self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
-                self.loop.params.delay_s, self.loop.delay_samples]
+                self.loop.params.delay_s, self.loop.delay_samples, c.Be]
         if self.voluntary is not None:
             hv = self.voluntary
             res_hv = hv.residues.reshape(s, -1)
@@ -162,12 +162,12 @@ class SymbolicLoop:
 
     @property
     def n_par(self) -> int:
-        return 2 * self.n + 4 * self.m * self.n + 5 + (6 * self.n_hv + 2 if self.impedance else 0)
+        return 2 * self.n + 4 * self.m * self.n + 6 + (6 * self.n_hv + 2 if self.impedance else 0)
 
     def impedance_factors(self, ca, w, par):
         """a and b of the impedance transparency a·C + b at ω = w [rad/s], as :func:`impedance_factors`."""
         pf, px, cm, ze = self._command_path(ca, w, par)
-        n_hv, base = self.n_hv, 2 * self.n + 4 * self.m * self.n + 5
+        n_hv, base = self.n_hv, 2 * self.n + 4 * self.m * self.n + 6
         lam = [SymComplex(par[base + i], par[base + n_hv + i]) for i in range(n_hv)]
         res = [SymComplex(par[base + 2 * n_hv + j], par[base + 4 * n_hv + j]) for j in range(2 * n_hv)]
         s = SymComplex(0.0, w)  # the voluntary motion is continuous on every loop kind
@@ -187,7 +187,7 @@ class SymbolicLoop:
         k = 2 * n
         size = 2 * m * n
         res = [SymComplex(par[k + j], par[k + size + j]) for j in range(size)]  # (2, m, n) flattened
-        ze, kp, ki, tau, lag = (par[k + 2 * size + j] for j in range(5))
+        ze, kp, ki, tau, lag, be = (par[k + 2 * size + j] for j in range(6))
         x = SymComplex(ca.cos(w * T), ca.sin(w * T)) if discrete else SymComplex(0.0, w)
 
         def modal(out, inp):
@@ -205,7 +205,7 @@ class SymbolicLoop:
             delay = SymComplex(ca.cos(w * tau), -ca.sin(w * tau))
             pf, px = pf * delay, px * delay
         cm = force_controller(SymComplex(kp), SymComplex(ki), x, T, discrete) if self.spec.arch == "closed" else None
-        return pf, px, cm, SymComplex(ze)
+        return pf, px, cm, environment_response(SymComplex(ze), SymComplex(be), x, T, discrete)
 
     def function(self, ca):
         """casadi Function (ω, plant data) → [ln|G_transp/C|², Re L/C, Im L/C, Ω] at ω [rad/s]."""
