@@ -12,12 +12,24 @@ import argparse
 import os
 import sys
 
-from compdesign.cli import calibrate, design, evaluate, export, regenerate, reproduce, summarize, sweep, zwidth
+from compdesign.cli import (
+    calibrate,
+    design,
+    evaluate,
+    export,
+    measure,
+    regenerate,
+    reproduce,
+    simulate,
+    summarize,
+    sweep,
+    zwidth,
+)
 from compdesign.cli.common import EPILOG, RAW, Parser
 from compdesign.errors import CompdesignError
 
 #: the commands in the order ``--help`` lists them
-COMMANDS = (evaluate, design, export, sweep, zwidth, calibrate, summarize, reproduce, regenerate)
+COMMANDS = (evaluate, design, export, sweep, zwidth, simulate, measure, calibrate, summarize, reproduce, regenerate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,671 @@
+"""Estimators that turn logs into transparency, loop responses and margins (thesis chapter III).
+
+* **Transparency** (§III "Transparency measurement"): the transmitted impedance from the
+  logged motion x_m and force F_h by Welch's averaged cross-spectra, H1 = S_xF/S_xx
+  (``scipy.signal.csd``/``welch``, one Hann window and segment length for every spectrum;
+  the spectra are averaged over the trials first and divided afterwards, as the thesis
+  averages four trials). F_h is the force of the handle on the finger, so the rendered
+  impedance is Z_t = −H1 and the transparency Z_t/Z_e (the *impedance definition*).
+  ``thesis`` estimates the thesis's G_transp = C·G_m (eq. 2-13) instead, from a
+  ``loop-noise`` log: the force the human receives per unit of the environment force
+  Z_e·x_d commanded at B, G_transp = −S_dF/(Z_e·S_dd).
+* **Coherence** γ² = |S_xF|²/(S_xx·S_FF) and the random error of H1 (Bendat & Piersol,
+  *Random Data*, 4th ed., eqs. 9.90 and 9.91): ε = √(1 − γ²)/(|γ|·√(2·n_d)) for the relative
+  error of |H| and the standard deviation of its phase [rad], with n_d the effective number
+  of averages (Welch's overlap correction for the Hann window at 50 %). The bounds are
+  ±1.96·ε (95 %, normal approximation).
+* **Band**: the ±band_db corridor (the thesis's ±3 dB) from the first estimated bin, on
+  bins with γ² ≥ ``min_coherence`` only; where the coherence falls below it first, the band
+  stops there (``limited_by: coherence``). Its uncertainty is the band of the lower and the
+  upper 95 % magnitude bound.
+* **Loop** (§III "Stability measurement"): L = −S_dx/S_dd from a ``loop-noise`` log, the
+  loop broken at B; the phase is reported unusable where γ² < ``min_coherence``.
+* **Margins**: sine experiments at B. Each measures L at one frequency from the steady
+  state by a single-bin DFT over whole periods (its least-squares form with a constant and
+  a linear trend, which stays exact when a period is not a whole number of samples); the
+  gain crossover |L| = 1 and the phase crossover ∠L = −180° are bracketed by a logarithmic
+  sweep and refined by the Illinois secant in log-frequency.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from compdesign.errors import CompdesignError
+from compdesign.measure.logs import LogError, LogSet
+
+#: default minimum coherence γ² of a usable bin
+MIN_COHERENCE = 0.9
+#: two-sided 95 % normal quantile of the confidence bounds
+Z95 = 1.959963984540054
+#: default Welch segment [s] (rounded to a power of two of samples)
+SEGMENT_S = 16.0
+#: default frequency smoothing: output points per decade (bins merged where they are denser)
+POINTS_PER_DECADE = 48.0
+DEFINITIONS = ("impedance", "thesis")
+SCHEMA_VERSION = 1
+
+
+# --------------------------------------------------------------------------- spectra
+@dataclass(frozen=True)
+class FrequencyResponseEstimate:
+    """H1 = S_xy/S_xx averaged over trials, with coherence and its random error.
+
+    Attributes
+    ----------
+    freq_hz : (F,) bins, DC excluded [Hz]
+    h : (F,) complex, the estimate (y per unit x)
+    coherence : (F,) γ² [-]
+    error : (F,) ε, relative error of |H| and phase standard deviation [rad] (Bendat & Piersol)
+    averages : effective number of Welch averages n_d (overlap-corrected)
+    segments : Welch segments over all trials
+    nperseg : segment length [samples]
+    bins : (F,) Welch bins merged into each point (log-frequency smoothing)
+    effective_averages : (F,) n_d of each point, merged bins included
+    """
+
+    freq_hz: np.ndarray
+    h: np.ndarray
+    coherence: np.ndarray
+    error: np.ndarray
+    averages: float
+    segments: int
+    nperseg: int
+    bins: np.ndarray
+    effective_averages: np.ndarray
+
+
+def segment_length(seconds: float, T: float) -> int:
+    """Samples of a Welch segment: the power of two nearest ``seconds``/T."""
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise CompdesignError(f"--segment {seconds}: must be positive [s]")
+    return int(2 ** round(math.log2(max(seconds / T, 8))))
+
+
+def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
+       points_per_decade: float = POINTS_PER_DECADE) -> FrequencyResponseEstimate:
+    """Welch H1 of column ``y_name`` per ``x_name`` over every trial of ``logs``.
+
+    Each trial gives S_xx, S_yy, S_xy (Hann, 50 % overlap, mean removed per segment); they are
+    averaged over trials weighted by their segment counts, then over runs of adjacent bins at
+    least 1/``points_per_decade`` decade wide (frequency smoothing: constant relative
+    resolution, so that high frequencies, where a bin is narrow, average many bins), then divided.
+    """
+    from scipy.signal import csd, get_window, welch
+
+    fs = 1.0 / logs.sample_period_s
+    noverlap = nperseg // 2
+    sxx = syy = sxy = None
+    segments = 0
+    for trial in logs.trials:
+        if trial.samples < nperseg:
+            raise LogError(f"{trial.source}: {trial.samples} samples, fewer than one Welch segment ({nperseg} samples, "
+                           f"{nperseg / fs:g} s); use a shorter --segment or longer logs")
+        x, y = trial.columns[x_name], trial.columns[y_name]
+        k = 1 + (trial.samples - nperseg) // (nperseg - noverlap)
+        kw = {"fs": fs, "window": "hann", "nperseg": nperseg, "noverlap": noverlap, "detrend": "constant"}
+        f, pxx = welch(x, **kw)
+        _, pyy = welch(y, **kw)
+        _, pxy = csd(x, y, **kw)
+        if sxx is None:
+            sxx, syy, sxy = k * pxx, k * pyy, k * pxy
+        else:
+            sxx, syy, sxy = sxx + k * pxx, syy + k * pyy, sxy + k * pxy
+        segments += k
+    assert sxx is not None and syy is not None and sxy is not None
+    sxx, syy, sxy = sxx / segments, syy / segments, sxy / segments
+    # Welch's variance factor for overlapping segments: 1 + 2ρ²(1 − 1/K) per neighbour pair
+    w = get_window("hann", nperseg)
+    rho = float(np.sum(w[: nperseg - noverlap] * w[noverlap:]) / np.sum(w * w)) if noverlap else 0.0
+    per_trial = segments / len(logs.trials)
+    averages = segments / (1 + 2 * rho**2 * (1 - 1 / per_trial)) if per_trial > 1 else float(segments)
+    f, sxx, syy, sxy = f[1:], sxx[1:], syy[1:], sxy[1:]  # drop DC
+    groups = _log_groups(f, points_per_decade)
+    counts = np.diff(groups)
+    f_out = np.add.reduceat(f, groups[:-1]) / counts
+    sxx, syy, sxy = (np.add.reduceat(v, groups[:-1]) / counts for v in (sxx, syy, sxy))
+    n_eff = averages * counts / _bin_variance_factor(w, counts)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = sxy / sxx
+        coh = np.clip(np.abs(sxy) ** 2 / (sxx * syy), 0.0, 1.0)
+        coh = np.where(np.isfinite(coh), coh, 0.0)
+        err = np.sqrt(1 - coh) / (np.sqrt(coh) * np.sqrt(2 * n_eff))
+    err = np.where(np.isfinite(err), err, np.inf)
+    return FrequencyResponseEstimate(f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff)
+
+
+def _log_groups(f: np.ndarray, points_per_decade: float) -> np.ndarray:
+    """Start indices (and the end) of runs of bins, each at least 1/``points_per_decade`` decade wide.
+
+    A bin narrower than that on its own is merged with its neighbours above; low bins, wider than
+    the band, stay single. ``points_per_decade`` 0 keeps every bin.
+    """
+    if points_per_decade <= 0:
+        return np.arange(f.size + 1)
+    ratio = 10 ** (1 / points_per_decade)
+    starts = [0]
+    i = 0
+    while i < f.size:
+        j = i + 1
+        while j < f.size and f[j] < f[i] * ratio:
+            j += 1
+        starts.append(j)
+        i = j
+    return np.array(starts)
+
+
+def _bin_variance_factor(w: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Variance of a sum of q adjacent periodogram bins over q independent ones' (q ≥ 1), for window w.
+
+    Adjacent bins of a windowed DFT of white noise correlate by ρ_d = Σw²e^{−j2πdn/N}/Σw² (Hann:
+    −2/3, 1/6, then 0), their powers by |ρ_d|²: Var = q + 2·Σ_d (q − d)|ρ_d|².
+    """
+    n = w.size
+    w2 = w * w
+    idx = np.arange(n)
+    rho2 = [abs(np.sum(w2 * np.exp(-2j * np.pi * d * idx / n)) / np.sum(w2)) ** 2 for d in range(1, 4)]
+    q = counts.astype(float)
+    var = q.copy()
+    for d, r2 in enumerate(rho2, start=1):
+        var += 2 * np.maximum(q - d, 0) * r2
+    return var
+
+
+def bounds_db_deg(h: np.ndarray, err: np.ndarray):
+    """95 % bounds: magnitude low/high [dB] and phase low/high [deg] of an estimate with error ε."""
+    mag = np.abs(h)
+    with np.errstate(divide="ignore"):
+        lo = 20 * np.log10(np.maximum(mag * (1 - Z95 * err), 0.0))
+        hi = 20 * np.log10(mag * (1 + Z95 * err))
+    dphi = np.degrees(np.minimum(Z95 * err, np.pi))
+    ph = np.degrees(np.angle(h))
+    return lo, hi, ph - dphi, ph + dphi
+
+
+# --------------------------------------------------------------------------- band
+def corridor_band(freq_hz: np.ndarray, mag_db: np.ndarray, usable: np.ndarray, band_db: float) -> tuple[float, str]:
+    """The ±``band_db`` band of a sampled curve, from its first bin, on usable bins only.
+
+    The band runs up to the first exit from the corridor (interpolated linearly in dB against
+    log-frequency between the bins on either side) or to the last usable bin before the first
+    unusable one. Returns the band [Hz] and what limits it: ``corridor``, ``coherence`` or
+    ``range`` (the corridor holds on every bin).
+    """
+    if freq_hz.size == 0 or not usable[0]:
+        return 0.0, "coherence"
+    if abs(mag_db[0]) > band_db:
+        return 0.0, "corridor"
+    for i in range(1, freq_hz.size):
+        if not usable[i]:
+            return float(freq_hz[i - 1]), "coherence"
+        if abs(mag_db[i]) > band_db:
+            side = band_db if mag_db[i] > 0 else -band_db
+            a, b = mag_db[i - 1], mag_db[i]
+            frac = (side - a) / (b - a)
+            lf = np.log(freq_hz[i - 1]) + frac * (np.log(freq_hz[i]) - np.log(freq_hz[i - 1]))
+            return float(np.exp(lf)), "corridor"
+    return float(freq_hz[-1]), "range"
+
+
+# --------------------------------------------------------------------------- model curves
+def model_response(problem, arch: str, comp, definition: str, freq_hz: np.ndarray) -> np.ndarray:
+    """The model's transparency of ``definition`` on the exact discrete loop at ``freq_hz`` (F,): (F,) complex.
+
+    ``thesis``: G_transp = C·G_m (eq. 2-13) or C·G_m' (eq. 2-19). ``impedance``: Z_t/Z_e with
+    Z_t = −F_h/x_m under voluntary motion, at the sample instants: a continuous sinusoid x_hv
+    reaches the sampled outputs as y = g (the human–manipulator's response with the command at
+    rest, :func:`compdesign.model.plant.human_manipulator`) plus the sampled-data loop's
+    response to it, y = g + P·K·g/(1 − K·P), with P = [P_f, P_x] the exact ZOH plant (delay
+    included) and K the digital part from [F_h, x_m] to the command.
+    """
+    from compdesign.analysis.loops import HapticLoop
+    from compdesign.lti import FrequencyResponse
+    from compdesign.model.compensator import Compensator
+    from compdesign.model.plant import FORCE, POSITION, PlantParameters, human_manipulator
+
+    comp = comp or Compensator(1.0)
+    gain, zeros, poles = comp.arrays()
+    loop = HapticLoop.from_problem(problem, arch, "discrete")
+    omega = 2 * np.pi * np.asarray(freq_hz, float)[None, :]
+    if definition == "thesis":
+        return loop.responses(omega, gain, zeros, poles)[0][0]
+    if definition != "impedance":
+        raise CompdesignError(f"--transparency {definition}: unknown definition (known: {', '.join(DEFINITIONS)})")
+    pf, px = (r[0] for r in loop.plant_response(omega))
+    c = loop.compensator_response(omega, gain, zeros, poles)[0]
+    hm = human_manipulator(PlantParameters.from_problems([problem]))
+    g = FrequencyResponse(hm)(1j * omega)[0, :, 1, :]  # (2, F): [F_h, X_m] per X_hv, command at rest
+    ze = problem.Ze
+    if arch == "open":
+        k_f, k_x = np.zeros_like(c), -ze * c
+    else:
+        cm = loop.force_controller_response(omega)[0]
+        k_f, k_x = -cm, -cm * ze * c
+    kg = (k_f * g[FORCE] + k_x * g[POSITION]) / (1 - k_f * pf - k_x * px)
+    f_h, x_m = g[FORCE] + pf * kg, g[POSITION] + px * kg
+    return -f_h / x_m / ze
+
+
+def model_band(problem, arch: str, comp, definition: str) -> float:
+    """The ±band_db band of :func:`model_response` from the problem's f_min [Hz]: a 400-per-decade
+    grid to just below Nyquist, the exit refined by bisection to 1e-9 relative."""
+    f_hi = 0.5 / problem.T * (1 - 1e-6)
+    f = np.geomspace(problem.f_min_hz, f_hi, int(400 * np.log10(f_hi / problem.f_min_hz)) + 1)
+    db = 20 * np.log10(np.abs(model_response(problem, arch, comp, definition, f)))
+    out = np.abs(db) > problem.band_db
+    if not out.any():
+        return float(f[-1])
+    i = int(np.argmax(out))
+    if i == 0:
+        return 0.0
+    lo, hi = f[i - 1], f[i]
+    for _ in range(40):
+        mid = np.sqrt(lo * hi)
+        val = abs(20 * np.log10(abs(model_response(problem, arch, comp, definition, np.array([mid]))[0])))
+        lo, hi = (mid, hi) if val <= problem.band_db else (lo, mid)
+        if hi / lo - 1 < 1e-9:
+            break
+    return float(lo)
+
+
+# --------------------------------------------------------------------------- transparency
+@dataclass(frozen=True)
+class TransparencyMeasurement:
+    """The measured transparency of a log folder (JSON: :meth:`to_dict`)."""
+
+    definition: str
+    estimate: FrequencyResponseEstimate
+    transparency: np.ndarray  #: (F,) complex, Z_t/Z_e or G_transp
+    environment_gain: float
+    band_hz: float
+    band_low_hz: float
+    band_high_hz: float
+    limited_by: str
+    min_coherence: float
+    band_db: float
+    points_per_decade: float = POINTS_PER_DECADE
+    model: dict | None = None
+    source: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"format": "compdesign-transparency", "schema_version": SCHEMA_VERSION,
+                "definition": self.definition,
+                "band_hz": self.band_hz, "band_low_hz": self.band_low_hz, "band_high_hz": self.band_high_hz,
+                "band_limited_by": self.limited_by, "band_db": self.band_db, "min_coherence": self.min_coherence,
+                "environment_gain_n_per_m": self.environment_gain,
+                **_spectrum_dict(self.estimate, self.transparency, self.points_per_decade),
+                "model": self.model, "source": self.source}
+
+
+def _spectrum_dict(est: FrequencyResponseEstimate, resp: np.ndarray, points_per_decade: float) -> dict:
+    """The JSON arrays of an estimated response ``resp`` (F,) with its coherence and bounds."""
+    lo, hi, plo, phi = bounds_db_deg(resp, est.error)
+    return {
+        "freq_hz": est.freq_hz.tolist(),
+        "mag_db": (20 * np.log10(np.abs(resp))).tolist(),
+        "phase_deg": np.degrees(np.angle(resp)).tolist(),
+        "real": resp.real.tolist(), "imag": resp.imag.tolist(),
+        "coherence": est.coherence.tolist(),
+        "mag_low_db": lo.tolist(), "mag_high_db": hi.tolist(),
+        "phase_low_deg": plo.tolist(), "phase_high_deg": phi.tolist(),
+        "random_error": est.error.tolist(),
+        "bins": est.bins.tolist(), "effective_averages": est.effective_averages.tolist(),
+        "welch": {"window": "hann", "nperseg": est.nperseg, "overlap": 0.5, "segments": est.segments,
+                  "averages": est.averages, "resolution_hz": float(est.freq_hz[0]) if est.bins[0] == 1 else None,
+                  "points_per_decade": points_per_decade},
+    }
+
+
+@dataclass(frozen=True)
+class ModelContext:
+    """The model a measurement is compared with: problem, architecture and compensator (``None``: C = 1)."""
+
+    problem: Any
+    arch: str
+    compensator: Any = None
+    label: str = ""
+
+    def response(self, definition: str, freq_hz: np.ndarray) -> np.ndarray:
+        return model_response(self.problem, self.arch, self.compensator, definition, freq_hz)
+
+    def band(self, definition: str) -> float:
+        return model_band(self.problem, self.arch, self.compensator, definition)
+
+    def loop(self, freq_hz: np.ndarray) -> np.ndarray:
+        """L on the exact discrete loop at ``freq_hz`` (F,)."""
+        from compdesign.analysis.loops import HapticLoop
+        from compdesign.model.compensator import Compensator
+
+        gain, zeros, poles = (self.compensator or Compensator(1.0)).arrays()
+        loop = HapticLoop.from_problem(self.problem, self.arch, "discrete")
+        return loop.responses(2 * np.pi * np.asarray(freq_hz, float)[None, :], gain, zeros, poles)[1][0]
+
+
+def measure_transparency(logs: LogSet, definition: str, environment_gain: float, band_db: float = 3.0,
+                         min_coherence: float = MIN_COHERENCE, segment_s: float = SEGMENT_S,
+                         points_per_decade: float = POINTS_PER_DECADE,
+                         model: ModelContext | None = None) -> TransparencyMeasurement:
+    """Estimate the transparency of ``definition`` from ``logs``.
+
+    Parameters
+    ----------
+    logs : a ``human-noise`` folder (impedance) or a ``loop-noise`` folder (thesis)
+    definition : ``impedance`` or ``thesis``
+    environment_gain : Z_e [N/m]
+    band_db : corridor half-width [dB]
+    min_coherence : γ² of a usable point
+    segment_s : Welch segment [s]; points_per_decade : frequency smoothing (0: none)
+    model : optional; the JSON then holds the model curve of the same definition (exact discrete
+        loop), its band and the differences on the coherent points
+    """
+    if definition not in DEFINITIONS:
+        raise CompdesignError(f"--transparency {definition}: unknown definition (known: {', '.join(DEFINITIONS)})")
+    _check_settings(min_coherence, points_per_decade)
+    injected = max(float(np.max(np.abs(x))) for x in logs.signal("inject"))
+    nperseg = segment_length(segment_s, logs.sample_period_s)
+    if definition == "impedance":
+        if injected > 0:
+            raise LogError(f"{logs.folder}: the logs inject a signal at B (inject is not 0): the impedance definition "
+                           "needs the human's voluntary motion as the only excitation (human-noise logs)")
+        est = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade)
+    else:
+        if injected == 0:
+            raise LogError(f"{logs.folder}: nothing is injected at B (inject = 0): the thesis definition needs "
+                           "loop-noise logs")
+        est = h1(logs, "inject", "f_h_n", nperseg, points_per_decade)
+    tr = -est.h / environment_gain
+    mag_db = 20 * np.log10(np.abs(tr))
+    usable = est.coherence >= min_coherence
+    band, limited = corridor_band(est.freq_hz, mag_db, usable, band_db)
+    lo, hi, _, _ = bounds_db_deg(tr, est.error)
+    bands = [band, corridor_band(est.freq_hz, lo, usable, band_db)[0],
+             corridor_band(est.freq_hz, hi, usable, band_db)[0]]
+    model_out = None
+    if model is not None:
+        ref = model.response(definition, est.freq_hz)
+        model_band_hz = model.band(definition)
+        ref_db = 20 * np.log10(np.abs(ref))
+        d_db = mag_db - ref_db
+        d_deg = np.degrees(np.angle(tr / ref))
+        model_out = {"loop": "discrete", "definition": definition, "compensator": model.label,
+                     "band_hz": model_band_hz, "mag_db": ref_db.tolist(),
+                     "phase_deg": np.degrees(np.angle(ref)).tolist(), "coherent_points": int(usable.sum()),
+                     "max_abs_error_db": float(np.max(np.abs(d_db[usable]))) if usable.any() else None,
+                     "max_abs_error_deg": float(np.max(np.abs(d_deg[usable]))) if usable.any() else None,
+                     "band_rel_error": (band - model_band_hz) / model_band_hz if model_band_hz > 0 else None}
+    return TransparencyMeasurement(definition, est, tr, environment_gain, band, min(bands), max(bands), limited,
+                                   min_coherence, band_db, points_per_decade, model_out, _source(logs))
+
+
+def _check_settings(min_coherence: float, points_per_decade: float) -> None:
+    if not 0 < min_coherence < 1:
+        raise CompdesignError(f"--min-coherence {min_coherence}: must be in (0, 1)")
+    if not (math.isfinite(points_per_decade) and points_per_decade >= 0):
+        raise CompdesignError(f"--points-per-decade {points_per_decade}: must be 0 (no smoothing) or positive")
+
+
+def _source(logs: LogSet) -> dict:
+    """Where a measurement's logs came from, for its JSON."""
+    from pathlib import Path
+
+    meta = logs.meta
+    sim = None
+    if meta is not None:
+        sim = {k: meta.get(k) for k in ("axis", "arch", "compensator", "excitation", "sensors", "seed")}
+        sim["problem_hash"] = (meta.get("problem") or {}).get("hash")
+    return {"folder": Path(logs.folder).name, "files": [Path(t.source).name for t in logs.trials],
+            "trials": len(logs.trials), "sample_period_s": logs.sample_period_s,
+            "samples": [t.samples for t in logs.trials], "simulation": sim}
+
+
+# --------------------------------------------------------------------------- loop
+@dataclass(frozen=True)
+class LoopMeasurement:
+    """The loop FRF L = −S_dx/S_dd of a ``loop-noise`` folder (JSON: :meth:`to_dict`)."""
+
+    estimate: FrequencyResponseEstimate
+    loop: np.ndarray
+    min_coherence: float
+    points_per_decade: float = POINTS_PER_DECADE
+    model: np.ndarray | None = None
+    source: dict = field(default_factory=dict)
+
+    def unusable_ranges(self) -> list[list[float]]:
+        """[f_low, f_high] [Hz] of each run of bins whose coherence is below the minimum."""
+        bad = self.estimate.coherence < self.min_coherence
+        f = self.estimate.freq_hz
+        out, start = [], None
+        for i, b in enumerate(bad):
+            if b and start is None:
+                start = i
+            if not b and start is not None:
+                out.append([float(f[start]), float(f[i - 1])])
+                start = None
+        if start is not None:
+            out.append([float(f[start]), float(f[-1])])
+        return out
+
+    def to_dict(self) -> dict:
+        est = self.estimate
+        usable = est.coherence >= self.min_coherence
+        worst = float(np.degrees(np.max(np.minimum(Z95 * est.error[~usable], np.pi)))) if (~usable).any() else None
+        model = None
+        if self.model is not None:
+            model = {"loop": "discrete", "mag_db": (20 * np.log10(np.abs(self.model))).tolist(),
+                     "phase_deg": np.degrees(np.angle(self.model)).tolist()}
+        return {"format": "compdesign-loop", "schema_version": SCHEMA_VERSION,
+                **_spectrum_dict(est, self.loop, self.points_per_decade),
+                "phase_usable": usable.tolist(), "min_coherence": self.min_coherence,
+                "unusable_hz": self.unusable_ranges(), "worst_phase_bound_deg": worst,
+                "model": model, "source": self.source}
+
+
+def measure_loop(logs: LogSet, min_coherence: float = MIN_COHERENCE, segment_s: float = SEGMENT_S,
+                 points_per_decade: float = POINTS_PER_DECADE, model: ModelContext | None = None) -> LoopMeasurement:
+    """L = −S_dx/S_dd with d the signal injected at B and x the sensed x_m (the loop broken at B)."""
+    _check_settings(min_coherence, points_per_decade)
+    if max(float(np.max(np.abs(x))) for x in logs.signal("inject")) == 0:
+        raise LogError(f"{logs.folder}: nothing is injected at B (inject = 0): the loop needs loop-noise logs")
+    est = h1(logs, "inject", "x_m_m", segment_length(segment_s, logs.sample_period_s), points_per_decade)
+    return LoopMeasurement(est, -est.h, min_coherence, points_per_decade,
+                           None if model is None else model.loop(est.freq_hz), _source(logs))
+
+
+# --------------------------------------------------------------------------- margins
+#: a sine experiment settles for max(SETTLE_S, SETTLE_PERIODS periods), then measures over
+#: max(WINDOW_S, WINDOW_PERIODS periods)
+SETTLE_S, SETTLE_PERIODS = 3.0, 5
+WINDOW_S, WINDOW_PERIODS = 4.0, 20
+SWEEP_POINTS = 8
+MAX_REFINE = 6
+
+
+def sine_phasor(t: np.ndarray, x: np.ndarray, freq_hz: float, start_s: float) -> complex:
+    """The phasor X of x(t) ≈ Re(X·e^{j2πft}) over the whole periods after ``start_s``.
+
+    A single-bin DFT in its least-squares form: cos, sin, a constant and a linear trend fitted
+    over the largest whole number of periods that ends at the last sample.
+    """
+    T = (t[-1] - t[0]) / (t.size - 1)
+    n_avail = int(np.sum(t >= start_s))
+    periods = math.floor(n_avail * T * freq_hz)
+    if periods < 1:
+        raise CompdesignError(f"sine experiment at {freq_hz:g} Hz: less than one period after settling")
+    m = int(round(periods / (freq_hz * T)))
+    tt, xx = t[-m:], x[-m:]
+    w = 2 * np.pi * freq_hz
+    tc = tt - tt.mean()
+    basis = np.stack([np.cos(w * tt), np.sin(w * tt), np.ones_like(tt), tc], axis=1)
+    coef = np.linalg.lstsq(basis, xx, rcond=None)[0]
+    return complex(coef[0], -coef[1])
+
+
+@dataclass(frozen=True)
+class MarginMeasurement:
+    """Margins measured by sine experiments at B (JSON: :meth:`to_dict`).
+
+    gm_db : −20·log10|L| at the phase crossover [dB]; gm_hz its frequency; ``None`` if none found
+    pm_deg : 180° + ∠L at the gain crossover [deg]; pm_hz its frequency
+    experiments : distinct sine experiments run; per margin in ``experiments_gm``/``experiments_pm``
+    history : every experiment: freq_hz, mag_db, phase_deg, and what it was for
+    """
+
+    gm_db: float | None
+    gm_hz: float | None
+    pm_deg: float | None
+    pm_hz: float | None
+    experiments: int
+    experiments_gm: int
+    experiments_pm: int
+    history: tuple[dict, ...]
+    settings: dict
+
+    def to_dict(self) -> dict:
+        return {"gm_db": self.gm_db, "gm_hz": self.gm_hz, "pm_deg": self.pm_deg, "pm_hz": self.pm_hz,
+                "experiments": self.experiments, "experiments_gm": self.experiments_gm,
+                "experiments_pm": self.experiments_pm, "history": list(self.history), "settings": self.settings}
+
+
+def measure_margins(problem, arch: str, controller, sensors, seed: int = 0, amplitude: float = 0.005,
+                    f_lo_hz: float = 0.3, f_hi_hz: float | None = None, sweep_points: int = SWEEP_POINTS,
+                    max_refine: int = MAX_REFINE, tol_db: float = 0.01, tol_deg: float = 0.02,
+                    progress=None) -> MarginMeasurement:
+    """GM and PM from sine experiments at B on the simulated loop (:func:`~compdesign.measure.simulate.simulate`).
+
+    A logarithmic sweep of ``sweep_points`` experiments (run together, one trial each) from
+    ``f_lo_hz`` to ``f_hi_hz`` (default 0.3/T) brackets the crossings; the gain crossover with the
+    smallest PM and the phase crossover with the smallest |GM| are then refined together, one pair
+    of experiments per iteration, by the Illinois secant on log f until |20·log10|L|| < ``tol_db``
+    (PM) or |∠L + 180°| < ``tol_deg`` (GM), at most ``max_refine`` experiments each.
+    """
+    from compdesign.measure.simulate import parse_excitation, simulate
+
+    T = problem.T
+    f_hi_hz = 0.3 / T if f_hi_hz is None else f_hi_hz
+    if not 0 < f_lo_hz < f_hi_hz < 0.5 / T:
+        raise CompdesignError(f"margin sweep {f_lo_hz:g}–{f_hi_hz:g} Hz: need 0 < low < high < Nyquist ({0.5 / T:g} Hz)")
+    exc = parse_excitation(f"sine:{f_lo_hz}", amplitude=amplitude)
+    history: list[dict] = []
+    counter = [0]
+
+    def experiments(freqs: list[float], purpose: list[str]) -> np.ndarray:
+        freqs_a = np.asarray(freqs, float)
+        settle = np.maximum(SETTLE_S, SETTLE_PERIODS / freqs_a)
+        duration = float(np.max(settle + np.maximum(WINDOW_S, WINDOW_PERIODS / freqs_a)))
+        sim = simulate(problem, arch, controller, exc, sensors, duration, len(freqs), seed + counter[0], freq_hz=freqs_a)
+        counter[0] += len(freqs)
+        out = np.empty(len(freqs), complex)
+        for i, f in enumerate(freqs_a):
+            d = sine_phasor(sim.t_s, sim.signals["inject"][i], f, settle[i])
+            x = sine_phasor(sim.t_s, sim.signals["x_m_m"][i], f, settle[i])
+            out[i] = -x / d
+            history.append({"freq_hz": float(f), "mag_db": float(20 * np.log10(abs(out[i]))),
+                            "phase_deg": float(np.degrees(np.angle(out[i]))), "for": purpose[i]})
+        if progress is not None:
+            progress(len(history))
+        return out
+
+    f_sweep = list(np.geomspace(f_lo_hz, f_hi_hz, sweep_points))
+    l_sweep = experiments(f_sweep, ["sweep"] * sweep_points)
+    mag = 20 * np.log10(np.abs(l_sweep))
+    phase = np.degrees(np.unwrap(np.angle(l_sweep)))
+
+    def brackets(values: np.ndarray) -> list[int]:
+        return [i for i in range(len(values) - 1) if values[i] == 0 or values[i] * values[i + 1] < 0]
+
+    # gain crossovers: sign changes of 20 log|L|; keep the one with the smallest interpolated PM
+    pm_candidates = []
+    for i in brackets(mag):
+        frac = mag[i] / (mag[i] - mag[i + 1])
+        ph = phase[i] + frac * (phase[i + 1] - phase[i])
+        pm_candidates.append((_wrap180(180 + ph), i))
+    # phase crossovers: ∠L through −180° + k·360°
+    gm_candidates = []
+    for k in range(-4, 5):
+        shifted = phase + 180 - 360 * k
+        for i in brackets(shifted):
+            frac = shifted[i] / (shifted[i] - shifted[i + 1])
+            gm_candidates.append((abs(-(mag[i] + frac * (mag[i + 1] - mag[i]))), i, 360 * k))
+    tasks = {}
+    if pm_candidates:
+        _, i = min(pm_candidates)
+        tasks["pm"] = _Illinois(f_sweep[i], f_sweep[i + 1], mag[i], mag[i + 1], tol_db)
+    if gm_candidates:
+        _, i, shift = min(gm_candidates)
+        tasks["gm"] = _Illinois(f_sweep[i], f_sweep[i + 1], phase[i] + 180 - shift, phase[i + 1] + 180 - shift, tol_deg)
+        tasks["gm"].shift = shift
+    for _ in range(max_refine):
+        active = [k for k, task in tasks.items() if not task.done]
+        if not active:
+            break
+        freqs = [tasks[k].next_point() for k in active]
+        values = experiments(freqs, [f"refine {k}" for k in active])
+        for key, f, val in zip(active, freqs, values):
+            task = tasks[key]
+            if key == "pm":
+                task.update(f, 20 * np.log10(abs(val)))
+            else:
+                # the phase near the bracket, unwrapped against the bracket's ends
+                ph = np.degrees(np.angle(val)) + 180 - task.shift
+                ph = ph - 360 * round((ph - 0.5 * (task.fa + task.fb)) / 360)
+                task.update(f, ph)
+            task.points.append((abs(task.fb), f, complex(val)))
+    pm_deg = pm_hz = gm_db = gm_hz = None
+    if "pm" in tasks:
+        f, val = tasks["pm"].best(f_sweep, l_sweep)
+        pm_deg, pm_hz = _wrap180(180 + float(np.degrees(np.angle(val)))), f
+    if "gm" in tasks:
+        f, val = tasks["gm"].best(f_sweep, l_sweep)
+        gm_db, gm_hz = -20 * float(np.log10(abs(val))), f
+    n_pm = sweep_points + tasks["pm"].count if "pm" in tasks else sweep_points
+    n_gm = sweep_points + tasks["gm"].count if "gm" in tasks else sweep_points
+    settings = {"amplitude_m": amplitude, "sweep_hz": [float(f) for f in f_sweep], "tol_db": tol_db,
+                "tol_deg": tol_deg, "settle": {"min_s": SETTLE_S, "min_periods": SETTLE_PERIODS},
+                "window": {"min_s": WINDOW_S, "min_periods": WINDOW_PERIODS}, "seed": seed}
+    return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
+
+
+def _wrap180(deg: float) -> float:
+    """An angle wrapped to (−180°, 180°]."""
+    out = (deg + 180.0) % 360.0 - 180.0
+    return 180.0 if out == -180.0 else float(out)
+
+
+class _Illinois:
+    """Illinois (modified regula falsi) on h(log f) = 0 inside a bracket, one point at a time."""
+
+    def __init__(self, f_a: float, f_b: float, h_a: float, h_b: float, tol: float):
+        self.a, self.b = math.log(f_a), math.log(f_b)
+        self.fa, self.fb = float(h_a), float(h_b)
+        self.tol = tol
+        self.count = 0
+        self.done = False
+        self.shift = 0
+        self.points: list[tuple[float, float, complex]] = []  # |h|, f, L of every refinement
+
+    def next_point(self) -> float:
+        x = self.b - self.fb * (self.b - self.a) / (self.fb - self.fa)
+        return math.exp(min(max(x, min(self.a, self.b)), max(self.a, self.b)))
+
+    def update(self, f: float, h: float) -> None:
+        self.count += 1
+        x = math.log(f)
+        if abs(h) < self.tol:
+            self.done = True
+        if h * self.fb < 0:
+            self.a, self.fa = self.b, self.fb
+        else:
+            self.fa *= 0.5
+        self.b, self.fb = x, h
+
+    def best(self, f_sweep, l_sweep) -> tuple[float, complex]:
+        """The refined experiment nearest the crossing, or the nearest sweep point when none was run."""
+        if self.points:
+            _, f, val = min(self.points)
+            return f, val
+        i = int(np.argmin(np.abs(np.log(np.asarray(f_sweep)) - self.b)))
+        return float(f_sweep[i]), complex(l_sweep[i])

@@ -1,0 +1,649 @@
+"""Time-domain virtual experiment of the sampled-data haptic loop (thesis chapter III).
+
+The loop runs at its own rate T. Between samples the continuous part — manipulator and
+human (eqs. 2-1 to 2-3), actuator lag, transport delay (whole plus fractional samples),
+force gain and the human's voluntary motion x_hv — is integrated exactly by the matrix
+exponential of the augmented system (:func:`compdesign.lti.zoh_discretize_delayed`): the
+force command is held (ZOH) and delayed, and x_hv is the output of a continuous
+generator that is part of the state, so it is resolved finer than T (exactly):
+
+* ``human-noise``: x_hv is white noise, held over each sample, through a continuous
+  4th-order Butterworth low-pass (band-limited random voluntary motion, the thesis's
+  transparency experiment, §III "the human operator will excite the system in a random
+  manner");
+* ``human-sine:F``: x_hv = A·sin(2πFt) from a harmonic oscillator (an exact sinusoid);
+* ``loop-noise``: band-limited white noise x_d injected at the loop break point B
+  (Figure 3-2), the environment fed by x_d instead of x_m, x_hv = 0;
+* ``sine:F``: a sinusoid at B, for the sine-experiment margins;
+* ``force-square``: the force-tracking test of Table 3-1, a ±2 N, 0.5 Hz square-wave
+  force reference with the environment disconnected.
+
+Once per sample the digital part reads the sensors (position quantised over a range,
+additive force noise, a sensor delay of whole samples), computes the environment force
+F_d = Z_e·x (x the sensed position, or x_d at B), runs the compensator C, and gives the
+force command: u = −C(F_d) for ``open``; for ``closed`` the PI force loop
+u = C_m(−C(F_d) − F_h,sensed) (eqs. 2-15, 2-18). C and C_m run as first-order DF2T
+stages (CMSIS ``arm_biquad_cascade_df2T_f32`` order of operations) in float32, with the
+coefficients of :mod:`compdesign.export` (``--float64`` runs the same cascade in float64).
+
+Arrays are batch (trial) first, time last.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from compdesign.errors import CompdesignError, InfeasibleError
+from compdesign.lti import StateSpaceBatch, zoh_discretize, zoh_discretize_delayed
+from compdesign.model.compensator import Compensator
+from compdesign.model.plant import FORCE, POSITION, PlantParameters, force_input_plant, human_manipulator
+
+#: excitations and whether they need a frequency (``sine:F``)
+EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square")
+#: log columns, in order, and their units (README: log schema)
+COLUMNS = ("t_s", "x_m_m", "x_h_m", "f_h_n", "f_d_n", "u_n", "x_hv_m", "inject")
+META_SCHEMA_VERSION = 1
+#: the divergence check runs every this many samples
+CHECK_EVERY = 250
+#: a run stops as diverged when |x_m| exceeds this multiple of the excitation's position scale
+DIVERGENCE_FACTOR = 1000.0
+
+
+class DivergedError(InfeasibleError):
+    """The simulated closed loop grew without bound (exit 3)."""
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class Excitation:
+    """What drives the experiment.
+
+    Attributes
+    ----------
+    kind : one of :data:`EXCITATIONS`
+    freq_hz : sine frequency [Hz] (``sine``, ``human-sine``), square-wave frequency (``force-square``)
+    amplitude : rms of the noises, peak of the sines [m]; peak force of ``force-square`` [N]
+    bandwidth_hz : corner of the 4th-order Butterworth low-pass of the noises [Hz]
+    """
+
+    kind: str
+    freq_hz: float | None = None
+    amplitude: float = 0.005
+    bandwidth_hz: float = 10.0
+
+    @property
+    def at_break(self) -> bool:
+        """Injected at B with the loop broken there (``loop-noise``, ``sine``)."""
+        return self.kind in ("loop-noise", "sine")
+
+    @property
+    def voluntary(self) -> bool:
+        """Driven by the human's voluntary motion x_hv."""
+        return self.kind in ("human-noise", "human-sine")
+
+    @property
+    def inject_unit(self) -> str:
+        return "N" if self.kind == "force-square" else ("m" if self.at_break else "-")
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["inject_unit"] = self.inject_unit
+        return out
+
+
+def parse_excitation(text: str, amplitude: float | None = None, bandwidth_hz: float | None = None) -> Excitation:
+    """``human-noise``, ``loop-noise``, ``sine:F_HZ``, ``human-sine:F_HZ`` or ``force-square``.
+
+    Defaults: noises 5 mm rms band-limited to 10 Hz (human) or 200 Hz (loop), sines 5 mm
+    peak, the square wave ±2 N at 0.5 Hz (Table 3-1).
+    """
+    kind, _, arg = text.partition(":")
+    if kind not in EXCITATIONS:
+        raise CompdesignError(f"--excitation {text}: unknown excitation (known: human-noise, loop-noise, sine:F_HZ, "
+                              "human-sine:F_HZ, force-square)")
+    freq = None
+    if kind in ("sine", "human-sine"):
+        try:
+            freq = float(arg)
+        except ValueError:
+            raise CompdesignError(f"--excitation {text}: {kind} needs a frequency, e.g. {kind}:2.5 [Hz]") from None
+        if not (math.isfinite(freq) and freq > 0):
+            raise CompdesignError(f"--excitation {text}: the frequency must be positive [Hz]")
+    elif arg:
+        raise CompdesignError(f"--excitation {text}: {kind} takes no argument")
+    if kind == "force-square":
+        freq = 0.5
+    default_amp = 2.0 if kind == "force-square" else 0.005
+    amp = default_amp if amplitude is None else float(amplitude)
+    band = (200.0 if kind == "loop-noise" else 10.0) if bandwidth_hz is None else float(bandwidth_hz)
+    if not (math.isfinite(amp) and amp > 0):
+        raise CompdesignError(f"--amplitude {amplitude}: must be positive")
+    if not (math.isfinite(band) and band > 0):
+        raise CompdesignError(f"--bandwidth {bandwidth_hz}: must be positive [Hz]")
+    return Excitation(kind, freq, amp, band)
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """Sensor models, all seeded through the simulation's seed.
+
+    Attributes
+    ----------
+    position_bits : quantisation of the position sensor over ``position_range_m`` (0: exact)
+    position_range_m : full range of the position sensor [m], centred on 0; readings saturate
+    force_noise_n : rms of the white force-sensor noise [N]
+    delay_samples : whole samples by which both sensor readings lag
+    """
+
+    position_bits: int = 16
+    position_range_m: float = 0.2
+    force_noise_n: float = 0.02
+    delay_samples: int = 0
+
+    @classmethod
+    def preset(cls, name: str) -> Sensors:
+        """``default`` (16 bits over 0.2 m, 0.02 N rms, no delay) or ``off`` (ideal sensors)."""
+        if name == "default":
+            return cls()
+        if name == "off":
+            return cls(position_bits=0, force_noise_n=0.0, delay_samples=0)
+        raise CompdesignError(f"--noise {name}: unknown sensor preset (known: default, off)")
+
+    def __post_init__(self):
+        if not (isinstance(self.position_bits, int) and 0 <= self.position_bits <= 52):
+            raise CompdesignError(f"--position-bits {self.position_bits}: must be an integer in 0..52")
+        if not (math.isfinite(self.position_range_m) and self.position_range_m > 0):
+            raise CompdesignError(f"--position-range {self.position_range_m}: must be positive [m]")
+        if not (math.isfinite(self.force_noise_n) and self.force_noise_n >= 0):
+            raise CompdesignError(f"--force-noise {self.force_noise_n}: must be non-negative [N]")
+        if not (isinstance(self.delay_samples, int) and self.delay_samples >= 0):
+            raise CompdesignError(f"--sensor-delay {self.delay_samples}: must be a non-negative number of samples")
+
+    @property
+    def lsb_m(self) -> float:
+        """Position quantum [m] (0: no quantisation)."""
+        return self.position_range_m / 2**self.position_bits if self.position_bits else 0.0
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["lsb_m"] = self.lsb_m
+        return out
+
+
+@dataclass(frozen=True)
+class DigitalController:
+    """The controller as the real-time code holds it: DF2T stages of C(z), Z_e, the PI stage.
+
+    Attributes
+    ----------
+    precision : ``float32`` or ``float64``
+    sos : (S, 6) rows ``[b0, b1, b2, 1, a1, a2]`` of C(z), values exactly as run (float32 values
+        for ``float32``)
+    environment_gain : Z_e as run [N/m]
+    pi_sos : (1, 6) the Tustin PI stage (eq. 2-15) as run, ``None`` for ``open``
+    source : where the coefficients came from (``export`` of a design, or the compensator)
+    """
+
+    precision: str
+    sos: np.ndarray
+    environment_gain: float
+    pi_sos: np.ndarray | None
+    source: str
+
+    def to_dict(self) -> dict:
+        return {"precision": self.precision, "layout": "DF2T first-order stages (CMSIS arm_biquad_cascade_df2T)",
+                "sos": self.sos.tolist(), "environment_gain": self.environment_gain,
+                "pi_sos": None if self.pi_sos is None else self.pi_sos.tolist(), "source": self.source}
+
+
+def controller_from_compensator(problem, arch: str, comp: Compensator | None, precision: str = "float32",
+                                source: str = "compensator") -> DigitalController:
+    """Tustin first-order stages of C and the PI stage, with the coefficient code of the export.
+
+    For ``float32`` every coefficient is rounded as :mod:`compdesign.export.coefficients`
+    rounds it for the CMSIS header (real roots stay real); Z_e and the PI stage too.
+    """
+    from compdesign.export import coefficients as co
+
+    comp = comp or Compensator(1.0)
+    zeros, poles, k = co.discrete_zpk(comp, problem.T, "tustin")
+    sos = co.first_order_sos(zeros, poles, k)
+    pi = co.pi_sos(problem.Kp, problem.Ki, problem.T) if arch == "closed" else None
+    if precision == "float32":
+        sos = co.round_float32(sos)
+        pi = None if pi is None else pi.astype(np.float32).astype(float)
+        ze = float(np.float32(problem.Ze))
+    elif precision == "float64":
+        ze = float(problem.Ze)
+    else:
+        raise CompdesignError(f"precision {precision}: unknown (known: float32, float64)")
+    return DigitalController(precision, sos, ze, pi, source)
+
+
+def controller_from_export(export, precision: str = "float32") -> DigitalController:
+    """The stages of a verified :class:`~compdesign.export.formats.CoefficientExport` (``compdesign export``).
+
+    ``float32`` runs its ``cmsis_df2t_f32`` stages and PI stage, the C header's numbers;
+    ``float64`` runs its float64 ``sos``.
+    """
+    from compdesign.export import coefficients as co
+
+    problem = export.design.problem
+    closed = export.pi_sos is not None
+    if precision == "float32":
+        sos = co.from_cmsis_df2t(export.cmsis_f32)
+        pi = co.from_cmsis_df2t(export.pi_cmsis_f32) if closed else None
+        ze = float(np.float32(problem.Ze))
+    else:
+        sos, pi, ze = np.asarray(export.sos, float), export.pi_sos, float(problem.Ze)
+    return DigitalController(precision, sos, ze, pi, f"export of {export.design.source}")
+
+
+# --------------------------------------------------------------------------- the plant
+@dataclass(frozen=True)
+class SampledPlant:
+    """The augmented continuous part, exactly discretised at T.
+
+    State ξ = [plant (4 or 5), generator (G)]. ξ[n+1] = A ξ[n] + Γ0 u[n−k] + Γ1 u[n−k−1] + B_w w[n].
+
+    Attributes
+    ----------
+    a : (N, N); gamma0, gamma1, b_w : (N,)
+    k : whole samples of transport delay
+    c : (4, N) rows x_m [m], x_h [m], F_h [N], x_hv [m] at the sample instants
+    generator_x0 : (G,) initial generator state (the oscillator of ``human-sine``)
+    """
+
+    a: np.ndarray
+    gamma0: np.ndarray
+    gamma1: np.ndarray
+    b_w: np.ndarray
+    k: int
+    c: np.ndarray
+    generator_x0: np.ndarray
+
+
+def _generator(exc: Excitation, T: float):
+    """Continuous generator of x_hv: (A_g, b_g, c_g, x0); empty when x_hv = 0.
+
+    ``human-noise``: Butterworth low-pass driven by held unit white noise, scaled so that the
+    stationary rms of x_hv is the amplitude (from the discrete Lyapunov equation).
+    ``human-sine``: ẋ = [[0, ω], [−ω, 0]] x, x0 = [0, A], x_hv = x_1 = A·sin(ωt).
+    """
+    if exc.kind == "human-sine":
+        w = 2 * np.pi * float(exc.freq_hz or 0.0)
+        return np.array([[0.0, w], [-w, 0.0]]), np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, exc.amplitude])
+    if exc.kind != "human-noise":
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), np.zeros(0)
+    import scipy.linalg
+    from scipy.signal import butter, tf2ss
+
+    num, den = butter(4, 2 * np.pi * exc.bandwidth_hz, analog=True)
+    a, b, c, _ = tf2ss(num, den)
+    d = zoh_discretize(StateSpaceBatch(a[None], b[None], c[None], np.zeros((1, 1, 1))), T)
+    ad, bd = d.a[0], d.b[0]
+    cov = scipy.linalg.solve_discrete_lyapunov(ad, bd @ bd.T, method="bilinear")
+    rms = float(np.sqrt(c[0] @ cov @ c[0]))
+    return a, b[:, 0] * (exc.amplitude / rms), c[0], np.zeros(a.shape[0])
+
+
+def sampled_plant(problem, exc: Excitation) -> SampledPlant:
+    """Augment the plant (:func:`~compdesign.model.plant.force_input_plant`) with the x_hv generator and
+    discretise it exactly: ZOH and the (fractional) transport delay on the command, the generator's held
+    noise on its own input."""
+    params = PlantParameters.from_problems([problem])
+    plant = force_input_plant(params)
+    hm = human_manipulator(params)
+    n_p = plant.order
+    b_hv = np.zeros(n_p)
+    b_hv[:4] = hm.b[0, :, 1]  # X_hv enters the human-manipulator states; the actuator state does not see it
+    d_hv = hm.d[0, :, 1]  # feedthrough of X_hv to [F_h, X_m] (the change of state in plant.human_manipulator)
+    a_g, b_g, c_g, x0 = _generator(exc, problem.T)
+    n_g = a_g.shape[0]
+    n = n_p + n_g
+    a = np.zeros((n, n))
+    a[:n_p, :n_p] = plant.a[0]
+    a[:n_p, n_p:] = np.outer(b_hv, c_g)
+    a[n_p:, n_p:] = a_g
+    b_u = np.zeros((n, 1))
+    b_u[:n_p, 0] = plant.b[0, :, 0]
+    b_w = np.zeros((n, 1))
+    b_w[n_p:, 0] = b_g
+    c = np.zeros((4, n))
+    c[0, :n_p] = plant.c[0, POSITION]
+    c[1, 2] = 1.0  # x_h, the arm position (plant.human_manipulator's state 2)
+    c[2, :n_p] = plant.c[0, FORCE]
+    c[2, n_p:] = d_hv[FORCE] * c_g
+    c[3, n_p:] = c_g
+    zero_d = np.zeros((1, 4, 1))
+    sys_u = StateSpaceBatch(a[None], b_u[None], c[None], zero_d)
+    disc, k = zoh_discretize_delayed(sys_u, problem.T, np.asarray(params.delay_s, float))
+    bw = zoh_discretize(StateSpaceBatch(a[None], b_w[None], c[None], zero_d), problem.T).b[0, :, 0]
+    return SampledPlant(disc.a[0], disc.b[0, :, 0], disc.b[0, :, 1], bw, int(k[0]), c, x0)
+
+
+# --------------------------------------------------------------------------- the run
+@dataclass(frozen=True)
+class Simulation:
+    """One simulated experiment: the logs of every trial and what made them.
+
+    Attributes
+    ----------
+    t_s : (N,) sample instants [s]
+    signals : column name → (trials, N) array, the log columns of :data:`COLUMNS` but ``t_s``
+    meta : the ``simulation.json`` object without provenance
+    """
+
+    t_s: np.ndarray
+    signals: dict
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def trials(self) -> int:
+        return self.signals["x_m_m"].shape[0]
+
+    def trial_columns(self, i: int) -> dict:
+        """The log of trial ``i``: column → (N,) float64."""
+        return {"t_s": self.t_s, **{k: v[i] for k, v in self.signals.items()}}
+
+
+def simulate(problem, arch: str, controller: DigitalController, excitation: Excitation, sensors: Sensors,
+             duration_s: float, trials: int = 1, seed: int = 0, freq_hz: np.ndarray | None = None,
+             progress=None) -> Simulation:
+    """Run ``trials`` independent trials of ``duration_s`` at the loop's period T, vectorised over trials.
+
+    Parameters
+    ----------
+    problem : the problem (plant, Z_e, PI gains, T)
+    arch : ``open`` or ``closed``
+    controller : the digital compensator, Z_e and PI as run (:func:`controller_from_compensator`)
+    excitation, sensors : see :class:`Excitation`, :class:`Sensors`
+    duration_s : length of each trial [s]
+    trials : number of trials B; each gets its own noise streams from ``seed``
+    freq_hz : (B,) optional, one sine frequency per trial (``sine`` only): batched sine experiments
+    progress : optional callable(done_fraction)
+
+    Returns
+    -------
+    Simulation, each signal (B, N)
+
+    Raises
+    ------
+    DivergedError
+        when |x_m| exceeds :data:`DIVERGENCE_FACTOR` × the excitation's position scale (checked every
+        :data:`CHECK_EVERY` samples): the run stops there.
+    """
+    if arch not in ("open", "closed"):
+        raise CompdesignError(f"--arch {arch}: unknown architecture (known: open, closed)")
+    if (controller.pi_sos is not None) != (arch == "closed"):
+        raise CompdesignError(f"the controller's PI stage does not match --arch {arch}")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise CompdesignError(f"--duration {duration_s}: must be positive [s]")
+    if trials < 1:
+        raise CompdesignError(f"--trials {trials}: need at least one")
+    T = problem.T
+    n_steps = int(round(duration_s / T))
+    if n_steps < 2:
+        raise CompdesignError(f"--duration {duration_s}: shorter than two samples (T = {T} s)")
+    plant = sampled_plant(problem, excitation)
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(trials)]
+    t = np.arange(n_steps) * T
+    inject = _injection(excitation, t, streams, T, freq_hz)
+    w = np.stack([s.standard_normal(n_steps) for s in streams]) if excitation.kind == "human-noise" else None
+    dtype = np.float32 if controller.precision == "float32" else np.float64
+    force_noise = (np.stack([s.standard_normal(n_steps) for s in streams]) * sensors.force_noise_n
+                   if sensors.force_noise_n > 0 else np.zeros((trials, n_steps)))
+    states, x_true, f_true, u = _run(plant, controller, excitation, sensors, inject, w, force_noise.astype(dtype),
+                                     dtype, _position_limit(excitation, problem), T, progress)
+    # the sensed signals again, vectorised, with the loop's own operations: bitwise what the loop used
+    ks = sensors.delay_samples
+    x_read, f_read = _delayed(x_true, ks), _delayed(f_true, ks)
+    x_h, x_hv = np.einsum("n,btn->bt", plant.c[1], states), np.einsum("n,btn->bt", plant.c[3], states)
+    x_meas = _quantise(x_read, sensors).astype(dtype)
+    f_meas = f_read.astype(dtype) + force_noise.astype(dtype)
+    if excitation.at_break:
+        env_in = inject.astype(dtype)
+    elif excitation.voluntary:
+        env_in = x_meas
+    else:
+        env_in = np.zeros_like(x_meas)
+    f_d = np.asarray(env_in * np.asarray(controller.environment_gain, dtype), dtype)
+    signals = {"x_m_m": x_meas.astype(float), "x_h_m": x_h, "f_h_n": f_meas.astype(float),
+               "f_d_n": f_d.astype(float), "u_n": u.astype(float), "x_hv_m": x_hv, "inject": inject}
+    meta = {"sample_period_s": T, "samples": n_steps, "duration_s": n_steps * T, "trials": trials, "seed": seed,
+            "excitation": excitation.to_dict(), "sensors": sensors.to_dict(), "controller": controller.to_dict(),
+            "transport_delay_samples": plant.k}
+    if freq_hz is not None:
+        meta["excitation"]["freq_hz_per_trial"] = [float(f) for f in np.atleast_1d(freq_hz)]
+    return Simulation(t, signals, meta)
+
+
+def _injection(exc: Excitation, t: np.ndarray, streams, T: float, freq_hz) -> np.ndarray:
+    """The signal at B [m] (``loop-noise``, ``sine``) or the force reference [N] (``force-square``): (B, N)."""
+    b = len(streams)
+    if exc.kind == "sine":
+        f = np.broadcast_to(np.asarray(exc.freq_hz if freq_hz is None else freq_hz, float), (b,))
+        return exc.amplitude * np.sin(2 * np.pi * f[:, None] * t[None, :])
+    if freq_hz is not None:
+        raise CompdesignError("one frequency per trial needs the sine excitation")
+    if exc.kind == "force-square":
+        return exc.amplitude * np.where(np.sin(2 * np.pi * float(exc.freq_hz or 0.0) * t + 1e-12) >= 0, 1.0, -1.0)[None].repeat(b, 0)
+    if exc.kind == "loop-noise":
+        from scipy.signal import butter, sosfilt
+
+        if exc.bandwidth_hz >= 0.5 / T:
+            raise CompdesignError(f"--bandwidth {exc.bandwidth_hz}: must be below Nyquist ({0.5 / T:g} Hz)")
+        sos = butter(4, exc.bandwidth_hz, fs=1 / T, output="sos")
+        white = np.stack([s.standard_normal(t.size) for s in streams])
+        impulse = sosfilt(sos, np.r_[1.0, np.zeros(int(20 / (exc.bandwidth_hz * T)) + 1000)])
+        return sosfilt(sos, white, axis=-1) * (exc.amplitude / np.sqrt(np.sum(impulse**2)))
+    return np.zeros((b, t.size))
+
+
+def _position_limit(exc: Excitation, problem) -> float:
+    """|x_m| beyond which a run counts as diverged [m]."""
+    scale = exc.amplitude / problem.Ze if exc.kind == "force-square" else exc.amplitude
+    return DIVERGENCE_FACTOR * max(scale, 1e-6)
+
+
+def _delayed(x: np.ndarray, k: int) -> np.ndarray:
+    """x[n − k] with zeros before the start: (B, N)."""
+    if k == 0:
+        return x
+    out = np.zeros_like(x)
+    out[:, k:] = x[:, :-k]
+    return out
+
+
+def _quantise(x: np.ndarray, sensors: Sensors) -> np.ndarray:
+    """Mid-tread quantisation to the sensor's quantum [m] (the range sets the quantum; no saturation)."""
+    lsb = sensors.lsb_m
+    if lsb == 0:
+        return x
+    return np.rint(x * (1.0 / lsb)) * lsb
+
+
+def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: Sensors, inject: np.ndarray,
+         w: np.ndarray | None, force_noise: np.ndarray, dtype, limit: float, T: float, progress):
+    """The per-sample loop.
+
+    Returns the states ξ (B, N, n) at each sample, the true x_m and F_h the sensors read (B, N) and the
+    commands u (B, N).
+
+    The state row is [ξ (n), u-history (k + 2), x_m, F_h]: one matrix product advances the plant,
+    shifts the command delay line and forms the next outputs, so each sample costs one product and
+    the controller's stage arithmetic. The sensed values are recomputed afterwards from the states
+    with the same operations (bitwise the same values).
+    """
+    b, n_steps = inject.shape
+    n = plant.a.shape[0]
+    k = plant.k
+    h0 = n  # column of u[n]; u[n − j] at h0 + j
+    nh = k + 2
+    cx, cf = n + nh, n + nh + 1
+    width = n + nh + 2
+    m = np.zeros((width, width))  # row vector convention: row' = row @ m
+    ax = np.zeros((width, n))
+    ax[:n, :] = plant.a.T
+    ax[h0 + k, :] = plant.gamma0
+    ax[h0 + k + 1, :] = plant.gamma1
+    m[:, :n] = ax
+    for j in range(1, nh):
+        m[h0 + j - 1, h0 + j] = 1.0
+    m[:, cx] = ax @ plant.c[0]
+    m[:, cf] = ax @ plant.c[2]
+    row = np.zeros((b, width))
+    row[:, n - plant.generator_x0.size:n] = plant.generator_x0
+    row[:, cx], row[:, cf] = row[:, :n] @ plant.c[0], row[:, :n] @ plant.c[2]
+    exo = None
+    if w is not None:
+        bw = np.zeros(width)
+        bw[:n] = plant.b_w
+        bw[cx], bw[cf] = plant.b_w @ plant.c[0], plant.b_w @ plant.c[2]
+        exo = np.ascontiguousarray(w.T[:, :, None] * bw)  # (N, B, width)
+    ks = sensors.delay_samples
+    # rows [ks + i] hold the state row at sample i; the first ks rows are the sensors' zero past
+    hist = np.zeros((n_steps + ks + 1, b, width))
+    hist[ks] = row
+    u_log = np.empty((n_steps, b), dtype)
+    lsb = sensors.lsb_m
+    inv_lsb = 1.0 / lsb if lsb else 0.0
+
+    def coeff(v: float) -> np.ndarray:  # broadcast to the batch: array-array ufuncs are the fastest path
+        return np.full(b, v, dtype)
+
+    stages = [(coeff(r[0]), coeff(r[1]), coeff(r[2]), coeff(-r[4]), coeff(-r[5])) for r in ctl.sos]
+    biquad = any(r[2] != 0 or r[5] != 0 for r in ctl.sos)
+    pi = None if ctl.pi_sos is None else (coeff(ctl.pi_sos[0, 0]), coeff(ctl.pi_sos[0, 1]), coeff(-ctl.pi_sos[0, 4]))
+    ze = coeff(ctl.environment_gain)
+    d1 = [np.zeros(b, dtype) for _ in stages]
+    d2 = [np.zeros(b, dtype) for _ in stages]
+    pd = np.zeros(b, dtype)
+    y, tmp, acc, e, u = (np.zeros(b, dtype) for _ in range(5))
+    inj = np.ascontiguousarray(inject.T.astype(dtype))
+    fnoise = np.ascontiguousarray(force_noise.T)
+    mode = "break" if exc.at_break else ("env" if exc.voluntary else "force")
+    quantise = mode == "env" and lsb > 0
+    cnt = np.empty(b)
+    dot, rint, mul, add, sub = np.dot, np.rint, np.multiply, np.add, np.subtract
+    for i in range(n_steps):
+        now, read = hist[i + ks], hist[i]
+        if mode == "force":
+            acc[:] = inj[i]
+        else:
+            if mode == "break":
+                mul(ze, inj[i], out=acc)
+            elif quantise:
+                mul(read[:, cx], inv_lsb, out=cnt)
+                rint(cnt, out=cnt)
+                cnt *= lsb
+                mul(ze, cnt.astype(dtype), out=acc)
+            else:
+                mul(ze, read[:, cx].astype(dtype), out=acc)
+            for j, (b0, b1, b2, a1, a2) in enumerate(stages):  # CMSIS df2T order of operations
+                mul(b0, acc, out=y)
+                add(y, d1[j], out=y)
+                mul(b1, acc, out=tmp)
+                if biquad:
+                    add(tmp, d2[j], out=tmp)
+                    mul(a1, y, out=d1[j])
+                    add(tmp, d1[j], out=d1[j])
+                    mul(b2, acc, out=tmp)
+                    mul(a2, y, out=d2[j])
+                    add(tmp, d2[j], out=d2[j])
+                else:  # first-order stage: b2 = a2 = 0, so d2 stays exactly 0
+                    mul(a1, y, out=d1[j])
+                    add(tmp, d1[j], out=d1[j])
+                acc, y = y, acc
+            np.negative(acc, out=acc)
+        if pi is None:
+            u[:] = acc
+        else:
+            add(read[:, cf].astype(dtype), fnoise[i], out=e)
+            sub(acc, e, out=e)
+            mul(pi[0], e, out=u)
+            add(u, pd, out=u)
+            mul(pi[1], e, out=tmp)
+            mul(pi[2], u, out=pd)
+            add(tmp, pd, out=pd)
+        u_log[i] = u
+        now[:, h0] = u
+        nxt = hist[i + ks + 1]
+        dot(now, m, out=nxt)
+        if exo is not None:
+            nxt += exo[i]
+        if i % CHECK_EVERY == 0:
+            peak = float(np.max(np.abs(nxt[:, cx])))
+            if not peak <= limit:
+                raise DivergedError(
+                    f"the simulated loop diverged at t = {i * T:.3f} s (|x_m| = {peak:.3g} m > {limit:.3g} m): "
+                    "the closed loop is unstable; stopped, no logs written")
+            if progress is not None:
+                progress(i / n_steps)
+    rows = np.moveaxis(hist[ks:-1], 0, 1)  # (B, N, width)
+    return rows[:, :, :n], rows[:, :, cx], rows[:, :, cf], u_log.T.copy()
+
+
+# --------------------------------------------------------------------------- experiments
+def controller_for(problem, arch: str, compensator: Compensator | None, design=None,
+                   precision: str = "float32") -> DigitalController:
+    """The digital part a simulation runs.
+
+    With ``design`` (a :class:`~compdesign.optimize.stored.StoredDesign`), the realisation that
+    ``compdesign export`` verifies and writes (:func:`compdesign.export.formats.realise`: exit 3 if it
+    refuses): its C(z) stages, Z_e and PI stage, as the C header holds them. Otherwise ``compensator``
+    (``None``: C = 1) through the same coefficient code, unverified.
+    """
+    if design is None:
+        return controller_from_compensator(problem, arch, compensator, precision)
+    from compdesign.export.formats import realise
+
+    if design.spec.arch != arch:
+        raise CompdesignError(f"--design {design.source}: designed for --arch {design.spec.arch}, not {arch}")
+    if design.problem.T != problem.T:
+        raise CompdesignError(f"--design {design.source}: designed for T = {design.problem.T} s, the problem "
+                              f"samples at {problem.T} s")
+    return controller_from_export(realise(design), precision)
+
+
+def experiment_meta(problem, arch: str, axis: str, compensator: Compensator | None, design, sim: Simulation) -> dict:
+    """The ``simulation.json`` object: the problem echo and hash, the design, excitation, sensors, seed
+    and provenance."""
+    from compdesign._util import provenance
+
+    design_info = None
+    if design is not None:
+        from compdesign.optimize.result import result_hash
+
+        design_info = {"file": Path(design.source.split(" ", 1)[-1]).name, "result_hash": result_hash(design.data),
+                       "problem_hash": design.problem.hash}
+    comp = design.compensator if design is not None else compensator
+    return {"format": "compdesign-simulation", "schema_version": META_SCHEMA_VERSION, "axis": axis, "arch": arch,
+            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+            "compensator": None if comp is None else comp.to_dict(), "design": design_info, **sim.meta,
+            "provenance": provenance()}
+
+
+def model_context_from_meta(meta: dict, source: str):
+    """Problem, architecture and compensator of a ``simulation.json``: a
+    :class:`~compdesign.measure.estimators.ModelContext`. The problem echo must match its hash."""
+    from compdesign.measure.estimators import ModelContext
+    from compdesign.model.problem import from_dict
+
+    try:
+        block, arch = meta["problem"], meta["arch"]
+        problem = from_dict(block["echo"], f"{source}: problem", str(block.get("name", "problem")))
+        if problem.hash != block["hash"]:
+            raise CompdesignError(f"{source}: the problem echo does not match its hash (edited?)")
+        comp = meta.get("compensator")
+        compensator = None if comp is None else Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"],
+                                                                        f"{source}: compensator")
+    except (KeyError, TypeError) as exc:
+        raise CompdesignError(f"{source}: not a simulation.json of compdesign simulate (missing {exc})") from None
+    if arch not in ("open", "closed"):
+        raise CompdesignError(f"{source}: arch {arch!r} is not open or closed")
+    return ModelContext(problem, arch, compensator, "none" if compensator is None else compensator.zpk_string())
