@@ -5,8 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from compdesign.cli.common import RAW, Parser, add_compensator_args, add_problem_args, axis_name, \
-    compensator_from_args, load_from_args
+from compdesign.cli.common import (
+    RAW,
+    Parser,
+    add_compensator_args,
+    add_problem_args,
+    axis_name,
+    compensator_from_args,
+    load_from_args,
+)
 from compdesign.cli.simulate import add_sensor_args, controller_from_args, sensors_from_args
 
 

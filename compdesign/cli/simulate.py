@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from compdesign.cli.common import RAW, add_compensator_args, add_problem_args, axis_name, compensator_from_args, \
-    load_from_args
+from compdesign.cli.common import (
+    RAW,
+    add_compensator_args,
+    add_problem_args,
+    axis_name,
+    compensator_from_args,
+    load_from_args,
+)
 
 
 def add_sensor_args(p: argparse.ArgumentParser) -> None:
