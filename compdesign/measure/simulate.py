@@ -47,6 +47,8 @@ EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square"
 #: log columns, in order, and their units (README: log schema)
 COLUMNS = ("t_s", "x_m_m", "x_h_m", "f_h_n", "f_d_n", "u_n", "x_hv_m", "inject")
 META_SCHEMA_VERSION = 1
+#: the held noise's contribution to the state is formed this many samples at a time
+EXO_CHUNK = 4096
 #: the divergence check runs every this many samples
 CHECK_EVERY = 250
 #: a run stops as diverged when |x_m| exceeds this multiple of the excitation's position scale
@@ -397,12 +399,12 @@ def simulate(problem, arch: str, controller: DigitalController, excitation: Exci
     dtype = np.float32 if controller.precision == "float32" else np.float64
     force_noise = (np.stack([s.standard_normal(n_steps) for s in streams]) * sensors.force_noise_n
                    if sensors.force_noise_n > 0 else np.zeros((trials, n_steps)))
-    states, x_true, f_true, u = _run(plant, controller, excitation, sensors, inject, w, force_noise.astype(dtype),
-                                     dtype, _position_limit(excitation, problem), T, progress)
+    x_true, f_true, x_h, x_hv, u = _run(plant, controller, excitation, sensors, inject, w,
+                                        force_noise.astype(dtype), dtype, _position_limit(excitation, problem), T,
+                                        progress)
     # the sensed signals again, vectorised, with the loop's own operations: bitwise what the loop used
     ks = sensors.delay_samples
     x_read, f_read = _delayed(x_true, ks), _delayed(f_true, ks)
-    x_h, x_hv = np.einsum("n,btn->bt", plant.c[1], states), np.einsum("n,btn->bt", plant.c[3], states)
     x_meas = _quantise(x_read, sensors).astype(dtype)
     f_meas = f_read.astype(dtype) + force_noise.astype(dtype)
     if excitation.at_break:
@@ -471,21 +473,21 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
          w: np.ndarray | None, force_noise: np.ndarray, dtype, limit: float, T: float, progress):
     """The per-sample loop.
 
-    Returns the states ξ (B, N, n) at each sample, the true x_m and F_h the sensors read (B, N) and the
-    commands u (B, N).
+    Returns the true x_m, F_h (what the sensors read), x_h and x_hv at each sample and the commands u,
+    each (B, N).
 
-    The state row is [ξ (n), u-history (k + 2), x_m, F_h]: one matrix product advances the plant,
-    shifts the command delay line and forms the next outputs, so each sample costs one product and
-    the controller's stage arithmetic. The sensed values are recomputed afterwards from the states
-    with the same operations (bitwise the same values).
+    The state row is [ξ (n), u-history (k + 2), x_m, F_h, x_h, x_hv]: one matrix product advances the
+    plant, shifts the command delay line and forms the next outputs, so each sample costs one product
+    and the controller's stage arithmetic. Only the four outputs are kept per sample. The sensed values
+    are recomputed afterwards from them with the same operations (bitwise the values the loop used).
     """
     b, n_steps = inject.shape
     n = plant.a.shape[0]
     k = plant.k
     h0 = n  # column of u[n]; u[n − j] at h0 + j
     nh = k + 2
-    cx, cf = n + nh, n + nh + 1
-    width = n + nh + 2
+    cx, cf = n + nh, n + nh + 1  # outputs x_m, F_h, x_h, x_hv: the last four columns
+    width = n + nh + 4
     m = np.zeros((width, width))  # row vector convention: row' = row @ m
     ax = np.zeros((width, n))
     ax[:n, :] = plant.a.T
@@ -494,21 +496,22 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
     m[:, :n] = ax
     for j in range(1, nh):
         m[h0 + j - 1, h0 + j] = 1.0
-    m[:, cx] = ax @ plant.c[0]
-    m[:, cf] = ax @ plant.c[2]
+    out_rows = plant.c[[0, 2, 1, 3]]  # (4, n): x_m, F_h, x_h, x_hv
+    m[:, cx:] = ax @ out_rows.T
     row = np.zeros((b, width))
     row[:, n - plant.generator_x0.size:n] = plant.generator_x0
-    row[:, cx], row[:, cf] = row[:, :n] @ plant.c[0], row[:, :n] @ plant.c[2]
-    exo = None
+    row[:, cx:] = row[:, :n] @ out_rows.T
+    bw = None
     if w is not None:
         bw = np.zeros(width)
         bw[:n] = plant.b_w
-        bw[cx], bw[cf] = plant.b_w @ plant.c[0], plant.b_w @ plant.c[2]
-        exo = np.ascontiguousarray(w.T[:, :, None] * bw)  # (N, B, width)
+        bw[cx:] = out_rows @ plant.b_w
+    w_t = None if w is None else np.ascontiguousarray(w.T)
+    exo = np.zeros((0, b, width))
     ks = sensors.delay_samples
-    # rows [ks + i] hold the state row at sample i; the first ks rows are the sensors' zero past
-    hist = np.zeros((n_steps + ks + 1, b, width))
-    hist[ks] = row
+    # outputs [ks + i] are those at sample i; the first ks rows are the sensors' zero past
+    hist = np.zeros((n_steps + ks, b, 4))
+    nxt = np.empty_like(row)
     u_log = np.empty((n_steps, b), dtype)
     lsb = sensors.lsb_m
     inv_lsb = 1.0 / lsb if lsb else 0.0
@@ -531,19 +534,21 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
     cnt = np.empty(b)
     dot, rint, mul, add, sub = np.dot, np.rint, np.multiply, np.add, np.subtract
     for i in range(n_steps):
-        now, read = hist[i + ks], hist[i]
+        now = row
+        hist[i + ks] = now[:, cx:]
+        read = hist[i]
         if mode == "force":
             acc[:] = inj[i]
         else:
             if mode == "break":
                 mul(ze, inj[i], out=acc)
             elif quantise:
-                mul(read[:, cx], inv_lsb, out=cnt)
+                mul(read[:, 0], inv_lsb, out=cnt)
                 rint(cnt, out=cnt)
                 cnt *= lsb
                 mul(ze, cnt.astype(dtype), out=acc)
             else:
-                mul(ze, read[:, cx].astype(dtype), out=acc)
+                mul(ze, read[:, 0].astype(dtype), out=acc)
             for j, (b0, b1, b2, a1, a2) in enumerate(stages):  # CMSIS df2T order of operations
                 mul(b0, acc, out=y)
                 add(y, d1[j], out=y)
@@ -563,7 +568,7 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
         if pi is None:
             u[:] = acc
         else:
-            add(read[:, cf].astype(dtype), fnoise[i], out=e)
+            add(read[:, 1].astype(dtype), fnoise[i], out=e)
             sub(acc, e, out=e)
             mul(pi[0], e, out=u)
             add(u, pd, out=u)
@@ -572,20 +577,23 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
             add(tmp, pd, out=pd)
         u_log[i] = u
         now[:, h0] = u
-        nxt = hist[i + ks + 1]
         dot(now, m, out=nxt)
-        if exo is not None:
-            nxt += exo[i]
+        if bw is not None:
+            j = i % EXO_CHUNK
+            if j == 0:  # the held noise's contribution, a chunk of samples at a time
+                exo = w_t[i:i + EXO_CHUNK, :, None] * bw
+            nxt += exo[j]
+        row, nxt = nxt, row
         if i % CHECK_EVERY == 0:
-            peak = float(np.max(np.abs(nxt[:, cx])))
+            peak = float(np.max(np.abs(row[:, cx])))
             if not peak <= limit:
                 raise DivergedError(
                     f"the simulated loop diverged at t = {i * T:.3f} s (|x_m| = {peak:.3g} m > {limit:.3g} m): "
                     "the closed loop is unstable; stopped, no logs written")
             if progress is not None:
                 progress(i / n_steps)
-    rows = np.moveaxis(hist[ks:-1], 0, 1)  # (B, N, width)
-    return rows[:, :, :n], rows[:, :, cx], rows[:, :, cf], u_log.T.copy()
+    outs = np.ascontiguousarray(hist[ks:].transpose(2, 1, 0))  # (4, B, N)
+    return outs[0], outs[1], outs[2], outs[3], u_log.T.copy()
 
 
 # --------------------------------------------------------------------------- experiments
