@@ -164,9 +164,9 @@ def _read_table(path: Path) -> dict:
 
 def _read_trial(path: Path, needed: tuple[str, ...]) -> Trial:
     raw = _read_table(path)
-    missing = [c for c in (*REQUIRED, *needed) if c not in raw]
+    missing = [c for c in dict.fromkeys((*REQUIRED, *needed)) if c not in raw]
     if missing:
-        raise LogError(f"{path}: missing column{'s' if len(missing) > 1 else ''} {', '.join(dict.fromkeys(missing))} "
+        raise LogError(f"{path}: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
                        f"(a log needs {', '.join(REQUIRED)})")
     columns = {}
     for name in (*REQUIRED, *OPTIONAL):
