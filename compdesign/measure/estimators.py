@@ -66,6 +66,7 @@ class FrequencyResponseEstimate:
     nperseg : segment length [samples]
     bins : (F,) Welch bins merged into each point (log-frequency smoothing)
     effective_averages : (F,) n_d of each point, merged bins included
+    resolution_hz : the Welch bin spacing fs/nperseg [Hz]; the first point is its second bin
     """
 
     freq_hz: np.ndarray
@@ -77,6 +78,7 @@ class FrequencyResponseEstimate:
     nperseg: int
     bins: np.ndarray
     effective_averages: np.ndarray
+    resolution_hz: float = 0.0
 
 
 def segment_length(seconds: float, T: float) -> int:
@@ -123,7 +125,8 @@ def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
     rho = float(np.sum(w[: nperseg - noverlap] * w[noverlap:]) / np.sum(w * w)) if noverlap else 0.0
     per_trial = segments / len(logs.trials)
     averages = segments / (1 + 2 * rho**2 * (1 - 1 / per_trial)) if per_trial > 1 else float(segments)
-    f, sxx, syy, sxy = f[1:], sxx[1:], syy[1:], sxy[1:]  # drop DC
+    # drop DC and the first bin: inside the Hann main lobe around DC, it is biased by the segments' mean removal
+    f, sxx, syy, sxy = f[2:], sxx[2:], syy[2:], sxy[2:]
     groups = _log_groups(f, points_per_decade)
     counts = np.diff(groups)
     f_out = np.add.reduceat(f, groups[:-1]) / counts
@@ -135,7 +138,7 @@ def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
         coh = np.where(np.isfinite(coh), coh, 0.0)
         err = np.sqrt(1 - coh) / (np.sqrt(coh) * np.sqrt(2 * n_eff))
     err = np.where(np.isfinite(err), err, np.inf)
-    return FrequencyResponseEstimate(f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff)
+    return FrequencyResponseEstimate(f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg)
 
 
 def _log_groups(f: np.ndarray, points_per_decade: float) -> np.ndarray:
@@ -315,7 +318,7 @@ def _spectrum_dict(est: FrequencyResponseEstimate, resp: np.ndarray, points_per_
         "random_error": est.error.tolist(),
         "bins": est.bins.tolist(), "effective_averages": est.effective_averages.tolist(),
         "welch": {"window": "hann", "nperseg": est.nperseg, "overlap": 0.5, "segments": est.segments,
-                  "averages": est.averages, "resolution_hz": float(est.freq_hz[0]) if est.bins[0] == 1 else None,
+                  "averages": est.averages, "resolution_hz": est.resolution_hz,
                   "points_per_decade": points_per_decade},
     }
 
