@@ -486,7 +486,7 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
     k = plant.k
     h0 = n  # column of u[n]; u[n − j] at h0 + j
     nh = k + 2
-    cx, cf = n + nh, n + nh + 1  # outputs x_m, F_h, x_h, x_hv: the last four columns
+    cx = n + nh  # the outputs x_m, F_h, x_h, x_hv: the last four columns
     width = n + nh + 4
     m = np.zeros((width, width))  # row vector convention: row' = row @ m
     ax = np.zeros((width, n))
