@@ -51,18 +51,25 @@ def main() -> None:
     exc, sensors = parse_excitation("human-noise"), Sensors.preset("default")
     simulate(problem, "closed", ctl, exc, sensors, 1.0, args.trials, 1)  # warm-up: imports, caches
 
-    t_batch, run = best(lambda: simulate(problem, "closed", ctl, exc, sensors, args.duration, args.trials, 1),
-                        args.repeat)
-    t_one, _ = best(lambda: [simulate(problem, "closed", ctl, exc, sensors, args.duration, 1, 1 + i)
-                             for i in range(args.trials)], max(1, args.repeat - 1))
+    t_batch, run = best(
+        lambda: simulate(problem, "closed", ctl, exc, sensors, args.duration, args.trials, 1), args.repeat
+    )
+    t_one, _ = best(
+        lambda: [simulate(problem, "closed", ctl, exc, sensors, args.duration, 1, 1 + i) for i in range(args.trials)],
+        max(1, args.repeat - 1),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         meta = experiment_meta(problem, "closed", "phi", design.compensator, design, run)
         t_write, _ = best(lambda: write_logs(run, tmp, meta), args.repeat)
     x = run.signals["x_m_m"]
-    print(f"{args.trials} trials × {args.duration:g} s at T = {problem.T:g} s, closed, exported float32 stages "
-          f"of {Path(args.design).name}, human-noise, default sensors")
-    print(f"  simulate (vectorised over trials): {t_batch:.3f} s  (requirement ≤ 2 s: "
-          f"{'met' if t_batch <= 2.0 else 'NOT met'})")
+    print(
+        f"{args.trials} trials × {args.duration:g} s at T = {problem.T:g} s, closed, exported float32 stages "
+        f"of {Path(args.design).name}, human-noise, default sensors"
+    )
+    print(
+        f"  simulate (vectorised over trials): {t_batch:.3f} s  (requirement ≤ 2 s: "
+        f"{'met' if t_batch <= 2.0 else 'NOT met'})"
+    )
     print(f"  baseline, trials one at a time:    {t_one:.3f} s  (vectorised / baseline = {t_batch / t_one:.2f})")
     print(f"  Parquet logs + simulation.json:    {t_write:.3f} s")
     print(f"  export realisation and verification (once): {t_realise:.3f} s")

@@ -21,8 +21,14 @@ def _logset(columns: list[dict], T: float = 1e-3) -> LogSet:
 def _columns(x, y, T=1e-3, inject=None) -> dict:
     n = len(x)
     zero = np.zeros(n)
-    return {"t_s": np.arange(n) * T, "x_m_m": x, "f_h_n": y, "f_d_n": zero, "u_n": zero,
-            "inject": zero if inject is None else inject}
+    return {
+        "t_s": np.arange(n) * T,
+        "x_m_m": x,
+        "f_h_n": y,
+        "f_d_n": zero,
+        "u_n": zero,
+        "inject": zero if inject is None else inject,
+    }
 
 
 def test_h1_recovers_a_known_filter_with_coherence_and_honest_bounds():
@@ -108,8 +114,26 @@ def test_loop_estimate_and_where_its_phase_is_unusable():
 @pytest.fixture(scope="module")
 def log_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("logs") / "phi-open"
-    code = main(["simulate", "--axis", "phi", "--arch", "open", "--excitation", "human-noise", "--duration", "20",
-                 "--trials", "2", "--seed", "1", "--out", str(out), "--quiet"])
+    code = main(
+        [
+            "simulate",
+            "--axis",
+            "phi",
+            "--arch",
+            "open",
+            "--excitation",
+            "human-noise",
+            "--duration",
+            "20",
+            "--trials",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0
     return out
 
@@ -119,16 +143,23 @@ def test_simulate_writes_the_documented_schema(log_dir):
     assert len(logs.trials) == 2 and logs.sample_period_s == pytest.approx(1e-3)
     meta = json.loads((log_dir / "simulation.json").read_text())
     assert meta["problem"]["hash"] and meta["excitation"]["kind"] == "human-noise" and meta["seed"] == 1
-    assert meta["columns"] == {"t_s": "s", "x_m_m": "m", "x_h_m": "m", "f_h_n": "N", "f_d_n": "N", "u_n": "N",
-                               "x_hv_m": "m", "inject": "m or N"}
+    assert meta["columns"] == {
+        "t_s": "s",
+        "x_m_m": "m",
+        "x_h_m": "m",
+        "f_h_n": "N",
+        "f_d_n": "N",
+        "u_n": "N",
+        "x_hv_m": "m",
+        "inject": "m or N",
+    }
     assert set(logs.trials[0].columns) == set(meta["columns"])
 
 
 def test_measure_transparency_json(log_dir, capsys):
     assert main(["measure", "transparency", str(log_dir), "--json", "--segment", "8"]) == 0
     d = json.loads(capsys.readouterr().out)
-    for key in ("definition", "band_hz", "band_low_hz", "band_high_hz", "freq_hz", "mag_db", "phase_deg",
-                "coherence"):
+    for key in ("definition", "band_hz", "band_low_hz", "band_high_hz", "freq_hz", "mag_db", "phase_deg", "coherence"):
         assert key in d
     assert d["definition"] == "impedance" and len(d["freq_hz"]) == len(d["coherence"])
     assert (log_dir / "measure-transparency-impedance.png").is_file()
@@ -140,8 +171,21 @@ def test_csv_logs_are_accepted(log_dir, tmp_path, capsys):
 
     for name in ("trial-001", "trial-002"):
         pcsv.write_csv(pq.read_table(log_dir / f"{name}.parquet"), tmp_path / f"{name}.csv")
-    code = main(["measure", "transparency", str(tmp_path), "--axis", "phi", "--arch", "open", "--json",
-                 "--segment", "8", "--no-plot"])
+    code = main(
+        [
+            "measure",
+            "transparency",
+            str(tmp_path),
+            "--axis",
+            "phi",
+            "--arch",
+            "open",
+            "--json",
+            "--segment",
+            "8",
+            "--no-plot",
+        ]
+    )
     assert code == 0
     assert json.loads(capsys.readouterr().out)["model"]["band_hz"] > 0
 
@@ -151,20 +195,29 @@ def _bad(tmp_path, edit) -> str:
     import pyarrow.csv as pcsv
 
     n = 20_000
-    cols = {"t_s": np.arange(n) * 1e-3, "x_m_m": np.sin(np.arange(n) * 0.01), "f_h_n": np.cos(np.arange(n) * 0.01),
-            "f_d_n": np.zeros(n), "u_n": np.zeros(n), "inject": np.zeros(n)}
+    cols = {
+        "t_s": np.arange(n) * 1e-3,
+        "x_m_m": np.sin(np.arange(n) * 0.01),
+        "f_h_n": np.cos(np.arange(n) * 0.01),
+        "f_d_n": np.zeros(n),
+        "u_n": np.zeros(n),
+        "inject": np.zeros(n),
+    }
     edit(cols)
     pcsv.write_csv(pa.table(cols), tmp_path / "trial-001.csv")
     return str(tmp_path)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda c: c.pop("f_h_n"), "missing column f_h_n"),
-    (lambda c: c["t_s"].__setitem__(slice(100, None), c["t_s"][100:] + 0.0004), "not uniformly sampled"),
-    (lambda c: c["t_s"].__setitem__(50, c["t_s"][49]), "not strictly increasing"),
-    (lambda c: c["x_m_m"].__setitem__(7, np.nan), "NaN"),
-    (lambda c: [c.__setitem__(k, v[:1000]) for k, v in list(c.items())], "fewer than one Welch segment"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda c: c.pop("f_h_n"), "missing column f_h_n"),
+        (lambda c: c["t_s"].__setitem__(slice(100, None), c["t_s"][100:] + 0.0004), "not uniformly sampled"),
+        (lambda c: c["t_s"].__setitem__(50, c["t_s"][49]), "not strictly increasing"),
+        (lambda c: c["x_m_m"].__setitem__(7, np.nan), "NaN"),
+        (lambda c: [c.__setitem__(k, v[:1000]) for k, v in list(c.items())], "fewer than one Welch segment"),
+    ],
+)
 def test_bad_logs_exit_2_with_one_line(tmp_path, capsys, edit, message):
     folder = _bad(tmp_path, edit)
     assert main(["measure", "transparency", folder, "--axis", "phi", "--arch", "open", "--no-plot"]) == 2
@@ -186,8 +239,24 @@ def test_trials_at_different_rates_are_refused(log_dir, tmp_path, capsys):
 
 
 def test_unstable_simulation_exits_3(tmp_path, capsys):
-    code = main(["simulate", "--axis", "phi", "--arch", "closed", "--gain", "2025", "--zeros", "14,94", "--poles",
-                 "84,122", "--quiet", "--out", str(tmp_path / "u")])
+    code = main(
+        [
+            "simulate",
+            "--axis",
+            "phi",
+            "--arch",
+            "closed",
+            "--gain",
+            "2025",
+            "--zeros",
+            "14,94",
+            "--poles",
+            "84,122",
+            "--quiet",
+            "--out",
+            str(tmp_path / "u"),
+        ]
+    )
     assert code == 3
     assert "diverged" in capsys.readouterr().err
     assert not (tmp_path / "u").exists()

@@ -49,8 +49,9 @@ def _exact_at_break(problem, arch: str, comp: Compensator, f_hz: float) -> dict:
     return {"x_m_m": -big_l[0, 0], "u_n": u, "f_h_n": pf * u, "f_d_n": ze, "x_h_m": xh * u, "inject": 1.0}
 
 
-@pytest.mark.parametrize("arch, extra", [("open", []), ("closed", []),
-                                         ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"])])
+@pytest.mark.parametrize(
+    "arch, extra", [("open", []), ("closed", []), ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"])]
+)
 def test_sine_at_break_matches_exact_discrete_loop(arch, extra):
     problem = _problem(extra)
     comp = problem.reference(arch)
@@ -73,8 +74,7 @@ def test_voluntary_sine_matches_impedance_model(arch):
     comp = problem.reference(arch)
     f_hz = 3.1
     ctl = sim.controller_from_compensator(problem, arch, comp, "float64")
-    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"human-sine:{f_hz}"), sim.Sensors.preset("off"),
-                       30.0)
+    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"human-sine:{f_hz}"), sim.Sensors.preset("off"), 30.0)
     got = _phasors(run, f_hz, 20.0)
     zt = -got["f_h_n"] / got["x_m_m"] / problem.Ze
     ref = model_response(problem, arch, comp, "impedance", np.array([f_hz]))[0]
@@ -88,8 +88,19 @@ def test_float32_agrees_with_float64():
     problem = load_problem("phi")
     comp = problem.reference("closed")
     exc = sim.parse_excitation("human-noise")
-    runs = {p: sim.simulate(problem, "closed", sim.controller_from_compensator(problem, "closed", comp, p), exc,
-                            sim.Sensors.preset("off"), 10.0, 2, seed=3) for p in ("float32", "float64")}
+    runs = {
+        p: sim.simulate(
+            problem,
+            "closed",
+            sim.controller_from_compensator(problem, "closed", comp, p),
+            exc,
+            sim.Sensors.preset("off"),
+            10.0,
+            2,
+            seed=3,
+        )
+        for p in ("float32", "float64")
+    }
     for name in ("x_m_m", "f_h_n", "u_n"):
         a, b = runs["float32"].signals[name], runs["float64"].signals[name]
         rel = np.sqrt(np.mean((a - b) ** 2) / np.mean(b**2))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from compdesign.cli.common import (
     RAW,
@@ -14,18 +15,28 @@ from compdesign.cli.common import (
     load_from_args,
 )
 
+if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
+
 
 def add_sensor_args(p: argparse.ArgumentParser) -> None:
     """``--noise`` and the sensor flags that override its preset; ``--float64``; ``--seed``."""
-    p.add_argument("--noise", choices=("default", "off"), default="default",
-                   help="sensor preset: default = 16-bit position over 0.2 m, 0.02 N rms force noise, no sensor "
-                        "delay; off = ideal sensors (default: default)")
+    p.add_argument(
+        "--noise",
+        choices=("default", "off"),
+        default="default",
+        help="sensor preset: default = 16-bit position over 0.2 m, 0.02 N rms force noise, no sensor "
+        "delay; off = ideal sensors (default: default)",
+    )
     p.add_argument("--position-bits", type=int, metavar="BITS", help="position quantisation [bits] (0: none)")
     p.add_argument("--position-range", type=float, metavar="M", help="position sensor range [m] (sets the quantum)")
     p.add_argument("--force-noise", type=float, metavar="N", help="force-sensor noise, rms [N]")
     p.add_argument("--sensor-delay", type=int, metavar="SAMPLES", help="sensor delay [whole samples]")
-    p.add_argument("--float64", action="store_true",
-                   help="run the compensator and PI stages in float64 instead of float32 (for comparison)")
+    p.add_argument(
+        "--float64",
+        action="store_true",
+        help="run the compensator and PI stages in float64 instead of float32 (for comparison)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of every noise stream (default 0)")
 
 
@@ -35,9 +46,16 @@ def sensors_from_args(args: argparse.Namespace):
     from compdesign.measure.simulate import Sensors
 
     sensors = Sensors.preset(args.noise)
-    changes = {k: v for k, v in (("position_bits", args.position_bits), ("position_range_m", args.position_range),
-                                 ("force_noise_n", args.force_noise), ("delay_samples", args.sensor_delay))
-               if v is not None}
+    changes = {
+        k: v
+        for k, v in (
+            ("position_bits", args.position_bits),
+            ("position_range_m", args.position_range),
+            ("force_noise_n", args.force_noise),
+            ("delay_samples", args.sensor_delay),
+        )
+        if v is not None
+    }
     return replace(sensors, **changes) if changes else sensors
 
 
@@ -46,6 +64,7 @@ def controller_from_args(args: argparse.Namespace, problem):
     from compdesign.measure.simulate import controller_for
 
     design = None
+    comp: Compensator | None
     if getattr(args, "design", None):
         from compdesign.optimize.stored import read_design_file
 
@@ -63,30 +82,43 @@ def controller_from_args(args: argparse.Namespace, problem):
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
-        "simulate", help="time-domain virtual experiment of the sampled-data loop; one Parquet log per trial",
+        "simulate",
+        help="time-domain virtual experiment of the sampled-data loop; one Parquet log per trial",
         description="Simulate the sampled-data haptic loop at its own rate: the continuous plant (manipulator, "
-                    "human, actuator lag, transport delay, force gain) integrated exactly between samples by the "
-                    "matrix exponential, the human's voluntary motion resolved finer than T, and once per sample "
-                    "the sensors, the environment F_d = Ze*x, the compensator and (closed) the PI force loop, as "
-                    "the exported float32 DF2T stages. Writes OUT/trial-NNN.parquet (columns t_s, x_m_m, x_h_m, "
-                    "f_h_n, f_d_n, u_n, x_hv_m, inject; README 'Log schema') and OUT/simulation.json. A run "
-                    "that diverges stops early (exit 3).",
+        "human, actuator lag, transport delay, force gain) integrated exactly between samples by the "
+        "matrix exponential, the human's voluntary motion resolved finer than T, and once per sample "
+        "the sensors, the environment F_d = Ze*x, the compensator and (closed) the PI force loop, as "
+        "the exported float32 DF2T stages. Writes OUT/trial-NNN.parquet (columns t_s, x_m_m, x_h_m, "
+        "f_h_n, f_d_n, u_n, x_hv_m, inject; README 'Log schema') and OUT/simulation.json. A run "
+        "that diverges stops early (exit 3).",
         epilog="examples:\n"
-               "  compdesign simulate --axis phi --arch closed --design results/phi-closed.json "
-               "--excitation human-noise --duration 60 --trials 4 --seed 1 --out logs/phi-closed/\n"
-               "  compdesign simulate --axis phi --arch open --compensator reference --excitation sine:2.5 --noise off",
-        formatter_class=RAW)
+        "  compdesign simulate --axis phi --arch closed --design results/phi-closed.json "
+        "--excitation human-noise --duration 60 --trials 4 --seed 1 --out logs/phi-closed/\n"
+        "  compdesign simulate --axis phi --arch open --compensator reference --excitation sine:2.5 --noise off",
+        formatter_class=RAW,
+    )
     add_problem_args(p)
     add_compensator_args(p, design=True)
-    p.add_argument("--excitation", default="human-noise", metavar="KIND",
-                   help="human-noise (band-limited random voluntary motion, default) | loop-noise (band-limited "
-                        "white noise at the loop break point B) | sine:F_HZ (sinusoid at B) | human-sine:F_HZ "
-                        "(sinusoidal voluntary motion) | force-square (±2 N, 0.5 Hz force reference, Table 3-1)")
-    p.add_argument("--amplitude", type=float, metavar="A",
-                   help="rms of the noises / peak of the sines [m] (default 0.005), peak force of force-square [N] "
-                        "(default 2)")
-    p.add_argument("--bandwidth", type=float, metavar="HZ",
-                   help="corner of the noises' 4th-order Butterworth low-pass [Hz] (default 10 human, 200 loop)")
+    p.add_argument(
+        "--excitation",
+        default="human-noise",
+        metavar="KIND",
+        help="human-noise (band-limited random voluntary motion, default) | loop-noise (band-limited "
+        "white noise at the loop break point B) | sine:F_HZ (sinusoid at B) | human-sine:F_HZ "
+        "(sinusoidal voluntary motion) | force-square (±2 N, 0.5 Hz force reference, Table 3-1)",
+    )
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        metavar="A",
+        help="rms of the noises / peak of the sines [m] (default 0.005), peak force of force-square [N] (default 2)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        type=float,
+        metavar="HZ",
+        help="corner of the noises' 4th-order Butterworth low-pass [Hz] (default 10 human, 200 loop)",
+    )
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each trial [s] (default 60)")
     p.add_argument("--trials", type=int, default=4, help="independent trials (default 4, as the thesis averages)")
     add_sensor_args(p)
@@ -117,8 +149,17 @@ def run(args: argparse.Namespace) -> int:
             bar.update(int(100 * frac) - bar.n)
 
     try:
-        sim = simulate(problem, args.arch, controller, excitation, sensors, args.duration, args.trials, args.seed,
-                       progress=progress)
+        sim = simulate(
+            problem,
+            args.arch,
+            controller,
+            excitation,
+            sensors,
+            args.duration,
+            args.trials,
+            args.seed,
+            progress=progress,
+        )
     finally:
         if bar is not None:
             bar.close()
@@ -129,10 +170,14 @@ def run(args: argparse.Namespace) -> int:
         print(to_json({**meta, "files": [p.name for p in paths[:-1]]}))
         return 0
     x = sim.signals["x_m_m"]
-    print(f"axis {axis} · arch {args.arch} · {excitation.kind} · {sim.trials} × {meta['duration_s']:g} s at "
-          f"T = {problem.T:g} s · {controller.precision} · seed {args.seed}")
-    print(f"  controller: {controller.source}; sensors: {sensors.position_bits} bits over {sensors.position_range_m:g} m, "
-          f"{sensors.force_noise_n:g} N rms, delay {sensors.delay_samples} samples")
+    print(
+        f"axis {axis} · arch {args.arch} · {excitation.kind} · {sim.trials} × {meta['duration_s']:g} s at "
+        f"T = {problem.T:g} s · {controller.precision} · seed {args.seed}"
+    )
+    print(
+        f"  controller: {controller.source}; sensors: {sensors.position_bits} bits over {sensors.position_range_m:g} m, "
+        f"{sensors.force_noise_n:g} N rms, delay {sensors.delay_samples} samples"
+    )
     print(f"  |x_m| max {abs(x).max():.4g} m, rms {x.std():.4g} m; |f_h| max {abs(sim.signals['f_h_n']).max():.4g} N")
     print(f"  wrote {len(paths) - 1} logs and {paths[-1]}")
     return 0

@@ -88,8 +88,9 @@ def segment_length(seconds: float, T: float) -> int:
     return int(2 ** round(math.log2(max(seconds / T, 8))))
 
 
-def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
-       points_per_decade: float = POINTS_PER_DECADE) -> FrequencyResponseEstimate:
+def h1(
+    logs: LogSet, x_name: str, y_name: str, nperseg: int, points_per_decade: float = POINTS_PER_DECADE
+) -> FrequencyResponseEstimate:
     """Welch H1 of column ``y_name`` per ``x_name`` over every trial of ``logs``.
 
     Each trial gives S_xx, S_yy, S_xy (Hann, 50 % overlap, mean removed per segment); they are
@@ -105,8 +106,10 @@ def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
     segments = 0
     for trial in logs.trials:
         if trial.samples < nperseg:
-            raise LogError(f"{trial.source}: {trial.samples} samples, fewer than one Welch segment ({nperseg} samples, "
-                           f"{nperseg / fs:g} s); use a shorter --segment or longer logs")
+            raise LogError(
+                f"{trial.source}: {trial.samples} samples, fewer than one Welch segment ({nperseg} samples, "
+                f"{nperseg / fs:g} s); use a shorter --segment or longer logs"
+            )
         x, y = trial.columns[x_name], trial.columns[y_name]
         k = 1 + (trial.samples - nperseg) // (nperseg - noverlap)
         kw = {"fs": fs, "window": "hann", "nperseg": nperseg, "noverlap": noverlap, "detrend": "constant"}
@@ -138,7 +141,9 @@ def h1(logs: LogSet, x_name: str, y_name: str, nperseg: int,
         coh = np.where(np.isfinite(coh), coh, 0.0)
         err = np.sqrt(1 - coh) / (np.sqrt(coh) * np.sqrt(2 * n_eff))
     err = np.where(np.isfinite(err), err, np.inf)
-    return FrequencyResponseEstimate(f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg)
+    return FrequencyResponseEstimate(
+        f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg
+    )
 
 
 def _log_groups(f: np.ndarray, points_per_decade: float) -> np.ndarray:
@@ -295,13 +300,21 @@ class TransparencyMeasurement:
     source: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"format": "compdesign-transparency", "schema_version": SCHEMA_VERSION,
-                "definition": self.definition,
-                "band_hz": self.band_hz, "band_low_hz": self.band_low_hz, "band_high_hz": self.band_high_hz,
-                "band_limited_by": self.limited_by, "band_db": self.band_db, "min_coherence": self.min_coherence,
-                "environment_gain_n_per_m": self.environment_gain,
-                **_spectrum_dict(self.estimate, self.transparency, self.points_per_decade),
-                "model": self.model, "source": self.source}
+        return {
+            "format": "compdesign-transparency",
+            "schema_version": SCHEMA_VERSION,
+            "definition": self.definition,
+            "band_hz": self.band_hz,
+            "band_low_hz": self.band_low_hz,
+            "band_high_hz": self.band_high_hz,
+            "band_limited_by": self.limited_by,
+            "band_db": self.band_db,
+            "min_coherence": self.min_coherence,
+            "environment_gain_n_per_m": self.environment_gain,
+            **_spectrum_dict(self.estimate, self.transparency, self.points_per_decade),
+            "model": self.model,
+            "source": self.source,
+        }
 
 
 def _spectrum_dict(est: FrequencyResponseEstimate, resp: np.ndarray, points_per_decade: float) -> dict:
@@ -311,15 +324,25 @@ def _spectrum_dict(est: FrequencyResponseEstimate, resp: np.ndarray, points_per_
         "freq_hz": est.freq_hz.tolist(),
         "mag_db": (20 * np.log10(np.abs(resp))).tolist(),
         "phase_deg": np.degrees(np.angle(resp)).tolist(),
-        "real": resp.real.tolist(), "imag": resp.imag.tolist(),
+        "real": resp.real.tolist(),
+        "imag": resp.imag.tolist(),
         "coherence": est.coherence.tolist(),
-        "mag_low_db": lo.tolist(), "mag_high_db": hi.tolist(),
-        "phase_low_deg": plo.tolist(), "phase_high_deg": phi.tolist(),
+        "mag_low_db": lo.tolist(),
+        "mag_high_db": hi.tolist(),
+        "phase_low_deg": plo.tolist(),
+        "phase_high_deg": phi.tolist(),
         "random_error": est.error.tolist(),
-        "bins": est.bins.tolist(), "effective_averages": est.effective_averages.tolist(),
-        "welch": {"window": "hann", "nperseg": est.nperseg, "overlap": 0.5, "segments": est.segments,
-                  "averages": est.averages, "resolution_hz": est.resolution_hz,
-                  "points_per_decade": points_per_decade},
+        "bins": est.bins.tolist(),
+        "effective_averages": est.effective_averages.tolist(),
+        "welch": {
+            "window": "hann",
+            "nperseg": est.nperseg,
+            "overlap": 0.5,
+            "segments": est.segments,
+            "averages": est.averages,
+            "resolution_hz": est.resolution_hz,
+            "points_per_decade": points_per_decade,
+        },
     }
 
 
@@ -348,10 +371,16 @@ class ModelContext:
         return loop.responses(2 * np.pi * np.asarray(freq_hz, float)[None, :], gain, zeros, poles)[1][0]
 
 
-def measure_transparency(logs: LogSet, definition: str, environment_gain: float, band_db: float = 3.0,
-                         min_coherence: float = MIN_COHERENCE, segment_s: float = SEGMENT_S,
-                         points_per_decade: float = POINTS_PER_DECADE,
-                         model: ModelContext | None = None) -> TransparencyMeasurement:
+def measure_transparency(
+    logs: LogSet,
+    definition: str,
+    environment_gain: float,
+    band_db: float = 3.0,
+    min_coherence: float = MIN_COHERENCE,
+    segment_s: float = SEGMENT_S,
+    points_per_decade: float = POINTS_PER_DECADE,
+    model: ModelContext | None = None,
+) -> TransparencyMeasurement:
     """Estimate the transparency of ``definition`` from ``logs``.
 
     Parameters
@@ -372,21 +401,27 @@ def measure_transparency(logs: LogSet, definition: str, environment_gain: float,
     nperseg = segment_length(segment_s, logs.sample_period_s)
     if definition == "impedance":
         if injected > 0:
-            raise LogError(f"{logs.folder}: the logs inject a signal at B (inject is not 0): the impedance definition "
-                           "needs the human's voluntary motion as the only excitation (human-noise logs)")
+            raise LogError(
+                f"{logs.folder}: the logs inject a signal at B (inject is not 0): the impedance definition "
+                "needs the human's voluntary motion as the only excitation (human-noise logs)"
+            )
         est = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade)
     else:
         if injected == 0:
-            raise LogError(f"{logs.folder}: nothing is injected at B (inject = 0): the thesis definition needs "
-                           "loop-noise logs")
+            raise LogError(
+                f"{logs.folder}: nothing is injected at B (inject = 0): the thesis definition needs loop-noise logs"
+            )
         est = h1(logs, "inject", "f_h_n", nperseg, points_per_decade)
     tr = -est.h / environment_gain
     mag_db = 20 * np.log10(np.abs(tr))
     usable = est.coherence >= min_coherence
     band, limited = corridor_band(est.freq_hz, mag_db, usable, band_db)
     lo, hi, _, _ = bounds_db_deg(tr, est.error)
-    bands = [band, corridor_band(est.freq_hz, lo, usable, band_db)[0],
-             corridor_band(est.freq_hz, hi, usable, band_db)[0]]
+    bands = [
+        band,
+        corridor_band(est.freq_hz, lo, usable, band_db)[0],
+        corridor_band(est.freq_hz, hi, usable, band_db)[0],
+    ]
     model_out = None
     if model is not None:
         ref = model.response(definition, est.freq_hz)
@@ -394,14 +429,33 @@ def measure_transparency(logs: LogSet, definition: str, environment_gain: float,
         ref_db = 20 * np.log10(np.abs(ref))
         d_db = mag_db - ref_db
         d_deg = np.degrees(np.angle(tr / ref))
-        model_out = {"loop": "discrete", "definition": definition, "compensator": model.label,
-                     "band_hz": model_band_hz, "mag_db": ref_db.tolist(),
-                     "phase_deg": np.degrees(np.angle(ref)).tolist(), "coherent_points": int(usable.sum()),
-                     "max_abs_error_db": float(np.max(np.abs(d_db[usable]))) if usable.any() else None,
-                     "max_abs_error_deg": float(np.max(np.abs(d_deg[usable]))) if usable.any() else None,
-                     "band_rel_error": (band - model_band_hz) / model_band_hz if model_band_hz > 0 else None}
-    return TransparencyMeasurement(definition, est, tr, environment_gain, band, min(bands), max(bands), limited,
-                                   min_coherence, band_db, points_per_decade, model_out, _source(logs))
+        model_out = {
+            "loop": "discrete",
+            "definition": definition,
+            "compensator": model.label,
+            "band_hz": model_band_hz,
+            "mag_db": ref_db.tolist(),
+            "phase_deg": np.degrees(np.angle(ref)).tolist(),
+            "coherent_points": int(usable.sum()),
+            "max_abs_error_db": float(np.max(np.abs(d_db[usable]))) if usable.any() else None,
+            "max_abs_error_deg": float(np.max(np.abs(d_deg[usable]))) if usable.any() else None,
+            "band_rel_error": (band - model_band_hz) / model_band_hz if model_band_hz > 0 else None,
+        }
+    return TransparencyMeasurement(
+        definition,
+        est,
+        tr,
+        environment_gain,
+        band,
+        min(bands),
+        max(bands),
+        limited,
+        min_coherence,
+        band_db,
+        points_per_decade,
+        model_out,
+        _source(logs),
+    )
 
 
 def _check_settings(min_coherence: float, points_per_decade: float) -> None:
@@ -420,9 +474,14 @@ def _source(logs: LogSet) -> dict:
     if meta is not None:
         sim = {k: meta.get(k) for k in ("axis", "arch", "compensator", "excitation", "sensors", "seed")}
         sim["problem_hash"] = (meta.get("problem") or {}).get("hash")
-    return {"folder": Path(logs.folder).name, "files": [Path(t.source).name for t in logs.trials],
-            "trials": len(logs.trials), "sample_period_s": logs.sample_period_s,
-            "samples": [t.samples for t in logs.trials], "simulation": sim}
+    return {
+        "folder": Path(logs.folder).name,
+        "files": [Path(t.source).name for t in logs.trials],
+        "trials": len(logs.trials),
+        "sample_period_s": logs.sample_period_s,
+        "samples": [t.samples for t in logs.trials],
+        "simulation": sim,
+    }
 
 
 # --------------------------------------------------------------------------- loop
@@ -458,24 +517,39 @@ class LoopMeasurement:
         worst = float(np.degrees(np.max(np.minimum(Z95 * est.error[~usable], np.pi)))) if (~usable).any() else None
         model = None
         if self.model is not None:
-            model = {"loop": "discrete", "mag_db": (20 * np.log10(np.abs(self.model))).tolist(),
-                     "phase_deg": np.degrees(np.angle(self.model)).tolist()}
-        return {"format": "compdesign-loop", "schema_version": SCHEMA_VERSION,
-                **_spectrum_dict(est, self.loop, self.points_per_decade),
-                "phase_usable": usable.tolist(), "min_coherence": self.min_coherence,
-                "unusable_hz": self.unusable_ranges(), "worst_phase_bound_deg": worst,
-                "model": model, "source": self.source}
+            model = {
+                "loop": "discrete",
+                "mag_db": (20 * np.log10(np.abs(self.model))).tolist(),
+                "phase_deg": np.degrees(np.angle(self.model)).tolist(),
+            }
+        return {
+            "format": "compdesign-loop",
+            "schema_version": SCHEMA_VERSION,
+            **_spectrum_dict(est, self.loop, self.points_per_decade),
+            "phase_usable": usable.tolist(),
+            "min_coherence": self.min_coherence,
+            "unusable_hz": self.unusable_ranges(),
+            "worst_phase_bound_deg": worst,
+            "model": model,
+            "source": self.source,
+        }
 
 
-def measure_loop(logs: LogSet, min_coherence: float = MIN_COHERENCE, segment_s: float = SEGMENT_S,
-                 points_per_decade: float = POINTS_PER_DECADE, model: ModelContext | None = None) -> LoopMeasurement:
+def measure_loop(
+    logs: LogSet,
+    min_coherence: float = MIN_COHERENCE,
+    segment_s: float = SEGMENT_S,
+    points_per_decade: float = POINTS_PER_DECADE,
+    model: ModelContext | None = None,
+) -> LoopMeasurement:
     """L = −S_dx/S_dd with d the signal injected at B and x the sensed x_m (the loop broken at B)."""
     _check_settings(min_coherence, points_per_decade)
     if max(float(np.max(np.abs(x))) for x in logs.signal("inject")) == 0:
         raise LogError(f"{logs.folder}: nothing is injected at B (inject = 0): the loop needs loop-noise logs")
     est = h1(logs, "inject", "x_m_m", segment_length(segment_s, logs.sample_period_s), points_per_decade)
-    return LoopMeasurement(est, -est.h, min_coherence, points_per_decade,
-                           None if model is None else model.loop(est.freq_hz), _source(logs))
+    return LoopMeasurement(
+        est, -est.h, min_coherence, points_per_decade, None if model is None else model.loop(est.freq_hz), _source(logs)
+    )
 
 
 # --------------------------------------------------------------------------- margins
@@ -528,15 +602,34 @@ class MarginMeasurement:
     settings: dict
 
     def to_dict(self) -> dict:
-        return {"gm_db": self.gm_db, "gm_hz": self.gm_hz, "pm_deg": self.pm_deg, "pm_hz": self.pm_hz,
-                "experiments": self.experiments, "experiments_gm": self.experiments_gm,
-                "experiments_pm": self.experiments_pm, "history": list(self.history), "settings": self.settings}
+        return {
+            "gm_db": self.gm_db,
+            "gm_hz": self.gm_hz,
+            "pm_deg": self.pm_deg,
+            "pm_hz": self.pm_hz,
+            "experiments": self.experiments,
+            "experiments_gm": self.experiments_gm,
+            "experiments_pm": self.experiments_pm,
+            "history": list(self.history),
+            "settings": self.settings,
+        }
 
 
-def measure_margins(problem, arch: str, controller, sensors, seed: int = 0, amplitude: float = 0.005,
-                    f_lo_hz: float = 0.3, f_hi_hz: float | None = None, sweep_points: int = SWEEP_POINTS,
-                    max_refine: int = MAX_REFINE, tol_db: float = 0.01, tol_deg: float = 0.02,
-                    progress=None) -> MarginMeasurement:
+def measure_margins(
+    problem,
+    arch: str,
+    controller,
+    sensors,
+    seed: int = 0,
+    amplitude: float = 0.005,
+    f_lo_hz: float = 0.3,
+    f_hi_hz: float | None = None,
+    sweep_points: int = SWEEP_POINTS,
+    max_refine: int = MAX_REFINE,
+    tol_db: float = 0.01,
+    tol_deg: float = 0.02,
+    progress=None,
+) -> MarginMeasurement:
     """GM and PM from sine experiments at B on the simulated loop (:func:`~compdesign.measure.simulate.simulate`).
 
     A logarithmic sweep of ``sweep_points`` experiments (run together, one trial each) from
@@ -550,7 +643,9 @@ def measure_margins(problem, arch: str, controller, sensors, seed: int = 0, ampl
     T = problem.T
     f_hi_hz = 0.3 / T if f_hi_hz is None else f_hi_hz
     if not 0 < f_lo_hz < f_hi_hz < 0.5 / T:
-        raise CompdesignError(f"margin sweep {f_lo_hz:g}–{f_hi_hz:g} Hz: need 0 < low < high < Nyquist ({0.5 / T:g} Hz)")
+        raise CompdesignError(
+            f"margin sweep {f_lo_hz:g}–{f_hi_hz:g} Hz: need 0 < low < high < Nyquist ({0.5 / T:g} Hz)"
+        )
     exc = parse_excitation(f"sine:{f_lo_hz}", amplitude=amplitude)
     history: list[dict] = []
     counter = [0]
@@ -559,15 +654,23 @@ def measure_margins(problem, arch: str, controller, sensors, seed: int = 0, ampl
         freqs_a = np.asarray(freqs, float)
         settle = np.maximum(SETTLE_S, SETTLE_PERIODS / freqs_a)
         duration = float(np.max(settle + np.maximum(WINDOW_S, WINDOW_PERIODS / freqs_a)))
-        sim = simulate(problem, arch, controller, exc, sensors, duration, len(freqs), seed + counter[0], freq_hz=freqs_a)
+        sim = simulate(
+            problem, arch, controller, exc, sensors, duration, len(freqs), seed + counter[0], freq_hz=freqs_a
+        )
         counter[0] += len(freqs)
         out = np.empty(len(freqs), complex)
         for i, f in enumerate(freqs_a):
             d = sine_phasor(sim.t_s, sim.signals["inject"][i], f, settle[i])
             x = sine_phasor(sim.t_s, sim.signals["x_m_m"][i], f, settle[i])
             out[i] = -x / d
-            history.append({"freq_hz": float(f), "mag_db": float(20 * np.log10(abs(out[i]))),
-                            "phase_deg": float(np.degrees(np.angle(out[i]))), "for": purpose[i]})
+            history.append(
+                {
+                    "freq_hz": float(f),
+                    "mag_db": float(20 * np.log10(abs(out[i]))),
+                    "phase_deg": float(np.degrees(np.angle(out[i]))),
+                    "for": purpose[i],
+                }
+            )
         if progress is not None:
             progress(len(history))
         return out
@@ -626,9 +729,15 @@ def measure_margins(problem, arch: str, controller, sensors, seed: int = 0, ampl
         gm_db, gm_hz = -20 * float(np.log10(abs(val))), f
     n_pm = sweep_points + tasks["pm"].count if "pm" in tasks else sweep_points
     n_gm = sweep_points + tasks["gm"].count if "gm" in tasks else sweep_points
-    settings = {"amplitude_m": amplitude, "sweep_hz": [float(f) for f in f_sweep], "tol_db": tol_db,
-                "tol_deg": tol_deg, "settle": {"min_s": SETTLE_S, "min_periods": SETTLE_PERIODS},
-                "window": {"min_s": WINDOW_S, "min_periods": WINDOW_PERIODS}, "seed": seed}
+    settings = {
+        "amplitude_m": amplitude,
+        "sweep_hz": [float(f) for f in f_sweep],
+        "tol_db": tol_db,
+        "tol_deg": tol_deg,
+        "settle": {"min_s": SETTLE_S, "min_periods": SETTLE_PERIODS},
+        "window": {"min_s": WINDOW_S, "min_periods": WINDOW_PERIODS},
+        "seed": seed,
+    }
     return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
 
 

@@ -32,8 +32,16 @@ import numpy as np
 from compdesign.errors import CompdesignError
 
 #: every log column, in order, with its unit
-SCHEMA = {"t_s": "s", "x_m_m": "m", "x_h_m": "m", "f_h_n": "N", "f_d_n": "N", "u_n": "N", "x_hv_m": "m",
-          "inject": "m or N"}
+SCHEMA = {
+    "t_s": "s",
+    "x_m_m": "m",
+    "x_h_m": "m",
+    "f_h_n": "N",
+    "f_d_n": "N",
+    "u_n": "N",
+    "x_hv_m": "m",
+    "inject": "m or N",
+}
 REQUIRED = ("t_s", "x_m_m", "f_h_n", "f_d_n", "u_n", "inject")
 OPTIONAL = ("x_h_m", "x_hv_m")
 #: sample intervals may differ from their mean by this fraction of T (timestamps written with rounding)
@@ -140,8 +148,10 @@ def read_logs(path: str | Path, needed: tuple[str, ...] = REQUIRED) -> LogSet:
     base = trials[0].sample_period_s
     for t in trials[1:]:
         if abs(t.sample_period_s - base) > RATE_RTOL * base:
-            raise LogError(f"{t.source}: sampled every {t.sample_period_s:.9g} s, but {trials[0].source} every "
-                           f"{base:.9g} s: all trials must share one rate")
+            raise LogError(
+                f"{t.source}: sampled every {t.sample_period_s:.9g} s, but {trials[0].source} every "
+                f"{base:.9g} s: all trials must share one rate"
+            )
     return LogSet(str(path), trials, meta)
 
 
@@ -166,8 +176,10 @@ def _read_trial(path: Path, needed: tuple[str, ...]) -> Trial:
     raw = _read_table(path)
     missing = [c for c in dict.fromkeys((*REQUIRED, *needed)) if c not in raw]
     if missing:
-        raise LogError(f"{path}: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
-                       f"(a log needs {', '.join(REQUIRED)})")
+        raise LogError(
+            f"{path}: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+            f"(a log needs {', '.join(REQUIRED)})"
+        )
     columns = {}
     for name in (*REQUIRED, *OPTIONAL):
         if name not in raw:
@@ -179,8 +191,9 @@ def _read_trial(path: Path, needed: tuple[str, ...]) -> Trial:
         bad = ~np.isfinite(values)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise LogError(f"{path}: column {name} has {int(bad.sum())} NaN or infinite value(s), the first in "
-                           f"row {i + 1}")
+            raise LogError(
+                f"{path}: column {name} has {int(bad.sum())} NaN or infinite value(s), the first in row {i + 1}"
+            )
         columns[name] = values
     t = columns["t_s"]
     if t.size < 2:
@@ -193,6 +206,8 @@ def _read_trial(path: Path, needed: tuple[str, ...]) -> Trial:
     dev = np.abs(dt - period)
     if dev.max() > UNIFORM_RTOL * period:
         i = int(np.argmax(dev))
-        raise LogError(f"{path}: t_s is not uniformly sampled (interval {dt[i]!r} s at row {i + 2}, mean "
-                       f"{period!r} s; tolerance {UNIFORM_RTOL:g} of T)")
+        raise LogError(
+            f"{path}: t_s is not uniformly sampled (interval {dt[i]!r} s at row {i + 2}, mean "
+            f"{period!r} s; tolerance {UNIFORM_RTOL:g} of T)"
+        )
     return Trial(str(path), columns, float(period))

@@ -41,13 +41,16 @@ def plot_transparency(d: dict, path: str | Path) -> Path:
     """The transparency estimate of :meth:`TransparencyMeasurement.to_dict` ``d`` with its band."""
     usable = np.asarray(d["coherence"]) >= d["min_coherence"]
     name = "Z_t/Z_e (impedance definition)" if d["definition"] == "impedance" else "G_transp (thesis definition)"
-    fig, axes = _panels(f"measured transparency {name}: band {d['band_hz']:.3g} Hz "
-                        f"[{d['band_low_hz']:.3g}, {d['band_high_hz']:.3g}]")
+    fig, axes = _panels(
+        f"measured transparency {name}: band {d['band_hz']:.3g} Hz [{d['band_low_hz']:.3g}, {d['band_high_hz']:.3g}]"
+    )
     _estimate(axes, d, usable, "estimate")
     f = np.asarray(d["freq_hz"])
     model = d.get("model")
     if model is not None:
-        axes[0].semilogx(f, model["mag_db"], "C3--", lw=1.0, label=f"model, exact discrete loop (band {model['band_hz']:.3g} Hz)")
+        axes[0].semilogx(
+            f, model["mag_db"], "C3--", lw=1.0, label=f"model, exact discrete loop (band {model['band_hz']:.3g} Hz)"
+        )
         axes[1].semilogx(f, model["phase_deg"], "C3--", lw=1.0)
     for side in (1, -1):
         axes[0].axhline(side * d["band_db"], color="k", lw=0.6, ls=":")

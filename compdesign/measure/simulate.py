@@ -105,8 +105,10 @@ def parse_excitation(text: str, amplitude: float | None = None, bandwidth_hz: fl
     """
     kind, _, arg = text.partition(":")
     if kind not in EXCITATIONS:
-        raise CompdesignError(f"--excitation {text}: unknown excitation (known: human-noise, loop-noise, sine:F_HZ, "
-                              "human-sine:F_HZ, force-square)")
+        raise CompdesignError(
+            f"--excitation {text}: unknown excitation (known: human-noise, loop-noise, sine:F_HZ, "
+            "human-sine:F_HZ, force-square)"
+        )
     freq = None
     if kind in ("sine", "human-sine"):
         try:
@@ -197,13 +199,19 @@ class DigitalController:
     source: str
 
     def to_dict(self) -> dict:
-        return {"precision": self.precision, "layout": "DF2T first-order stages (CMSIS arm_biquad_cascade_df2T)",
-                "sos": self.sos.tolist(), "environment_gain": self.environment_gain,
-                "pi_sos": None if self.pi_sos is None else self.pi_sos.tolist(), "source": self.source}
+        return {
+            "precision": self.precision,
+            "layout": "DF2T first-order stages (CMSIS arm_biquad_cascade_df2T)",
+            "sos": self.sos.tolist(),
+            "environment_gain": self.environment_gain,
+            "pi_sos": None if self.pi_sos is None else self.pi_sos.tolist(),
+            "source": self.source,
+        }
 
 
-def controller_from_compensator(problem, arch: str, comp: Compensator | None, precision: str = "float32",
-                                source: str = "compensator") -> DigitalController:
+def controller_from_compensator(
+    problem, arch: str, comp: Compensator | None, precision: str = "float32", source: str = "compensator"
+) -> DigitalController:
     """Tustin first-order stages of C and the PI stage, with the coefficient code of the export.
 
     For ``float32`` every coefficient is rounded as :mod:`compdesign.export.coefficients`
@@ -353,9 +361,18 @@ class Simulation:
         return {"t_s": self.t_s, **{k: v[i] for k, v in self.signals.items()}}
 
 
-def simulate(problem, arch: str, controller: DigitalController, excitation: Excitation, sensors: Sensors,
-             duration_s: float, trials: int = 1, seed: int = 0, freq_hz: np.ndarray | None = None,
-             progress=None) -> Simulation:
+def simulate(
+    problem,
+    arch: str,
+    controller: DigitalController,
+    excitation: Excitation,
+    sensors: Sensors,
+    duration_s: float,
+    trials: int = 1,
+    seed: int = 0,
+    freq_hz: np.ndarray | None = None,
+    progress=None,
+) -> Simulation:
     """Run ``trials`` independent trials of ``duration_s`` at the loop's period T, vectorised over trials.
 
     Parameters
@@ -397,11 +414,24 @@ def simulate(problem, arch: str, controller: DigitalController, excitation: Exci
     inject = _injection(excitation, t, streams, T, freq_hz)
     w = np.stack([s.standard_normal(n_steps) for s in streams]) if excitation.kind == "human-noise" else None
     dtype = np.float32 if controller.precision == "float32" else np.float64
-    force_noise = (np.stack([s.standard_normal(n_steps) for s in streams]) * sensors.force_noise_n
-                   if sensors.force_noise_n > 0 else np.zeros((trials, n_steps)))
-    x_true, f_true, x_h, x_hv, u = _run(plant, controller, excitation, sensors, inject, w,
-                                        force_noise.astype(dtype), dtype, _position_limit(excitation, problem), T,
-                                        progress)
+    force_noise = (
+        np.stack([s.standard_normal(n_steps) for s in streams]) * sensors.force_noise_n
+        if sensors.force_noise_n > 0
+        else np.zeros((trials, n_steps))
+    )
+    x_true, f_true, x_h, x_hv, u = _run(
+        plant,
+        controller,
+        excitation,
+        sensors,
+        inject,
+        w,
+        force_noise.astype(dtype),
+        dtype,
+        _position_limit(excitation, problem),
+        T,
+        progress,
+    )
     # the sensed signals again, vectorised, with the loop's own operations: bitwise what the loop used
     ks = sensors.delay_samples
     x_read, f_read = _delayed(x_true, ks), _delayed(f_true, ks)
@@ -414,11 +444,26 @@ def simulate(problem, arch: str, controller: DigitalController, excitation: Exci
     else:
         env_in = np.zeros_like(x_meas)
     f_d = np.asarray(env_in * np.asarray(controller.environment_gain, dtype), dtype)
-    signals = {"x_m_m": x_meas.astype(float), "x_h_m": x_h, "f_h_n": f_meas.astype(float),
-               "f_d_n": f_d.astype(float), "u_n": u.astype(float), "x_hv_m": x_hv, "inject": inject}
-    meta = {"sample_period_s": T, "samples": n_steps, "duration_s": n_steps * T, "trials": trials, "seed": seed,
-            "excitation": excitation.to_dict(), "sensors": sensors.to_dict(), "controller": controller.to_dict(),
-            "transport_delay_samples": plant.k}
+    signals = {
+        "x_m_m": x_meas.astype(float),
+        "x_h_m": x_h,
+        "f_h_n": f_meas.astype(float),
+        "f_d_n": f_d.astype(float),
+        "u_n": u.astype(float),
+        "x_hv_m": x_hv,
+        "inject": inject,
+    }
+    meta = {
+        "sample_period_s": T,
+        "samples": n_steps,
+        "duration_s": n_steps * T,
+        "trials": trials,
+        "seed": seed,
+        "excitation": excitation.to_dict(),
+        "sensors": sensors.to_dict(),
+        "controller": controller.to_dict(),
+        "transport_delay_samples": plant.k,
+    }
     if freq_hz is not None:
         meta["excitation"]["freq_hz_per_trial"] = [float(f) for f in np.atleast_1d(freq_hz)]
     return Simulation(t, signals, meta)
@@ -433,7 +478,9 @@ def _injection(exc: Excitation, t: np.ndarray, streams, T: float, freq_hz) -> np
     if freq_hz is not None:
         raise CompdesignError("one frequency per trial needs the sine excitation")
     if exc.kind == "force-square":
-        return exc.amplitude * np.where(np.sin(2 * np.pi * float(exc.freq_hz or 0.0) * t + 1e-12) >= 0, 1.0, -1.0)[None].repeat(b, 0)
+        return exc.amplitude * np.where(np.sin(2 * np.pi * float(exc.freq_hz or 0.0) * t + 1e-12) >= 0, 1.0, -1.0)[
+            None
+        ].repeat(b, 0)
     if exc.kind == "loop-noise":
         from scipy.signal import butter, sosfilt
 
@@ -469,8 +516,19 @@ def _quantise(x: np.ndarray, sensors: Sensors) -> np.ndarray:
     return np.rint(x * (1.0 / lsb)) * lsb
 
 
-def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: Sensors, inject: np.ndarray,
-         w: np.ndarray | None, force_noise: np.ndarray, dtype, limit: float, T: float, progress):
+def _run(
+    plant: SampledPlant,
+    ctl: DigitalController,
+    exc: Excitation,
+    sensors: Sensors,
+    inject: np.ndarray,
+    w: np.ndarray | None,
+    force_noise: np.ndarray,
+    dtype,
+    limit: float,
+    T: float,
+    progress,
+):
     """The per-sample loop.
 
     Returns the true x_m, F_h (what the sensors read), x_h and x_hv at each sample and the commands u,
@@ -499,7 +557,7 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
     out_rows = plant.c[[0, 2, 1, 3]]  # (4, n): x_m, F_h, x_h, x_hv
     m[:, cx:] = ax @ out_rows.T
     row = np.zeros((b, width))
-    row[:, n - plant.generator_x0.size:n] = plant.generator_x0
+    row[:, n - plant.generator_x0.size : n] = plant.generator_x0
     row[:, cx:] = row[:, :n] @ out_rows.T
     bw = None
     if w is not None:
@@ -578,10 +636,10 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
         u_log[i] = u
         now[:, h0] = u
         dot(now, m, out=nxt)
-        if bw is not None:
+        if bw is not None and w_t is not None:
             j = i % EXO_CHUNK
             if j == 0:  # the held noise's contribution, a chunk of samples at a time
-                exo = w_t[i:i + EXO_CHUNK, :, None] * bw
+                exo = w_t[i : i + EXO_CHUNK, :, None] * bw
             nxt += exo[j]
         row, nxt = nxt, row
         if i % CHECK_EVERY == 0:
@@ -589,7 +647,8 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
             if not peak <= limit:
                 raise DivergedError(
                     f"the simulated loop diverged at t = {i * T:.3f} s (|x_m| = {peak:.3g} m > {limit:.3g} m): "
-                    "the closed loop is unstable; stopped, no logs written")
+                    "the closed loop is unstable; stopped, no logs written"
+                )
             if progress is not None:
                 progress(i / n_steps)
     outs = np.ascontiguousarray(hist[ks:].transpose(2, 1, 0))  # (4, B, N)
@@ -597,8 +656,9 @@ def _run(plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: 
 
 
 # --------------------------------------------------------------------------- experiments
-def controller_for(problem, arch: str, compensator: Compensator | None, design=None,
-                   precision: str = "float32") -> DigitalController:
+def controller_for(
+    problem, arch: str, compensator: Compensator | None, design=None, precision: str = "float32"
+) -> DigitalController:
     """The digital part a simulation runs.
 
     With ``design`` (a :class:`~compdesign.optimize.stored.StoredDesign`), the realisation that
@@ -613,8 +673,9 @@ def controller_for(problem, arch: str, compensator: Compensator | None, design=N
     if design.spec.arch != arch:
         raise CompdesignError(f"--design {design.source}: designed for --arch {design.spec.arch}, not {arch}")
     if design.problem.T != problem.T:
-        raise CompdesignError(f"--design {design.source}: designed for T = {design.problem.T} s, the problem "
-                              f"samples at {problem.T} s")
+        raise CompdesignError(
+            f"--design {design.source}: designed for T = {design.problem.T} s, the problem samples at {problem.T} s"
+        )
     return controller_from_export(realise(design), precision)
 
 
@@ -627,13 +688,23 @@ def experiment_meta(problem, arch: str, axis: str, compensator: Compensator | No
     if design is not None:
         from compdesign.optimize.result import result_hash
 
-        design_info = {"file": Path(design.source.split(" ", 1)[-1]).name, "result_hash": result_hash(design.data),
-                       "problem_hash": design.problem.hash}
+        design_info = {
+            "file": Path(design.source.split(" ", 1)[-1]).name,
+            "result_hash": result_hash(design.data),
+            "problem_hash": design.problem.hash,
+        }
     comp = design.compensator if design is not None else compensator
-    return {"format": "compdesign-simulation", "schema_version": META_SCHEMA_VERSION, "axis": axis, "arch": arch,
-            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
-            "compensator": None if comp is None else comp.to_dict(), "design": design_info, **sim.meta,
-            "provenance": provenance()}
+    return {
+        "format": "compdesign-simulation",
+        "schema_version": META_SCHEMA_VERSION,
+        "axis": axis,
+        "arch": arch,
+        "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+        "compensator": None if comp is None else comp.to_dict(),
+        "design": design_info,
+        **sim.meta,
+        "provenance": provenance(),
+    }
 
 
 def model_context_from_meta(meta: dict, source: str):
@@ -648,8 +719,11 @@ def model_context_from_meta(meta: dict, source: str):
         if problem.hash != block["hash"]:
             raise CompdesignError(f"{source}: the problem echo does not match its hash (edited?)")
         comp = meta.get("compensator")
-        compensator = None if comp is None else Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"],
-                                                                        f"{source}: compensator")
+        compensator = (
+            None
+            if comp is None
+            else Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"], f"{source}: compensator")
+        )
     except (KeyError, TypeError) as exc:
         raise CompdesignError(f"{source}: not a simulation.json of compdesign simulate (missing {exc})") from None
     if arch not in ("open", "closed"):
