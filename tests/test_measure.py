@@ -269,3 +269,18 @@ def test_measure_margins_json(capsys):
     for key in ("gm_db", "gm_hz", "pm_deg", "pm_hz", "experiments"):
         assert key in d
     assert abs(d["model"]["gm_error_db"]) < 0.5 and abs(d["model"]["pm_error_deg"]) < 1.0
+
+
+def test_voluntary_motion_makes_the_loop_phase_unusable_at_the_crossover():
+    """The thesis found the loop-noise phase unusable; a person who does not hold still explains it."""
+    problem = load_problem("phi")
+    comp = problem.reference("closed")
+    ctl = sim.controller_from_compensator(problem, "closed", comp)
+    exc = sim.parse_excitation("loop-noise", motion_m=0.002)
+    run = sim.simulate(problem, "closed", ctl, exc, sim.Sensors(), 40.0, 2, seed=2)
+    d = est.measure_loop(_logset([run.trial_columns(i) for i in range(2)])).to_dict()
+    f, usable = np.array(d["freq_hz"]), np.array(d["phase_usable"])
+    assert not usable[(f > 1.0) & (f < 3.0)].any()  # the gain crossover is near 1.8 Hz
+    assert usable[(f > 30) & (f < 150)].all()
+    with pytest.raises(Exception, match="--motion"):
+        sim.parse_excitation("human-noise", motion_m=0.001)

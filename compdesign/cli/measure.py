@@ -120,6 +120,13 @@ def add_parser(sub) -> None:
     m.add_argument(
         "--amplitude", type=float, default=0.005, metavar="M", help="sine amplitude at B [m] (default 0.005)"
     )
+    m.add_argument(
+        "--motion",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="random voluntary motion during the experiments [m rms, 10 Hz band] (default 0, as the thesis assumes)",
+    )
     m.add_argument("--sweep", default="0.3:300", metavar="LO:HI", help="bracketing sweep range [Hz] (default 0.3:300)")
     m.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
     m.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the summary")
@@ -235,7 +242,9 @@ def run_margins(args: argparse.Namespace) -> int:
         lo, hi = (float(v) for v in args.sweep.split(":"))
     except ValueError:
         raise CompdesignError(f"--sweep {args.sweep}: expected LO:HI in Hz, e.g. 0.3:300") from None
-    result = measure_margins(problem, args.arch, controller, sensors_from_args(args), args.seed, args.amplitude, lo, hi)
+    result = measure_margins(
+        problem, args.arch, controller, sensors_from_args(args), args.seed, args.amplitude, lo, hi, motion_m=args.motion
+    )
     exact = evaluate(problem, args.arch, comp, loops=("discrete",)).to_dict(axis_name(args, problem))
     ref = exact["loops"]["discrete"]
     data = result.to_dict()

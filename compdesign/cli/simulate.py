@@ -119,6 +119,13 @@ def add_parser(sub) -> None:
         metavar="HZ",
         help="corner of the noises' 4th-order Butterworth low-pass [Hz] (default 10 human, 200 loop)",
     )
+    p.add_argument(
+        "--motion",
+        type=float,
+        metavar="M",
+        help="random voluntary motion [m rms, 10 Hz band] during loop-noise or sine: the person does not hold still "
+        "(default 0, as the thesis assumes for its stability measurements)",
+    )
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each trial [s] (default 60)")
     p.add_argument("--trials", type=int, default=4, help="independent trials (default 4, as the thesis averages)")
     add_sensor_args(p)
@@ -135,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
 
     problem = load_from_args(args)
     controller, comp, design = controller_from_args(args, problem)
-    excitation = parse_excitation(args.excitation, args.amplitude, args.bandwidth)
+    excitation = parse_excitation(args.excitation, args.amplitude, args.bandwidth, args.motion)
     sensors = sensors_from_args(args)
     axis = axis_name(args, problem)
     bar = None

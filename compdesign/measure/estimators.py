@@ -628,6 +628,7 @@ def measure_margins(
     max_refine: int = MAX_REFINE,
     tol_db: float = 0.01,
     tol_deg: float = 0.02,
+    motion_m: float = 0.0,
     progress=None,
 ) -> MarginMeasurement:
     """GM and PM from sine experiments at B on the simulated loop (:func:`~compdesign.measure.simulate.simulate`).
@@ -646,7 +647,7 @@ def measure_margins(
         raise CompdesignError(
             f"margin sweep {f_lo_hz:g}–{f_hi_hz:g} Hz: need 0 < low < high < Nyquist ({0.5 / T:g} Hz)"
         )
-    exc = parse_excitation(f"sine:{f_lo_hz}", amplitude=amplitude)
+    exc = parse_excitation(f"sine:{f_lo_hz}", amplitude=amplitude, motion_m=motion_m)
     history: list[dict] = []
     counter = [0]
 
@@ -737,6 +738,7 @@ def measure_margins(
         "settle": {"min_s": SETTLE_S, "min_periods": SETTLE_PERIODS},
         "window": {"min_s": WINDOW_S, "min_periods": WINDOW_PERIODS},
         "seed": seed,
+        "motion_m": motion_m,
     }
     return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
 

@@ -47,6 +47,8 @@ EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square"
 #: log columns, in order, and their units (README: log schema)
 COLUMNS = ("t_s", "x_m_m", "x_h_m", "f_h_n", "f_d_n", "u_n", "x_hv_m", "inject")
 META_SCHEMA_VERSION = 1
+#: band of the random voluntary motion added to experiments at B [Hz]
+MOTION_BANDWIDTH_HZ = 10.0
 #: the held noise's contribution to the state is formed this many samples at a time
 EXO_CHUNK = 4096
 #: the divergence check runs every this many samples
@@ -70,12 +72,25 @@ class Excitation:
     freq_hz : sine frequency [Hz] (``sine``, ``human-sine``), square-wave frequency (``force-square``)
     amplitude : rms of the noises, peak of the sines [m]; peak force of ``force-square`` [N]
     bandwidth_hz : corner of the 4th-order Butterworth low-pass of the noises [Hz]
+    motion_m : rms [m] of random voluntary motion during an experiment at B (the person does not
+        hold still), band-limited like ``human-noise`` to :data:`MOTION_BANDWIDTH_HZ`; 0 by default,
+        as the thesis assumes for its stability measurements
     """
 
     kind: str
     freq_hz: float | None = None
     amplitude: float = 0.005
     bandwidth_hz: float = 10.0
+    motion_m: float = 0.0
+
+    @property
+    def motion_noise(self) -> tuple[float, float] | None:
+        """(rms [m], bandwidth [Hz]) of the random voluntary motion, ``None`` without it."""
+        if self.kind == "human-noise":
+            return self.amplitude, self.bandwidth_hz
+        if self.at_break and self.motion_m > 0:
+            return self.motion_m, MOTION_BANDWIDTH_HZ
+        return None
 
     @property
     def at_break(self) -> bool:
@@ -97,11 +112,14 @@ class Excitation:
         return out
 
 
-def parse_excitation(text: str, amplitude: float | None = None, bandwidth_hz: float | None = None) -> Excitation:
+def parse_excitation(
+    text: str, amplitude: float | None = None, bandwidth_hz: float | None = None, motion_m: float | None = None
+) -> Excitation:
     """``human-noise``, ``loop-noise``, ``sine:F_HZ``, ``human-sine:F_HZ`` or ``force-square``.
 
     Defaults: noises 5 mm rms band-limited to 10 Hz (human) or 200 Hz (loop), sines 5 mm
-    peak, the square wave ±2 N at 0.5 Hz (Table 3-1).
+    peak, the square wave ±2 N at 0.5 Hz (Table 3-1). ``motion_m`` adds random voluntary
+    motion to an experiment at B (``loop-noise``, ``sine``).
     """
     kind, _, arg = text.partition(":")
     if kind not in EXCITATIONS:
@@ -128,7 +146,12 @@ def parse_excitation(text: str, amplitude: float | None = None, bandwidth_hz: fl
         raise CompdesignError(f"--amplitude {amplitude}: must be positive")
     if not (math.isfinite(band) and band > 0):
         raise CompdesignError(f"--bandwidth {bandwidth_hz}: must be positive [Hz]")
-    return Excitation(kind, freq, amp, band)
+    motion = 0.0 if motion_m is None else float(motion_m)
+    if not (math.isfinite(motion) and motion >= 0):
+        raise CompdesignError(f"--motion {motion_m}: must be non-negative [m rms]")
+    if motion > 0 and kind not in ("loop-noise", "sine"):
+        raise CompdesignError(f"--motion: only for experiments at B (loop-noise, sine), not {kind}")
+    return Excitation(kind, freq, amp, band, motion)
 
 
 @dataclass(frozen=True)
@@ -280,25 +303,27 @@ class SampledPlant:
 def _generator(exc: Excitation, T: float):
     """Continuous generator of x_hv: (A_g, b_g, c_g, x0); empty when x_hv = 0.
 
-    ``human-noise``: Butterworth low-pass driven by held unit white noise, scaled so that the
-    stationary rms of x_hv is the amplitude (from the discrete Lyapunov equation).
+    Random motion (``human-noise``, or ``motion_m`` at B): Butterworth low-pass driven by held unit
+    white noise, scaled so that the stationary rms of x_hv is the target (discrete Lyapunov equation).
     ``human-sine``: ẋ = [[0, ω], [−ω, 0]] x, x0 = [0, A], x_hv = x_1 = A·sin(ωt).
     """
     if exc.kind == "human-sine":
         w = 2 * np.pi * float(exc.freq_hz or 0.0)
         return np.array([[0.0, w], [-w, 0.0]]), np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, exc.amplitude])
-    if exc.kind != "human-noise":
+    noise = exc.motion_noise
+    if noise is None:
         return np.zeros((0, 0)), np.zeros(0), np.zeros(0), np.zeros(0)
+    rms_target, bandwidth_hz = noise
     import scipy.linalg
     from scipy.signal import butter, tf2ss
 
-    num, den = butter(4, 2 * np.pi * exc.bandwidth_hz, analog=True)
+    num, den = butter(4, 2 * np.pi * bandwidth_hz, analog=True)
     a, b, c, _ = tf2ss(num, den)
     d = zoh_discretize(StateSpaceBatch(a[None], b[None], c[None], np.zeros((1, 1, 1))), T)
     ad, bd = d.a[0], d.b[0]
     cov = scipy.linalg.solve_discrete_lyapunov(ad, bd @ bd.T, method="bilinear")
     rms = float(np.sqrt(c[0] @ cov @ c[0]))
-    return a, b[:, 0] * (exc.amplitude / rms), c[0], np.zeros(a.shape[0])
+    return a, b[:, 0] * (rms_target / rms), c[0], np.zeros(a.shape[0])
 
 
 def sampled_plant(problem, exc: Excitation) -> SampledPlant:
@@ -412,7 +437,7 @@ def simulate(
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(trials)]
     t = np.arange(n_steps) * T
     inject = _injection(excitation, t, streams, T, freq_hz)
-    w = np.stack([s.standard_normal(n_steps) for s in streams]) if excitation.kind == "human-noise" else None
+    w = np.stack([s.standard_normal(n_steps) for s in streams]) if excitation.motion_noise else None
     dtype = np.float32 if controller.precision == "float32" else np.float64
     force_noise = (
         np.stack([s.standard_normal(n_steps) for s in streams]) * sensors.force_noise_n
