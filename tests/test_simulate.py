@@ -84,27 +84,31 @@ def test_voluntary_sine_matches_impedance_model(arch):
 
 
 def test_float32_agrees_with_float64():
-    """The float32 DF2T stages (coefficients rounded as exported) track float64 to float32 precision."""
+    """The float32 DF2T stages track float64 to float32 precision: the coefficient rounding (as exported)
+    moves the signals by ~3e-6, the float32 arithmetic itself by ~1e-6 (x_m) and ~2.5e-7 (F_h, u)."""
+    from dataclasses import replace
+
     problem = load_problem("phi")
     comp = problem.reference("closed")
     exc = sim.parse_excitation("human-noise")
+    c32 = sim.controller_from_compensator(problem, "closed", comp, "float32")
+    controllers = {
+        "float32": c32,
+        "float64": sim.controller_from_compensator(problem, "closed", comp, "float64"),
+        "rounded64": replace(c32, precision="float64"),
+    }  # float32 coefficients, float64 arithmetic
     runs = {
-        p: sim.simulate(
-            problem,
-            "closed",
-            sim.controller_from_compensator(problem, "closed", comp, p),
-            exc,
-            sim.Sensors.preset("off"),
-            10.0,
-            2,
-            seed=3,
-        )
-        for p in ("float32", "float64")
+        k: sim.simulate(problem, "closed", c, exc, sim.Sensors.preset("off"), 10.0, 2, seed=3)
+        for k, c in controllers.items()
     }
+
+    def rel(a: str, b: str, name: str) -> float:
+        x, y = runs[a].signals[name], runs[b].signals[name]
+        return float(np.sqrt(np.mean((x - y) ** 2) / np.mean(y**2)))
+
     for name in ("x_m_m", "f_h_n", "u_n"):
-        a, b = runs["float32"].signals[name], runs["float64"].signals[name]
-        rel = np.sqrt(np.mean((a - b) ** 2) / np.mean(b**2))
-        assert 0 < rel < 1e-5, (name, rel)
+        assert 0 < rel("float32", "float64", name) < 1e-5, name
+        assert 0 < rel("float32", "rounded64", name) < 2e-6, name
 
 
 def test_sensors_quantise_delay_and_add_noise():
