@@ -433,6 +433,11 @@ def simulate(
     n_steps = int(round(duration_s / T))
     if n_steps < 2:
         raise CompdesignError(f"--duration {duration_s}: shorter than two samples (T = {T} s)")
+    freqs = np.atleast_1d(np.asarray(freq_hz if freq_hz is not None else (excitation.freq_hz or 0.0), float))
+    if excitation.kind in ("sine", "human-sine") and not np.all((freqs > 0) & (freqs < 0.5 / T)):
+        raise CompdesignError(
+            f"--excitation {excitation.kind}: the frequency must lie in (0, {0.5 / T:g}) Hz, below Nyquist"
+        )
     plant = sampled_plant(problem, excitation)
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(trials)]
     t = np.arange(n_steps) * T
