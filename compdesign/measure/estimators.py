@@ -667,7 +667,7 @@ def measure_margins(
             history.append(
                 {
                     "freq_hz": float(f),
-                    "mag_db": float(20 * np.log10(abs(out[i]))),
+                    "mag_db": _db(out[i]),
                     "phase_deg": float(np.degrees(np.angle(out[i]))),
                     "for": purpose[i],
                 }
@@ -678,7 +678,7 @@ def measure_margins(
 
     f_sweep = list(np.geomspace(f_lo_hz, f_hi_hz, sweep_points))
     l_sweep = experiments(f_sweep, ["sweep"] * sweep_points)
-    mag = 20 * np.log10(np.abs(l_sweep))
+    mag = np.array([_db(v) for v in l_sweep])
     phase = np.degrees(np.unwrap(np.angle(l_sweep)))
 
     def brackets(values: np.ndarray) -> list[int]:
@@ -714,7 +714,7 @@ def measure_margins(
         for key, f, val in zip(active, freqs, values):
             task = tasks[key]
             if key == "pm":
-                task.update(f, 20 * np.log10(abs(val)))
+                task.update(f, _db(val))
             else:
                 # the phase near the bracket, unwrapped against the bracket's ends
                 ph = np.degrees(np.angle(val)) + 180 - task.shift
@@ -727,7 +727,7 @@ def measure_margins(
         pm_deg, pm_hz = _wrap180(180 + float(np.degrees(np.angle(val)))), f
     if "gm" in tasks:
         f, val = tasks["gm"].best(f_sweep, l_sweep)
-        gm_db, gm_hz = -20 * float(np.log10(abs(val))), f
+        gm_db, gm_hz = -_db(val), f
     n_pm = sweep_points + tasks["pm"].count if "pm" in tasks else sweep_points
     n_gm = sweep_points + tasks["gm"].count if "gm" in tasks else sweep_points
     settings = {
@@ -741,6 +741,11 @@ def measure_margins(
         "motion_m": motion_m,
     }
     return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
+
+
+def _db(value: complex) -> float:
+    """20·log10|value| [dB], floored at −400 dB: a response below the sensor's resolution reads as exactly 0."""
+    return float(20 * np.log10(max(abs(value), 1e-20)))
 
 
 def _wrap180(deg: float) -> float:
