@@ -25,6 +25,9 @@
   a linear trend, which stays exact when a period is not a whole number of samples); the
   gain crossover |L| = 1 and the phase crossover ∠L = −180° are bracketed by a logarithmic
   sweep and refined by the Illinois secant in log-frequency.
+
+Sources: docs/references.md §6 (Welch; Bendat & Piersol; what the motion-to-force ratio
+converges to).
 """
 
 from __future__ import annotations

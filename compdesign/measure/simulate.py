@@ -26,7 +26,9 @@ u = C_m(−C(F_d) − F_h,sensed) (eqs. 2-15, 2-18). C and C_m run as first-orde
 stages (CMSIS ``arm_biquad_cascade_df2T_f32`` order of operations) in float32, with the
 coefficients of :mod:`compdesign.export` (``--float64`` runs the same cascade in float64).
 
-Arrays are batch (trial) first, time last.
+The facts this relies on (the thesis's experiments, the exact discretisation of a delayed
+input, the CMSIS order of operations) are in docs/references.md §6. Arrays are batch (trial)
+first, time last.
 """
 
 from __future__ import annotations
@@ -42,10 +44,8 @@ from compdesign.lti import StateSpaceBatch, zoh_discretize, zoh_discretize_delay
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import FORCE, POSITION, PlantParameters, force_input_plant, human_manipulator
 
-#: excitations and whether they need a frequency (``sine:F``)
+#: the excitations; ``sine`` and ``human-sine`` take a frequency (``sine:F_HZ``)
 EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square")
-#: log columns, in order, and their units (README: log schema)
-COLUMNS = ("t_s", "x_m_m", "x_h_m", "f_h_n", "f_d_n", "u_n", "x_hv_m", "inject")
 META_SCHEMA_VERSION = 1
 #: band of the random voluntary motion added to experiments at B [Hz]
 MOTION_BANDWIDTH_HZ = 10.0
@@ -369,7 +369,7 @@ class Simulation:
     Attributes
     ----------
     t_s : (N,) sample instants [s]
-    signals : column name → (trials, N) array, the log columns of :data:`COLUMNS` but ``t_s``
+    signals : column name → (trials, N) array: the log columns (:data:`compdesign.measure.logs.SCHEMA`) but ``t_s``
     meta : the ``simulation.json`` object without provenance
     """
 
