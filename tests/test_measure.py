@@ -143,16 +143,9 @@ def test_simulate_writes_the_documented_schema(log_dir):
     assert len(logs.trials) == 2 and logs.sample_period_s == pytest.approx(1e-3)
     meta = json.loads((log_dir / "simulation.json").read_text())
     assert meta["problem"]["hash"] and meta["excitation"]["kind"] == "human-noise" and meta["seed"] == 1
-    assert meta["columns"] == {
-        "t_s": "s",
-        "x_m_m": "m",
-        "x_h_m": "m",
-        "f_h_n": "N",
-        "f_d_n": "N",
-        "u_n": "N",
-        "x_hv_m": "m",
-        "inject": "m or N",
-    }
+    units = ("s", "m", "m", "N", "N", "N", "m", "m or N")  # README, log schema
+    names = ("t_s", "x_m_m", "x_h_m", "f_h_n", "f_d_n", "u_n", "x_hv_m", "inject")
+    assert meta["columns"] == dict(zip(names, units))
     assert set(logs.trials[0].columns) == set(meta["columns"])
 
 

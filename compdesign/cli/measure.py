@@ -70,7 +70,7 @@ def add_parser(sub) -> None:
         help="transparency and its ±3 dB band from human-noise (or loop-noise) logs",
         description="Estimate the transmitted impedance Z_t = -S_xF/S_xx from the sensed x_m and F_h (Welch H1, "
         "Hann window, spectra averaged over trials, then divided), the transparency Z_t/Ze, its "
-        "coherence and 95 %% bounds (Bendat & Piersol), and the ±3 dB band on the points whose "
+        "coherence and 95 % bounds (Bendat & Piersol), and the ±3 dB band on the points whose "
         "coherence is at least --min-coherence, with its uncertainty. --transparency thesis estimates "
         "G_transp = C*G_m from loop-noise logs instead. Compares with the model of the same definition "
         "on the exact discrete loop (from DIR/simulation.json, or --axis/--problem, --arch and the "
@@ -93,7 +93,7 @@ def add_parser(sub) -> None:
         "loop",
         help="loop frequency response from loop-noise logs, and where its phase is unusable",
         description="Estimate L = -S_dx/S_dd from loop-noise logs (the loop broken at B, d injected, x_m sensed) "
-        "with coherence and 95 %% bounds, and report the frequency ranges where the coherence is below "
+        "with coherence and 95 % bounds, and report the frequency ranges where the coherence is below "
         "--min-coherence: there the phase is too noisy to read margins from.",
         epilog="example: compdesign measure loop logs/phi-closed-loop-noise/",
         formatter_class=RAW,
