@@ -277,3 +277,20 @@ def test_voluntary_motion_makes_the_loop_phase_unusable_at_the_crossover():
     assert usable[(f > 30) & (f < 150)].all()
     with pytest.raises(Exception, match="--motion"):
         sim.parse_excitation("human-noise", motion_m=0.001)
+
+
+def test_margins_from_device_style_sine_logs():
+    """Sine-experiment logs without a simulation.json: the frequency comes from the injected signal."""
+    from compdesign.analysis.evaluation import evaluate
+
+    problem = load_problem("phi")
+    comp = problem.reference("open")
+    ctl = sim.controller_from_compensator(problem, "open", comp)
+    freqs = np.array([1.3, 1.8, 35.0, 45.0])
+    run = sim.simulate(problem, "open", ctl, sim.parse_excitation("sine:1"), sim.Sensors(), 30.0, 4, freq_hz=freqs)
+    assert est.sine_frequency(run.t_s, run.signals["inject"][0]) == pytest.approx(1.3, rel=1e-4)
+    logs = [_logset([run.trial_columns(i)]) for i in range(4)]
+    m = est.margins_from_logs(logs)
+    ref = evaluate(problem, "open", comp, loops=("discrete",)).to_dict("phi")["loops"]["discrete"]
+    assert m.experiments == 4
+    assert abs(m.gm_db - ref["gm_db"]) < 0.5 and abs(m.pm_deg - ref["pm_deg"]) < 1.0

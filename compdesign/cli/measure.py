@@ -128,6 +128,13 @@ def add_parser(sub) -> None:
         help="random voluntary motion during the experiments [m rms, 10 Hz band] (default 0, as the thesis assumes)",
     )
     m.add_argument("--sweep", default="0.3:300", metavar="LO:HI", help="bracketing sweep range [Hz] (default 0.3:300)")
+    m.add_argument(
+        "--logs",
+        nargs="+",
+        metavar="DIR",
+        help="measure from existing sine-experiment logs instead (a device's, or simulate --excitation sine:F): "
+        "one experiment per trial, the crossovers interpolated between them; the model flags give the comparison",
+    )
     m.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
     m.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the summary")
     m.set_defaults(func=run_margins)
@@ -234,17 +241,29 @@ def run_margins(args: argparse.Namespace) -> int:
     from compdesign._util import clean_json, to_json, write_atomic
     from compdesign.analysis.evaluation import evaluate
     from compdesign.errors import CompdesignError
-    from compdesign.measure.estimators import measure_margins
+    from compdesign.measure.estimators import margins_from_logs, measure_margins
+    from compdesign.measure.logs import read_logs
 
     problem = load_from_args(args)
     controller, comp, _ = controller_from_args(args, problem)
-    try:
-        lo, hi = (float(v) for v in args.sweep.split(":"))
-    except ValueError:
-        raise CompdesignError(f"--sweep {args.sweep}: expected LO:HI in Hz, e.g. 0.3:300") from None
-    result = measure_margins(
-        problem, args.arch, controller, sensors_from_args(args), args.seed, args.amplitude, lo, hi, motion_m=args.motion
-    )
+    if args.logs:
+        result = margins_from_logs([read_logs(d) for d in args.logs])
+    else:
+        try:
+            lo, hi = (float(v) for v in args.sweep.split(":"))
+        except ValueError:
+            raise CompdesignError(f"--sweep {args.sweep}: expected LO:HI in Hz, e.g. 0.3:300") from None
+        result = measure_margins(
+            problem,
+            args.arch,
+            controller,
+            sensors_from_args(args),
+            args.seed,
+            args.amplitude,
+            lo,
+            hi,
+            motion_m=args.motion,
+        )
     exact = evaluate(problem, args.arch, comp, loops=("discrete",)).to_dict(axis_name(args, problem))
     ref = exact["loops"]["discrete"]
     data = result.to_dict()
@@ -265,7 +284,8 @@ def run_margins(args: argparse.Namespace) -> int:
         return 0
     mod = data["model"]
     print(
-        f"axis {axis_name(args, problem)} · arch {args.arch} · sine experiments at B · noise {args.noise} · "
+        f"axis {axis_name(args, problem)} · arch {args.arch} · sine experiments at B · "
+        f"{'logs ' + ' '.join(args.logs) if args.logs else 'noise ' + args.noise} · "
         f"{controller.precision}"
     )
     print(

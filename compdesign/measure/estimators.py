@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -470,8 +471,6 @@ def _check_settings(min_coherence: float, points_per_decade: float) -> None:
 
 def _source(logs: LogSet) -> dict:
     """Where a measurement's logs came from, for its JSON."""
-    from pathlib import Path
-
     meta = logs.meta
     sim = None
     if meta is not None:
@@ -684,28 +683,13 @@ def measure_margins(
     mag = np.array([_db(v) for v in l_sweep])
     phase = np.degrees(np.unwrap(np.angle(l_sweep)))
 
-    def brackets(values: np.ndarray) -> list[int]:
-        return [i for i in range(len(values) - 1) if values[i] == 0 or values[i] * values[i + 1] < 0]
-
-    # gain crossovers: sign changes of 20 log|L|; keep the one with the smallest interpolated PM
-    pm_candidates = []
-    for i in brackets(mag):
-        frac = mag[i] / (mag[i] - mag[i + 1])
-        ph = phase[i] + frac * (phase[i + 1] - phase[i])
-        pm_candidates.append((_wrap180(180 + ph), i))
-    # phase crossovers: ∠L through −180° + k·360°
-    gm_candidates = []
-    for k in range(-4, 5):
-        shifted = phase + 180 - 360 * k
-        for i in brackets(shifted):
-            frac = shifted[i] / (shifted[i] - shifted[i + 1])
-            gm_candidates.append((abs(-(mag[i] + frac * (mag[i + 1] - mag[i]))), i, 360 * k))
+    pm_candidates, gm_candidates = _crossings(f_sweep, mag, phase)
     tasks = {}
     if pm_candidates:
-        _, i = min(pm_candidates)
+        _, i, _ = min(pm_candidates)
         tasks["pm"] = _Illinois(f_sweep[i], f_sweep[i + 1], mag[i], mag[i + 1], tol_db)
     if gm_candidates:
-        _, i, shift = min(gm_candidates)
+        _, i, _, shift = min(gm_candidates)
         tasks["gm"] = _Illinois(f_sweep[i], f_sweep[i + 1], phase[i] + 180 - shift, phase[i + 1] + 180 - shift, tol_deg)
         tasks["gm"].shift = shift
     for _ in range(max_refine):
@@ -744,6 +728,93 @@ def measure_margins(
         "motion_m": motion_m,
     }
     return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
+
+
+def _crossings(freq_hz, mag_db: np.ndarray, phase_deg: np.ndarray) -> tuple[list, list]:
+    """Gain and phase crossovers between sampled points of L, interpolated linearly in log f.
+
+    ``phase_deg`` is unwrapped along the points. Returns ``pm`` candidates (PM [deg], i, f [Hz])
+    for every sign change of 20·log10|L|, and ``gm`` candidates (|GM| [dB], i, (GM [dB], f [Hz]),
+    shift [deg]) for every crossing of ∠L through −180° + k·360°; i indexes the bracket's left point.
+    """
+    lf = np.log(np.asarray(freq_hz, float))
+
+    def brackets(values: np.ndarray) -> list[int]:
+        return [i for i in range(len(values) - 1) if values[i] == 0 or values[i] * values[i + 1] < 0]
+
+    pm = []
+    for i in brackets(mag_db):
+        frac = mag_db[i] / (mag_db[i] - mag_db[i + 1])
+        ph = phase_deg[i] + frac * (phase_deg[i + 1] - phase_deg[i])
+        pm.append((_wrap180(180 + ph), i, float(np.exp(lf[i] + frac * (lf[i + 1] - lf[i])))))
+    gm = []
+    for k in range(-4, 5):
+        shifted = phase_deg + 180 - 360 * k
+        for i in brackets(shifted):
+            frac = shifted[i] / (shifted[i] - shifted[i + 1])
+            g = -(mag_db[i] + frac * (mag_db[i + 1] - mag_db[i]))
+            gm.append((abs(g), i, (float(g), float(np.exp(lf[i] + frac * (lf[i + 1] - lf[i])))), 360 * k))
+    return pm, gm
+
+
+def sine_frequency(t: np.ndarray, x: np.ndarray) -> float:
+    """The frequency [Hz] of the sinusoid in ``x``: the Hann-windowed spectrum's peak, refined by a
+    parabola through the log-magnitudes of the peak bin and its neighbours."""
+    n = x.size
+    T = (t[-1] - t[0]) / (n - 1)
+    spec = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(n)))
+    k = int(np.argmax(spec[1:-1])) + 1
+    a, b, c = np.log(spec[k - 1 : k + 2] + 1e-300)
+    shift = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c != 0 else 0.0
+    return float((k + shift) / (n * T))
+
+
+def margins_from_logs(logsets: list) -> MarginMeasurement:
+    """GM and PM from sine-experiment logs (a device's, or ``simulate --excitation sine:F``).
+
+    Each trial is one experiment: L = −X_m/X_d at its frequency (``simulation.json``'s, or the
+    injected signal's spectral peak), from the second half of the log (the steady state) by
+    :func:`sine_phasor`. The crossovers are interpolated between the experiments, linearly in
+    log f; the worst of each is reported.
+    """
+    points = []
+    for logs in logsets:
+        exc = (logs.meta or {}).get("excitation") or {}
+        per_trial = exc.get("freq_hz_per_trial")
+        for i, trial in enumerate(logs.trials):
+            t, d, x = trial.columns["t_s"], trial.columns["inject"], trial.columns["x_m_m"]
+            if not np.any(d != 0):
+                raise LogError(f"{trial.source}: nothing is injected at B (inject = 0): not a sine experiment")
+            if per_trial:
+                f = float(per_trial[i])
+            elif exc.get("kind") == "sine" and exc.get("freq_hz"):
+                f = float(exc["freq_hz"])
+            else:
+                f = sine_frequency(t, d)
+            start = t[0] + 0.5 * (t[-1] - t[0])
+            val = -sine_phasor(t, x, f, start) / sine_phasor(t, d, f, start)
+            points.append((f, val, Path(trial.source).name))
+    if not points:
+        raise LogError("no sine-experiment logs")
+    points.sort(key=lambda p: p[0])
+    freqs = [p[0] for p in points]
+    vals = np.array([p[1] for p in points])
+    mag = np.array([_db(v) for v in vals])
+    phase = np.degrees(np.unwrap(np.angle(vals)))
+    pm_c, gm_c = _crossings(freqs, mag, phase)
+    pm_deg = pm_hz = gm_db = gm_hz = None
+    if pm_c:
+        pm_deg, _, pm_hz = min(pm_c)
+    if gm_c:
+        _, _, (gm_db, gm_hz), _ = min(gm_c)
+    history = tuple(
+        {"freq_hz": f, "mag_db": m, "phase_deg": float(np.degrees(np.angle(v))), "for": f"log {name}"}
+        for (f, v, name), m in zip(points, mag)
+    )
+    n = len(points)
+    return MarginMeasurement(
+        gm_db, gm_hz, pm_deg, pm_hz, n, n, n, history, {"source": "logs", "interpolation": "log f"}
+    )
 
 
 def _db(value: complex) -> float:
