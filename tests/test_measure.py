@@ -108,6 +108,13 @@ def test_loop_estimate_and_where_its_phase_is_unusable():
     err = np.abs(np.array(d["mag_db"]) - np.array(d["model"]["mag_db"]))
     assert usable[(f > 0.2) & (f < 100)].all() and err[usable].max() < 1.0
     assert d["unusable_hz"] and d["unusable_hz"][-1][1] == pytest.approx(f[-1])  # above the injected band
+    # the same logs measure the thesis's G_transp = C*G_m: force received per environment force commanded at B
+    t = est.measure_transparency(
+        logs, "thesis", problem.Ze, segment_s=4.0, model=est.ModelContext(problem, "open", comp)
+    )
+    t = t.to_dict()
+    assert t["estimator"] == est.ESTIMATORS[1] and abs(t["model"]["band_rel_error"]) < 0.1
+    assert t["model"]["max_abs_error_db"] < 1.0 and t["model"]["max_abs_error_deg"] < 5.0
 
 
 # --------------------------------------------------------------------------- logs and CLI

@@ -84,7 +84,8 @@ def add_parser(sub) -> None:
         choices=("impedance", "thesis"),
         default="impedance",
         help="impedance: Z_t/Ze from human-noise logs (default; what force/position logs measure); "
-        "thesis: G_transp = C*G_m (eq. 2-13) from loop-noise logs",
+        "thesis: G_transp = C*G_m (eq. 2-13), estimated from loop-noise logs (or, on human-noise logs, the "
+        "thesis's own motion-to-force procedure, compared with the G_transp model)",
     )
     _spectral_args(t)
     t.set_defaults(func=run_transparency)
@@ -199,7 +200,10 @@ def run_transparency(args: argparse.Namespace) -> int:
     if args.json:
         print(to_json(data))
         return 0
-    print(f"{args.dir}: {len(logs.trials)} trials, T = {logs.sample_period_s:g} s, definition {args.transparency}")
+    print(
+        f"{args.dir}: {len(logs.trials)} trials, T = {logs.sample_period_s:g} s, definition {args.transparency}, "
+        f"estimate {data['estimator']}"
+    )
     print(
         f"  band {data['band_hz']:.4g} Hz [{data['band_low_hz']:.4g}, {data['band_high_hz']:.4g}] "
         f"(limited by {data['band_limited_by']}; coherence ≥ {args.min_coherence:g})"

@@ -6,9 +6,11 @@
   the spectra are averaged over the trials first and divided afterwards, as the thesis
   averages four trials). F_h is the force of the handle on the finger, so the rendered
   impedance is Z_t = −H1 and the transparency Z_t/Z_e (the *impedance definition*).
-  ``thesis`` estimates the thesis's G_transp = C·G_m (eq. 2-13) instead, from a
-  ``loop-noise`` log: the force the human receives per unit of the environment force
-  Z_e·x_d commanded at B, G_transp = −S_dF/(Z_e·S_dd).
+  ``thesis`` estimates the thesis's G_transp = C·G_m (eq. 2-13) from a ``loop-noise`` log:
+  the force the human receives per unit of the environment force Z_e·x_d commanded at B,
+  G_transp = −S_dF/(Z_e·S_dd). On voluntary-motion logs it applies the thesis's own
+  procedure, −S_xF/(Z_e·S_xx), which converges to the impedance definition: compared with the
+  G_transp model, that shows the gap between the two.
 * **Coherence** γ² = |S_xF|²/(S_xx·S_FF) and the random error of H1 (Bendat & Piersol,
   *Random Data*, 4th ed., eqs. 9.90 and 9.91): ε = √(1 − γ²)/(|γ|·√(2·n_d)) for the relative
   error of |H| and the standard deviation of its phase [rad], with n_d the effective number
@@ -51,6 +53,8 @@ SEGMENT_S = 16.0
 #: default frequency smoothing: output points per decade (bins merged where they are denser)
 POINTS_PER_DECADE = 48.0
 DEFINITIONS = ("impedance", "thesis")
+#: what the estimate is: the thesis's motion-to-force ratio, or the force per injected environment force
+ESTIMATORS = ("-S_xF/(Ze*S_xx), motion to force", "-S_dF/(Ze*S_dd), injection at B")
 SCHEMA_VERSION = 1
 
 
@@ -302,12 +306,14 @@ class TransparencyMeasurement:
     points_per_decade: float = POINTS_PER_DECADE
     model: dict | None = None
     source: dict = field(default_factory=dict)
+    estimator: str = ""
 
     def to_dict(self) -> dict:
         return {
             "format": "compdesign-transparency",
             "schema_version": SCHEMA_VERSION,
             "definition": self.definition,
+            "estimator": self.estimator,
             "band_hz": self.band_hz,
             "band_low_hz": self.band_low_hz,
             "band_high_hz": self.band_high_hz,
@@ -409,13 +415,11 @@ def measure_transparency(
                 f"{logs.folder}: the logs inject a signal at B (inject is not 0): the impedance definition "
                 "needs the human's voluntary motion as the only excitation (human-noise logs)"
             )
-        est = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade)
-    else:
-        if injected == 0:
-            raise LogError(
-                f"{logs.folder}: nothing is injected at B (inject = 0): the thesis definition needs loop-noise logs"
-            )
-        est = h1(logs, "inject", "f_h_n", nperseg, points_per_decade)
+        est, estimator = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade), ESTIMATORS[0]
+    elif injected > 0:
+        est, estimator = h1(logs, "inject", "f_h_n", nperseg, points_per_decade), ESTIMATORS[1]
+    else:  # the thesis's own procedure on voluntary-motion logs: it measures the impedance definition
+        est, estimator = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade), ESTIMATORS[0]
     tr = -est.h / environment_gain
     mag_db = 20 * np.log10(np.abs(tr))
     usable = est.coherence >= min_coherence
@@ -459,6 +463,7 @@ def measure_transparency(
         points_per_decade,
         model_out,
         _source(logs),
+        estimator,
     )
 
 
