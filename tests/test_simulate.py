@@ -12,13 +12,9 @@ from compdesign.measure.estimators import model_response, sine_phasor
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import load_problem
 
-#: a stiffer arm than Table 2-1's (ka 4.3 N/m: a 21 s time constant), so that the transient is gone
-#: to well below 1e-6 within the simulated time; the loop is otherwise phi's
-FAST_ARM = ["human.ka=400"]
-
 
 def _problem(extra=()):
-    return load_problem("phi", FAST_ARM + list(extra))
+    return load_problem("phi", list(extra))
 
 
 def _phasors(run: sim.Simulation, f_hz: float, start_s: float) -> dict:
@@ -50,21 +46,51 @@ def _exact_at_break(problem, arch: str, comp: Compensator, f_hz: float) -> dict:
 
 
 @pytest.mark.parametrize(
-    "arch, extra", [("open", []), ("closed", []), ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"])]
+    "arch, extra",
+    [("open", []), ("closed", []), ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"])],
 )
 def test_sine_at_break_matches_exact_discrete_loop(arch, extra):
+    """Started in its steady state, every logged signal is the exact discrete loop's response."""
     problem = _problem(extra)
     comp = problem.reference(arch)
     f_hz = 7.3
     ctl = sim.controller_from_compensator(problem, arch, comp, "float64")
-    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"sine:{f_hz}"), sim.Sensors.preset("off"), 30.0)
-    got = _phasors(run, f_hz, 20.0)
+    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"sine:{f_hz}"), sim.Sensors.preset("off"), 5.0)
+    got = _phasors(run, f_hz, 0.0)
     exact = _exact_at_break(problem, arch, comp, f_hz)
     d = got["inject"]
     for name, ref in exact.items():
         ratio = got[name] / d
         assert abs(ratio / ref - 1) < 1e-6, (name, ratio, ref)
     assert np.max(np.abs(run.signals["x_hv_m"])) == 0
+
+
+def test_started_at_rest_the_slow_arm_mode_lingers():
+    """From rest, the arm's slow mode (ka/ba on phi: 21 s) still moves x_m by ~1e-6 after 20 s: sines start
+    in their steady state instead, and are exact from the first sample."""
+    problem = _problem()
+    comp = problem.reference("open")
+    ctl = sim.controller_from_compensator(problem, "open", comp, "float64")
+    exc = sim.parse_excitation("sine:3")
+    exact = _exact_at_break(problem, "open", comp, 3.0)["x_m_m"]
+    errors = {}
+    for start in ("rest", "steady"):
+        run = sim.simulate(problem, "open", ctl, exc, sim.Sensors.preset("off"), 30.0, start=start)
+        got = _phasors(run, 3.0, 20.0)
+        errors[start] = abs(got["x_m_m"] / got["inject"] / exact - 1)
+    assert errors["steady"] < 1e-9 and 1e-7 < errors["rest"] < 1e-3, errors
+
+
+def test_steady_start_is_periodic_with_sensor_delay_and_human_sine():
+    problem = _problem(["actuator.delay_s=0.0021"])
+    comp = problem.reference("closed")
+    ctl = sim.controller_from_compensator(problem, "closed", comp, "float64")
+    sensors = sim.Sensors(position_bits=0, force_noise_n=0.0, delay_samples=3)
+    for text in ("sine:4", "human-sine:4"):
+        run = sim.simulate(problem, "closed", ctl, sim.parse_excitation(text), sensors, 2.0)
+        for name in ("x_m_m", "f_h_n", "u_n", "x_h_m"):
+            x = run.signals[name][0]
+            assert np.max(np.abs(x[:250] - x[-250:])) < 1e-9 * np.max(np.abs(x)), (text, name)
 
 
 @pytest.mark.parametrize("arch", ["open", "closed"])
@@ -74,8 +100,8 @@ def test_voluntary_sine_matches_impedance_model(arch):
     comp = problem.reference(arch)
     f_hz = 3.1
     ctl = sim.controller_from_compensator(problem, arch, comp, "float64")
-    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"human-sine:{f_hz}"), sim.Sensors.preset("off"), 30.0)
-    got = _phasors(run, f_hz, 20.0)
+    run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"human-sine:{f_hz}"), sim.Sensors.preset("off"), 5.0)
+    got = _phasors(run, f_hz, 0.0)
     zt = -got["f_h_n"] / got["x_m_m"] / problem.Ze
     ref = model_response(problem, arch, comp, "impedance", np.array([f_hz]))[0]
     assert abs(zt / ref - 1) < 1e-6

@@ -127,6 +127,13 @@ def add_parser(sub) -> None:
         "(default 0, as the thesis assumes for its stability measurements)",
     )
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each trial [s] (default 60)")
+    p.add_argument(
+        "--start",
+        choices=("steady", "rest"),
+        default="steady",
+        help="steady: a sine or human-sine run starts in its periodic steady state, exact from the first sample "
+        "(default); rest: from rest, with the transient (the human arm's slow mode lasts tens of seconds)",
+    )
     p.add_argument("--trials", type=int, default=4, help="independent trials (default 4, as the thesis averages)")
     add_sensor_args(p)
     p.add_argument("--out", metavar="DIR", help="log folder (default logs/<axis>-<arch>-<excitation>/)")
@@ -166,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
             args.trials,
             args.seed,
             progress=progress,
+            start=args.start,
         )
     finally:
         if bar is not None:

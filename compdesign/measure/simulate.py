@@ -397,6 +397,7 @@ def simulate(
     seed: int = 0,
     freq_hz: np.ndarray | None = None,
     progress=None,
+    start: str = "steady",
 ) -> Simulation:
     """Run ``trials`` independent trials of ``duration_s`` at the loop's period T, vectorised over trials.
 
@@ -410,6 +411,8 @@ def simulate(
     trials : number of trials B; each gets its own noise streams from ``seed``
     freq_hz : (B,) optional, one sine frequency per trial (``sine`` only): batched sine experiments
     progress : optional callable(done_fraction)
+    start : ``steady`` (default): a sinusoidal experiment (``sine``, ``human-sine``) starts in its
+        periodic steady state (:func:`steady_start`); ``rest``: every experiment starts at rest
 
     Returns
     -------
@@ -449,7 +452,12 @@ def simulate(
         if sensors.force_noise_n > 0
         else np.zeros((trials, n_steps))
     )
-    x_true, f_true, x_h, x_hv, u = _run(
+    if start not in ("steady", "rest"):
+        raise CompdesignError(f"--start {start}: unknown (known: steady, rest)")
+    steady = None
+    if start == "steady" and excitation.kind in ("sine", "human-sine"):
+        steady = steady_start(plant, controller, excitation, sensors, np.broadcast_to(freqs, (trials,)), T)
+    outs, u = _run(
         plant,
         controller,
         excitation,
@@ -461,10 +469,12 @@ def simulate(
         _position_limit(excitation, problem),
         T,
         progress,
+        steady,
     )
     # the sensed signals again, vectorised, with the loop's own operations: bitwise what the loop used
-    ks = sensors.delay_samples
-    x_read, f_read = _delayed(x_true, ks), _delayed(f_true, ks)
+    ks, n = sensors.delay_samples, n_steps
+    x_read, f_read = outs[0][:, :n], outs[1][:, :n]  # sample i reads the outputs of sample i − k_s
+    x_h, x_hv = outs[2][:, ks:], outs[3][:, ks:]
     x_meas = _quantise(x_read, sensors).astype(dtype)
     f_meas = f_read.astype(dtype) + force_noise.astype(dtype)
     if excitation.at_break:
@@ -484,6 +494,7 @@ def simulate(
         "inject": inject,
     }
     meta = {
+        "start": "steady" if steady is not None else "rest",
         "sample_period_s": T,
         "samples": n_steps,
         "duration_s": n_steps * T,
@@ -529,21 +540,102 @@ def _position_limit(exc: Excitation, problem) -> float:
     return DIVERGENCE_FACTOR * max(scale, 1e-6)
 
 
-def _delayed(x: np.ndarray, k: int) -> np.ndarray:
-    """x[n − k] with zeros before the start: (B, N)."""
-    if k == 0:
-        return x
-    out = np.zeros_like(x)
-    out[:, k:] = x[:, :-k]
-    return out
-
-
 def _quantise(x: np.ndarray, sensors: Sensors) -> np.ndarray:
     """Mid-tread quantisation to the sensor's quantum [m] (the range sets the quantum; no saturation)."""
     lsb = sensors.lsb_m
     if lsb == 0:
         return x
     return np.rint(x * (1.0 / lsb)) * lsb
+
+
+@dataclass(frozen=True)
+class SteadyStart:
+    """The sinusoidal steady state at sample 0, per trial: every state of the loop as a phasor.
+
+    A real signal s[n] is Re(S·z^n), z = e^{jωT}. Attributes: ``z`` (B,); ``xi`` (B, n) the augmented
+    plant state; ``u`` (B,) the command; ``outputs`` (B, 4) x_m, F_h, x_h, x_hv; ``d1``, ``d2``
+    (S, B) the compensator's DF2T states; ``pd`` (B,) the PI stage's state.
+    """
+
+    z: np.ndarray
+    xi: np.ndarray
+    u: np.ndarray
+    outputs: np.ndarray
+    d1: np.ndarray
+    d2: np.ndarray
+    pd: np.ndarray
+
+
+def _stage_response(sos: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(b0 + b1 z⁻¹ + b2 z⁻²)/(1 + a1 z⁻¹ + a2 z⁻²) of each row: (S, B)."""
+    zi = 1 / z[None, :]
+    return (sos[:, :1] + sos[:, 1:2] * zi + sos[:, 2:3] * zi**2) / (1 + sos[:, 4:5] * zi + sos[:, 5:6] * zi**2)
+
+
+def steady_start(
+    plant: SampledPlant, ctl: DigitalController, exc: Excitation, sensors: Sensors, freq_hz: np.ndarray, T: float
+) -> SteadyStart:
+    """The periodic steady state of a sinusoidal experiment (``sine`` at B or ``human-sine``).
+
+    The loop is linear (exactly so at float64 without quantisation), so at z = e^{jωT} the plant
+    phasor Ξ and the command U solve (zI − Φ)Ξ − Γ(z)U = (generator) and U = K·y + k0: the digital
+    part K from the sensed [F_h, x_m] (sensor delay z^{−k_s}) and, at B, the injected phasor; Γ(z) =
+    Γ0 z^{−k} + Γ1 z^{−k−1}. C and C_m are the stages as run, and each DF2T state follows from its
+    stage's input and output phasors. Starting there, the logged signals are the steady state from
+    the first sample: no transient of the human's slow arm mode (21 s on phi) to wait for.
+    """
+    n = plant.a.shape[0]
+    n_g = plant.generator_x0.size
+    n_p = n - n_g
+    w = 2 * np.pi * np.asarray(freq_hz, float)
+    z = np.exp(1j * w * T)
+    b = z.size
+    amp = exc.amplitude
+    gen = np.zeros((b, n_g), complex)
+    if exc.kind == "human-sine":
+        gen[:, 0], gen[:, 1] = -1j * amp, amp  # x_g = [A·sin, A·cos]
+    d = np.full(b, -1j * amp) if exc.at_break else np.zeros(b, complex)  # A·sin(ωnT) at B
+    c_all = plant.c  # x_m, x_h, F_h, x_hv
+    comp = np.prod(_stage_response(ctl.sos, z), axis=0)
+    cm = _stage_response(ctl.pi_sos, z)[0] if ctl.pi_sos is not None else None
+    ze = ctl.environment_gain
+    sense = z**-sensors.delay_samples
+    env = exc.voluntary
+    k_x = -comp * ze * sense if env else np.zeros(b, complex)
+    k_0 = -comp * ze * d
+    k_f = np.zeros(b, complex)
+    if cm is not None:
+        k_x, k_0, k_f = cm * k_x, cm * k_0, -cm * sense
+    xi = np.zeros((b, n), complex)
+    u = np.zeros(b, complex)
+    a11, a12 = plant.a[:n_p, :n_p], plant.a[:n_p, n_p:]
+    for i in range(b):
+        gam = (plant.gamma0 * z[i] ** -plant.k + plant.gamma1 * z[i] ** (-plant.k - 1))[:n_p]
+        lhs = np.zeros((n_p + 1, n_p + 1), complex)
+        lhs[:n_p, :n_p] = z[i] * np.eye(n_p) - a11
+        lhs[:n_p, n_p] = -gam
+        lhs[n_p, :n_p] = -(k_x[i] * c_all[0, :n_p] + k_f[i] * c_all[2, :n_p])
+        lhs[n_p, n_p] = 1.0
+        rhs = np.zeros(n_p + 1, complex)
+        rhs[:n_p] = a12 @ gen[i]
+        rhs[n_p] = k_0[i] + (k_x[i] * c_all[0, n_p:] + k_f[i] * c_all[2, n_p:]) @ gen[i]
+        sol = np.linalg.solve(lhs, rhs)
+        xi[i, :n_p], xi[i, n_p:], u[i] = sol[:n_p], gen[i], sol[n_p]
+    y = xi @ c_all.T  # (B, 4): x_m, x_h, F_h, x_hv
+    outputs = y[:, [0, 2, 1, 3]]
+    x_in = ze * (sense * y[:, 0] if env else d)
+    d1 = np.zeros((len(ctl.sos), b), complex)
+    d2 = np.zeros_like(d1)
+    for j, row in enumerate(ctl.sos):
+        out = _stage_response(row[None, :], z)[0] * x_in
+        d1[j] = out - row[0] * x_in
+        d2[j] = (row[2] * x_in - row[5] * out) / z
+        x_in = out
+    pd = np.zeros(b, complex)
+    if ctl.pi_sos is not None:
+        e = -x_in - sense * y[:, 2]
+        pd = u - ctl.pi_sos[0, 0] * e
+    return SteadyStart(z, xi, u, outputs, d1, d2, pd)
 
 
 def _run(
@@ -558,11 +650,12 @@ def _run(
     limit: float,
     T: float,
     progress,
+    start: SteadyStart | None = None,
 ):
-    """The per-sample loop.
+    """The per-sample loop, from rest or from the steady state ``start``.
 
-    Returns the true x_m, F_h (what the sensors read), x_h and x_hv at each sample and the commands u,
-    each (B, N).
+    Returns the true outputs x_m, F_h (what the sensors read), x_h and x_hv, (4, B, k_s + N), the first
+    k_s samples the sensors' past (zero from rest), and the commands u (B, N).
 
     The state row is [ξ (n), u-history (k + 2), x_m, F_h, x_h, x_hv]: one matrix product advances the
     plant, shifts the command delay line and forms the next outputs, so each sample costs one product
@@ -588,6 +681,10 @@ def _run(
     m[:, cx:] = ax @ out_rows.T
     row = np.zeros((b, width))
     row[:, n - plant.generator_x0.size : n] = plant.generator_x0
+    if start is not None:
+        row[:, :n] = start.xi.real
+        for j in range(1, nh):  # u[−j]
+            row[:, h0 + j] = (start.u * start.z**-j).real
     row[:, cx:] = row[:, :n] @ out_rows.T
     bw = None
     if w is not None:
@@ -599,6 +696,9 @@ def _run(
     ks = sensors.delay_samples
     # outputs [ks + i] are those at sample i; the first ks rows are the sensors' zero past
     hist = np.zeros((n_steps + ks, b, 4))
+    if start is not None:
+        for j in range(1, ks + 1):  # the sensors' past in the steady state
+            hist[ks - j] = (start.outputs * start.z[:, None] ** -j).real
     nxt = np.empty_like(row)
     u_log = np.empty((n_steps, b), dtype)
     lsb = sensors.lsb_m
@@ -614,6 +714,10 @@ def _run(
     d1 = [np.zeros(b, dtype) for _ in stages]
     d2 = [np.zeros(b, dtype) for _ in stages]
     pd = np.zeros(b, dtype)
+    if start is not None:
+        d1 = [start.d1[j].real.astype(dtype) for j in range(len(stages))]
+        d2 = [start.d2[j].real.astype(dtype) for j in range(len(stages))]
+        pd = start.pd.real.astype(dtype)
     y, tmp, acc, e, u = (np.zeros(b, dtype) for _ in range(5))
     inj = np.ascontiguousarray(inject.T.astype(dtype))
     fnoise = np.ascontiguousarray(force_noise.T)
@@ -681,8 +785,7 @@ def _run(
                 )
             if progress is not None:
                 progress(i / n_steps)
-    outs = np.ascontiguousarray(hist[ks:].transpose(2, 1, 0))  # (4, B, N)
-    return outs[0], outs[1], outs[2], outs[3], u_log.T.copy()
+    return np.ascontiguousarray(hist.transpose(2, 1, 0)), u_log.T.copy()
 
 
 # --------------------------------------------------------------------------- experiments
