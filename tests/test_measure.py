@@ -301,3 +301,11 @@ def test_margins_from_device_style_sine_logs():
     ref = evaluate(problem, "open", comp, loops=("discrete",)).to_dict("phi")["loops"]["discrete"]
     assert m.experiments == 4
     assert abs(m.gm_db - ref["gm_db"]) < 0.5 and abs(m.pm_deg - ref["pm_deg"]) < 1.0
+
+
+def test_crossings_skip_flat_brackets():
+    """Two points at exactly the crossing value bracket nothing (no division by zero)."""
+    pm, gm = est._crossings([1.0, 2.0, 4.0], np.array([0.0, 0.0, -3.0]), np.array([-90.0, -100.0, -120.0]))
+    assert len(pm) == 1 and pm[0][1] == 1 and not gm
+    task = est._Illinois(1.0, 2.0, 0.5, 0.5, 0.01)
+    assert task.next_point() == pytest.approx(np.sqrt(2.0))

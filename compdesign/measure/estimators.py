@@ -685,17 +685,19 @@ def measure_margins(
 
     f_sweep = list(np.geomspace(f_lo_hz, f_hi_hz, sweep_points))
     l_sweep = experiments(f_sweep, ["sweep"] * sweep_points)
-    mag = np.array([_db(v) for v in l_sweep])
-    phase = np.degrees(np.unwrap(np.angle(l_sweep)))
-
-    pm_candidates, gm_candidates = _crossings(f_sweep, mag, phase)
+    # a response below the sensor's resolution (exactly 0) has no phase: such points bracket nothing
+    valid = np.flatnonzero(np.abs(l_sweep) > 0)
+    f_ok = [f_sweep[i] for i in valid]
+    mag = np.array([_db(v) for v in l_sweep[valid]])
+    phase = np.degrees(np.unwrap(np.angle(l_sweep[valid])))
+    pm_candidates, gm_candidates = _crossings(f_ok, mag, phase)
     tasks = {}
     if pm_candidates:
         _, i, _ = min(pm_candidates)
-        tasks["pm"] = _Illinois(f_sweep[i], f_sweep[i + 1], mag[i], mag[i + 1], tol_db)
+        tasks["pm"] = _Illinois(f_ok[i], f_ok[i + 1], mag[i], mag[i + 1], tol_db)
     if gm_candidates:
         _, i, _, shift = min(gm_candidates)
-        tasks["gm"] = _Illinois(f_sweep[i], f_sweep[i + 1], phase[i] + 180 - shift, phase[i + 1] + 180 - shift, tol_deg)
+        tasks["gm"] = _Illinois(f_ok[i], f_ok[i + 1], phase[i] + 180 - shift, phase[i + 1] + 180 - shift, tol_deg)
         tasks["gm"].shift = shift
     for _ in range(max_refine):
         active = [k for k, task in tasks.items() if not task.done]
@@ -745,7 +747,11 @@ def _crossings(freq_hz, mag_db: np.ndarray, phase_deg: np.ndarray) -> tuple[list
     lf = np.log(np.asarray(freq_hz, float))
 
     def brackets(values: np.ndarray) -> list[int]:
-        return [i for i in range(len(values) - 1) if values[i] == 0 or values[i] * values[i + 1] < 0]
+        return [
+            i
+            for i in range(len(values) - 1)
+            if values[i] * values[i + 1] < 0 or (values[i] == 0 and values[i + 1] != 0)
+        ]
 
     pm = []
     for i in brackets(mag_db):
@@ -805,8 +811,9 @@ def margins_from_logs(logsets: list) -> MarginMeasurement:
     freqs = [p[0] for p in points]
     vals = np.array([p[1] for p in points])
     mag = np.array([_db(v) for v in vals])
-    phase = np.degrees(np.unwrap(np.angle(vals)))
-    pm_c, gm_c = _crossings(freqs, mag, phase)
+    ok = np.abs(vals) > 0  # below the sensor's resolution: no phase
+    phase = np.degrees(np.unwrap(np.angle(vals[ok])))
+    pm_c, gm_c = _crossings([f for f, good in zip(freqs, ok) if good], mag[ok], phase)
     pm_deg = pm_hz = gm_db = gm_hz = None
     if pm_c:
         pm_deg, _, pm_hz = min(pm_c)
@@ -846,6 +853,8 @@ class _Illinois:
         self.points: list[tuple[float, float, complex]] = []  # |h|, f, L of every refinement
 
     def next_point(self) -> float:
+        if self.fb == self.fa:  # no slope to follow: bisect
+            return math.exp(0.5 * (self.a + self.b))
         x = self.b - self.fb * (self.b - self.a) / (self.fb - self.fa)
         return math.exp(min(max(x, min(self.a, self.b)), max(self.a, self.b)))
 
