@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from compdesign.analysis.loops import HapticLoop
+from compdesign.analysis.transparency import transparency_response
 from compdesign.lti import FrequencyResponse, StateSpaceBatch
 from compdesign.measure import simulate as sim
-from compdesign.measure.estimators import model_response, sine_phasor
+from compdesign.measure.estimators import sine_phasor
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import load_problem
 
@@ -29,7 +30,7 @@ def _exact_at_break(problem, arch: str, comp: Compensator, f_hz: float) -> dict:
     _, big_l = loop.responses(w, g, z, p)
     pf, px = (r[0, 0] for r in loop.plant_response(w))
     c = loop.compensator_response(w, g, z, p)[0, 0]
-    ze = problem.Ze
+    ze = loop.environment_response(w)[0, 0]  # Ze + Be·(1 − z⁻¹)/T
     if arch == "open":
         u = -ze * c
     else:
@@ -47,7 +48,12 @@ def _exact_at_break(problem, arch: str, comp: Compensator, f_hz: float) -> dict:
 
 @pytest.mark.parametrize(
     "arch, extra",
-    [("open", []), ("closed", []), ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"])],
+    [
+        ("open", []),
+        ("closed", []),
+        ("closed", ["actuator.delay_s=0.0013", "actuator.bandwidth_hz=80"]),
+        ("open", ["environment.Be=0.4"]),
+    ],
 )
 def test_sine_at_break_matches_exact_discrete_loop(arch, extra):
     """Started in its steady state, every logged signal is the exact discrete loop's response."""
@@ -96,14 +102,15 @@ def test_steady_start_is_periodic_with_sensor_delay_and_human_sine():
 @pytest.mark.parametrize("arch", ["open", "closed"])
 def test_voluntary_sine_matches_impedance_model(arch):
     """human-sine: -F_h/x_m of the simulation is the exact sampled-data impedance of the model."""
-    problem = _problem(["actuator.delay_s=0.0007"])
+    problem = _problem(["actuator.delay_s=0.0007", "environment.Be=0.3"])
     comp = problem.reference(arch)
     f_hz = 3.1
     ctl = sim.controller_from_compensator(problem, arch, comp, "float64")
     run = sim.simulate(problem, arch, ctl, sim.parse_excitation(f"human-sine:{f_hz}"), sim.Sensors.preset("off"), 5.0)
     got = _phasors(run, f_hz, 0.0)
-    zt = -got["f_h_n"] / got["x_m_m"] / problem.Ze
-    ref = model_response(problem, arch, comp, "impedance", np.array([f_hz]))[0]
+    ze = HapticLoop.from_problem(problem, arch, "discrete").environment_response(np.array([[2 * np.pi * f_hz]]))[0, 0]
+    zt = -got["f_h_n"] / got["x_m_m"] / ze
+    ref = transparency_response(problem, arch, "discrete", "impedance", np.array([f_hz]), comp)[0]
     assert abs(zt / ref - 1) < 1e-6
     # and the voluntary motion itself is the exact sinusoid, resolved between samples by the generator
     assert abs(got["x_hv_m"] - (-0.005j)) < 1e-12

@@ -189,6 +189,7 @@ def run_transparency(args: argparse.Namespace) -> int:
         logs,
         args.transparency,
         model.problem.Ze,
+        model.problem.Be,
         model.problem.band_db,
         args.min_coherence,
         args.segment,

@@ -28,7 +28,7 @@
   gain crossover |L| = 1 and the phase crossover ∠L = −180° are bracketed by a logarithmic
   sweep and refined by the Illinois secant in log-frequency.
 
-Sources: docs/references.md §6 (Welch; Bendat & Piersol; what the motion-to-force ratio
+Sources: docs/references.md §8 (Welch; Bendat & Piersol; what the motion-to-force ratio
 converges to).
 """
 
@@ -227,67 +227,6 @@ def corridor_band(freq_hz: np.ndarray, mag_db: np.ndarray, usable: np.ndarray, b
     return float(freq_hz[-1]), "range"
 
 
-# --------------------------------------------------------------------------- model curves
-def model_response(problem, arch: str, comp, definition: str, freq_hz: np.ndarray) -> np.ndarray:
-    """The model's transparency of ``definition`` on the exact discrete loop at ``freq_hz`` (F,): (F,) complex.
-
-    ``thesis``: G_transp = C·G_m (eq. 2-13) or C·G_m' (eq. 2-19). ``impedance``: Z_t/Z_e with
-    Z_t = −F_h/x_m under voluntary motion, at the sample instants: a continuous sinusoid x_hv
-    reaches the sampled outputs as y = g (the human–manipulator's response with the command at
-    rest, :func:`compdesign.model.plant.human_manipulator`) plus the sampled-data loop's
-    response to it, y = g + P·K·g/(1 − K·P), with P = [P_f, P_x] the exact ZOH plant (delay
-    included) and K the digital part from [F_h, x_m] to the command.
-    """
-    from compdesign.analysis.loops import HapticLoop
-    from compdesign.lti import FrequencyResponse
-    from compdesign.model.compensator import Compensator
-    from compdesign.model.plant import FORCE, POSITION, PlantParameters, human_manipulator
-
-    comp = comp or Compensator(1.0)
-    gain, zeros, poles = comp.arrays()
-    loop = HapticLoop.from_problem(problem, arch, "discrete")
-    omega = 2 * np.pi * np.asarray(freq_hz, float)[None, :]
-    if definition == "thesis":
-        return loop.responses(omega, gain, zeros, poles)[0][0]
-    if definition != "impedance":
-        raise CompdesignError(f"--transparency {definition}: unknown definition (known: {', '.join(DEFINITIONS)})")
-    pf, px = (r[0] for r in loop.plant_response(omega))
-    c = loop.compensator_response(omega, gain, zeros, poles)[0]
-    hm = human_manipulator(PlantParameters.from_problems([problem]))
-    g = FrequencyResponse(hm)(1j * omega)[0, :, 1, :]  # (2, F): [F_h, X_m] per X_hv, command at rest
-    ze = problem.Ze
-    if arch == "open":
-        k_f, k_x = np.zeros_like(c), -ze * c
-    else:
-        cm = loop.force_controller_response(omega)[0]
-        k_f, k_x = -cm, -cm * ze * c
-    kg = (k_f * g[FORCE] + k_x * g[POSITION]) / (1 - k_f * pf - k_x * px)
-    f_h, x_m = g[FORCE] + pf * kg, g[POSITION] + px * kg
-    return -f_h / x_m / ze
-
-
-def model_band(problem, arch: str, comp, definition: str) -> float:
-    """The ±band_db band of :func:`model_response` from the problem's f_min [Hz]: a 400-per-decade
-    grid to just below Nyquist, the exit refined by bisection to 1e-9 relative."""
-    f_hi = 0.5 / problem.T * (1 - 1e-6)
-    f = np.geomspace(problem.f_min_hz, f_hi, int(400 * np.log10(f_hi / problem.f_min_hz)) + 1)
-    db = 20 * np.log10(np.abs(model_response(problem, arch, comp, definition, f)))
-    out = np.abs(db) > problem.band_db
-    if not out.any():
-        return float(f[-1])
-    i = int(np.argmax(out))
-    if i == 0:
-        return 0.0
-    lo, hi = f[i - 1], f[i]
-    for _ in range(40):
-        mid = np.sqrt(lo * hi)
-        val = abs(20 * np.log10(abs(model_response(problem, arch, comp, definition, np.array([mid]))[0])))
-        lo, hi = (mid, hi) if val <= problem.band_db else (lo, mid)
-        if hi / lo - 1 < 1e-9:
-            break
-    return float(lo)
-
-
 # --------------------------------------------------------------------------- transparency
 @dataclass(frozen=True)
 class TransparencyMeasurement:
@@ -297,6 +236,7 @@ class TransparencyMeasurement:
     estimate: FrequencyResponseEstimate
     transparency: np.ndarray  #: (F,) complex, Z_t/Z_e or G_transp
     environment_gain: float
+    environment_damping: float
     band_hz: float
     band_low_hz: float
     band_high_hz: float
@@ -321,6 +261,7 @@ class TransparencyMeasurement:
             "band_db": self.band_db,
             "min_coherence": self.min_coherence,
             "environment_gain_n_per_m": self.environment_gain,
+            "environment_damping_n_s_per_m": self.environment_damping,
             **_spectrum_dict(self.estimate, self.transparency, self.points_per_decade),
             "model": self.model,
             "source": self.source,
@@ -366,10 +307,25 @@ class ModelContext:
     label: str = ""
 
     def response(self, definition: str, freq_hz: np.ndarray) -> np.ndarray:
-        return model_response(self.problem, self.arch, self.compensator, definition, freq_hz)
+        """The transparency of ``definition`` on the exact discrete loop at ``freq_hz`` (F,): (F,) complex.
+
+        ``impedance``: Z_t/Z_e at the sample instants for a continuous sinusoidal voluntary motion
+        (:func:`compdesign.analysis.transparency.transparency_response`, docs/transparency.md).
+        """
+        from compdesign.analysis.transparency import transparency_response
+
+        if definition not in DEFINITIONS:
+            raise CompdesignError(f"--transparency {definition}: unknown definition (known: {', '.join(DEFINITIONS)})")
+        return transparency_response(self.problem, self.arch, "discrete", definition, freq_hz, self.compensator)
 
     def band(self, definition: str) -> float:
-        return model_band(self.problem, self.arch, self.compensator, definition)
+        """The certified ±band_db band of ``definition`` on the exact discrete loop [Hz]."""
+        from compdesign.analysis.evaluation import evaluate
+
+        ev = evaluate(
+            self.problem, self.arch, self.compensator, loops=("discrete",), verify=False, transparency=definition
+        )
+        return float(ev.loops["discrete"].row(0)["band_hz"])
 
     def loop(self, freq_hz: np.ndarray) -> np.ndarray:
         """L on the exact discrete loop at ``freq_hz`` (F,)."""
@@ -385,6 +341,7 @@ def measure_transparency(
     logs: LogSet,
     definition: str,
     environment_gain: float,
+    environment_damping: float = 0.0,
     band_db: float = 3.0,
     min_coherence: float = MIN_COHERENCE,
     segment_s: float = SEGMENT_S,
@@ -397,7 +354,8 @@ def measure_transparency(
     ----------
     logs : a ``human-noise`` folder (impedance) or a ``loop-noise`` folder (thesis)
     definition : ``impedance`` or ``thesis``
-    environment_gain : Z_e [N/m]
+    environment_gain, environment_damping : Ze [N/m] and Be [N·s/m] of Z_e(z) = Ze + Be·(1 − z⁻¹)/T,
+        which normalises the estimate
     band_db : corridor half-width [dB]
     min_coherence : γ² of a usable point
     segment_s : Welch segment [s]; points_per_decade : frequency smoothing (0: none)
@@ -420,7 +378,10 @@ def measure_transparency(
         est, estimator = h1(logs, "inject", "f_h_n", nperseg, points_per_decade), ESTIMATORS[1]
     else:  # the thesis's own procedure on voluntary-motion logs: it measures the impedance definition
         est, estimator = h1(logs, "x_m_m", "f_h_n", nperseg, points_per_decade), ESTIMATORS[0]
-    tr = -est.h / environment_gain
+    from compdesign.analysis.loops import environment_response
+
+    z = np.exp(2j * np.pi * est.freq_hz * logs.sample_period_s)
+    tr = -est.h / environment_response(environment_gain, environment_damping, z, logs.sample_period_s, True)
     mag_db = 20 * np.log10(np.abs(tr))
     usable = est.coherence >= min_coherence
     band, limited = corridor_band(est.freq_hz, mag_db, usable, band_db)
@@ -454,6 +415,7 @@ def measure_transparency(
         est,
         tr,
         environment_gain,
+        environment_damping,
         band,
         min(bands),
         max(bands),

@@ -27,7 +27,7 @@ stages (CMSIS ``arm_biquad_cascade_df2T_f32`` order of operations) in float32, w
 coefficients of :mod:`compdesign.export` (``--float64`` runs the same cascade in float64).
 
 The facts this relies on (the thesis's experiments, the exact discretisation of a delayed
-input, the CMSIS order of operations) are in docs/references.md §6. Arrays are batch (trial)
+input, the CMSIS order of operations) are in docs/references.md §8. Arrays are batch (trial)
 first, time last.
 """
 
@@ -203,30 +203,35 @@ class Sensors:
 
 @dataclass(frozen=True)
 class DigitalController:
-    """The controller as the real-time code holds it: DF2T stages of C(z), Z_e, the PI stage.
+    """The controller as the real-time code holds it: the environment's taps, DF2T stages of C(z), the PI stage.
 
     Attributes
     ----------
     precision : ``float32`` or ``float64``
     sos : (S, 6) rows ``[b0, b1, b2, 1, a1, a2]`` of C(z), values exactly as run (float32 values
         for ``float32``)
-    environment_gain : Z_e as run [N/m]
+    environment_taps : (2,) [b0, b1] [N/m] of F_d[n] = b0·x[n] + b1·x[n−1], Z_e(z) = Ze + Be·(1 − z⁻¹)/T
+        (:func:`compdesign.export.coefficients.environment_fir`), as run
     pi_sos : (1, 6) the Tustin PI stage (eq. 2-15) as run, ``None`` for ``open``
     source : where the coefficients came from (``export`` of a design, or the compensator)
     """
 
     precision: str
     sos: np.ndarray
-    environment_gain: float
+    environment_taps: np.ndarray
     pi_sos: np.ndarray | None
     source: str
+
+    def environment(self, z: np.ndarray) -> np.ndarray:
+        """Z_e(z) = b0 + b1·z⁻¹ as run [N/m]."""
+        return self.environment_taps[0] + self.environment_taps[1] / z
 
     def to_dict(self) -> dict:
         return {
             "precision": self.precision,
             "layout": "DF2T first-order stages (CMSIS arm_biquad_cascade_df2T)",
             "sos": self.sos.tolist(),
-            "environment_gain": self.environment_gain,
+            "environment_taps": self.environment_taps.tolist(),
             "pi_sos": None if self.pi_sos is None else self.pi_sos.tolist(),
             "source": self.source,
         }
@@ -238,7 +243,7 @@ def controller_from_compensator(
     """Tustin first-order stages of C and the PI stage, with the coefficient code of the export.
 
     For ``float32`` every coefficient is rounded as :mod:`compdesign.export.coefficients`
-    rounds it for the CMSIS header (real roots stay real); Z_e and the PI stage too.
+    rounds it for the CMSIS header (real roots stay real); the environment's taps and the PI stage too.
     """
     from compdesign.export import coefficients as co
 
@@ -246,15 +251,14 @@ def controller_from_compensator(
     zeros, poles, k = co.discrete_zpk(comp, problem.T, "tustin")
     sos = co.first_order_sos(zeros, poles, k)
     pi = co.pi_sos(problem.Kp, problem.Ki, problem.T) if arch == "closed" else None
+    taps = co.environment_fir(problem.Ze, problem.Be, problem.T)
     if precision == "float32":
         sos = co.round_float32(sos)
         pi = None if pi is None else pi.astype(np.float32).astype(float)
-        ze = float(np.float32(problem.Ze))
-    elif precision == "float64":
-        ze = float(problem.Ze)
-    else:
+        taps = taps.astype(np.float32).astype(float)
+    elif precision != "float64":
         raise CompdesignError(f"precision {precision}: unknown (known: float32, float64)")
-    return DigitalController(precision, sos, ze, pi, source)
+    return DigitalController(precision, sos, taps, pi, source)
 
 
 def controller_from_export(export, precision: str = "float32") -> DigitalController:
@@ -265,15 +269,15 @@ def controller_from_export(export, precision: str = "float32") -> DigitalControl
     """
     from compdesign.export import coefficients as co
 
-    problem = export.design.problem
     closed = export.pi_sos is not None
+    taps = np.asarray(export.environment_taps, float)
     if precision == "float32":
         sos = co.from_cmsis_df2t(export.cmsis_f32)
         pi = co.from_cmsis_df2t(export.pi_cmsis_f32) if closed else None
-        ze = float(np.float32(problem.Ze))
+        taps = taps.astype(np.float32).astype(float)
     else:
-        sos, pi, ze = np.asarray(export.sos, float), export.pi_sos, float(problem.Ze)
-    return DigitalController(precision, sos, ze, pi, f"export of {export.design.source}")
+        sos, pi = np.asarray(export.sos, float), export.pi_sos
+    return DigitalController(precision, sos, taps, pi, f"export of {export.design.source}")
 
 
 # --------------------------------------------------------------------------- the plant
@@ -483,7 +487,12 @@ def simulate(
         env_in = x_meas
     else:
         env_in = np.zeros_like(x_meas)
-    f_d = np.asarray(env_in * np.asarray(controller.environment_gain, dtype), dtype)
+    b0, b1 = (np.asarray(v, dtype) for v in controller.environment_taps)
+    f_d = np.multiply(env_in, b0)
+    if b1 != 0:  # the loop's order of operations: b0·x[n] + b1·x[n−1]
+        first = np.zeros(trials) if steady is None else steady.x_in_prev.real
+        prev = np.concatenate([first.astype(dtype)[:, None], env_in[:, :-1]], axis=1)
+        f_d = np.add(f_d, np.multiply(prev, b1))
     signals = {
         "x_m_m": x_meas.astype(float),
         "x_h_m": x_h,
@@ -554,7 +563,8 @@ class SteadyStart:
 
     A real signal s[n] is Re(S·z^n), z = e^{jωT}. Attributes: ``z`` (B,); ``xi`` (B, n) the augmented
     plant state; ``u`` (B,) the command; ``outputs`` (B, 4) x_m, F_h, x_h, x_hv; ``d1``, ``d2``
-    (S, B) the compensator's DF2T states; ``pd`` (B,) the PI stage's state.
+    (S, B) the compensator's DF2T states; ``pd`` (B,) the PI stage's state; ``x_in_prev`` (B,) the
+    environment's input one sample back (its damper's state).
     """
 
     z: np.ndarray
@@ -564,6 +574,7 @@ class SteadyStart:
     d1: np.ndarray
     d2: np.ndarray
     pd: np.ndarray
+    x_in_prev: np.ndarray
 
 
 def _stage_response(sos: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -598,7 +609,7 @@ def steady_start(
     c_all = plant.c  # x_m, x_h, F_h, x_hv
     comp = np.prod(_stage_response(ctl.sos, z), axis=0)
     cm = _stage_response(ctl.pi_sos, z)[0] if ctl.pi_sos is not None else None
-    ze = ctl.environment_gain
+    ze = ctl.environment(z)
     sense = z**-sensors.delay_samples
     env = exc.voluntary
     k_x = -comp * ze * sense if env else np.zeros(b, complex)
@@ -623,7 +634,8 @@ def steady_start(
         xi[i, :n_p], xi[i, n_p:], u[i] = sol[:n_p], gen[i], sol[n_p]
     y = xi @ c_all.T  # (B, 4): x_m, x_h, F_h, x_hv
     outputs = y[:, [0, 2, 1, 3]]
-    x_in = ze * (sense * y[:, 0] if env else d)
+    env_in = sense * y[:, 0] if env else d  # what the environment reads
+    x_in = ze * env_in
     d1 = np.zeros((len(ctl.sos), b), complex)
     d2 = np.zeros_like(d1)
     for j, row in enumerate(ctl.sos):
@@ -635,7 +647,7 @@ def steady_start(
     if ctl.pi_sos is not None:
         e = -x_in - sense * y[:, 2]
         pd = u - ctl.pi_sos[0, 0] * e
-    return SteadyStart(z, xi, u, outputs, d1, d2, pd)
+    return SteadyStart(z, xi, u, outputs, d1, d2, pd, env_in / z)
 
 
 def _run(
@@ -710,7 +722,9 @@ def _run(
     stages = [(coeff(r[0]), coeff(r[1]), coeff(r[2]), coeff(-r[4]), coeff(-r[5])) for r in ctl.sos]
     biquad = any(r[2] != 0 or r[5] != 0 for r in ctl.sos)
     pi = None if ctl.pi_sos is None else (coeff(ctl.pi_sos[0, 0]), coeff(ctl.pi_sos[0, 1]), coeff(-ctl.pi_sos[0, 4]))
-    ze = coeff(ctl.environment_gain)
+    e0, e1 = coeff(ctl.environment_taps[0]), coeff(ctl.environment_taps[1])
+    damper = ctl.environment_taps[1] != 0
+    x_prev = np.zeros(b, dtype) if start is None else start.x_in_prev.real.astype(dtype)
     d1 = [np.zeros(b, dtype) for _ in stages]
     d2 = [np.zeros(b, dtype) for _ in stages]
     pd = np.zeros(b, dtype)
@@ -733,14 +747,19 @@ def _run(
             acc[:] = inj[i]
         else:
             if mode == "break":
-                mul(ze, inj[i], out=acc)
+                x = inj[i]
             elif quantise:
                 mul(read[:, 0], inv_lsb, out=cnt)
                 rint(cnt, out=cnt)
                 cnt *= lsb
-                mul(ze, cnt.astype(dtype), out=acc)
+                x = cnt.astype(dtype)
             else:
-                mul(ze, read[:, 0].astype(dtype), out=acc)
+                x = read[:, 0].astype(dtype)
+            mul(e0, x, out=acc)  # the environment: F_d = b0·x[n] + b1·x[n−1]
+            if damper:
+                mul(e1, x_prev, out=tmp)
+                add(acc, tmp, out=acc)
+                x_prev[:] = x
             for j, (b0, b1, b2, a1, a2) in enumerate(stages):  # CMSIS df2T order of operations
                 mul(b0, acc, out=y)
                 add(y, d1[j], out=y)
