@@ -20,7 +20,7 @@ generator that is part of the state, so it is resolved finer than T (exactly):
 
 Once per sample the digital part reads the sensors (position quantised over a range,
 additive force noise, a sensor delay of whole samples), computes the environment force
-F_d = Z_e·x (x the sensed position, or x_d at B), runs the compensator C, and gives the
+F_d = Z_e·x = Ze·x[n] + Be·(x[n] − x[n−1])/T (x the sensed position, or x_d at B), runs the compensator C, and gives the
 force command: u = −C(F_d) for ``open``; for ``closed`` the PI force loop
 u = C_m(−C(F_d) − F_h,sensed) (eqs. 2-15, 2-18). C and C_m run as first-order DF2T
 stages (CMSIS ``arm_biquad_cascade_df2T_f32`` order of operations) in float32, with the
