@@ -54,7 +54,7 @@ SEGMENT_S = 16.0
 POINTS_PER_DECADE = 48.0
 DEFINITIONS = ("impedance", "thesis")
 #: what the estimate is: the thesis's motion-to-force ratio, or the force per injected environment force
-ESTIMATORS = ("-S_xF/(Ze*S_xx), motion to force", "-S_dF/(Ze*S_dd), injection at B")
+ESTIMATORS = ("-S_xF/(Z_e*S_xx), motion to force", "-S_dF/(Z_e*S_dd), injection at B")
 SCHEMA_VERSION = 1
 
 
