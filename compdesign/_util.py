@@ -3,18 +3,24 @@ provenance, and the lazily imported pyplot. Nothing here knows about haptics."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import math
 import os
 import platform
+import stat
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+
+from compdesign.errors import CompdesignError
 
 #: the folders whose state identifies the code that made a result
 _CODE_PATHS = ("compdesign", "problems", "pyproject.toml")
@@ -55,8 +61,13 @@ def content_hash(obj: Any) -> str:
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> Path:
-    """Write a file atomically: a temporary file in the same folder, then rename."""
+    """Write a file atomically: a temporary file in the same folder, then rename.
+
+    A symbolic link is written through: its target is replaced and the link stays.
+    """
     path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     mode = "wb" if isinstance(data, bytes) else "w"
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -71,6 +82,233 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+#: largest input file read (problem, ranges, result): anything bigger is not one of ours
+MAX_INPUT_BYTES = 16 * 2**20
+
+
+def shown(path: str | Path, limit: int = 120) -> str:
+    """``path`` for a one-line message: at most ``limit`` characters (the middle elided)."""
+    text = str(path)
+    return text if len(text) <= limit else f"{text[:limit // 2 - 1]}…{text[-(limit // 2):]}"
+
+
+def warn(message: str) -> None:
+    """One ``compdesign: warning: …`` line on stderr, for a valid request that will be slow."""
+    print(f"compdesign: warning: {message}", file=sys.stderr)
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def read_text(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES) -> str:
+    """The UTF-8 text of a regular file, or a one-line :class:`CompdesignError` naming ``what``.
+
+    Refuses before opening anything that is not a regular file (a folder, a FIFO or a
+    device would block or mislead), files over ``max_bytes`` and text that is not UTF-8.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise CompdesignError(f"{shown(what)}: file not found") from None
+    except OSError as exc:
+        raise CompdesignError(f"{shown(what)}: cannot read: {_reason(exc)}") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise CompdesignError(f"{shown(what)}: is a folder, not a file")
+    if not stat.S_ISREG(info.st_mode):
+        raise CompdesignError(f"{shown(what)}: not a regular file (a pipe or device?)")
+    if info.st_size > max_bytes:
+        raise CompdesignError(f"{shown(what)}: {info.st_size} bytes, larger than any input compdesign reads "
+                              f"({max_bytes // 2**20} MiB)")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise CompdesignError(f"{shown(what)}: cannot read: {_reason(exc)}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        enc = "UTF-16" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else "binary or another encoding"
+        raise CompdesignError(f"{shown(what)}: not UTF-8 text ({enc}; byte {exc.start})") from None
+
+
+def check_output(path: str | Path, flag: str, kind: str = "file") -> Path:
+    """Check, before any work, that ``path`` can be written; creates nothing.
+
+    ``kind`` ``file``: ``path`` must not be a folder; ``dir``: ``path`` must be a folder
+    or not exist yet. The nearest existing ancestor must be a folder in which a file can be
+    created (probed with a temporary file, so read-only mounts and /proc are caught).
+    """
+    path = Path(path)
+    try:
+        if kind == "dir":
+            if path.exists() and not path.is_dir():
+                raise CompdesignError(f"{flag} {shown(path)}: exists and is not a folder")
+        elif path.is_dir():
+            raise CompdesignError(f"{flag} {shown(path)}: is a folder, expected a file name")
+        elif path.exists() and not path.is_file():
+            raise CompdesignError(f"{flag} {shown(path)}: exists and is not a regular file")
+        probe = path if kind == "dir" else path.parent
+        while not probe.exists():
+            probe = probe.parent
+        if not probe.is_dir():
+            raise CompdesignError(f"{flag} {shown(path)}: {shown(probe)} is not a folder")
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=".compdesign-probe-", dir=probe)
+        except OSError as exc:
+            raise CompdesignError(f"{flag} {shown(path)}: cannot create files in {shown(probe)}: "
+                                  f"{_reason(exc)}") from None
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise CompdesignError(f"{flag} {shown(path)}: cannot write there: {_reason(exc)}") from None
+    return path
+
+
+def write_all_atomic(contents: dict) -> list[Path]:
+    """Write several files all or nothing: every temporary first, then the renames.
+
+    If a rename fails, the files already renamed are put back as they were (removed, or
+    the previous version restored), so either every file is new or none is.
+    """
+    staged: list[tuple[Path, str]] = []
+    placed: list[tuple[Path, Path | None]] = []
+    try:
+        for path, data in contents.items():
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            staged.append((path, tmp))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data if isinstance(data, bytes) else data.encode("utf-8"))
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+        for path, tmp in staged:
+            backup = None
+            if path.is_file():  # kept until every file is in place, to restore it on failure
+                backup = path.with_name(f".{path.name}.{os.getpid()}.old")
+                backup.unlink(missing_ok=True)
+                os.link(path, backup)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                if backup is not None:
+                    backup.unlink(missing_ok=True)
+                raise
+            placed.append((path, backup))
+    except BaseException:
+        for _, tmp in staged:
+            Path(tmp).unlink(missing_ok=True)
+        for path, backup in reversed(placed):
+            if backup is None:
+                path.unlink(missing_ok=True)
+            else:
+                os.replace(backup, path)
+        raise
+    for _, backup in placed:
+        if backup is not None:
+            backup.unlink(missing_ok=True)
+    return [p for p, _ in staged]
+
+
+@contextmanager
+def exclusive_lock(target: str | Path, flag: str) -> Iterator[Path]:
+    """Hold an exclusive lock on ``target`` for the block: ``<target>.lock`` with ``fcntl.flock``.
+
+    A second process asking for the same lock is refused at once (exit 2) with the pid
+    that holds it. The lock file is removed on release, safely: a process that opened it
+    before the removal finds it unlinked and retries on the new one.
+    """
+    import fcntl
+
+    target = Path(target)
+    lock = target.with_name(target.name + ".lock")
+    existing = lock.parent
+    while not existing.exists():
+        existing = existing.parent
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                raise CompdesignError(f"{flag} {shown(target)}: another compdesign run is writing it"
+                                      f"{f' (pid {holder})' if holder else ''}; wait for it or use another "
+                                      f"--out") from None
+            raise
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # removed by the holder we waited behind: take the new file
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield lock
+    finally:
+        try:
+            os.unlink(lock)
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+        folder = lock.parent  # remove the folders made for the lock if nothing else went in
+        while folder != existing and folder != folder.parent:
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+            folder = folder.parent
+
+
+def memory_available_bytes() -> int | None:
+    """Memory this process can still use [bytes]: MemAvailable, capped by a cgroup limit; ``None`` if unknown."""
+    avail = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, AttributeError):
+            avail = None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        used = Path("/sys/fs/cgroup/memory.current").read_text().strip()
+        if limit != "max":
+            room = int(limit) - int(used)
+            avail = room if avail is None else min(avail, room)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+#: a request may use at most this fraction of the available memory
+MEMORY_FRACTION = 0.5
+
+
+def check_memory(nbytes: float, what: str) -> None:
+    """Refuse (exit 2) ``what`` if it needs more than half the available memory [bytes]."""
+    avail = memory_available_bytes()
+    if avail is not None and nbytes > MEMORY_FRACTION * avail:
+        raise CompdesignError(f"{shown(what)}: needs about {_size(nbytes)} of memory, {_size(avail)} available")
+
+
+def _size(nbytes: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if nbytes < 1024 or unit == "PiB":
+            return f"{nbytes:.3g} {unit}"
+        nbytes /= 1024
+    return f"{nbytes:.3g} EiB"
 
 
 def provenance() -> dict:

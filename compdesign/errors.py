@@ -21,3 +21,15 @@ class InfeasibleError(CompdesignError):
     """A design, export or verification whose constraints cannot be met (exit code 3)."""
 
     exit_code = 3
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised by the CLI's signal handler: exit code 128 + the signal number.
+
+    A :class:`KeyboardInterrupt`, so every clean-up that handles Ctrl-C handles SIGTERM too.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+        self.exit_code = 128 + signum

@@ -148,7 +148,7 @@ def test_cli_infeasible_exits_3_and_writes_unverified(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (("--backend", "magic"), "invalid choice"),
     (("--max-gain-db", "loud"), "--max-gain-db expects a number"),
-    (("--sections", "0"), "--sections 0: need at least one"),
+    (("--sections", "0"), "--sections 0: must be in [1, 7]"),
     (("--loop", "pade"), "invalid choice"),
 ])
 def test_cli_design_bad_flags(tmp_path, args, message):

@@ -17,7 +17,7 @@ from compdesign.analysis.loops import HapticLoop
 from compdesign.export import coefficients as co
 from compdesign.export.formats import export_result, realise
 from compdesign.model.compensator import discrete_response, discretize
-from compdesign.optimize.result import finalize
+from compdesign.optimize.result import finalize, result_hash
 from compdesign.optimize.spec import DesignSpec
 from compdesign.optimize.stored import read_design
 
@@ -33,6 +33,8 @@ def copy_result(results, arch, tmp_path, edit=None):
     data = json.loads(results[arch].read_text())
     if edit:
         edit(data)
+        if "result_hash" in data:  # re-hashed, as a careful forger would: the checks behind the hash are tested
+            data["result_hash"] = result_hash(data)
     path = tmp_path / f"phi-{arch}.json"
     path.write_text(json.dumps(data))
     return path
@@ -297,14 +299,31 @@ def test_header_compiles_and_runs_like_sosfilt(results, tmp_path, arch, stages):
 
 
 # --------------------------------------------------------------------------- refusals and bad input
-def test_destabilising_gain_is_refused_and_nothing_written(results, tmp_path):
+def test_destabilising_gain_is_an_edit_and_exits_2(results, tmp_path):
+    """×100 on the gain of a result, even re-hashed: the compensator no longer gives the claimed figures."""
     def destabilise(data):
         data["compensator"]["gain"] *= 100  # GM ≈ 34 dB, so ×100 (40 dB) is past it
 
     path = copy_result(results, "closed", tmp_path, destabilise)
     out = run("export", str(path), "--format", "json,csv,c")
+    assert out.returncode == 2, out.stderr
+    assert "the result claims" in out.stderr and "(edited result?)" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["phi-closed.json"]
+
+
+def test_unverified_result_is_refused_and_nothing_written(phi, tmp_path):
+    """A true result whose design fails verification (the reference compensator ×100: unstable) exits 3."""
+    ref = phi.reference("closed")
+    comp = Compensator(ref.gain * 100, ref.zeros, ref.poles)
+    spec = DesignSpec.from_problem(phi, "closed")
+    result = finalize(phi, "phi", spec, "auto", spec.theta(comp), {}, {})
+    assert not result.verified
+    path = tmp_path / "phi-closed.json"
+    path.write_text(to_json(result.to_dict()))
+    out = run("export", str(path), "--format", "json,csv,c")
     assert out.returncode == 3, out.stderr
-    assert "refused, no coefficient file written" in out.stderr and "unstable" in out.stderr
+    assert "refused, no coefficient file written" in out.stderr and "|GM| 2.67" in out.stderr
     assert "float64" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["phi-closed.json"]
 
@@ -322,7 +341,8 @@ def test_float32_biquad_that_loses_the_band_is_refused(tmp_path):
     assert result.verified and result.band_hz > 7.0
     path = tmp_path / "z-open.json"
     path.write_text(to_json(result.to_dict()))
-    with pytest.raises(InfeasibleError, match=r"float32 realisation \(tustin, biquad stages\) loses the band: 0\.0000 Hz"):
+    with pytest.raises(InfeasibleError, match=r"float32 realisation \(tustin, biquad stages\) fails on the exact "
+                                              r"discrete loop: no band"):
         export_result(path, ["json", "c"], stages="biquad")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["z-open.json"]
     (written,) = export_result(path, ["json"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from typing import TYPE_CHECKING
 
 from compdesign.errors import CompdesignError
@@ -20,10 +21,62 @@ RAW = argparse.RawDescriptionHelpFormatter
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors."""
+    """argparse with one-line errors; a value such as ``-14,94`` or ``-1e3`` is a value, not a flag."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse takes "-14,94" for an unknown option ("expected one argument"): numbers, lists of numbers
+        self._negative_number_matcher = re.compile(r"^-\.?\d[\d.,eE+-]*$")
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+#: seeds are the 32-bit integers numpy's generators take
+MAX_SEED = 2**32 - 1
+
+
+def seed(text: str) -> int:
+    """argparse type of ``--seed``: an integer in [0, 2**32 − 1]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed expects an integer, got {text!r}") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"--seed {value}: must be in [0, {MAX_SEED}]")
+    return value
+
+
+def count(flag: str, low: int = 1, high: int | None = None):
+    """argparse type: an integer count of at least ``low`` (and at most ``high``) for ``flag``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects an integer, got {text!r}") from None
+        if value < low or high is not None and value > high:
+            bound = f"at least {low}" if high is None else f"in [{low}, {high}]"
+            raise argparse.ArgumentTypeError(f"{flag} {value}: must be {bound}")
+        return value
+
+    return parse
+
+
+def check_flag(flag: str, dotted: str, value):
+    """``value`` of ``flag``, validated like the problem file's ``dotted`` (e.g. ``design.min_gm_db``).
+
+    ``None`` (flag not given) passes through. The message names the flag and the documented range.
+    """
+    from compdesign.model.problem import value_range
+
+    if value is None:
+        return None
+    limits = value_range(dotted)
+    reason = limits(value) if limits is not None else None
+    if reason:
+        raise CompdesignError(f"{flag} {value}: {reason} (like {dotted} in a problem file)")
+    return value
 
 
 def float_list(flag: str):
@@ -85,13 +138,26 @@ def add_transparency_arg(p: argparse.ArgumentParser, what: str = "reported as ba
 
 
 def load_from_args(args: argparse.Namespace) -> Problem:
-    from compdesign.model.problem import load_problem
+    """The problem of ``--axis``/``--problem`` with ``--set``; warns if every evaluation will be slow."""
+    from compdesign._util import warn
+    from compdesign.model.problem import SLOW_DELAY_SAMPLES, load_problem
 
-    return load_problem(args.problem or args.axis or "phi", args.overrides)
+    problem = load_problem(args.problem or args.axis or "phi", args.overrides)
+    samples = problem.actuator.delay_s / problem.T
+    if samples > SLOW_DELAY_SAMPLES:
+        warn(f"actuator.delay_s = {problem.actuator.delay_s:g} s is {samples:.0f} sampling periods: the exact "
+             f"discrete loop grows by one state per period, each evaluation takes seconds")
+    return problem
 
 
 def axis_name(args: argparse.Namespace, problem: Problem) -> str:
-    return args.axis or problem.name
+    """The axis name of the outputs: ``--axis NAME``, or the file stem of ``--axis PATH`` / ``--problem PATH``."""
+    from pathlib import Path
+
+    axis = args.axis
+    if axis and (axis.endswith(".toml") or "/" in axis):
+        return Path(axis).stem
+    return axis or problem.name
 
 
 def compensator_from_args(args: argparse.Namespace, problem: Problem) -> tuple[Compensator | None, str]:

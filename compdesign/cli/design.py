@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args, max_gain_db
+from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, check_flag, count, \
+    load_from_args, max_gain_db, seed
 from compdesign.errors import CompdesignError
 
 
@@ -24,11 +25,17 @@ def add_parser(sub) -> None:
     p.add_argument("--backend", choices=("auto", "casadi", "scipy", "cvxpy"), default="auto",
                    help="auto (default): screening + multistart IPOPT + discrete polish; casadi: IPOPT only; "
                         "scipy: differential evolution; cvxpy: convex numerator design")
-    p.add_argument("--seed", type=int, default=0, help="random seed of every random choice (default 0)")
-    p.add_argument("--sections", type=int, help="number of lead/lag sections n (default: [design].sections)")
-    p.add_argument("--min-gm", type=float, metavar="DB", help="minimum |GM| [dB] at every phase crossover")
-    p.add_argument("--min-pm", type=float, metavar="DEG", help="minimum PM [deg] at every gain crossover")
-    p.add_argument("--max-gain-db", type=max_gain_db, metavar="DB|none", help="peak |C(jω)| [dB], or none")
+    from compdesign.model.problem import MAX_SECTIONS
+
+    p.add_argument("--seed", type=seed, default=0, help="random seed of every random choice, 0 to 2**32-1 (default 0)")
+    p.add_argument("--sections", type=count("--sections", 1, MAX_SECTIONS),
+                   help=f"number of lead/lag sections n, 1 to {MAX_SECTIONS} (default: [design].sections)")
+    p.add_argument("--min-gm", type=float, metavar="DB",
+                   help="minimum |GM| [dB] at every phase crossover, 0 to 60 (default: [design].min_gm_db)")
+    p.add_argument("--min-pm", type=float, metavar="DEG",
+                   help="minimum PM [deg] at every gain crossover, 0 to below 180 (default: [design].min_pm_deg)")
+    p.add_argument("--max-gain-db", type=max_gain_db, metavar="DB|none",
+                   help="peak |C(jω)| [dB], -100 to 200, or none (default: [design].max_gain_db)")
     add_transparency_arg(p, "maximised (the objective)")
     p.add_argument("--loop", choices=("zoh", "discrete", "continuous"), default=None,
                    help="design loop: zoh = continuous × exact ZOH, the exact discrete loop, or the continuous loop "
@@ -38,12 +45,12 @@ def add_parser(sub) -> None:
     p.add_argument("--robust", metavar="RANGE",
                    help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
                         "or FILE:NAME): the band every scenario keeps, margins on all of them")
-    p.add_argument("--scenarios", type=int, default=64,
+    p.add_argument("--scenarios", type=count("--scenarios", 2), default=64,
                    help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
     p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
                    help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
                         "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)")
-    p.add_argument("--verify-samples", type=int, default=1000,
+    p.add_argument("--verify-samples", type=count("--verify-samples", 1000), default=1000,
                    help="fresh, independent humans that verify a --robust design (default 1000)")
     p.add_argument("--out", default="results", metavar="DIR",
                    help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing); with --set the "
@@ -58,20 +65,39 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from compdesign._util import to_json, write_atomic
+    from pathlib import Path
+
+    from compdesign._util import check_output, to_json, write_atomic
     from compdesign.errors import InfeasibleError
     from compdesign.optimize import design
+    from compdesign.optimize.result import seal
     from compdesign.report.text import format_design
     from compdesign.studies.zwidth import report_summary
 
     if args.export and args.out == "-":
         raise CompdesignError("--export needs --out DIR: the coefficient files go next to the result JSON")
+    check_flag("--min-gm", "design.min_gm_db", args.min_gm)
+    check_flag("--min-pm", "design.min_pm_deg", args.min_pm)
+    if args.max_gain_db != "none":
+        check_flag("--max-gain-db", "design.max_gain_db", args.max_gain_db)
     problem = load_from_args(args)
     overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
                  "seed": args.seed, "transparency": args.transparency}
     if args.max_gain_db is not None:  # "none" lifts the limit
         overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
     axis = axis_name(args, problem)
+    stem = f"{axis}-{args.arch}" + (f"-robust-{robust_name(args.robust)}" if args.robust else "")
+    if args.transparency != "thesis":  # never overwrites the thesis-objective result
+        stem += f"-{args.transparency}"
+    if args.overrides:  # a modified problem never overwrites the result of the unmodified one
+        stem += f"-{problem.hash[:8]}"
+    out = Path(args.out)
+    if args.out != "-":  # every output is checked before the design starts
+        check_output(out, "--out", "dir")
+        from compdesign.export.formats import FORMATS
+
+        for suffix in (".json", ".png", *(FORMATS[f] for f in args.export)):
+            check_output(out / f"{stem}{suffix}", "--out", "file")
     robust = None
     if args.robust:
         from compdesign.optimize.robust import scenario_request
@@ -81,16 +107,9 @@ def run(args: argparse.Namespace) -> int:
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()
     data["zwidth"] = report_summary(problem, args.arch, result.compensator)
+    data = seal(data)  # the result's own hash covers the Z-width summary too
     paths = []
     if args.out != "-":
-        from pathlib import Path
-
-        out = Path(args.out)
-        stem = f"{axis}-{args.arch}" + (f"-robust-{data['robust']['range']}" if args.robust else "")
-        if args.transparency != "thesis":  # never overwrites the thesis-objective result
-            stem += f"-{args.transparency}"
-        if args.overrides:  # a modified problem never overwrites the result of the unmodified one
-            stem += f"-{problem.hash[:8]}"
         paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
         if args.plot:
             from compdesign.report.plots import plot_design
@@ -100,10 +119,11 @@ def run(args: argparse.Namespace) -> int:
     if not result.verified or result.status != "optimal":
         failed = [k for k, v in data["verification"]["checks"].items() if not v]
         v = data["verification"]
+        written = " (written with verified: false)" if paths else ""
         raise InfeasibleError(
             f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
             f"infeasible design: band {v['band_hz']:.3f} Hz, GM {v['gm_db']} dB, PM {v['pm_deg']}°, "
-            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'} (written with verified: false)")
+            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'}{written}")
     if args.export:
         from compdesign.export.formats import export_result
 
@@ -111,3 +131,8 @@ def run(args: argparse.Namespace) -> int:
             if not args.json:
                 print(f"  wrote {path}")
     return 0
+
+
+def robust_name(spec: str) -> str:
+    """The range name of ``--robust NAME`` or ``--robust FILE:NAME`` (as the result records it)."""
+    return spec.rpartition(":")[2]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, load_from_args
+from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, count, load_from_args, seed
 from compdesign.errors import CompdesignError
 
 if TYPE_CHECKING:
@@ -82,6 +82,11 @@ def run_design(args: argparse.Namespace) -> int:
                            execution=_execution(args), chunk_rows=args.chunk_size,
                            resume=args.resume, plot=args.plot, transparency=args.transparency)
     _print(args, summary)
+    if summary["fraction"]["verified"] == 0:
+        from compdesign.errors import InfeasibleError
+
+        raise InfeasibleError(f"no grid point has a verified design ({summary['rows']} infeasible; the table "
+                              f"{summary['table']} records them)")
     return 0
 
 
@@ -89,10 +94,10 @@ def _run_args(p: argparse.ArgumentParser, chunk_rows: int, default_out: str) -> 
     """Outputs, execution, resume and verbosity: the same on both sweep commands."""
     p.add_argument("--out", metavar="X.parquet",
                    help=f"the table; X.summary.json and X.png go next to it (default {default_out})")
-    p.add_argument("--chunk-size", type=int, default=chunk_rows, metavar="ROWS",
+    p.add_argument("--chunk-size", type=count("--chunk-size"), default=chunk_rows, metavar="ROWS",
                    help=f"rows per chunk: the unit of parallel work and of --resume (default {chunk_rows})")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, metavar="N",
+    where.add_argument("--workers", type=count("--workers"), metavar="N",
                        help="local worker processes (default: every core; 1 runs in this process)")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                        help="run the chunks on this Dask distributed scheduler instead")
@@ -140,8 +145,10 @@ def add_parser(sub) -> None:
     source.add_argument("--ranges", metavar="NAME|FILE:NAME", help="a named range of parameters to sample")
     source.add_argument("--grid", action="append", metavar="KEY=LOW:HIGH:N",
                         help="a grid axis instead of --ranges (repeatable; the first varies slowest)")
-    p.add_argument("--samples", type=int, help=f"rows drawn from --ranges (default {DEFAULT_SAMPLES})")
-    p.add_argument("--seed", type=int, help="seed of the sampler (default 0)")
+    p.add_argument("--samples", type=count("--samples"),
+                   help=f"rows drawn from --ranges (default {DEFAULT_SAMPLES}; refused if the table cannot fit in "
+                        f"memory)")
+    p.add_argument("--seed", type=seed, help="seed of the sampler, 0 to 2**32-1 (default 0)")
     p.add_argument("--sampler", choices=SAMPLERS, help="sobol: scrambled Sobol (default); lhs: Latin hypercube")
     add_transparency_arg(p, "band_hz (both are tabulated)")
     _run_args(p, EVALUATE_CHUNK_ROWS, "results/sweep-AXIS-ARCH.parquet")
@@ -161,7 +168,7 @@ def add_parser(sub) -> None:
     p.add_argument("--grid", action="append", required=True, metavar="KEY=LOW:HIGH:N[:log|lin]",
                    help="a grid axis over any problem value (repeatable; the first varies slowest)")
     p.add_argument("--backend", default="auto", help="design backend (default auto; see compdesign design)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every design (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of every design, 0 to 2**32-1 (default 0)")
     add_transparency_arg(p, "maximised at every grid point (both are tabulated)")
     _run_args(p, DESIGN_CHUNK_ROWS, "results/sweep-design-AXIS-ARCH.parquet")
     p.set_defaults(func=run_design)

@@ -158,6 +158,7 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     from compdesign.optimize import stored
     from compdesign.optimize.result import result_hash, verify
 
+    stored.check_claims(design)
     problem, spec, T = design.problem, design.spec, design.problem.T
     zeros, poles, k = co.discrete_zpk(design.compensator, T, method)
     sos = co.to_sos(zeros, poles, k) if stages == "biquad" else co.first_order_sos(zeros, poles, k)
@@ -217,6 +218,8 @@ def _failures(figures: dict, spec) -> str:
     from compdesign._util import fmt
 
     checks, out = figures["checks"], []
+    if not checks.get("band", True):
+        out.append("no band (the transparency is outside the corridor at f_min)")
     if not checks["stable"]:
         out.append(f"closed loop unstable (spectral radius {figures['spectral_radius']:.6f})")
     if not checks["gm"]:
@@ -365,8 +368,8 @@ def export_result(result, formats, out_dir=None, prefix: str = DEFAULT_PREFIX, m
 
 
 def realise_and_write(result, formats, out_dir, prefix, method, stages) -> tuple[CoefficientExport, list[Path]]:
-    """:func:`export_result`, also returning the verified realisation."""
-    from compdesign._util import write_atomic
+    """:func:`export_result`, also returning the verified realisation. Every file is written, or none."""
+    from compdesign._util import check_output, write_all_atomic
     from compdesign.optimize.stored import load_result, read_design
 
     formats = check_formats(formats)
@@ -379,6 +382,9 @@ def realise_and_write(result, formats, out_dir, prefix, method, stages) -> tuple
         path = Path(result)
         design = read_design(load_result(path), str(path), path.stem)
         out_dir = path.parent if out_dir is None else out_dir
+    targets = {f: Path(out_dir) / f"{design.name}{FORMATS[f]}" for f in formats}
+    check_output(out_dir, "--out", "dir")  # before the verification: nothing is computed for nowhere
+    for target in targets.values():
+        check_output(target, "--out", "file")
     export = realise(design, method, stages)
-    contents = {Path(out_dir) / f"{design.name}{FORMATS[f]}": render(f, export, prefix) for f in formats}
-    return export, [write_atomic(p, text) for p, text in contents.items()]
+    return export, write_all_atomic({target: render(f, export, prefix) for f, target in targets.items()})

@@ -16,6 +16,11 @@ import numpy as np
 from compdesign.errors import ProblemError
 
 
+#: the gains [-] and root magnitudes [rad/s] a compensator may have: 160 dB either way, and roots from
+#: far below any band to far above any sampling rate (outside them the loop's figures lose their digits)
+GAIN_RANGE = (1e-8, 1e8)
+ROOT_RANGE_RAD_S = (1e-6, 1e7)
+
 @dataclass(frozen=True)
 class Compensator:
     """One lead/lag compensator.
@@ -48,18 +53,19 @@ class Compensator:
             poles_t = tuple(float(v) for v in poles)
         except (TypeError, ValueError):
             raise ProblemError(f"{where}: gain, zeros and poles must be numbers") from None
-        if not (np.isfinite(gain_f) and gain_f > 0):
-            raise ProblemError(f"{where}.gain: must be a positive finite number, got {gain!r}")
+        if not (np.isfinite(gain_f) and GAIN_RANGE[0] <= gain_f <= GAIN_RANGE[1]):
+            raise ProblemError(f"{where}.gain: must be a positive finite number in [{GAIN_RANGE[0]:g}, "
+                               f"{GAIN_RANGE[1]:g}], got {gain!r}")
         if len(zeros_t) != len(poles_t):
             raise ProblemError(
                 f"{where}: zeros and poles must come in equal counts, got {len(zeros_t)} zeros "
                 f"and {len(poles_t)} poles"
             )
         for key, values in (("zeros", zeros_t), ("poles", poles_t)):
-            if not all(np.isfinite(v) and v > 0 for v in values):
+            if not all(np.isfinite(v) and ROOT_RANGE_RAD_S[0] <= v <= ROOT_RANGE_RAD_S[1] for v in values):
                 raise ProblemError(
-                    f"{where}.{key}: every value must be positive [rad/s] (roots at s = -value), "
-                    f"got {list(values)}"
+                    f"{where}.{key}: every value must be positive [rad/s] (roots at s = -value), in "
+                    f"[{ROOT_RANGE_RAD_S[0]:g}, {ROOT_RANGE_RAD_S[1]:g}], got {list(values)}"
                 )
         return cls(gain_f, zeros_t, poles_t)
 

@@ -21,14 +21,62 @@ from typing import Any, Callable
 
 import numpy as np
 
-from compdesign._util import content_hash
-from compdesign.errors import ProblemError
+from compdesign._util import content_hash, read_text, shown
+from compdesign.errors import CompdesignError, ProblemError
 from compdesign.model.compensator import Compensator
 
 ARCHITECTURES = ("open", "closed")
 
 
 # --------------------------------------------------------------------------- schema
+@dataclass(frozen=True)
+class Range:
+    """The values a number may take: ``low``..``high``, each end closed unless marked open.
+
+    Calls as a field check: ``Range(...)(value)`` is ``None`` if ``value`` is allowed,
+    else the reason. ``integer`` allows only integers; ``none`` also allows the word
+    ``"none"`` (a disabled element or constraint).
+    """
+
+    low: float
+    high: float
+    unit: str = ""
+    low_open: bool = False
+    high_open: bool = False
+    integer: bool = False
+    none: bool = False
+
+    def describe(self) -> str:
+        """``a positive number in (0, 1e+07] N/m`` and the like."""
+        a, b = "(" if self.low_open else "[", ")" if self.high_open else "]"
+        if self.integer:
+            kind = "an integer"
+        elif self.low > 0 or self.low == 0 and self.low_open:
+            kind = "a positive number"
+        else:
+            kind = "a non-negative number" if self.low == 0 else "a number"
+        unit = f" {self.unit}" if self.unit and self.unit != "-" else ""
+        return f"must be {kind} in {a}{self.low:g}, {self.high:g}{b}{unit}" + (' or "none"' if self.none else "")
+
+    def contains(self, values: np.ndarray) -> np.ndarray:
+        """Elementwise: finite and inside the range."""
+        v = np.asarray(values, float)
+        with np.errstate(invalid="ignore"):
+            above = v > self.low if self.low_open else v >= self.low
+            below = v < self.high if self.high_open else v <= self.high
+        return np.isfinite(v) & above & below
+
+    def __call__(self, value: Any) -> str | None:
+        if self.none and value == "none":
+            return None
+        ok = isinstance(value, int) if self.integer else _is_number(value)
+        try:
+            ok = ok and not isinstance(value, bool) and bool(self.contains(np.array([float(value)]))[0])
+        except OverflowError:  # an integer beyond any float
+            ok = False
+        return None if ok else self.describe()
+
+
 @dataclass(frozen=True)
 class Field:
     """One key of a problem table: its check, default (``None`` = required) and unit."""
@@ -39,80 +87,77 @@ class Field:
     doc: str = ""
 
 
-def _positive(v):
-    return None if _is_number(v) and v > 0 and math.isfinite(v) else "must be a positive finite number"
-
-
-def _non_negative(v):
-    return None if _is_number(v) and v >= 0 and math.isfinite(v) else "must be a non-negative finite number"
-
-
-def _finite(v):
-    return None if _is_number(v) and math.isfinite(v) else "must be a finite number"
-
-
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _positive_int(v):
-    return None if isinstance(v, int) and not isinstance(v, bool) and v >= 0 else "must be a non-negative integer"
+def _bounds(limits: Range) -> Callable[[Any], str | None]:
+    """Check of a ``[low, high]`` box whose ends lie in ``limits``."""
+
+    def check(v):
+        ok = isinstance(v, list) and len(v) == 2 and all(limits(x) is None for x in v) and v[0] < v[1]
+        return None if ok else f"must be [low, high] with low < high, each {limits.describe().removeprefix('must be ')}"
+
+    return check
 
 
-def _positive_or_none(v):
-    return None if v == "none" else _positive(v)
+#: most lead/lag sections a design may have (the screening's Halton sequence has 15 dimensions: 1 + 2n)
+MAX_SECTIONS = 7
+#: the longest transport delay, in samples, the exact discrete loop takes (its state grows by one per sample,
+#: and its eigenvalues cost the cube: 1000 samples take seconds per evaluation)
+MAX_DELAY_SAMPLES = 1000
+#: delays longer than this many samples make every evaluation slow: the CLI warns
+SLOW_DELAY_SAMPLES = 200
 
-
-def _bounds(v):
-    ok = (
-        isinstance(v, list)
-        and len(v) == 2
-        and all(_is_number(x) and x > 0 and math.isfinite(x) for x in v)
-        and v[0] < v[1]
-    )
-    return None if ok else "must be [low, high] with 0 < low < high"
-
+# The ranges are physical plausibility with wide margins (masses 0.1 g to 1 t, stiffnesses up to
+# 10 MN/m), chosen so that every state-space matrix stays far from overflow and singularity.
+_MASS = Range(1e-4, 1e3, "kg")
+_DAMPING = Range(1e-4, 1e5, "N·s/m")
+_STIFFNESS = Range(1e-4, 1e7, "N/m")
 
 SCHEMA: dict[str, dict[str, Field]] = {
-    "human": {  # Figure 2-2 and Table 2-1
-        "Ma": Field(_positive, unit="kg", doc="arm inertia"),
-        "ba": Field(_positive, unit="N·s/m", doc="arm damping"),
-        "ka": Field(_positive, unit="N/m", doc="arm stiffness"),
-        "bf": Field(_positive, unit="N·s/m", doc="finger (grasp) damping"),
-        "kf": Field(_positive, unit="N/m", doc="finger (grasp) stiffness"),
+    "human": {  # Figure 2-2 and Table 2-1 of the thesis
+        "Ma": Field(_MASS, unit="kg", doc="arm inertia"),
+        "ba": Field(_DAMPING, unit="N·s/m", doc="arm damping"),
+        "ka": Field(_STIFFNESS, unit="N/m", doc="arm stiffness"),
+        "bf": Field(_DAMPING, unit="N·s/m", doc="finger (grasp) damping"),
+        "kf": Field(_STIFFNESS, unit="N/m", doc="finger (grasp) stiffness"),
     },
     "manipulator": {
-        "Mm": Field(_positive, unit="kg", doc="manipulator inertia"),
-        "bm": Field(_positive, unit="N·s/m", doc="manipulator damping"),
+        "Mm": Field(_MASS, unit="kg", doc="manipulator inertia"),
+        "bm": Field(_DAMPING, unit="N·s/m", doc="manipulator damping"),
     },
     "environment": {
-        "Ze": Field(_positive, unit="N/m", doc="virtual environment stiffness"),
-        "Be": Field(_finite, 0.0, "N·s/m", "virtual environment damping: Ze + Be·s, backward difference when sampled"),
+        "Ze": Field(_STIFFNESS, unit="N/m", doc="virtual environment stiffness"),
+        "Be": Field(Range(-1e5, 1e5, "N·s/m"), 0.0, "N·s/m",
+                    "virtual environment damping: Ze + Be·s, backward difference when sampled"),
     },
     "force_control": {  # eq. 2-15
-        "Kp": Field(_non_negative, unit="N/N", doc="proportional gain of the PI force loop"),
-        "Ki": Field(_non_negative, unit="N/(N·s)", doc="integral gain of the PI force loop"),
+        "Kp": Field(Range(0, 1e4, "N/N"), unit="N/N", doc="proportional gain of the PI force loop"),
+        "Ki": Field(Range(0, 1e6, "N/(N·s)"), unit="N/(N·s)", doc="integral gain of the PI force loop"),
     },
     "sampling": {
-        "T": Field(_positive, unit="s", doc="sampling period of the digital loop"),
+        "T": Field(Range(1e-6, 1.0, "s"), unit="s", doc="sampling period of the digital loop"),
     },
-    "analysis": {
-        "f_min_hz": Field(_positive, 0.01, "Hz", "lower edge of the transparency band"),
-        "band_db": Field(_positive, 3.0, "dB", "half-width of the transparency corridor"),
+    "analysis": {  # f_min_hz must also lie below the Nyquist frequency 1/(2T)
+        "f_min_hz": Field(Range(1e-5, 1e5, "Hz"), 0.01, "Hz", "lower edge of the transparency band"),
+        "band_db": Field(Range(0.01, 20.0, "dB"), 3.0, "dB", "half-width of the transparency corridor"),
     },
     "actuator": {  # optional model elements: all default to an ideal actuator
-        "bandwidth_hz": Field(_positive_or_none, "none", "Hz", "first-order actuator/amplifier bandwidth"),
-        "delay_s": Field(_non_negative, 0.0, "s", "transport delay of the force command (whole or fractional T)"),
-        "force_gain": Field(_positive, 1.0, "-", "static gain from commanded to applied force"),
+        "bandwidth_hz": Field(Range(1e-3, 1e7, "Hz", none=True), "none", "Hz",
+                              "first-order actuator/amplifier bandwidth"),
+        # at most MAX_DELAY_SAMPLES sampling periods, too
+        "delay_s": Field(Range(0, 1.0, "s"), 0.0, "s", "transport delay of the force command (whole or fractional T)"),
+        "force_gain": Field(Range(1e-3, 1e3, "-"), 1.0, "-", "static gain from commanded to applied force"),
     },
     "design": {
-        "sections": Field(_positive_int, 2, "", "number of lead/lag sections n"),
-        "min_gm_db": Field(_non_negative, 10.0, "dB", "minimum gain margin"),
-        "min_pm_deg": Field(_non_negative, 45.0, "deg", "minimum phase margin"),
-        "max_gain_db": Field(lambda v: None if v == "none" or _is_number(v) and math.isfinite(v) else
-                             'must be a number [dB] or "none"', 20.0, "dB", "peak compensator gain"),
-        "gain_bounds": Field(_bounds, [0.01, 100.0], "-", "box bounds on K"),
-        "root_bounds_rad_s": Field(_bounds, [0.1, 2000.0], "rad/s", "box bounds on every z_i and p_i"),
+        "sections": Field(Range(1, MAX_SECTIONS, integer=True), 2, "", "number of lead/lag sections n"),
+        "min_gm_db": Field(Range(0, 60.0, "dB"), 10.0, "dB", "minimum gain margin"),
+        "min_pm_deg": Field(Range(0, 180.0, "deg", high_open=True), 45.0, "deg", "minimum phase margin"),
+        "max_gain_db": Field(Range(-100.0, 200.0, "dB", none=True), 20.0, "dB", "peak compensator gain"),
+        "gain_bounds": Field(_bounds(Range(1e-8, 1e8)), [0.01, 100.0], "-", "box bounds on K"),
+        "root_bounds_rad_s": Field(_bounds(Range(1e-6, 1e7, "rad/s")), [0.1, 2000.0], "rad/s",
+                                   "box bounds on every z_i and p_i"),
     },
 }
 #: problem values that may differ across a batch of plants, and their field
@@ -125,6 +170,12 @@ SWEEPABLE = {
 }
 
 
+def value_range(dotted: str) -> Range | None:
+    """The documented :class:`Range` of the number ``TABLE.KEY`` (``None`` for a box or an unknown key)."""
+    table, _, key = dotted.partition(".")
+    spec = SCHEMA.get(table, {}).get(key)
+    return spec.check if spec is not None and isinstance(spec.check, Range) else None
+
 
 def check_swept(dotted: str, values: np.ndarray) -> str:
     """Check an array (N,) of values for the sweepable key ``dotted`` like the file's
@@ -132,13 +183,12 @@ def check_swept(dotted: str, values: np.ndarray) -> str:
     field = SWEEPABLE.get(dotted)
     if field is None:
         raise ProblemError(f"{dotted}: cannot be varied across a batch (known: {', '.join(SWEEPABLE)})")
-    table, _, key = dotted.partition(".")
-    check = SCHEMA[table][key].check
-    # positive, non-negative or any finite value, as the field's check says
-    ok = np.isfinite(values) & ((values > 0) if check(0.0) else (values >= 0) if check(-1.0) else True)
+    limits = value_range(dotted)
+    assert limits is not None  # every sweepable key is a number
+    ok = limits.contains(values)
     if not ok.all():
-        bad = float(values[~ok][0])
-        raise ProblemError(f"{dotted}: {check(bad)}, got {bad!r}")
+        bad = float(np.asarray(values, float)[~ok][0])
+        raise ProblemError(f"{dotted}: {limits.describe()}, got {bad!r}")
     return field
 
 
@@ -286,15 +336,20 @@ def resolve(name_or_path: str | Path) -> Path:
     text = str(name_or_path)
     path = Path(text)
     if path.suffix == ".toml" or path.parent != Path("."):
-        if not path.is_file():
-            raise ProblemError(f"{text}: problem file not found")
+        try:
+            if path.is_dir():
+                raise ProblemError(f"{shown(text)}: is a folder, not a problem file")
+            if not path.exists():
+                raise ProblemError(f"{shown(text)}: problem file not found")
+        except OSError as exc:
+            raise ProblemError(f"{shown(text)}: cannot read: {exc.strerror or exc}") from None
         return path
     for d in problems_dirs():
         candidate = d / f"{text}.toml"
         if candidate.is_file():
             return candidate
     known = ", ".join(available_axes()) or "none"
-    raise ProblemError(f"--axis {text}: unknown axis (known: {known})")
+    raise ProblemError(f"--axis {shown(text)}: unknown axis (known: {known})")
 
 
 def load_problem(name_or_path: str | Path, overrides: list[str] | None = None) -> Problem:
@@ -309,11 +364,11 @@ def load_problem(name_or_path: str | Path, overrides: list[str] | None = None) -
     """
     path = resolve(name_or_path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(read_text(path, shown(path)))
     except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(f"{path}: malformed TOML: {exc}") from None
-    except OSError as exc:
-        raise ProblemError(f"{path}: cannot read: {exc.strerror}") from None
+        raise ProblemError(f"{shown(path)}: malformed TOML: {exc}") from None
+    except CompdesignError as exc:
+        raise ProblemError(str(exc)) from None
     problem = from_dict(data, str(path), path.stem)
     return problem.with_overrides(overrides) if overrides else problem
 
@@ -368,6 +423,7 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
             out[key] = float(value) if _is_number(value) and not isinstance(spec.default, int) else value
         data[table] = out
 
+    _check_together(data, source)
     references = []
     ref_raw = raw.get("reference", {})
     if not isinstance(ref_raw, dict):
@@ -421,6 +477,18 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         calibration=calibration,
         data=data,
     )
+
+
+def _check_together(data: dict, source: str) -> None:
+    """The checks that involve two values: the band starts below Nyquist; the delay fits the discrete loop."""
+    T = data["sampling"]["T"]
+    if data["analysis"]["f_min_hz"] >= 0.5 / T:
+        raise ProblemError(f"{source}: analysis.f_min_hz: must lie below the Nyquist frequency 1/(2T) = "
+                           f"{0.5 / T:g} Hz, got {data['analysis']['f_min_hz']!r}")
+    delay = data["actuator"]["delay_s"]
+    if delay > MAX_DELAY_SAMPLES * T:
+        raise ProblemError(f"{source}: actuator.delay_s: at most {MAX_DELAY_SAMPLES} sampling periods "
+                           f"({MAX_DELAY_SAMPLES * T:g} s at T = {T:g} s), got {delay!r}")
 
 
 def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":

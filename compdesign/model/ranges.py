@@ -104,8 +104,9 @@ def check_parameter(where: str, key: str, low, high, distribution: str, source: 
     table, _, name = key.partition(".")
     field = SCHEMA.get(table, {}).get(name)
     if field is not None:
+        integer = getattr(field.check, "integer", False)
         for value in (low, high):
-            reason = field.check(float(value))
+            reason = field.check(int(value) if integer and float(value).is_integer() else float(value))
             if reason:
                 raise CompdesignError(f"{where}: {key} {reason}, got {value!r}")
     return ParameterRange(key, float(low), float(high), distribution, source)
@@ -133,25 +134,23 @@ def default_ranges_path() -> Path:
     raise CompdesignError(f"{RANGES_FILE}: not found in {', '.join(str(d) for d in problems_dirs())}")
 
 
-def load_ranges(spec: str, allowed) -> NamedRange:
+def load_ranges(spec: str, allowed, flag: str = "--ranges") -> NamedRange:
     """Load ``NAME`` (from ``problems/human-ranges.toml``) or ``FILE:NAME``.
 
     Every parameter is validated (:func:`check_parameter`); an error names the
-    file, the range and the key.
+    flag (``flag``, e.g. ``--robust``), the file, the range and the key.
     """
+    from compdesign._util import read_text, shown
+
     path_text, sep, name = spec.rpartition(":")
     path = Path(path_text) if sep else default_ranges_path()
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CompdesignError(f"--ranges {spec}: {path}: file not found") from None
-    except OSError as exc:
-        raise CompdesignError(f"--ranges {spec}: {path}: cannot read: {exc.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CompdesignError(f"{path}: malformed TOML: {exc}") from None
+        data = tomllib.loads(read_text(path, f"{flag} {shown(spec)}: {shown(path)}"))
+    except tomllib.TOMLDecodeError as exc:
+        raise CompdesignError(f"{shown(path)}: malformed TOML: {exc}") from None
     if name not in data:
         known = ", ".join(k for k, v in data.items() if isinstance(v, dict)) or "none"
-        raise CompdesignError(f"--ranges {spec}: {path}: no range {name!r} (known: {known})")
+        raise CompdesignError(f"{flag} {shown(spec)}: {shown(path)}: no range {name!r} (known: {known})")
     table = data[name]
     if not isinstance(table, dict):
         raise CompdesignError(f"{path}: {name}: must be a table of parameters")
@@ -216,7 +215,16 @@ def parse_grid(text: str, allowed) -> tuple[ParameterRange, int]:
         distribution = SPACINGS[parts[3]]
     else:
         distribution = "log-uniform" if low > 0 else "uniform"
-    return check_parameter(where, key, low, high, distribution, "--grid", allowed), points
+    rng = check_parameter(where, key, low, high, distribution, "--grid", allowed)
+    from compdesign.model.problem import value_range
+
+    limits = value_range(key)
+    if limits is not None and limits.integer:
+        values = rng.grid(points)
+        if not all(float(v).is_integer() for v in values):
+            raise CompdesignError(f"{where}: {key} takes integers, the grid gives "
+                                  f"{', '.join(f'{v:g}' for v in values)}: use e.g. {key}=1:3:3:lin")
+    return rng, points
 
 
 # --------------------------------------------------------------------------- sample tables

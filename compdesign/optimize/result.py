@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from compdesign._util import content_hash, provenance
+from compdesign._util import clean_json, content_hash, provenance
 from compdesign.analysis.evaluation import (
     VERIFY_POINTS_PER_DECADE,
     VERIFY_SUBDIVISIONS,
@@ -104,6 +104,8 @@ class DesignResult:
             "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
             "provenance": provenance(),
         })
+        out = clean_json(out)  # the hash is of the JSON as written and read back
+        out["result_hash"] = result_hash(out)
         return out
 
 
@@ -117,7 +119,13 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
                    transparency=spec.transparency)(*comp.arrays(), both=True)
     peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
     gm, pm = float(ev.gm_db[0]), float(ev.pm_deg[0])
+    dc_db = float(ev.dc_db[0])
     checks = {
+        # a band of 0 Hz, the transparency outside the corridor already at the band's lower edge f_min,
+        # renders nothing, however good the margins. (The transparency at exactly 0 Hz is reported as dc_db
+        # but not judged: an axis with a static force-gain factor, the X axis, sits above the corridor there
+        # and inside it from f_min on.)
+        "band": bool(ev.band_hz[0] > 0),
         "stable": bool(ev.stable[0]),
         "gm": bool(abs(gm) >= spec.min_gm_db - VERIFY_TOL),
         "pm": bool(pm >= spec.min_pm_deg - VERIFY_TOL),
@@ -125,8 +133,8 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     }
     return {
         "loop": "discrete", "sample_period_s": problem.T, "grid_points": ev.grid_points,
-        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "transparency": spec.transparency,
-        "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
+        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "dc_db": dc_db,
+        "transparency": spec.transparency, "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
         "gm_db": gm if np.isfinite(gm) else None, "pm_deg": pm if np.isfinite(pm) else None,
         "peak_gain_db": peak_db, "stable": bool(ev.stable[0]), "spectral_radius": float(ev.abscissa[0]),
         "checks": checks, "passed": all(checks.values()),
@@ -204,5 +212,9 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
 
 
 def result_hash(data: dict) -> str:
-    """sha256 of a result JSON without its provenance and timings (which change run to run)."""
-    return content_hash({k: v for k, v in data.items() if k not in ("provenance", "timings_s")})
+    """sha256 of a result JSON without its provenance and timings (which change run to run) and the hash itself.
+
+    It covers the compensator, the constraints, the spec, the problem echo and every claimed
+    figure; ``result_hash`` in the result holds it, and readers check it.
+    """
+    return content_hash({k: v for k, v in data.items() if k not in ("provenance", "timings_s", "result_hash")})

@@ -161,7 +161,7 @@ def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: i
         raise CompdesignError(f"--scenarios {scenarios}: need at least 2 (the nominal and one more)")
     if verify_samples < 1000:
         raise CompdesignError(f"--verify-samples {verify_samples}: at least 1000 humans verify a robust design")
-    rng = load_ranges(range_spec, SWEEPABLE)
+    rng = load_ranges(range_spec, SWEEPABLE, "--robust")
     draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
     nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
     table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}

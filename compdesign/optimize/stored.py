@@ -51,15 +51,13 @@ def load_result(path: str | Path, label: str | None = None) -> dict:
 
     ``label`` names the file in messages (default: the path), e.g. ``--design d.json``.
     """
+    from compdesign._util import read_text, shown
+
     path = Path(path)
-    label = label or str(path)
+    label = label or shown(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CompdesignError(f"{label}: file not found") from None
-    except OSError as exc:
-        raise CompdesignError(f"{label}: cannot read: {exc.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        data = json.loads(read_text(path, label))
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise CompdesignError(f"{label}: not a JSON result file ({exc})") from None
     return data
 
@@ -106,7 +104,64 @@ def read_design(data, source: str, name: str | None = None) -> StoredDesign:
         if key not in comp:
             raise CompdesignError(f"{source}: compensator.{key}: missing")
     compensator = Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"], f"{source}: compensator")
+    if compensator.sections != spec.sections:
+        raise CompdesignError(f"{source}: compensator: {compensator.sections} sections, spec.sections = "
+                              f"{spec.sections} (edited result?)")
+    _check_integrity(data, problem, spec, source)
     return StoredDesign(name or f"{data['axis']}-{data['arch']}", source, data, problem, spec, compensator)
+
+
+def _check_integrity(data: dict, problem, spec, source: str) -> None:
+    """The result's own hash, if it has one, and the constraints against the hashed problem echo.
+
+    ``result_hash`` covers everything but provenance and timings, so an edited compensator,
+    constraint or figure is refused. A result written before results carried their hash
+    (still loadable) must at least have the constraints of its problem echo, whose hash
+    is checked: its ``[design]`` table is what the design ran under.
+    """
+    from compdesign.optimize import DESIGN_TABLE_KEYS
+    from compdesign.optimize.result import result_hash
+
+    if "result_hash" in data and data["result_hash"] != result_hash(data):
+        raise CompdesignError(f"{source}: result_hash: does not match the result's content (edited after the "
+                              f"design?)")
+    for key in DESIGN_TABLE_KEYS:
+        echo, given = getattr(problem.design, key), getattr(spec, key)
+        if echo != given:
+            raise CompdesignError(f"{source}: spec.{key} = {given!r} disagrees with the problem echo's design.{key} "
+                                  f"= {echo!r} (edited result?)")
+
+
+#: how closely a result's claimed figures must match the figures re-verified from its compensator
+CLAIM_REL, CLAIM_ABS = 1e-6, 1e-6
+
+
+def check_claims(design: StoredDesign) -> dict:
+    """Re-verify the compensator on the exact discrete loop; its band and margins must be the result's claims.
+
+    Returns the fresh :func:`~compdesign.optimize.result.verify` figures. A result whose
+    compensator does not give the figures it claims was edited: :class:`CompdesignError` (exit 2).
+    """
+    import math
+
+    from compdesign.optimize.result import verify
+
+    figures = verify(design.problem, design.spec, design.compensator)
+    claims = _table(design.data.get("verification"), "verification", design.source)
+    for key, unit in (("band_hz", "Hz"), ("gm_db", "dB"), ("pm_deg", "deg"), ("peak_gain_db", "dB"),
+                      ("stable", "")):
+        if key not in claims:
+            raise CompdesignError(f"{design.source}: verification.{key}: missing")
+        claimed, fresh = claims[key], figures[key]
+        if key == "stable" or claimed is None or fresh is None:
+            same = claimed == fresh
+        else:
+            same = (isinstance(claimed, (int, float)) and not isinstance(claimed, bool)
+                    and math.isclose(claimed, fresh, rel_tol=CLAIM_REL, abs_tol=CLAIM_ABS))
+        if not same:
+            raise CompdesignError(f"{design.source}: verification.{key}: the result claims {claimed!r} {unit}, its "
+                                  f"compensator gives {fresh!r} {unit} (edited result?)")
+    return figures
 
 
 def _table(value, key: str, source: str) -> dict:

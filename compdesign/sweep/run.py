@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from compdesign._util import content_hash
+from compdesign._util import content_hash, exclusive_lock
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -156,8 +156,15 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
 
 
 def assignments(values: dict, row: int) -> list[str]:
-    """``TABLE.KEY=VALUE`` overrides of one row (shortest round-trip repr: the exact float)."""
-    return [f"{key}={float(v[row])!r}" for key, v in values.items()]
+    """``TABLE.KEY=VALUE`` overrides of one row: the exact float (shortest round-trip repr), or the
+    integer for an integer key (``design.sections``)."""
+    from compdesign.model.problem import value_range
+
+    out = []
+    for key, v in values.items():
+        x, limits = float(v[row]), value_range(key)
+        out.append(f"{key}={int(x)}" if limits is not None and limits.integer and x.is_integer() else f"{key}={x!r}")
+    return out
 
 
 def design_chunk(task: DesignTask) -> dict:
@@ -201,12 +208,17 @@ class SweepPaths:
 
     @classmethod
     def of(cls, out: str | Path) -> "SweepPaths":
+        """The files of ``--out X.parquet``, each checked writable before any work (nothing is created)."""
+        from compdesign._util import check_output, shown
+
         path = Path(out)
         if path.suffix != ".parquet":
-            raise CompdesignError(f"--out {out}: must name a .parquet file")
-        if path.is_dir():
-            raise CompdesignError(f"--out {out}: is a folder")
-        return cls(path)
+            raise CompdesignError(f"--out {shown(out)}: must name a .parquet file")
+        paths = cls(path)
+        for target in (paths.table, paths.summary, paths.figure):
+            check_output(target, "--out", "file")
+        check_output(paths.chunks, "--out", "dir")
+        return paths
 
     @property
     def summary(self) -> Path:
@@ -258,8 +270,6 @@ def _execute(definition: dict, space: SampleSpace, make_task, fn, paths: SweepPa
     """
     from compdesign._util import provenance, write_atomic
 
-    if chunk_rows < 1:
-        raise CompdesignError(f"--chunk-size {chunk_rows}: need at least one row per chunk")
     definition = {**definition, "chunk_rows": chunk_rows}
     digest = content_hash(definition)
     starts = list(range(0, space.rows, chunk_rows))
@@ -273,10 +283,59 @@ def _execute(definition: dict, space: SampleSpace, make_task, fn, paths: SweepPa
         rows[i] = stop - start
     reused = run_chunks(fn, tasks, store, execution, rows, label)
     origin = provenance()
-    arrow = store.table({**definition, "hash": digest, "provenance": origin})
+    arrow = store.table({**definition, "hash": digest, "provenance": origin}, rows)
     write_atomic(paths.table, parquet_bytes(arrow))
     columns = {name: arrow.column(name).to_numpy() for name in arrow.column_names}
     return SweepRun(definition, digest, space, columns, paths, store, execution, reused, origin, started)
+
+
+#: bytes a sample table holds per row and column, counting its copies (sample table, chunk files, the
+#: assembled Arrow table and its NumPy columns) [B]
+BYTES_PER_CELL = 8 * 4
+#: columns a sweep writes besides the swept values (evaluate: 14; design: up to 10 + 2·MAX_SECTIONS)
+RESULT_COLUMNS = 24
+#: seconds one row costs one worker, about: sweep evaluate (10,000 rows in 3-5 s on 2 cores) and one design
+SECONDS_PER_ROW = {"evaluate": 1e-3, "design": 3.0}
+#: sweeps expected to take longer than this get a warning [s]
+SLOW_SWEEP_S = 600.0
+
+
+def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, execution: Execution) -> None:
+    """Before any work: refuse a sweep that cannot fit in memory (exit 2), warn about one that will be slow.
+
+    The table needs ``rows × (swept + RESULT_COLUMNS) × BYTES_PER_CELL``; each worker's
+    chunk of the exact discrete loop needs about 8 copies of its (n × n) state matrices, n
+    growing by one per sample of transport delay.
+    """
+    import os
+
+    from compdesign._util import check_memory, warn
+
+    if chunk_rows < 1:
+        raise CompdesignError(f"--chunk-size {chunk_rows}: need at least one row per chunk")
+    rows = space.rows
+    delay_s = max([problem.actuator.delay_s] + [p.high for p in space.parameters if p.key == "actuator.delay_s"])
+    states = 12 + int(delay_s / problem.T) + 2
+    workers = 1 if execution.scheduler else min(execution.workers or os.cpu_count() or 1, max(1, rows // chunk_rows))
+    table_bytes = float(rows) * (len(space.keys) + RESULT_COLUMNS) * BYTES_PER_CELL
+    chunk_bytes = float(min(chunk_rows, rows)) * states**2 * 8 * 8 * workers
+    what = "--samples" if space.method != "grid" else "--grid"
+    check_memory(table_bytes + chunk_bytes, f"{what}: {rows} rows of {chunk_rows} per chunk")
+    seconds = rows * SECONDS_PER_ROW[kind] * (1 + states / 100) ** 2 / (workers if not execution.scheduler else 1)
+    if seconds > SLOW_SWEEP_S:
+        warn(f"{rows} rows will take about {seconds / 60:.0f} min here ({'Dask: depends on its workers; ' if execution.scheduler else ''}"
+             f"finished chunks are kept: --resume continues after an interruption)")
+
+
+def check_extremes(problem, space: SampleSpace) -> None:
+    """Each swept value at its low and high end, validated with the rest of the problem (cross-field
+    rules such as the delay limit in sampling periods), before any work."""
+    for p in space.parameters:
+        for end in (p.low, p.high):
+            try:
+                problem.with_overrides(assignments({p.key: [end]}, 0))
+            except CompdesignError as exc:
+                raise CompdesignError(f"{p.key} from {p.low:g} to {p.high:g}: {exc}") from None
 
 
 def percentiles(values) -> dict:
@@ -409,8 +468,6 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
     def make_task(start, values):
         return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values, transparency)
 
-    run = _execute(definition, space, make_task, evaluate_chunk, paths, execution, resume, chunk_rows,
-                   f"sweep {axis}/{arch}", started)
     what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
     title = f"{axis} · {arch} · {what} · {space.rows} samples ({space.name}, {space.method})"
 
@@ -419,9 +476,14 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
 
         return plot_evaluate_sweep(run.columns, space.parameters, definition["constraints"], paths.figure, title)
 
-    summary = {"compensator_source": label or ("none" if compensator is None else "given"),
-               **evaluate_summary(run.columns, space)}
-    return _finish(run, summary, draw if plot else None)
+    check_extremes(problem, space)
+    check_size("evaluate", problem, space, chunk_rows, execution)
+    with exclusive_lock(paths.table, "--out"):
+        run = _execute(definition, space, make_task, evaluate_chunk, paths, execution, resume, chunk_rows,
+                       f"sweep {axis}/{arch}", started)
+        summary = {"compensator_source": label or ("none" if compensator is None else "given"),
+                   **evaluate_summary(run.columns, space)}
+        return _finish(run, summary, draw if plot else None)
 
 
 def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axis: str | None = None,
@@ -442,6 +504,7 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
     axis = axis or problem.name
     if backend not in BACKENDS:
         raise CompdesignError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
+    check_size("design", problem, space, chunk_rows, execution)
     table = space.table()
     for row in range(space.rows):
         problem.with_overrides(assignments(table, row))
@@ -453,8 +516,6 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
     def make_task(start, values):
         return DesignTask(data, arch, axis, backend, seed, start, values, transparency)
 
-    run = _execute(definition, space, make_task, design_chunk, paths, execution, resume, chunk_rows,
-                   f"design {axis}/{arch}", started)
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
 
     def draw(run: SweepRun) -> Path:
@@ -462,4 +523,7 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
 
         return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
 
-    return _finish(run, design_summary(run.columns, space), draw if plot else None)
+    with exclusive_lock(paths.table, "--out"):
+        run = _execute(definition, space, make_task, design_chunk, paths, execution, resume, chunk_rows,
+                       f"design {axis}/{arch}", started)
+        return _finish(run, design_summary(run.columns, space), draw if plot else None)

@@ -28,10 +28,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import sys
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from compdesign._util import write_atomic
 from compdesign.errors import CompdesignError
@@ -66,8 +68,8 @@ class Execution:
     def __post_init__(self):
         if self.workers is not None and self.workers < 1:
             raise CompdesignError(f"--workers {self.workers}: need at least one worker")
-        if self.scheduler is not None and "://" not in self.scheduler:
-            raise CompdesignError(f"--scheduler {self.scheduler}: expected an address such as tcp://127.0.0.1:8786")
+        if self.scheduler is not None:
+            parse_address(self.scheduler)
 
     def describe(self) -> str:
         if self.scheduler:
@@ -138,15 +140,34 @@ class ChunkStore:
                                                            CHUNK_KEY: str(index).encode()})
         write_atomic(self.path(index), parquet_bytes(table))
 
-    def table(self, metadata: dict):
-        """Every chunk, in order, as one ``pyarrow.Table`` with ``metadata`` (JSON-ready) attached."""
+    def table(self, metadata: dict, rows: dict | None = None):
+        """Every chunk, in order, as one ``pyarrow.Table`` with ``metadata`` (JSON-ready) attached.
+
+        Each chunk must carry this sweep's definition hash and its own index (and, with
+        ``rows``: index → row count, that many rows), so a table never mixes the rows of two
+        sweeps; a foreign or damaged chunk is an error naming the file.
+        """
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         from compdesign._util import to_json
 
-        table = pa.concat_tables([pq.read_table(self.path(i)) for i in range(self.chunks)])
-        return table.replace_schema_metadata({b"compdesign": to_json(metadata).encode()})
+        parts = []
+        for i in range(self.chunks):
+            path = self.path(i)
+            try:
+                part = pq.read_table(path)
+            except (OSError, ValueError) as exc:
+                raise CompdesignError(f"{path}: unreadable chunk ({exc}): rerun with --resume to recompute it") from None
+            meta = part.schema.metadata or {}
+            if meta.get(HASH_KEY) != self.digest.encode() or meta.get(CHUNK_KEY) != str(i).encode():
+                raise CompdesignError(f"{path}: not chunk {i} of this sweep (definition {self.digest[:12]}): "
+                                      f"another run wrote into {self.folder}; delete it and rerun")
+            if rows is not None and part.num_rows != rows[i]:
+                raise CompdesignError(f"{path}: {part.num_rows} rows, chunk {i} of this sweep has {rows[i]}: "
+                                      f"delete {self.folder} and rerun")
+            parts.append(part.replace_schema_metadata(None))
+        return pa.concat_tables(parts).replace_schema_metadata({b"compdesign": to_json(metadata).encode()})
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -208,19 +229,81 @@ def _results(fn, pending: dict, execution: Execution, digest: str):
 
 
 def _pool(fn, pending: dict, workers: int):
-    """The local process pool: every chunk submitted at once, results as they complete."""
+    """The local process pool: every chunk submitted at once, results as they complete.
+
+    Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
+    handles it), inherited from the parent, which blocks SIGINT while it spawns them. If
+    the parent stops early, for an interrupt (SIGINT, or SIGTERM turned into
+    :class:`~compdesign.errors.Interrupted` by the CLI), an error or a closed generator,
+    the workers are terminated (and killed after :data:`TERMINATE_GRACE_S`), so no
+    process outlives it; further signals are ignored meanwhile, so a second Ctrl-C
+    cannot interrupt the clean-up.
+    """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        with _environ(WORKER_ENVIRON):  # spawn starts the workers as tasks are submitted
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
+    finished = False
+    try:
+        with _environ(WORKER_ENVIRON), _sigint_blocked():  # spawn starts the workers as tasks are submitted
             futures = {pool.submit(fn, task): index for index, task in pending.items()}
-        try:
-            for future in as_completed(futures):
-                yield futures[future], future.result()
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+        finished = True
+    finally:
+        if finished:
+            pool.shutdown()
+        else:
+            _terminate(pool)
+
+
+#: seconds the workers of an interrupted pool get to end after SIGTERM, before SIGKILL
+TERMINATE_GRACE_S = 2.0
+
+
+def _worker_init() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def _sigint_blocked():
+    """SIGINT blocked in this thread inside the block (delivered after it); children inherit the mask."""
+    import signal
+
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _terminate(pool) -> None:
+    """End a pool's workers now: SIGTERM, then SIGKILL after the grace period; signals ignored meanwhile."""
+    import signal
+    import threading
+    import time
+
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        saved = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            if proc.is_alive():
+                proc.terminate()
+        deadline = time.monotonic() + TERMINATE_GRACE_S
+        for proc in processes:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+    finally:
+        if main:
+            for sig, handler in saved.items():
+                signal.signal(sig, handler)
 
 
 @contextmanager
@@ -239,24 +322,118 @@ def _environ(values: dict):
 
 
 def _connect(address: str):
-    """A ``dask.distributed.Client`` on ``address``."""
+    """A ``dask.distributed.Client`` on ``address``, once :func:`probe` found a scheduler there."""
     try:
         from dask.distributed import Client
     except ImportError:
         raise CompdesignError("--scheduler needs dask.distributed: pip install 'compdesign[dask]'") from None
+    probe(address)
     try:
         return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:
         raise CompdesignError(f"--scheduler {address}: cannot connect ({exc})") from None
 
 
 def _dask(fn, pending: dict, client, digest: str):
-    """The same chunks on a Dask cluster; task keys name the sweep and the chunk."""
+    """The same chunks on a Dask cluster; task keys name the sweep and the chunk.
+
+    A scheduler that goes away mid-sweep (its futures cancelled, the connection closed)
+    is a one-line error; the chunks finished until then stay for ``--resume``.
+    """
+    from concurrent.futures import CancelledError
+
     from dask.distributed import as_completed
 
-    with client:
+    address = client.scheduler.address
+    try:
         futures = {client.submit(fn, task, key=f"compdesign-sweep-{digest[:16]}-{index:05d}", pure=False): index
                    for index, task in pending.items()}
         by_key = {f.key: i for f, i in futures.items()}
-        for future in as_completed(list(futures), loop=client.loop):
-            yield by_key[future.key], future.result()
+        try:
+            for future in as_completed(list(futures), loop=client.loop):
+                yield by_key[future.key], future.result()
+        except (CancelledError, OSError, TimeoutError) as exc:
+            raise CompdesignError(f"--scheduler {address}: lost the cluster mid-sweep ({type(exc).__name__}: "
+                                  f"{exc}); the finished chunks are kept: rerun with --resume") from None
+    finally:
+        try:
+            client.close(timeout=CLOSE_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - a dead scheduler cannot be closed cleanly; nothing is left to free
+            pass
+
+
+#: seconds to close the client of a finished or failed Dask sweep
+CLOSE_TIMEOUT_S = 3
+
+
+# --------------------------------------------------------------------------- what listens at --scheduler
+#: protocols a Dask client connects with (only tcp is probed)
+PROTOCOLS = ("tcp", "tls")
+#: seconds to wait for a connection, then for the scheduler's greeting
+PROBE_TIMEOUT_S = 3.0
+
+def parse_address(address: str) -> tuple[str, str, int]:
+    """(protocol, host, port) of ``tcp://HOST:PORT``; exit 2 on anything else."""
+    where = f"--scheduler {address}"
+    if "://" not in address:
+        raise CompdesignError(f"{where}: expected an address such as tcp://127.0.0.1:8786")
+    try:
+        parts = urlsplit(address)
+        port = parts.port
+    except ValueError as exc:
+        raise CompdesignError(f"{where}: not an address ({exc})") from None
+    if parts.scheme not in PROTOCOLS:
+        raise CompdesignError(f"{where}: unknown protocol {parts.scheme!r} (a Dask scheduler listens on "
+                              f"{' or '.join(p + '://' for p in PROTOCOLS)})")
+    if not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise CompdesignError(f"{where}: expected {parts.scheme}://HOST:PORT, e.g. tcp://127.0.0.1:8786")
+    return parts.scheme, parts.hostname, port
+
+
+def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Refuse (exit 2), within about ``2 * timeout_s``, an address where no Dask scheduler answers.
+
+    A Dask scheduler greets a new connection at once with its handshake (msgpack with
+    ``compression`` and ``python``); an HTTP server (the dashboard, port 8787 by default)
+    waits for a request, so a silent peer is asked ``GET /`` and its status line reported.
+    """
+    protocol, host, port = parse_address(address)
+    where = f"--scheduler {address}"
+    if protocol != "tcp":
+        return
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except ConnectionRefusedError:
+        raise CompdesignError(f"{where}: connection refused: nothing listens on {host}:{port} (start one "
+                              f"with: dask scheduler --port {port})") from None
+    except socket.timeout:
+        raise CompdesignError(f"{where}: no answer from {host}:{port} within {timeout_s:g} s (firewall or "
+                              f"wrong host?)") from None
+    except OSError as exc:
+        raise CompdesignError(f"{where}: cannot connect: {exc.strerror or exc}") from None
+    with sock:
+        sock.settimeout(timeout_s)
+        try:
+            greeting = sock.recv(512)
+        except socket.timeout:
+            greeting = None
+        except OSError as exc:
+            raise CompdesignError(f"{where}: the connection failed: {exc.strerror or exc}") from None
+        if greeting and b"compression" in greeting and b"python" in greeting:
+            return
+        if greeting is None:  # silent: an HTTP server waits for a request
+            try:
+                sock.sendall(f"GET / HTTP/1.0\r\nHost: {host}\r\n\r\n".encode())
+                reply = sock.recv(512)
+            except OSError:
+                reply = b""
+            if reply.startswith(b"HTTP/"):
+                status = reply.split(b"\r\n", 1)[0].decode("latin-1")
+                hint = " (Dask's dashboard? the scheduler itself listens on 8786 by default)"
+                raise CompdesignError(f"{where}: an HTTP server answered ({status}), not a Dask "
+                                      f"scheduler{hint}")
+            raise CompdesignError(f"{where}: something listens on {host}:{port} but sent no Dask handshake "
+                                  f"within {timeout_s:g} s")
+        first = greeting.splitlines()[0][:60].decode("latin-1") if greeting.strip() else ""
+        shown = first if first.isprintable() and first else f"{len(greeting)} bytes"
+        raise CompdesignError(f"{where}: not a Dask scheduler: it greeted with {shown!r}")
