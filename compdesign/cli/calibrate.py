@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from compdesign.cli.common import RAW
+from compdesign.cli.common import RAW, seed
 from compdesign.errors import CompdesignError
 
 
@@ -24,8 +24,8 @@ def add_parser(sub) -> None:
     group.add_argument("--axis", help="device axis: problems/AXIS.toml")
     group.add_argument("--problem", metavar="PATH", help="any problem file with a [calibration] table")
     p.add_argument("--starts", type=int, help="least-squares starts (default: [calibration].starts)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the space-filling starts (default 0)")
-    p.add_argument("--out", default="results", metavar="DIR", help="where to write the reports (default results/)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed of the space-filling starts (default 0)")
+    p.add_argument("--out", default="results", metavar="DIR", help="where to write the reports (default results/; '-' writes none)")
     p.add_argument("--write", action="store_true",
                    help="write the fitted values into the problem file (comments kept)")
     p.add_argument("--json", action="store_true", help="print the calibration JSON instead of the table")
@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from compdesign._util import to_json, write_atomic
+    from compdesign._util import check_output, to_json, write_all_atomic
     from compdesign.model.problem import load_problem, resolve
     from compdesign.studies.calibrate import calibrate, markdown, write_problem
 
@@ -43,6 +43,14 @@ def run(args: argparse.Namespace) -> int:
         raise CompdesignError(f"--starts {args.starts}: need at least one start")
     path = resolve(args.problem or args.axis)
     problem = load_problem(path)
+    out = Path(args.out)
+    reports = [out / f"calibration-{problem.name}.json", out / f"calibration-{problem.name}.md"]
+    if args.out != "-":  # every output is checked before the fit
+        check_output(out, "--out", "dir")
+        for report in reports:
+            check_output(report, "--out", "file")
+    if args.write:
+        check_output(path, "--write", "file")
 
     def progress(i: int, n: int) -> None:
         if not args.json:
@@ -51,9 +59,9 @@ def run(args: argparse.Namespace) -> int:
     result = calibrate(problem, args.starts, args.seed, progress)
     if not args.json:
         print(file=sys.stderr)
-    out = Path(args.out)
-    paths = [write_atomic(out / f"calibration-{problem.name}.json", to_json(result.to_dict()) + "\n"),
-             write_atomic(out / f"calibration-{problem.name}.md", markdown(result))]
+    paths = []
+    if args.out != "-":
+        paths = write_all_atomic({reports[0]: to_json(result.to_dict()) + "\n", reports[1]: markdown(result)})
     if args.write:
         paths.append(write_problem(path, result))
     if args.json:

@@ -9,6 +9,10 @@ from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, a
 from compdesign.errors import CompdesignError
 
 
+#: working memory of one human of a robust design's scenarios or fresh sample, about [B]
+BYTES_PER_HUMAN = 64 * 1024
+
+
 def add_parser(sub) -> None:
     from compdesign.cli.export import format_list
 
@@ -67,7 +71,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from compdesign._util import check_output, to_json, write_atomic
+    from compdesign._util import check_output, fmt, to_json, write_atomic
     from compdesign.errors import InfeasibleError
     from compdesign.optimize import design
     from compdesign.optimize.result import seal
@@ -100,8 +104,11 @@ def run(args: argparse.Namespace) -> int:
             check_output(out / f"{stem}{suffix}", "--out", "file")
     robust = None
     if args.robust:
+        from compdesign._util import check_memory
         from compdesign.optimize.robust import scenario_request
 
+        check_memory((args.scenarios + args.verify_samples) * BYTES_PER_HUMAN,
+                     f"--scenarios {args.scenarios} --verify-samples {args.verify_samples}")
         robust = scenario_request(problem, args.robust, args.scenarios, args.verify_samples, args.seed,
                                   args.robust_objective)
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
@@ -122,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         written = " (written with verified: false)" if paths else ""
         raise InfeasibleError(
             f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
-            f"infeasible design: band {v['band_hz']:.3f} Hz, GM {v['gm_db']} dB, PM {v['pm_deg']}°, "
+            f"infeasible design: band {v['band_hz']:.3f} Hz, GM {fmt(v['gm_db'])} dB, PM {fmt(v['pm_deg'])}°, "
             f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'}{written}")
     if args.export:
         from compdesign.export.formats import export_result

@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                        description="Evaluate one compensator (or none) on the continuous, Padé-ZOH and exact "
                                    "discrete loops: ±3 dB transparency band, every gain and phase crossover "
                                    "(GM/PM/delay margin), and closed-loop stability from eigenvalues. Every "
-                                   "figure is re-checked on a 40× denser grid.",
+                                   "figure is re-checked on a 40× denser grid; exit 1 if that check fails.",
                        epilog="example: compdesign evaluate --axis phi --arch closed --compensator reference",
                        formatter_class=RAW)
     add_problem_args(p)
@@ -50,4 +50,4 @@ def run(args: argparse.Namespace) -> int:
         path = plot_transparencies(problem, args.arch, comp, result, args.plot, axis)
         if not args.json:
             print(f"figure: {path}")
-    return 0
+    return 0 if result["verified"] else 1  # the refined grid changed a figure: exit 1, a check failed

@@ -47,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
     from compdesign.export.formats import realise_and_write
     from compdesign.report.text import format_export_summary
 
+    if args.out == "-":
+        from compdesign.errors import CompdesignError
+
+        raise CompdesignError("--out -: export writes coefficient files: give a folder")
     export, paths = realise_and_write(args.result, args.format, args.out, args.prefix, args.method, args.stages)
     print(format_export_summary(export, paths))
     return 0

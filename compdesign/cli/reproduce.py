@@ -27,6 +27,10 @@ def run(args: argparse.Namespace) -> int:
     from compdesign.report.text import format_reproduction
     from compdesign.studies.reproduce import reproduce
 
+    if args.plot:
+        from compdesign._util import check_output
+
+        check_output(args.plot, "--plot", "file")
     problem = load_problem("phi", args.overrides)
     rows = reproduce(problem, args.transparency)
     print(to_json({"axis": "phi", "cases": rows}) if args.json else format_reproduction(rows))

@@ -17,10 +17,14 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from compdesign._util import write_atomic
+    from compdesign._util import check_output, shown, write_atomic
+    from compdesign.errors import CompdesignError
     from compdesign.report.summary import collect, collect_zwidth, summary_markdown
 
     folder = Path(args.dir)
+    if not folder.is_dir():
+        raise CompdesignError(f"{shown(folder)}: not a folder of results")
+    check_output(folder / "README.md", "summarize", "file")
     results, sweeps = collect(folder)
     path = write_atomic(folder / "README.md", summary_markdown(results, sweeps, collect_zwidth(folder)))
     print(f"wrote {path} ({len(results)} designs)")

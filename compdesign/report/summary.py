@@ -9,21 +9,23 @@ from pathlib import Path
 from compdesign._util import fmt
 from compdesign.errors import CompdesignError
 
+#: (min_gm_db, min_pm_deg, max_gain_db) of the problems' [design] tables, as the README's text states them
+DEFAULT_CONSTRAINTS = (10.0, 45.0, 20.0)
 #: axes first in the table, in this order
 AXIS_ORDER = {"phi": 0, "x": 1, "y": 2, "z": 3}
 
 
 def collect(folder: Path) -> tuple[list[dict], list[tuple[str, dict]]]:
-    """The design results (``<axis>-<arch>*.json``) and sweep summaries of a folder."""
+    """The design results (``<axis>-<arch>*.json``, each validated) and sweep summaries of a folder."""
+    from compdesign.optimize.stored import load_result, read_design
+
     results = []
     for path in sorted(folder.glob("*-*.json")):
         if path.name.startswith(("calibration-", "sweep-")) or path.name.endswith(".coeffs.json"):
             continue
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CompdesignError(f"{path}: not a result JSON ({exc})") from None
-        if "verification" in data and "arch" in data:
+        data = load_result(path)
+        if isinstance(data, dict) and "verification" in data and "arch" in data:
+            read_design(data, str(path))  # keys, hashes, spec and constraints, or one line naming the file
             results.append(data)
     if not results:
         raise CompdesignError(f"{folder}: no design results (<axis>-<arch>.json) to summarise")
@@ -51,10 +53,17 @@ def collect_zwidth(folder: Path) -> list[tuple[str, dict]]:
 def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = (),
                      zwidths: Sequence[tuple[str, dict]] = ()) -> str:
     """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
+    default = all((r["constraints"]["min_gm_db"], r["constraints"]["min_pm_deg"], r["constraints"]["max_gain_db"])
+                  == DEFAULT_CONSTRAINTS for r in results)
+    constraints = ("with the default constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable)" if default else
+                   "with the constraints of its own result file (not all the defaults GM ≥ 10 dB, PM ≥ 45°, "
+                   "peak |C| ≤ 20 dB)")
+    verified = ("and is verified on the exact discrete loop" if all(r["verified"] for r in results) else
+                "and is checked on the exact discrete loop: \"verified\" NO means it fails its constraints there "
+                "and is no design to use")
     lines = ["# Reference designs", "",
-             "Every design below comes from `compdesign design --axis AXIS --arch ARCH` with the default "
-             "constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable) and is verified on the exact "
-             "discrete loop. \"thesis\" is the thesis's own compensator for that case evaluated on the same "
+             f"Every design below comes from `compdesign design --axis AXIS --arch ARCH` {constraints} "
+             f"{verified}. \"thesis\" is the thesis's own compensator for that case evaluated on the same "
              "model (for x, y, z the calibrated models, see `calibration-<axis>.md`). Band on the exact "
              "discrete loop, ±3 dB.", "",
              "| axis | arch | ours: band Hz | GM dB | PM ° | peak dB | verified | thesis: band Hz | GM dB | PM ° "

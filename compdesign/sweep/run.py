@@ -122,6 +122,9 @@ class DesignTask:
     start: int
     values: dict
     transparency: str = "thesis"
+    #: columns z1…zN, p1…pN for N sections (a grid over ``design.sections``: the most of any point;
+    #: NaN where a design has fewer), so that every chunk has the same columns
+    sections: int = 0
 
 
 def _rows(values: dict) -> int:
@@ -185,8 +188,9 @@ def design_chunk(task: DesignTask) -> dict:
         result = design(problem.with_overrides(assignments(task.values, row)), task.arch, backend=task.backend,
                         axis=task.axis, seed=task.seed, transparency=task.transparency)
         c, ver = result.compensator, result.verification
-        out.append({"gain": c.gain, **{f"z{i + 1}": z for i, z in enumerate(c.zeros)},
-                    **{f"p{i + 1}": p for i, p in enumerate(c.poles)},
+        pad = [float("nan")] * max(0, task.sections - c.sections)
+        out.append({"gain": c.gain, **{f"z{i + 1}": z for i, z in enumerate([*c.zeros, *pad])},
+                    **{f"p{i + 1}": p for i, p in enumerate([*c.poles, *pad])},
                     "band_hz": ver["band_hz"], **{f"band_{k}_hz": v for k, v in ver["bands_hz"].items()},
                     "gm_db": _inf(ver["gm_db"]), "pm_deg": _inf(ver["pm_deg"]),
                     "peak_gain_db": ver["peak_gain_db"], "stable": ver["stable"], "verified": result.verified,
@@ -506,15 +510,14 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
         raise CompdesignError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
     check_size("design", problem, space, chunk_rows, execution)
     table = space.table()
-    for row in range(space.rows):
-        problem.with_overrides(assignments(table, row))
+    sections = max(problem.with_overrides(assignments(table, row)).design.sections for row in range(space.rows))
     _check_definition(transparency)
     definition = {**_base_definition("design", problem, arch, axis, space), "backend": backend, "seed": seed,
                   "transparency": transparency}
     data = ProblemData.of(problem)
 
     def make_task(start, values):
-        return DesignTask(data, arch, axis, backend, seed, start, values, transparency)
+        return DesignTask(data, arch, axis, backend, seed, start, values, transparency, sections)
 
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
 

@@ -26,6 +26,7 @@ Modes (:class:`Execution`):
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import socket
@@ -328,6 +329,10 @@ def _connect(address: str):
     except ImportError:
         raise CompdesignError("--scheduler needs dask.distributed: pip install 'compdesign[dask]'") from None
     probe(address)
+    # the client logs a lost connection with tracebacks; the sweep reports it in one line instead
+    for name in ["distributed", *logging.root.manager.loggerDict]:
+        if name == "distributed" or name.startswith("distributed."):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     try:
         return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
@@ -353,8 +358,9 @@ def _dask(fn, pending: dict, client, digest: str):
             for future in as_completed(list(futures), loop=client.loop):
                 yield by_key[future.key], future.result()
         except (CancelledError, OSError, TimeoutError) as exc:
+            reason = " ".join(str(exc).split())[:200]
             raise CompdesignError(f"--scheduler {address}: lost the cluster mid-sweep ({type(exc).__name__}: "
-                                  f"{exc}); the finished chunks are kept: rerun with --resume") from None
+                                  f"{reason}); the finished chunks are kept: rerun with --resume") from None
     finally:
         try:
             client.close(timeout=CLOSE_TIMEOUT_S)
