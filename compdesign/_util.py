@@ -139,7 +139,8 @@ def check_output(path: str | Path, flag: str, kind: str = "file") -> Path:
 
     ``kind`` ``file``: ``path`` must not be a folder; ``dir``: ``path`` must be a folder
     or not exist yet. The nearest existing ancestor must be a folder in which a file can be
-    created (probed with a temporary file, so read-only mounts and /proc are caught).
+    created (probed with a temporary file, removed at once, so read-only mounts and /proc
+    are caught); an existing ``dir`` is checked with ``access`` and its mount flags instead.
     """
     path = Path(path)
     try:
@@ -150,7 +151,11 @@ def check_output(path: str | Path, flag: str, kind: str = "file") -> Path:
             raise CompdesignError(f"{flag} {shown(path)}: is a folder, expected a file name")
         elif path.exists() and not path.is_file():
             raise CompdesignError(f"{flag} {shown(path)}: exists and is not a regular file")
-        probe = path if kind == "dir" else path.parent
+        if kind == "dir" and path.is_dir():  # an existing folder is left untouched (its mtime too)
+            if not os.access(path, os.W_OK | os.X_OK) or os.statvfs(path).f_flag & os.ST_RDONLY:
+                raise CompdesignError(f"{flag} {shown(path)}: cannot create files in this folder")
+            return path
+        probe = path.parent if kind == "file" else path
         while not probe.exists():
             probe = probe.parent
         if not probe.is_dir():

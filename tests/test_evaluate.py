@@ -96,7 +96,7 @@ def test_uncompensated_dc_and_band_definition(phi):
 
 def test_band_is_capped_at_nyquist(phi):
     """A pure environment (transparency identically 1) reaches the Nyquist cap."""
-    flat = phi.with_overrides(["human.kf=1e9", "human.bf=1e7", "manipulator.Mm=1e-9", "manipulator.bm=1e-9"])
+    flat = phi.with_overrides(["human.kf=1e7", "human.bf=1e5", "manipulator.Mm=1e-4", "manipulator.bm=1e-4"])  # range ends
     ev = evaluate_batch(flat, "open", [1.0], np.zeros((1, 0)), np.zeros((1, 0)), loop="continuous")
     assert ev.capped[0]
     assert ev.band_hz[0] == pytest.approx(flat.nyquist_hz)

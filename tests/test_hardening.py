@@ -213,7 +213,7 @@ CASES = [
          ("out",)),
     Case("seed-negative", [*D, "--seed", "-1"], 2, "--seed -1: must be in [0, 4294967295]", ("out",)),
     Case("robust-nosuch", [*D, "--robust", "nosuch"], 2, "--robust nosuch:", ("out",)),
-    Case("scenarios-1", [*D, "--robust", "thesis-neighbourhood", "--scenarios", "1"], 2, "--scenarios 1: must be",
+    Case("scenarios-1", [*D, "--robust", "thesis-neighbourhood", "--scenarios", "1"], 2, "--scenarios 1: need at least 2",
          ("out",)),
     Case("verify-samples-1e9", [*D, "--robust", "thesis-neighbourhood", "--verify-samples", "1000000000"], 2,
          "of memory", ("out",)),
@@ -245,9 +245,9 @@ CASES = [
     Case("export-folder", ["export", "r.json", "--format", "json"], 2, "is a folder", setup=files(**{"r.json": None})),
     # ---- sweeps: sizes, seeds, grids, outputs, schedulers
     Case("samples-1e9", [*SE, "--samples", "1000000000"], 2, "of memory", SWEEP_FILES),
-    Case("samples-0", [*SE, "--samples", "0"], 2, "--samples 0: must be at least 1", SWEEP_FILES),
+    Case("samples-0", [*SE, "--samples", "0"], 2, "--samples 0: need at least one sample", SWEEP_FILES),
     Case("sweep-seed-negative", [*SE, "--seed", "-1"], 2, "--seed -1: must be in", SWEEP_FILES),
-    Case("chunk-size-0", [*SE, "--chunk-size", "0"], 2, "--chunk-size 0: must be at least 1", SWEEP_FILES),
+    Case("chunk-size-0", [*SE, "--chunk-size", "0"], 2, "--chunk-size 0: need at least one row per chunk", SWEEP_FILES),
     Case("ranges-fifo", [*SE[:4], "--ranges", "r.toml:x", *SE[6:]], 2, "not a regular file", SWEEP_FILES,
          fifo("r.toml")),
     Case("ranges-delay-too-long", [*SE[:4], "--ranges", "r.toml:x", "--set", "sampling.T=1e-4", *SE[6:]], 2,
@@ -441,6 +441,13 @@ def spawn(args: list[str], cwd: Path) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
+def run_sub(args: list[str], cwd: Path) -> tuple[int, str, str]:
+    """``compdesign ARGS`` as its own process (single-threaded BLAS, as the entry point sets it)."""
+    proc = spawn(args, cwd)
+    out, err = proc.communicate(timeout=300)
+    return proc.returncode, out, err
+
+
 def wait_for(predicate, timeout_s: float, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -498,7 +505,7 @@ def test_second_sweep_on_the_same_out_is_refused_at_once(workdir):
     assert meta["sampling"]["seed"] == 1 and len(rows["sample"]) == 1200
     assert sorted(p.name for p in workdir.iterdir()) == ["same.parquet", "same.summary.json"]
     # the same sweep again, now that the lock is free, gives the same rows
-    code, _, err = run_inprocess(sweep_args("again.parquet", 1, 1200, "--workers", "1", "--chunk-size", "50"))
+    code, _, err = run_sub(sweep_args("again.parquet", 1, 1200, "--workers", "1", "--chunk-size", "50"), workdir)
     assert code == 0, err
     assert table_rows(workdir / "again.parquet")[0] == rows
 
@@ -530,9 +537,9 @@ def test_signals_end_the_whole_tree_and_keep_the_chunks(workdir, how):
     assert session_processes(proc.pid) == []
     kept = list((workdir / "s.chunks").glob("chunk-*.parquet"))
     assert kept and not (workdir / "s.parquet").exists() and not (workdir / "s.parquet.lock").exists()
-    code, _, err = run_inprocess([*args, "--resume"])
+    code, _, err = run_sub([*args, "--resume"], workdir)
     assert code == 0, err
-    code, _, err = run_inprocess(sweep_args("whole.parquet", 3, 3000, "--workers", "1", "--chunk-size", "100"))
+    code, _, err = run_sub(sweep_args("whole.parquet", 3, 3000, "--workers", "1", "--chunk-size", "100"), workdir)
     assert code == 0, err
     assert table_rows(workdir / "s.parquet")[0] == table_rows(workdir / "whole.parquet")[0]
 

@@ -47,8 +47,11 @@ def seed(text: str) -> int:
     return value
 
 
-def count(flag: str, low: int = 1, high: int | None = None):
-    """argparse type: an integer count of at least ``low`` (and at most ``high``) for ``flag``."""
+def count(flag: str, low: int = 1, high: int | None = None, why: str = ""):
+    """argparse type: an integer count of at least ``low`` (and at most ``high``) for ``flag``.
+
+    ``why`` replaces the message's "must be at least LOW" (e.g. "need at least one sample").
+    """
 
     def parse(text: str) -> int:
         try:
@@ -57,7 +60,7 @@ def count(flag: str, low: int = 1, high: int | None = None):
             raise argparse.ArgumentTypeError(f"{flag} expects an integer, got {text!r}") from None
         if value < low or high is not None and value > high:
             bound = f"at least {low}" if high is None else f"in [{low}, {high}]"
-            raise argparse.ArgumentTypeError(f"{flag} {value}: must be {bound}")
+            raise argparse.ArgumentTypeError(f"{flag} {value}: {why or 'must be ' + bound}")
         return value
 
     return parse

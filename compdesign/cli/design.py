@@ -49,12 +49,12 @@ def add_parser(sub) -> None:
     p.add_argument("--robust", metavar="RANGE",
                    help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
                         "or FILE:NAME): the band every scenario keeps, margins on all of them")
-    p.add_argument("--scenarios", type=count("--scenarios", 2), default=64,
+    p.add_argument("--scenarios", type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"), default=64,
                    help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
     p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
                    help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
                         "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)")
-    p.add_argument("--verify-samples", type=count("--verify-samples", 1000), default=1000,
+    p.add_argument("--verify-samples", type=count("--verify-samples", 1000, why="at least 1000 humans verify a robust design"), default=1000,
                    help="fresh, independent humans that verify a --robust design (default 1000)")
     p.add_argument("--out", default="results", metavar="DIR",
                    help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing); with --set the "

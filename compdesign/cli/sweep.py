@@ -94,10 +94,10 @@ def _run_args(p: argparse.ArgumentParser, chunk_rows: int, default_out: str) -> 
     """Outputs, execution, resume and verbosity: the same on both sweep commands."""
     p.add_argument("--out", metavar="X.parquet",
                    help=f"the table; X.summary.json and X.png go next to it (default {default_out})")
-    p.add_argument("--chunk-size", type=count("--chunk-size"), default=chunk_rows, metavar="ROWS",
+    p.add_argument("--chunk-size", type=count("--chunk-size", why="need at least one row per chunk"), default=chunk_rows, metavar="ROWS",
                    help=f"rows per chunk: the unit of parallel work and of --resume (default {chunk_rows})")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=count("--workers"), metavar="N",
+    where.add_argument("--workers", type=count("--workers", why="need at least one worker"), metavar="N",
                        help="local worker processes (default: every core; 1 runs in this process)")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                        help="run the chunks on this Dask distributed scheduler instead")
@@ -145,7 +145,7 @@ def add_parser(sub) -> None:
     source.add_argument("--ranges", metavar="NAME|FILE:NAME", help="a named range of parameters to sample")
     source.add_argument("--grid", action="append", metavar="KEY=LOW:HIGH:N",
                         help="a grid axis instead of --ranges (repeatable; the first varies slowest)")
-    p.add_argument("--samples", type=count("--samples"),
+    p.add_argument("--samples", type=count("--samples", why="need at least one sample"),
                    help=f"rows drawn from --ranges (default {DEFAULT_SAMPLES}; refused if the table cannot fit in "
                         f"memory)")
     p.add_argument("--seed", type=seed, help="seed of the sampler, 0 to 2**32-1 (default 0)")

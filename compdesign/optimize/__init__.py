@@ -27,22 +27,6 @@ def _backend_run(name: str) -> Callable:
     return runs[name]
 
 
-#: the spec fields that the problem's [design] table holds
-DESIGN_TABLE_KEYS = ("sections", "min_gm_db", "min_pm_deg", "max_gain_db", "gain_bounds", "root_bounds_rad_s")
-
-
-def with_design_table(problem, spec: DesignSpec):
-    """``problem`` with its ``[design]`` table set to the spec's constraints and bounds (validated like the
-    file), so that a result's hashed problem echo carries the constraints it was designed and verified under."""
-    assignments = []
-    for key in DESIGN_TABLE_KEYS:
-        value = getattr(spec, key)
-        if value != getattr(problem.design, key):
-            text = "none" if value is None else repr(list(value)) if isinstance(value, tuple) else repr(value)
-            assignments.append(f"design.{key}={text}")
-    return problem.with_overrides(assignments) if assignments else problem
-
-
 def design(problem, arch: str, backend: str = "auto", axis: str | None = None, spec: DesignSpec | None = None,
            robust: dict | None = None, **overrides) -> DesignResult:
     """Design a lead/lag compensator that maximises the transparency band.
@@ -68,7 +52,6 @@ def design(problem, arch: str, backend: str = "auto", axis: str | None = None, s
         # whose margins are the discrete loop's to the guards (the continuous loop's are up to ~1 dB higher)
         overrides = {**overrides, "loop": "zoh"}
     spec = spec or DesignSpec.from_problem(problem, arch, **overrides)
-    problem = with_design_table(problem, spec)
     t0 = time.perf_counter()
     if robust is None:
         theta, solver = _backend_run(backend)(problem, spec)

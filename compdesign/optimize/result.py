@@ -189,9 +189,30 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
     }
 
 
+#: the spec fields that the problem's [design] table holds
+DESIGN_TABLE_KEYS = ("sections", "min_gm_db", "min_pm_deg", "max_gain_db", "gain_bounds", "root_bounds_rad_s")
+
+
+def with_design_table(problem, spec: DesignSpec):
+    """``problem`` with its ``[design]`` table set to the spec's constraints and bounds (validated like the
+    file), so that a result's hashed problem echo carries the constraints it was designed and verified under."""
+    assignments = []
+    for key in DESIGN_TABLE_KEYS:
+        value = getattr(spec, key)
+        if value != getattr(problem.design, key):
+            text = "none" if value is None else repr(list(value)) if isinstance(value, tuple) else repr(value)
+            assignments.append(f"design.{key}={text}")
+    return problem.with_overrides(assignments) if assignments else problem
+
+
 def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict,
              timings: dict) -> DesignResult:
-    """Build the :class:`DesignResult` of θ: exact figures, verification, active set."""
+    """Build the :class:`DesignResult` of θ: exact figures, verification, active set.
+
+    The result's problem carries the spec's constraints and bounds in its ``[design]`` table
+    (:func:`with_design_table`), whatever the caller passed.
+    """
+    problem = with_design_table(problem, spec)
     comp = spec.compensator(theta)
     theta = spec.theta(comp)
     design = design_loop_figures(problem, spec, theta)

@@ -119,8 +119,7 @@ def _check_integrity(data: dict, problem, spec, source: str) -> None:
     (still loadable) must at least have the constraints of its problem echo, whose hash
     is checked: its ``[design]`` table is what the design ran under.
     """
-    from compdesign.optimize import DESIGN_TABLE_KEYS
-    from compdesign.optimize.result import result_hash
+    from compdesign.optimize.result import DESIGN_TABLE_KEYS, result_hash
 
     if "result_hash" in data and data["result_hash"] != result_hash(data):
         raise CompdesignError(f"{source}: result_hash: does not match the result's content (edited after the "
