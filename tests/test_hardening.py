@@ -184,6 +184,8 @@ CASES = [
     Case("long-path", [*E, "--problem", f"{LONG}.toml"], 2, "cannot read: File name too long"),
     Case("folder-as-problem", [*E, "--problem", "adir.toml"], 2, "is a folder, not a problem file",
          setup=files(**{"adir.toml": None})),
+    Case("folder-as-problem-no-suffix", [*E, "--problem", "adir"], 2, "adir: is a folder, not a problem file",
+         setup=files(adir=None)),
     Case("fifo-as-problem", [*E, "--problem", "p.toml"], 2, "not a regular file", setup=fifo("p.toml")),
     Case("kf-1e300", [*E, "--set", "human.kf=1e300"], 2, "human.kf: must be a positive number in [0.0001, 1e+07] N/m"),
     Case("Ma-1e-300", [*E, "--set", "human.Ma=1e-300"], 2, "human.Ma: must be a positive number in [0.0001, 1000] kg"),
@@ -268,6 +270,7 @@ CASES = [
     Case("summarize-file", ["summarize", "f"], 2, "f: not a folder of results", setup=files(f=b"x")),
     # ---- reproduce / calibrate outputs, checked before the work
     Case("reproduce-plot-folder", ["reproduce", "--plot", "d"], 2, "--plot d: is a folder", setup=files(d=None)),
+    Case("reproduce-plot-dash", ["reproduce", "--plot", "-"], 2, "--plot -: the figure needs a file name"),
     Case("reproduce-plot-proc", ["reproduce", "--plot", "/proc/x.png"], 2, "cannot create files in /proc"),
     Case("calibrate-out-file", ["calibrate", "--axis", "y", "--out", "f"], 2, "--out f: exists and is not a folder",
          setup=files(f=b"x")),
@@ -359,6 +362,12 @@ def test_evaluate_exits_1_when_the_grid_verification_fails(workdir, monkeypatch)
     monkeypatch.setattr(evaluation.Evaluation, "to_dict", failing)
     code, out, err = run_inprocess([*E, "--compensator", "reference"])
     assert code == 1 and "FAILED" in out and err == ""
+
+
+def test_a_slow_problem_is_warned_about(workdir):
+    code, _, err = run_inprocess([*E, "--set", "actuator.delay_s=0.3"])
+    assert code == 0
+    assert_one_line(err, "warning: actuator.delay_s = 0.3 s is 300 sampling periods")
 
 
 def test_summarize_wording_of_an_unverified_design(workdir):

@@ -29,7 +29,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.plot:
         from compdesign._util import check_output
+        from compdesign.errors import CompdesignError
 
+        if args.plot == "-":
+            raise CompdesignError("--plot -: the figure needs a file name, e.g. --plot results/reproduce-phi.png")
         check_output(args.plot, "--plot", "file")
     problem = load_problem("phi", args.overrides)
     rows = reproduce(problem, args.transparency)

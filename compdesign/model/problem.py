@@ -335,7 +335,7 @@ def resolve(name_or_path: str | Path) -> Path:
     """Turn an axis name or a path into an existing problem file."""
     text = str(name_or_path)
     path = Path(text)
-    if path.suffix == ".toml" or path.parent != Path("."):
+    if path.suffix == ".toml" or path.parent != Path(".") or _is_dir(path):
         try:
             if path.is_dir():
                 raise ProblemError(f"{shown(text)}: is a folder, not a problem file")
@@ -350,6 +350,13 @@ def resolve(name_or_path: str | Path) -> Path:
             return candidate
     known = ", ".join(available_axes()) or "none"
     raise ProblemError(f"--axis {shown(text)}: unknown axis (known: {known})")
+
+
+def _is_dir(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError:
+        return False
 
 
 def load_problem(name_or_path: str | Path, overrides: list[str] | None = None) -> Problem:
