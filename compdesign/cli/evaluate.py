@@ -40,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
 
     problem = load_from_args(args)
     comp, _ = compensator_from_args(args, problem)
+    if args.plot:
+        from compdesign._util import check_output
+
+        check_output(args.plot, "--plot", "file")
     axis = axis_name(args, problem)
     result = evaluate(problem, args.arch, comp, transparency=args.transparency).to_dict(axis)
     result["zwidth"] = report_summary(problem, args.arch, comp)

@@ -54,7 +54,7 @@ class Range:
         elif self.low > 0 or self.low == 0 and self.low_open:
             kind = "a positive number"
         else:
-            kind = "a non-negative number" if self.low == 0 else "a number"
+            kind = "a non-negative number" if self.low == 0 else "a finite number"
         unit = f" {self.unit}" if self.unit and self.unit != "-" else ""
         return f"must be {kind} in {a}{self.low:g}, {self.high:g}{b}{unit}" + (' or "none"' if self.none else "")
 

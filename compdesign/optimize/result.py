@@ -104,9 +104,7 @@ class DesignResult:
             "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
             "provenance": provenance(),
         })
-        out = clean_json(out)  # the hash is of the JSON as written and read back
-        out["result_hash"] = result_hash(out)
-        return out
+        return seal(out)
 
 
 def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
@@ -230,6 +228,13 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
         active=active_constraints(problem, spec, theta, design), solver=solver, timings=timings,
         reference=reference,
     )
+
+
+def seal(data: dict) -> dict:
+    """``data`` as JSON values with its ``result_hash``: call it again after adding anything to a result."""
+    out = clean_json(data)  # the hash is of the JSON as written and read back
+    out["result_hash"] = result_hash(out)
+    return out
 
 
 def result_hash(data: dict) -> str:
