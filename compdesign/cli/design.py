@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import argparse
 
-from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, check_flag, count, \
-    load_from_args, max_gain_db, seed
+from compdesign.cli.common import (
+    RAW,
+    add_problem_args,
+    add_transparency_arg,
+    axis_name,
+    check_flag,
+    count,
+    load_from_args,
+    max_gain_db,
+    seed,
+)
 from compdesign.errors import CompdesignError
-
 
 #: working memory of one human of a robust design's scenarios or fresh sample, about [B]
 BYTES_PER_HUMAN = 64 * 1024

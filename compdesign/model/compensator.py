@@ -15,7 +15,6 @@ import numpy as np
 
 from compdesign.errors import ProblemError
 
-
 #: the gains [-] and root magnitudes [rad/s] a compensator may have: 160 dB either way, and roots from
 #: far below any band to far above any sampling rate (outside them the loop's figures lose their digits)
 GAIN_RANGE = (1e-8, 1e8)

@@ -412,7 +412,7 @@ def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
     except ConnectionRefusedError:
         raise CompdesignError(f"{where}: connection refused: nothing listens on {host}:{port} (start one "
                               f"with: dask scheduler --port {port})") from None
-    except socket.timeout:
+    except TimeoutError:
         raise CompdesignError(f"{where}: no answer from {host}:{port} within {timeout_s:g} s (firewall or "
                               f"wrong host?)") from None
     except OSError as exc:
@@ -421,7 +421,7 @@ def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
         sock.settimeout(timeout_s)
         try:
             greeting = sock.recv(512)
-        except socket.timeout:
+        except TimeoutError:
             greeting = None
         except OSError as exc:
             raise CompdesignError(f"{where}: the connection failed: {exc.strerror or exc}") from None
