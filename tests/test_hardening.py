@@ -542,8 +542,7 @@ def test_signals_end_the_whole_tree_and_keep_the_chunks(workdir, how):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 128 + sig and elapsed < 5, (proc.returncode, elapsed, err)
     assert_one_line(err, "compdesign: interrupted")
-    time.sleep(0.2)
-    assert session_processes(proc.pid) == []
+    wait_for(lambda: session_processes(proc.pid) == [], 5 - elapsed)  # the whole tree, within the 5 s
     kept = list((workdir / "s.chunks").glob("chunk-*.parquet"))
     assert kept and not (workdir / "s.parquet").exists() and not (workdir / "s.parquet.lock").exists()
     code, _, err = run_sub([*args, "--resume"], workdir)
