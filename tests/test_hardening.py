@@ -275,6 +275,15 @@ CASES = [
     Case("calibrate-out-file", ["calibrate", "--axis", "y", "--out", "f"], 2, "--out f: exists and is not a folder",
          setup=files(f=b"x")),
     Case("calibrate-seed", ["calibrate", "--axis", "y", "--seed", "-3"], 2, "--seed -3: must be in"),
+    # ---- the newer commands share the same flag and output checks
+    Case("simulate-seed", ["simulate", "--arch", "closed", "--duration", "0.1", "--seed", "-1", "--out", "s"], 2,
+         "--seed -1: must be in", ("s",)),
+    Case("simulate-out-proc", ["simulate", "--arch", "closed", "--duration", "0.1", "--quiet", "--out", "/proc/x"], 2,
+         "cannot create files in /proc"),
+    Case("zwidth-seed", ["zwidth", "--arch", "closed", "--seed", "-1", "--out", "z"], 2, "--seed -1: must be in",
+         ("z",)),
+    Case("zwidth-out-file", ["zwidth", "--arch", "closed", "--out", "f"], 2, "--out f: exists and is not a folder",
+         setup=files(f=b"x")),
 ]
 
 
@@ -300,7 +309,7 @@ def test_bad_input_is_one_line_and_writes_nothing(workdir, case):
 def test_the_table_covers_every_command():
     commands = {c.argv[0] if c.argv[0] != "sweep" else f"sweep {c.argv[1]}" for c in CASES}
     assert commands == {"evaluate", "design", "export", "sweep evaluate", "sweep design", "summarize", "reproduce",
-                        "calibrate"}
+                        "calibrate", "simulate", "zwidth"}
     assert len({c.id for c in CASES}) == len(CASES)
 
 

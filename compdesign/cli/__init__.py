@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     except MemoryError:
-        return _fatal("out of memory (try fewer samples or a smaller --chunk-size)")
+        return _fatal("out of memory: ask for less (fewer samples or humans, a shorter run, a smaller --chunk-size)")
 
 
 #: seconds after a SIGINT or SIGTERM by which the process has ended, whatever is still running

@@ -13,6 +13,7 @@ from compdesign.cli.common import (
     axis_name,
     compensator_from_args,
     load_from_args,
+    seed,
 )
 
 if TYPE_CHECKING:
@@ -37,7 +38,7 @@ def add_sensor_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run the compensator and PI stages in float64 instead of float32 (for comparison)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise stream (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of every noise stream, 0 to 2**32-1 (default 0)")
 
 
 def sensors_from_args(args: argparse.Namespace):
@@ -143,7 +144,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from compdesign._util import to_json
+    from compdesign._util import check_output, to_json
     from compdesign.measure.logs import write_logs
     from compdesign.measure.simulate import experiment_meta, parse_excitation, simulate
 
@@ -152,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     excitation = parse_excitation(args.excitation, args.amplitude, args.bandwidth, args.motion)
     sensors = sensors_from_args(args)
     axis = axis_name(args, problem)
+    out = args.out or f"logs/{axis}-{args.arch}-{excitation.kind}"
+    check_output(out, "--out", "dir")  # before the simulation
     bar = None
     if not (args.quiet or args.json):
         from tqdm import tqdm
@@ -179,7 +182,6 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     meta = experiment_meta(problem, args.arch, axis, comp, design, sim)
-    out = args.out or f"logs/{axis}-{args.arch}-{excitation.kind}"
     paths = write_logs(sim, out, meta)
     if args.json:
         print(to_json({**meta, "files": [p.name for p in paths[:-1]]}))

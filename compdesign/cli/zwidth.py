@@ -14,6 +14,7 @@ from compdesign.cli.common import (
     axis_name,
     compensator_from_args,
     load_from_args,
+    seed,
 )
 from compdesign.errors import CompdesignError
 
@@ -60,7 +61,8 @@ def add_parser(sub) -> None:
         default=DEFAULT_SAMPLES,
         help=f"humans of --human RANGE: the nominal and Sobol draws (default {DEFAULT_SAMPLES})",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the Sobol draws of --human RANGE (default 0)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help="seed of the Sobol draws of --human RANGE, 0 to 2**32-1 (default 0)")
     p.add_argument(
         "--criterion", choices=CRITERIA, default="stable", help="stable (default), margins or passive (see below)"
     )
@@ -100,10 +102,12 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from compdesign._util import provenance, to_json, write_atomic
+    from compdesign._util import check_output, provenance, to_json, write_atomic
     from compdesign.studies.zwidth import NO_HUMAN, damping_grid, zwidth
 
     problem = load_from_args(args)
+    if args.out != "-":
+        check_output(args.out, "--out", "dir")  # before the bisections
     damping = damping_grid(args.damping)
     k_range = _k_range(args.k_range)
     comp, _ = compensator_from_args(args, problem)
