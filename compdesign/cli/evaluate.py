@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                        description="Evaluate one compensator (or none) on the continuous, Padé-ZOH and exact "
                                    "discrete loops: ±3 dB transparency band, every gain and phase crossover "
                                    "(GM/PM/delay margin), and closed-loop stability from eigenvalues. Every "
-                                   "figure is re-checked on a 40× denser grid.",
+                                   "figure is re-checked on a 40× denser grid; exit 1 if that check fails.",
                        epilog="example: compdesign evaluate --axis phi --arch closed --compensator reference",
                        formatter_class=RAW)
     add_problem_args(p)
@@ -40,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
 
     problem = load_from_args(args)
     comp, _ = compensator_from_args(args, problem)
+    if args.plot:
+        from compdesign._util import check_output
+
+        check_output(args.plot, "--plot", "file")
     axis = axis_name(args, problem)
     result = evaluate(problem, args.arch, comp, transparency=args.transparency).to_dict(axis)
     result["zwidth"] = report_summary(problem, args.arch, comp)
@@ -50,4 +54,4 @@ def run(args: argparse.Namespace) -> int:
         path = plot_transparencies(problem, args.arch, comp, result, args.plot, axis)
         if not args.json:
             print(f"figure: {path}")
-    return 0
+    return 0 if result["verified"] else 1  # the refined grid changed a figure: exit 1, a check failed

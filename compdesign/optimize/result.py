@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from compdesign._util import content_hash, provenance
+from compdesign._util import clean_json, content_hash, provenance
 from compdesign.analysis.evaluation import (
     VERIFY_POINTS_PER_DECADE,
     VERIFY_SUBDIVISIONS,
@@ -104,7 +104,7 @@ class DesignResult:
             "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
             "provenance": provenance(),
         })
-        return out
+        return seal(out)
 
 
 def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
@@ -117,7 +117,13 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
                    transparency=spec.transparency)(*comp.arrays(), both=True)
     peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
     gm, pm = float(ev.gm_db[0]), float(ev.pm_deg[0])
+    dc_db = float(ev.dc_db[0])
     checks = {
+        # a band of 0 Hz, the transparency outside the corridor already at the band's lower edge f_min,
+        # renders nothing, however good the margins. (The transparency at exactly 0 Hz is reported as dc_db
+        # but not judged: an axis with a static force-gain factor, the X axis, sits above the corridor there
+        # and inside it from f_min on.)
+        "band": bool(ev.band_hz[0] > 0),
         "stable": bool(ev.stable[0]),
         "gm": bool(abs(gm) >= spec.min_gm_db - VERIFY_TOL),
         "pm": bool(pm >= spec.min_pm_deg - VERIFY_TOL),
@@ -125,8 +131,8 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     }
     return {
         "loop": "discrete", "sample_period_s": problem.T, "grid_points": ev.grid_points,
-        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "transparency": spec.transparency,
-        "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
+        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "dc_db": dc_db,
+        "transparency": spec.transparency, "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
         "gm_db": gm if np.isfinite(gm) else None, "pm_deg": pm if np.isfinite(pm) else None,
         "peak_gain_db": peak_db, "stable": bool(ev.stable[0]), "spectral_radius": float(ev.abscissa[0]),
         "checks": checks, "passed": all(checks.values()),
@@ -181,9 +187,30 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
     }
 
 
+#: the spec fields that the problem's [design] table holds
+DESIGN_TABLE_KEYS = ("sections", "min_gm_db", "min_pm_deg", "max_gain_db", "gain_bounds", "root_bounds_rad_s")
+
+
+def with_design_table(problem, spec: DesignSpec):
+    """``problem`` with its ``[design]`` table set to the spec's constraints and bounds (validated like the
+    file), so that a result's hashed problem echo carries the constraints it was designed and verified under."""
+    assignments = []
+    for key in DESIGN_TABLE_KEYS:
+        value = getattr(spec, key)
+        if value != getattr(problem.design, key):
+            text = "none" if value is None else repr(list(value)) if isinstance(value, tuple) else repr(value)
+            assignments.append(f"design.{key}={text}")
+    return problem.with_overrides(assignments) if assignments else problem
+
+
 def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict,
              timings: dict) -> DesignResult:
-    """Build the :class:`DesignResult` of θ: exact figures, verification, active set."""
+    """Build the :class:`DesignResult` of θ: exact figures, verification, active set.
+
+    The result's problem carries the spec's constraints and bounds in its ``[design]`` table
+    (:func:`with_design_table`), whatever the caller passed.
+    """
+    problem = with_design_table(problem, spec)
     comp = spec.compensator(theta)
     theta = spec.theta(comp)
     design = design_loop_figures(problem, spec, theta)
@@ -203,6 +230,17 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
     )
 
 
+def seal(data: dict) -> dict:
+    """``data`` as JSON values with its ``result_hash``: call it again after adding anything to a result."""
+    out = clean_json(data)  # the hash is of the JSON as written and read back
+    out["result_hash"] = result_hash(out)
+    return out
+
+
 def result_hash(data: dict) -> str:
-    """sha256 of a result JSON without its provenance and timings (which change run to run)."""
-    return content_hash({k: v for k, v in data.items() if k not in ("provenance", "timings_s")})
+    """sha256 of a result JSON without its provenance and timings (which change run to run) and the hash itself.
+
+    It covers the compensator, the constraints, the spec, the problem echo and every claimed
+    figure; ``result_hash`` in the result holds it, and readers check it.
+    """
+    return content_hash({k: v for k, v in data.items() if k not in ("provenance", "timings_s", "result_hash")})
