@@ -42,7 +42,7 @@ from compdesign.errors import CompdesignError
 #: the manifest file of a chunk folder
 MANIFEST = "sweep.json"
 #: Parquet schema-metadata keys of a chunk file
-HASH_KEY, CHUNK_KEY = b"compdesign.sweep.run", b"compdesign.chunk"
+HASH_KEY, CHUNK_KEY = b"compdesign.sweep", b"compdesign.chunk"
 #: seconds to wait for a Dask scheduler
 CONNECT_TIMEOUT_S = 10
 #: environment of the local pool's workers: single-threaded BLAS. The kernels work on many tiny
