@@ -1,12 +1,13 @@
-"""Per-axis problems calibrated to the thesis's experiments."""
+"""Per-axis problems calibrated to the thesis's experiments; fit uncertainty and confidence regions."""
 
 import json
 import re
-import subprocess
-import sys
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
+from helpers import run
 
 from compdesign import ProblemError, load_problem
 from compdesign.model.problem import from_dict
@@ -14,25 +15,44 @@ from compdesign.studies.calibrate import (
     GM_TOL_DB,
     PM_TOL_DEG,
     calibrate,
-    meets_requirement,
+    case_ok,
+    free_parameters,
+    measurement_consistency,
+    region_scenarios,
+    region_text,
+    replace_region,
     report_cases,
+    robust_request,
     update_problem_text,
 )
+from compdesign.studies.uncertainty import ParameterSpace, estimate, jacobian
 
 AXES = ("x", "y", "z")
 
 
+#: the cases each committed fit reproduces within PM ±10°, GM ±3 dB. On X and Z the GM drop from A to B
+#: that the thesis measured (13 and 12 dB) is far more than its C_h1 changes the loop near the phase
+#: crossovers (~4 dB, flat phase): no plant of this model meets both; the fit splits the difference.
+MEETS = {"x": "CD", "y": "ABCD", "z": "CD"}
+
+
 @pytest.mark.parametrize("axis", AXES)
 def test_stored_calibration_meets_the_required_fit(axis):
-    """The committed problem files reproduce cases A and C within PM ±10°, GM ±3 dB (discrete loop)."""
-    cases = report_cases(load_problem(axis))
-    for case in ("A", "C"):
-        d = cases[case]["difference"]
-        assert abs(d["pm_deg"]) <= PM_TOL_DEG, (axis, case, d)
-        assert abs(d["gm_db"]) <= GM_TOL_DB, (axis, case, d)
-        assert cases[case]["model"]["stable"]
-    assert set(cases) == {"A", "B", "C", "D"}  # B and D reported as validation
-    assert not cases["B"]["fitted"] and not cases["D"]["fitted"]
+    """The committed problem files reproduce their cases within PM ±10°, GM ±3 dB (exact discrete loop)."""
+    problem = load_problem(axis)
+    cases = report_cases(problem, "ABCD")
+    assert set(cases) == {"A", "B", "C", "D"}
+    for case, c in cases.items():
+        d = c["difference"]
+        assert c["model"]["stable"], (axis, case)
+        if case in MEETS[axis]:
+            assert abs(d["pm_deg"]) <= PM_TOL_DEG, (axis, case, d)
+            assert abs(d["gm_db"]) <= GM_TOL_DB, (axis, case, d)
+            assert case_ok(c)
+    if MEETS[axis] != "ABCD":  # the A/B conflict: the model's GM of A below the thesis's, of B above
+        assert cases["A"]["difference"]["gm_db"] < 0 < cases["B"]["difference"]["gm_db"]
+        gap = cases["B"]["difference"]["gm_db"] - cases["A"]["difference"]["gm_db"]
+        assert 6.0 < gap < 10.0
 
 
 @pytest.mark.parametrize("axis", AXES)
@@ -45,20 +65,109 @@ def test_axis_files_follow_table_3_1(axis):
     assert p.reference("closed").zeros == {"x": (7.7, 44.0), "y": (15.0, 30.0), "z": (9.5, 40.0)}[axis]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("axis", AXES)
-def test_calibration_from_scratch_reproduces_a_and_c(axis):
-    result = calibrate(load_problem(axis))
-    assert result.passed
-    assert meets_requirement(result.cases)
+def test_axis_files_carry_a_confidence_region(axis):
+    region = load_problem(axis).calibration.region
+    assert region is not None and region["keys"]
+    cov = np.array(region["covariance"])
+    assert cov.shape == (len(region["keys"]),) * 2
 
 
-def test_calibration_fit_runs_and_meets_the_requirement_on_y():
-    result = calibrate(load_problem("y"), starts=2)
-    assert result.passed
-    assert result.cost < 5
+def test_measurements_checked_against_each_other_without_a_model():
+    """Z: B's phase crossover at 2.8 Hz, where C_hz has ~0 phase and +4.15 dB, bounds A's GM by 12.15 dB; the
+    thesis measured 20 dB (Table 4-4). Y has no such conflict."""
+    z = {(c["at_case"], c["other_case"]): c for c in measurement_consistency(load_problem("z"))}
+    assert z[("B", "A")]["compensator_db"] == pytest.approx(4.15, abs=0.01)
+    assert z[("B", "A")]["inconsistent_by_db"] == pytest.approx(7.85, abs=0.01)
+    assert all(c["inconsistent_by_db"] is None for k, c in z.items() if k != ("B", "A"))
+    y = measurement_consistency(load_problem("y"))
+    assert len(y) == 4 and all(c["inconsistent_by_db"] is None for c in y)
+    assert measurement_consistency(load_problem("x")) == []  # the X text gives no crossover frequencies
 
 
+# --------------------------------------------------------------------------- uncertainty
+def _linear(a: np.ndarray, y: np.ndarray, low, high):
+    """A linear fit r(θ) = A θ − y in a linear-coordinate space, solved exactly; (space, unit, jac, r)."""
+    space = ParameterSpace(tuple(f"human.{k}" for k in ("Ma", "ba", "ka")[: a.shape[1]]), np.array(low, float),
+                           np.array(high, float))
+    theta = np.linalg.lstsq(a, y, rcond=None)[0]
+    lo, span = space.scale()
+    unit = (theta - lo) / span
+
+    def fun_batch(u):
+        return (lo + u * span) @ a.T - y
+
+    return space, unit, jacobian(fun_batch, unit), fun_batch(unit[None])[0]
+
+
+def test_estimate_is_the_gauss_newton_covariance_of_a_linear_fit():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(40, 3))
+    y = a @ np.array([2.0, 3.0, 4.0]) + rng.normal(size=40)
+    space, unit, jac, r = _linear(a, y, [1.0, 1.5, 2.0], [5.0, 6.0, 8.0])
+    est = estimate(space, unit, jac, r)
+    s2 = max(1.0, float(r @ r) / (40 - 3))
+    assert np.allclose(est.covariance, s2 * np.linalg.inv(a.T @ a), rtol=1e-6)
+    assert np.allclose(est.high - est.values, 1.959963984540054 * np.sqrt(np.diag(est.covariance)), rtol=1e-6)
+    assert est.bound == ("", "", "")
+
+
+def test_a_direction_the_data_cannot_see_is_undetermined_not_precise():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(200, 1))
+    a = np.hstack([x, x, rng.normal(size=(200, 1))])  # only θ0 + θ1 is seen
+    y = a @ np.array([2.0, 3.0, 4.0])
+    space, unit, jac, r = _linear(a, y, [0.5, 0.5, 2.0], [4.5, 4.5, 8.0])
+    est = estimate(space, unit, jac, r)
+    assert est.status[0] == est.status[1] == "undetermined"
+    assert np.isinf(est.std[:2]).all() and est.status[2] == "determined"
+    assert est.low[0] == 0.5 and est.high[0] == 4.5  # the interval is the bounds, not a false precision
+
+
+def test_a_value_on_its_bound_is_flagged_and_held():
+    a = np.eye(2)
+    space = ParameterSpace(("human.Ma", "human.ba"), np.array([1.0, 1.0]), np.array([3.0, 3.0]))
+    unit = np.array([0.0, 0.5])  # Ma pushed to its low bound
+    lo, span = space.scale()
+    jac = a * span
+    est = estimate(space, unit, jac, np.array([0.3, 0.0]))
+    assert est.bound == ("low", "") and est.on_bound == ["human.Ma"]
+    assert est.status[0] == "on bound" and est.covariance[0, 0] == 0.0
+
+
+# --------------------------------------------------------------------------- fitting
+def test_human_keys_take_their_bounds_from_the_literature_range():
+    y = load_problem("y")
+    space = free_parameters(y, ["manipulator.Mm", "human.Ma"], {"manipulator.Mm": (0.05, 2.0)})
+    assert space.keys == ("manipulator.Mm", "human.Ma")
+    assert tuple(space.low) == (0.05, 0.02) and tuple(space.high) == (2.0, 4.0)
+    with pytest.raises(ProblemError, match="no bounds"):
+        free_parameters(y, ["environment.Ze"], {})
+    with pytest.raises(ProblemError, match="not a free parameter"):
+        free_parameters(y, ["manipulator.Mm"], {"human.kf": (1.0, 2.0)})
+
+
+def test_calibration_reports_uncertainty_bounds_and_leave_one_out():
+    y = load_problem("y")
+    result = calibrate(y, cases="AC", keys=["manipulator.Mm", "actuator.force_gain"], starts=2,
+                       bootstrap_samples=4, screen_samples=32)
+    data = json.loads(json.dumps(result.to_dict()))
+    assert data["fitted_cases"] == ["A", "C"] and set(data["cases"]) == {"A", "B", "C", "D"}
+    assert data["cases"]["B"]["fitted"] is False
+    assert set(data["leave_one_out"]) == {"A", "C"} and data["leave_one_out"]["A"]["fitted_on"] == ["C"]
+    unc = data["uncertainty"]
+    assert set(unc["intervals"]) == {"manipulator.Mm", "actuator.force_gain"}
+    for key, (lo, hi) in unc["intervals"].items():
+        assert lo <= data["parameters"][key] <= hi
+    assert set(data["bootstrap"]["parameters"]) == set(unc["intervals"])
+
+
+def test_cases_are_checked():
+    with pytest.raises(ProblemError, match="no calibration.targets.E"):
+        calibrate(load_problem("y"), cases="E")
+
+
+# --------------------------------------------------------------------------- problem file and region
 def _raw(axis="y"):
     return load_problem(axis).to_dict()
 
@@ -68,10 +177,15 @@ def _raw(axis="y"):
     (lambda d: d["calibration"]["bounds"].update({"manipulator.mass": [0.1, 1.0]}), "not a problem value"),
     (lambda d: d["calibration"]["bounds"].update({"manipulator.bm": [3.0, 1.0]}), "0 <= low < high"),
     (lambda d: d["calibration"].pop("bounds"), "calibration.bounds: missing"),
-    (lambda d: d["calibration"]["targets"]["A"].pop("pm_deg"), "need pm_deg and gm_db"),
+    (lambda d: d["calibration"]["targets"].update({"A": {}}), "targets.A: empty"),
     (lambda d: d["calibration"]["targets"].update({"E": {"pm_deg": 1.0}}), "unknown case"),
     (lambda d: d["calibration"]["targets"]["B"].update({"phase": 3.0}), "targets.B.phase: unknown key"),
     (lambda d: d["calibration"].update({"starts": 0}), "starts: must be a positive integer"),
+    (lambda d: d["calibration"].update({"transparency": "wrong"}), "transparency: must be one of"),
+    (lambda d: d["calibration"]["region"].update({"keys": ["manipulator.mass"]}), "region.keys"),
+    (lambda d: d["calibration"]["region"].update({"covariance": [[1.0]]}), "region.covariance"),
+    (lambda d: d["calibration"]["region"].update({"log": [1]}), "region.log"),
+    (lambda d: d["calibration"]["region"].pop("low"), "region: missing low"),
 ])
 def test_bad_calibration_entries(mutate, message):
     raw = _raw()
@@ -81,7 +195,7 @@ def test_bad_calibration_entries(mutate, message):
 
 
 def test_write_keeps_comments_and_round_trips(tmp_path):
-    text = (tmp_path / "p.toml")
+    text = tmp_path / "p.toml"
     src = Path(load_problem("y").source).read_text(encoding="utf-8")
     new = update_problem_text(src, {"manipulator.Mm": 0.5, "actuator.delay_s": 0.004})
     assert "# inertia [kg]" in new and "Mm = 0.5" in new and "delay_s = 0.004" in new
@@ -91,21 +205,117 @@ def test_write_keeps_comments_and_round_trips(tmp_path):
     assert p.manipulator.Mm == 0.5 and p.actuator.delay_s == 0.004
 
 
-def test_cli_calibrate_writes_reports(tmp_path):
+def _estimate_of(problem, keys, cov_diag):
+    space = free_parameters(problem, keys, {})
+    unit = space.unit(np.array([float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in keys]))
+    lo, span = space.scale()
+    jac = np.diag(1.0 / np.sqrt(cov_diag)) * span  # coordinates' covariance = diag(cov_diag)
+    return space, estimate(space, unit, jac, np.zeros(len(keys)))
+
+
+def test_region_round_trips_and_scenarios_stay_inside_it(tmp_path):
+    y = load_problem("y")
+    keys = ["manipulator.Mm", "actuator.force_gain"]
+    space, est = _estimate_of(y, keys, [0.04, 0.0025])
+    src = Path(y.source).read_text(encoding="utf-8")
+    text = replace_region(src, region_text(est, {k: (lo, hi) for k, lo, hi in zip(keys, space.low, space.high)},
+                                           "test"))
+    assert text.count("[calibration.region]") == 1 and replace_region(text, "").count("[calibration.region]") == 0
+    path = tmp_path / "y.toml"
+    path.write_text(text)
+    p = load_problem(path)
+    draws = region_scenarios(p, 4000, seed=1)
+    assert set(draws) == set(keys)
+    log = np.array(p.calibration.region["log"])
+    centre = np.array([y.manipulator.Mm, y.actuator.force_gain])
+    c = np.column_stack([draws[k] for k in keys])
+    z = np.where(log, np.log(c) - np.log(centre), c - centre)
+    maha = np.sum(z**2 / np.array([0.04, 0.0025]), axis=1)
+    assert maha.max() <= 5.9915 + 1e-9  # χ²₂ 95 % quantile: inside the ellipsoid
+    assert np.all((c >= space.low) & (c <= space.high))
+    assert 0.6 < np.var(z[:, 0]) / 0.04 < 0.95  # a normal truncated at its 95 % ellipsoid
+    req = robust_request(p, 8, 1000, seed=0)
+    assert req["range"] == "calibration" and len(req["scenarios"]["manipulator.Mm"]) == 8
+    assert req["scenarios"]["manipulator.Mm"][0] == p.manipulator.Mm  # the nominal first
+    assert len(req["population"]["actuator.force_gain"]) == 1000
+    on_top = robust_request(p, 8, 1000, seed=0, human_range="literature")
+    assert on_top["range"] == "calibration+literature" and "human.kf" in on_top["population"]
+
+
+def test_region_scenarios_need_a_region():
+    with pytest.raises(ProblemError, match="no \\[calibration.region\\]"):
+        region_scenarios(_without_region(), 4, 0)
+
+
+def _without_region():
+    raw = _raw()
+    raw["calibration"].pop("region", None)
+    return from_dict(raw, "problems/y.toml", "y")
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_calibrate_writes_reports_and_the_region(tmp_path):
     prob = tmp_path / "y.toml"
     prob.write_text(Path(load_problem("y").source).read_text(encoding="utf-8"))
-    out = subprocess.run([sys.executable, "-m", "compdesign", "calibrate", "--problem", str(prob), "--starts", "1",
-                          "--out", str(tmp_path), "--write"], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    out = run("calibrate", "--problem", str(prob), "--cases", "A,C", "--free", "manipulator.Mm,actuator.force_gain",
+              "--starts", "1", "--screen", "16", "--bootstrap", "0", "--no-validate", "--out", str(tmp_path),
+              "--write")
+    assert out.returncode in (0, 1), out.stderr
     data = json.loads((tmp_path / "calibration-y.json").read_text())
-    assert data["passed"] and set(data["cases"]) == {"A", "B", "C", "D"}
+    assert data["fitted_cases"] == ["A", "C"] and set(data["cases"]) == {"A", "B", "C", "D"}
     assert "| A | yes | PM |" in (tmp_path / "calibration-y.md").read_text()
-    load_problem(prob)  # still a valid problem after --write
+    p = load_problem(prob)  # still a valid problem after --write
+    assert set(p.calibration.region["keys"]) <= {"manipulator.Mm", "actuator.force_gain"}
+    assert tomllib.loads(prob.read_text())["manipulator"]["Mm"] == pytest.approx(data["parameters"]["manipulator.Mm"],
+                                                                              rel=1e-5)
+
+
+def test_cli_calibrate_flags_values_on_a_bound(tmp_path):
+    prob = tmp_path / "y.toml"
+    prob.write_text(Path(load_problem("y").source).read_text(encoding="utf-8"))
+    out = run("calibrate", "--problem", str(prob), "--cases", "C", "--free", "actuator.force_gain",
+              "--bounds", "actuator.force_gain=0.9:0.95", "--starts", "1", "--screen", "8", "--bootstrap", "0",
+              "--no-validate", "--out", str(tmp_path))
+    data = json.loads((tmp_path / "calibration-y.json").read_text())
+    assert data["on_bound"] == {"actuator.force_gain": data["uncertainty"]["on_bound"]["actuator.force_gain"]}
+    assert "on a bound: actuator.force_gain" in out.stderr
+    assert "**On a bound:**" in (tmp_path / "calibration-y.md").read_text()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--cases", "A,Q"], "--cases expects"),
+    (["--bounds", "manipulator.Mm=1"], "expected KEY=LOW:HIGH"),
+    (["--free", "environment.Ze"], "no bounds"),
+    (["--bootstrap", "1"], "--bootstrap 1"),
+])
+def test_cli_calibrate_bad_flags(args, message, tmp_path):
+    out = run("calibrate", "--axis", "y", "--out", str(tmp_path), *args)
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_cli_calibrate_needs_a_calibration_table(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "compdesign", "calibrate", "--axis", "phi", "--out", str(tmp_path)],
-                         capture_output=True, text=True)
+    out = run("calibrate", "--axis", "phi", "--out", str(tmp_path))
     assert out.returncode == 2
     assert "no [calibration] table" in out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("axis", AXES)
+def test_calibration_from_scratch_meets_the_requirement(axis):
+    result = calibrate(load_problem(axis), seed=1, bootstrap_samples=0, validate=False)
+    assert set(result.fitted) == {"A", "B", "C", "D"}
+    assert result.passed == (MEETS[axis] == "ABCD")
+    assert all(case_ok(result.cases[c]) for c in MEETS[axis])
+
+
+@pytest.mark.slow
+def test_design_robust_calibration_holds_on_every_scenario(tmp_path):
+    out = run("design", "--axis", "y", "--arch", "closed", "--robust", "calibration", "--scenarios", "8",
+              "--out", str(tmp_path), "--json", "--no-plot")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert data["robust"]["range"] == "calibration"
+    assert data["robust"]["design_scenarios"]["fraction_meeting_constraints"] == 1.0
+    assert data["robust"]["fresh_sample"]["samples"] == 1000

@@ -328,12 +328,19 @@ def test_unverified_result_is_refused_and_nothing_written(phi, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["phi-closed.json"]
 
 
+#: the z model this design was made on (the calibration to cases A and C only), pinned so that the
+#: test does not follow later fits of problems/z.toml
+Z_AS_DESIGNED = ["human.Ma=3.25", "human.ba=93.0", "human.ka=4.3", "human.bf=9.8", "human.kf=46.0",
+                 "manipulator.Mm=2.87958", "manipulator.bm=0.1", "actuator.bandwidth_hz=21.2683",
+                 "actuator.delay_s=1.5235458226078768e-11", "actuator.force_gain=1.22062", "force_control.Kp=2.33678"]
+
+
 def test_float32_biquad_that_loses_the_band_is_refused(tmp_path):
-    """The z-axis open design (`compdesign design --axis z --arch open`, seed 0) has a double zero at
-    5.35 rad/s and sits 0.015 dB inside the -3 dB corridor at DC: as one float32 biquad the zeros
-    split to 4.95 and 5.75 rad/s, the DC transparency leaves the corridor and the band drops from
-    7.04 Hz to 0 while every margin holds. First-order stages keep it."""
-    z_axis = load_problem("z")
+    """A z-axis open design (`compdesign design --axis z --arch open`, seed 0, on the z model pinned below)
+    has a double zero at 5.35 rad/s and sits 0.015 dB inside the -3 dB corridor at DC: as one float32
+    biquad the zeros split to 4.95 and 5.75 rad/s, the DC transparency leaves the corridor and the band
+    drops from 7.04 Hz to 0 while every margin holds. First-order stages keep it."""
+    z_axis = load_problem("z", Z_AS_DESIGNED)
     comp = Compensator(9.999884871857132, (5.350320801330681, 5.350320801330681),
                        (22.197079075785684, 22.197079075785684))
     spec = DesignSpec.from_problem(z_axis, "open")

@@ -206,7 +206,7 @@ CASES = [
     ("phi", [], "open", "reference"),
     ("y", [], "closed", "reference"),
     ("y", [], "open", None),
-    ("y", ["actuator.delay_s=0.0064"], "closed", "reference"),  # a fractional-sample delay
+    ("y", ["actuator.delay_s=0.0044"], "closed", "reference"),  # a fractional-sample delay
     ("z", [], "open", "reference"),
 ]
 FREQS_HZ = (0.5, 2.0, 10.0, 50.0, 250.0)  # whole samples per period at 1 kHz

@@ -18,6 +18,7 @@ from compdesign.cli import (
     design,
     evaluate,
     export,
+    identify,
     measure,
     regenerate,
     reproduce,
@@ -30,7 +31,8 @@ from compdesign.cli.common import EPILOG, RAW, Parser
 from compdesign.errors import CompdesignError, Interrupted
 
 #: the commands in the order ``--help`` lists them
-COMMANDS = (evaluate, design, export, sweep, zwidth, simulate, measure, calibrate, summarize, reproduce, regenerate)
+COMMANDS = (evaluate, design, export, sweep, zwidth, simulate, measure, calibrate, identify, summarize, reproduce,
+            regenerate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -181,3 +181,53 @@ def compensator_from_args(args: argparse.Namespace, problem: Problem) -> tuple[C
     if args.compensator == "reference":
         return problem.reference(args.arch), "reference"
     return None, "none"
+
+
+def key_list(flag: str):
+    """argparse type: comma-separated dotted problem keys (``human.kf,manipulator.Mm``)."""
+
+    def parse(text: str) -> list[str]:
+        keys = [k.strip() for k in text.split(",") if k.strip()]
+        bad = [k for k in keys if k.count(".") != 1]
+        if not keys or bad:
+            raise argparse.ArgumentTypeError(f"{flag} expects comma-separated TABLE.KEY names, got {text!r}")
+        return keys
+
+    return parse
+
+
+def parse_bounds(texts: list[str]) -> dict[str, tuple[float, float]]:
+    """``--bounds KEY=LOW:HIGH`` (repeatable) → {key: (low, high)}."""
+    out = {}
+    for text in texts:
+        key, eq, rest = (part.strip() for part in text.partition("="))
+        low, colon, high = rest.partition(":")
+        try:
+            pair = (float(low), float(high))
+        except ValueError:
+            pair = None
+        if not eq or not colon or pair is None or key.count(".") != 1:
+            raise CompdesignError(f"--bounds {text}: expected KEY=LOW:HIGH, e.g. manipulator.Mm=0.05:2")
+        if not 0 <= pair[0] < pair[1]:
+            raise CompdesignError(f"--bounds {text}: needs 0 <= LOW < HIGH")
+        out[key] = pair
+    return out
+
+
+def progress_bars(enabled: bool):
+    """A ``progress(stage, i, n)`` callback drawing one tqdm bar per stage on stderr (None if disabled)."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    bars: dict = {}
+
+    def progress(stage: str, i: int, n: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=n, desc=f"  {stage}", leave=False, dynamic_ncols=True)
+        bar.update(i - bar.n)
+        if i >= n:
+            bar.close()
+
+    return progress

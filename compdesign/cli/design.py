@@ -56,7 +56,11 @@ def add_parser(sub) -> None:
                         "on the exact discrete loop")
     p.add_argument("--robust", metavar="RANGE",
                    help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
-                        "or FILE:NAME): the band every scenario keeps, margins on all of them")
+                        "or FILE:NAME): the band every scenario keeps, margins on all of them; 'calibration' draws "
+                        "the scenarios from the problem's fitted confidence region ([calibration.region], written "
+                        "by calibrate --write or identify --out)")
+    p.add_argument("--human-range", metavar="NAME",
+                   help="with --robust calibration: draw the human's values from this named range on top")
     p.add_argument("--scenarios", type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"), default=64,
                    help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
     p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
@@ -111,14 +115,22 @@ def run(args: argparse.Namespace) -> int:
         for suffix in (".json", ".png", *(FORMATS[f] for f in args.export)):
             check_output(out / f"{stem}{suffix}", "--out", "file")
     robust = None
+    if args.human_range and args.robust != "calibration":
+        raise CompdesignError("--human-range: only with --robust calibration (a named range is given to --robust)")
     if args.robust:
         from compdesign._util import check_memory
         from compdesign.optimize.robust import scenario_request
 
         check_memory((args.scenarios + args.verify_samples) * BYTES_PER_HUMAN,
                      f"--scenarios {args.scenarios} --verify-samples {args.verify_samples}")
-        robust = scenario_request(problem, args.robust, args.scenarios, args.verify_samples, args.seed,
-                                  args.robust_objective)
+        if args.robust == "calibration":
+            from compdesign.studies.calibrate import robust_request
+
+            robust = robust_request(problem, args.scenarios, args.verify_samples, args.seed, args.robust_objective,
+                                    args.human_range)
+        else:
+            robust = scenario_request(problem, args.robust, args.scenarios, args.verify_samples, args.seed,
+                                      args.robust_objective)
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()
     data["zwidth"] = report_summary(problem, args.arch, result.compensator)

@@ -226,6 +226,8 @@ class Actuator:
 
 #: the thesis's experimental cases (Figure 2-6 architectures, chapter IV) and their measured figures
 CALIBRATION_CASES = ("A", "B", "C", "D")
+#: transparency definitions a measured band can follow
+TRANSPARENCY_DEFINITIONS = ("thesis", "impedance")
 TARGET_KEYS = ("pm_deg", "pm_hz", "gm_db", "gm_hz", "band_hz")
 
 
@@ -236,10 +238,20 @@ class CalibrationSettings:
     starts: int
     bounds: dict  #: "table.key" → (low, high)
     targets: dict  #: case → {pm_deg, pm_hz, gm_db, gm_hz, band_hz} (any subset)
+    #: the transparency definition the measured bands used (``thesis`` or ``impedance``)
+    transparency: str = "thesis"
+    #: the fit's confidence region: {"keys", "log", "low", "high", "covariance"} (written by a fit), or None
+    region: dict | None = None
 
     def to_dict(self) -> dict:
-        return {"starts": self.starts, "bounds": {k: list(v) for k, v in self.bounds.items()},
-                "targets": {k: dict(v) for k, v in self.targets.items()}}
+        out = {"starts": self.starts, "bounds": {k: list(v) for k, v in self.bounds.items()},
+               "targets": {k: dict(v) for k, v in self.targets.items()}}
+        if self.transparency != "thesis":
+            out["transparency"] = self.transparency
+        if self.region is not None:
+            out["region"] = {k: (list(v) if k != "covariance" else [list(r) for r in v])
+                             for k, v in self.region.items()}
+        return out
 
 
 @dataclass(frozen=True)
@@ -501,11 +513,11 @@ def _check_together(data: dict, source: str) -> None:
 def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
     """Validate ``[calibration]``: starts, free-parameter bounds and the thesis's targets."""
     where = f"{source}: calibration"
-    if not isinstance(raw, dict):
-        raise ProblemError(f"{where}: must be a table")
-    for key in raw:
-        if key not in ("starts", "bounds", "targets"):
-            raise ProblemError(f"{where}.{key}: unknown key (known: starts, bounds, targets)")
+    _check_table(raw, where, ("starts", "bounds", "targets", "transparency", "region"))
+    transparency = raw.get("transparency", "thesis")
+    if transparency not in TRANSPARENCY_DEFINITIONS:
+        raise ProblemError(f"{where}.transparency: must be one of {', '.join(TRANSPARENCY_DEFINITIONS)}, "
+                           f"got {transparency!r}")
     starts = raw.get("starts", 8)
     if not (isinstance(starts, int) and not isinstance(starts, bool) and starts >= 1):
         raise ProblemError(f"{where}.starts: must be a positive integer, got {starts!r}")
@@ -526,9 +538,9 @@ def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
         if not _is_number(value) or not pair[0] <= value <= pair[1]:
             raise ProblemError(f"{where}.bounds.{dotted}: current value {value!r} is outside [{pair[0]}, {pair[1]}]")
         bounds[dotted] = (float(pair[0]), float(pair[1]))
-    targets_raw = raw.get("targets")
-    if not isinstance(targets_raw, dict) or not targets_raw:
-        raise ProblemError(f"{where}.targets: missing (tables targets.A … targets.D of the thesis's measurements)")
+    targets_raw = raw.get("targets", {})
+    if not isinstance(targets_raw, dict):
+        raise ProblemError(f"{where}.targets: must be tables targets.A … targets.D of the thesis's measurements")
     targets = {}
     for case, table in targets_raw.items():
         if case not in CALIBRATION_CASES:
@@ -540,8 +552,48 @@ def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
                 raise ProblemError(f"{where}.targets.{case}.{key}: unknown key (known: {', '.join(TARGET_KEYS)})")
             if not (_is_number(value) and math.isfinite(value) and value >= 0):
                 raise ProblemError(f"{where}.targets.{case}.{key}: must be a non-negative number, got {value!r}")
+        if not table:
+            raise ProblemError(f"{where}.targets.{case}: empty (give at least one of {', '.join(TARGET_KEYS)})")
         targets[case] = {k: float(v) for k, v in table.items()}
-    for case in ("A", "C"):
-        if not {"pm_deg", "gm_db"} <= set(targets.get(case, {})):
-            raise ProblemError(f"{where}.targets.{case}: the fitted cases A and C need pm_deg and gm_db")
-    return CalibrationSettings(int(starts), bounds, targets)
+    region = _region(raw["region"], f"{where}.region") if "region" in raw else None
+    return CalibrationSettings(int(starts), bounds, targets, transparency, region)
+
+
+def _check_table(raw, where: str, known: tuple[str, ...]) -> None:
+    """``raw`` must be a table holding only ``known`` keys."""
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{where}: must be a table")
+    for key in raw:
+        if key not in known:
+            raise ProblemError(f"{where}.{key}: unknown key (known: {', '.join(known)})")
+
+
+def _region(raw, where: str) -> dict:
+    """Validate ``[calibration.region]``: keys, log flags, bounds and a symmetric covariance of matching size."""
+    fields = ("keys", "log", "low", "high", "covariance")
+    _check_table(raw, where, fields)
+    missing = [k for k in fields if k not in raw]
+    if missing:
+        raise ProblemError(f"{where}: missing {missing[0]}")
+    keys, log, low, high, cov = (raw[k] for k in fields)
+    if not (isinstance(keys, list) and keys and all(isinstance(k, str) and k in SWEEPABLE for k in keys)):
+        raise ProblemError(f"{where}.keys: must be a list of sweepable keys (known: {', '.join(SWEEPABLE)})")
+    n = len(keys)
+    if not (isinstance(log, list) and len(log) == n and all(isinstance(v, bool) for v in log)):
+        raise ProblemError(f"{where}.log: must be {n} booleans, one per key")
+    for name, vec in (("low", low), ("high", high)):
+        if not (isinstance(vec, list) and len(vec) == n and all(_is_number(v) and math.isfinite(v) for v in vec)):
+            raise ProblemError(f"{where}.{name}: must be {n} finite numbers, one per key")
+    if any(not 0 <= lo < hi or (g and lo <= 0) for lo, hi, g in zip(low, high, log)):
+        raise ProblemError(f"{where}: needs 0 <= low < high per key (low > 0 where log = true)")
+    ok = (isinstance(cov, list) and len(cov) == n and
+          all(isinstance(r, list) and len(r) == n and all(_is_number(v) and not math.isnan(v) for v in r) for r in cov))
+    if not ok:
+        raise ProblemError(f"{where}.covariance: must be a {n}x{n} matrix of numbers")
+    m = np.array(cov, float)
+    with np.errstate(invalid="ignore"):
+        sym = np.all((m == m.T) | (np.abs(m - m.T) <= 1e-9 * np.maximum(np.abs(m), 1e-300)))
+    if not sym or np.any(np.diag(m) < 0):
+        raise ProblemError(f"{where}.covariance: must be symmetric with a non-negative diagonal")
+    return {"keys": list(keys), "log": list(log), "low": [float(v) for v in low], "high": [float(v) for v in high],
+            "covariance": [[float(v) for v in r] for r in cov]}

@@ -1,114 +1,131 @@
-"""Calibration of a device axis to the thesis's experimental margins.
+"""Calibration of a device axis to the thesis's experimental margins and bands.
 
 The thesis measured, on each axis of its 3-DOF interface, the GM and PM (with
 their crossover frequencies on Y and Z) and the ±3 dB band of four cases
-(chapter IV): A open-loop force control, B the same with the thesis's compensator
-C_h1, C closed-loop force control, D the same with C_h2. It gives no plant model
-per axis. The free parameters of ``[calibration.bounds]`` (manipulator, actuator
-lag, transport delay, force gain, …) are fitted by bounded least squares to the
-uncompensated cases A and C on the exact discrete loop, from several
-space-filling starts. B and D use the thesis's own compensators and are
-validation only: they are reported, never fitted.
+(chapter IV, Tables 4-1 to 4-4): A open-loop force control, B the same with the
+thesis's compensator C_h1, C closed-loop force control, D the same with C_h2. It
+gives no plant model per axis. The free parameters — those of
+``[calibration.bounds]`` or any sweepable key with bounds given otherwise, the
+human's included — are fitted by bounded least squares to every case with
+targets (or the cases asked for) on the exact discrete loop: a space-filling
+screening of the box, then trust-region least squares from the best distinct
+screening points and from the problem's own values.
 
-Residuals (dimensionless; the required fit is PM ±10°, GM ±3 dB):
-(PM − PM*)/4°, (|GM| − GM*)/1.2 dB, ln(f/f*)/ln 2.5 for crossover frequencies,
-and ln((b + 0.1 Hz)/(b* + 0.1 Hz))/ln 2.5 for bands (the offset lets a measured
-band of 0 Hz count).
+Residuals (dimensionless: each figure divided by the standard deviation assumed
+for its measurement): (PM − PM*)/4°, (|GM| − GM*)/1.2 dB, ln(f/f*)/ln 2.5 for
+crossover frequencies, and ln((b + 0.1 Hz)/(b* + 0.1 Hz))/ln 2.5 for bands (the
+offset lets a measured band of 0 Hz count). A band target is compared with the
+transparency definition the measurement used (``[calibration] transparency``).
+
+Every fit reports its parameters' uncertainty (:mod:`.uncertainty`: standard
+errors and a 95 % confidence region from the Jacobian, checked by a parametric
+bootstrap), flags every value on a bound, and is validated case by case: for each
+case, a fit on the other cases predicts it (leave-one-case-out).
 """
 
 from __future__ import annotations
 
 import copy
 import re
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
-from compdesign.model.problem import SWEEPABLE
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import CALIBRATION_CASES, from_dict
+from compdesign.studies.uncertainty import (
+    Estimate,
+    ParameterSpace,
+    bootstrap,
+    current_values,
+    estimate,
+    jacobian,
+    with_bootstrap,
+)
 
 #: architecture and whether the thesis's compensator is used, per case
 CASES = {"A": ("open", False), "B": ("open", True), "C": ("closed", False), "D": ("closed", True)}
-FITTED = ("A", "C")
-#: residual scales (module docstring)
+#: residual scales: the assumed measurement standard deviations (module docstring)
 PM_SCALE_DEG, GM_SCALE_DB, FREQ_SCALE, BAND_FLOOR_HZ = 4.0, 1.2, np.log(2.5), 0.1
-#: the required fit on A and C
+#: the required fit on every fitted case
 PM_TOL_DEG, GM_TOL_DB = 10.0, 3.0
 #: a margin that does not exist (no crossover) is scored as this
 MISSING_PM_DEG, MISSING_GM_DB, MISSING_HZ = 180.0, 100.0, 1e3
+#: residual added when a fitted case is unstable (an unstable model cannot be the device)
+UNSTABLE_PENALTY = 10.0
+#: space-filling screening points and their evaluation chunk
+SCREEN_SAMPLES, SCREEN_CHUNK = 4096, 256
+#: screening points closer than this (unit box) to a chosen start are not started from
+START_SEPARATION = 0.25
+#: least-squares budget of each start's probe and of a finalist, finalists, starts of a leave-one-case-out fit
+PROBE_NFEV, MAX_NFEV, FINALISTS, LOO_STARTS = 12, 100, 3, 4
+#: parametric bootstrap replicates checking the Jacobian's standard errors
+BOOTSTRAP_SAMPLES = 32
+#: named range giving the bounds of free human.* keys that [calibration.bounds] leaves out
+HUMAN_RANGE = "literature"
 
 
-@dataclass(frozen=True)
-class FreeParameters:
-    """The free parameters: dotted keys, bounds and the unit-box ↔ value map.
+def free_parameters(problem, keys=None, bounds: dict | None = None, human_range: str = HUMAN_RANGE) -> ParameterSpace:
+    """The free parameters of a calibration and their bounds.
 
-    Ranges spanning more than a decade with a positive lower bound are searched
-    logarithmically, the others linearly.
+    ``keys`` default to those of ``[calibration.bounds]``. A key's bounds come from
+    ``bounds`` (``--bounds``), else ``[calibration.bounds]``, else, for ``human.*``
+    keys, the named range ``human_range`` of ``problems/human-ranges.toml``.
     """
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
 
-    keys: tuple[str, ...]
-    low: np.ndarray
-    high: np.ndarray
-
-    @classmethod
-    def of(cls, problem) -> "FreeParameters":
-        if problem.calibration is None:
-            raise ProblemError(f"{problem.source}: no [calibration] table: nothing to calibrate")
-        keys = tuple(problem.calibration.bounds)
-        fixed = [k for k in keys if k not in SWEEPABLE]
-        if fixed:
-            raise ProblemError(f"{problem.source}: calibration.bounds.{fixed[0]}: cannot be fitted "
-                               f"(free parameters: {', '.join(SWEEPABLE)})")
-        lo, hi = (np.array([problem.calibration.bounds[k][i] for k in keys]) for i in (0, 1))
-        return cls(keys, lo, hi)
-
-    @property
-    def logarithmic(self) -> np.ndarray:
-        return (self.low > 0) & (self.high / np.where(self.low > 0, self.low, 1.0) > 10)
-
-    def _scale(self):
-        """Per parameter: the searched coordinate's low end and span (ln for logarithmic ones)."""
-        log = self.logarithmic
-        lo = np.where(log, np.log(np.where(log, self.low, 1.0)), self.low)
-        hi = np.where(log, np.log(np.where(log, self.high, 1.0)), self.high)
-        return lo, hi - lo
-
-    def values(self, unit: np.ndarray) -> np.ndarray:
-        """Unit-box points (B, d) → parameter values (B, d)."""
-        lo, span = self._scale()
-        x = lo + unit * span
-        return np.where(self.logarithmic, np.exp(np.where(self.logarithmic, x, 0.0)), x)
-
-    def unit(self, values: np.ndarray) -> np.ndarray:
-        """Parameter values (d,) → unit-box point (d,)."""
-        lo, span = self._scale()
-        x = np.where(self.logarithmic, np.log(np.where(self.logarithmic, values, 1.0)), values)
-        return (x - lo) / span
+    table = dict(problem.calibration.bounds) if problem.calibration else {}
+    keys = list(keys) if keys else list(table)
+    given = dict(bounds or {})
+    found: dict = {}
+    human = None
+    for key in keys:
+        if key in given:
+            found[key] = given[key]
+        elif key in table:
+            found[key] = table[key]
+        elif key.startswith("human.") and key in SWEEPABLE:
+            human = human or {p.key: (p.low, p.high) for p in load_ranges(human_range, SWEEPABLE).parameters}
+            if key not in human:
+                raise ProblemError(f"--free {key}: no bounds (not in [calibration.bounds], --bounds or {human_range})")
+            found[key] = human[key]
+        else:
+            raise ProblemError(f"--free {key}: no bounds: give them in [calibration.bounds] or --bounds {key}=LOW:HIGH")
+    unused = sorted(set(given) - set(found))
+    if unused:
+        raise ProblemError(f"--bounds {unused[0]}: not a free parameter (add it to --free)")
+    space = ParameterSpace.from_bounds(found, f"{problem.source}: calibration")
+    return space
 
 
-def with_values(problem, free: FreeParameters, values: np.ndarray):
-    """The problem with the free parameters set, validated like the file."""
+def with_values(problem, keys, values):
+    """The problem with ``keys`` set to ``values``, validated like the file."""
     data = copy.deepcopy(problem.data)
-    for key, value in zip(free.keys, values):
+    for key, value in zip(keys, values):
         table, name = key.split(".")
         data[table][name] = float(value)
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problem, values: dict, case: str):
+def case_figures(problem, values: dict, case: str, transparency: str = "thesis"):
     """Band and margins of one case on the exact discrete loop, for ``problem`` with
-    ``values`` (dotted key → (N,), empty for the problem itself): a BatchEvaluation."""
+    ``values`` (dotted key → (N,), empty for the problem itself): a BatchEvaluation (N,).
+
+    ``transparency`` is the definition of the band (``thesis`` or ``impedance``).
+    """
     arch, compensated = CASES[case]
-    ev = Evaluator.for_values(problem, arch, "discrete", values)
+    ev = Evaluator.for_values(problem, arch, "discrete", values, transparency=transparency)
     return ev.population(problem.reference(arch) if compensated else Compensator(1.0))
 
 
 def figures_row(ev, b: int) -> dict:
-    """The figures of row b that the thesis measured."""
+    """The figures of row b that the thesis measured (None where a margin does not exist)."""
     def finite(x):
         return float(x) if np.isfinite(x) else None
 
@@ -118,7 +135,7 @@ def figures_row(ev, b: int) -> dict:
 
 
 def residuals(model: dict, target: dict) -> np.ndarray:
-    """Scaled residuals of one case (module docstring), in the order of the target's keys."""
+    """Scaled residuals of one case (module docstring), in the order of the target's keys: (r,)."""
     out = []
     for key, want in target.items():
         got = model[key]
@@ -134,22 +151,28 @@ def residuals(model: dict, target: dict) -> np.ndarray:
 
 
 class Fit:
-    """Residuals of the fitted cases for batches of unit-box points, with a batched Jacobian."""
+    """Scaled residuals of the fitted cases for batches of unit-box points.
 
-    def __init__(self, problem):
-        self.problem, self.free = problem, FreeParameters.of(problem)
-        self.targets = {c: problem.calibration.targets[c] for c in FITTED}
+    The residual vector is the cases' residuals in case order, then one stability
+    residual (0, or ``UNSTABLE_PENALTY`` if a fitted case is unstable).
+    """
+
+    def __init__(self, problem, space: ParameterSpace, cases, transparency: str = "thesis"):
+        self.problem, self.space, self.cases, self.transparency = problem, space, tuple(cases), transparency
+        self.targets = {c: problem.calibration.targets[c] for c in self.cases}
+        sizes = [len(self.targets[c]) for c in self.cases]
+        edges = np.cumsum([0, *sizes])
+        #: case → slice of its residuals
+        self.slices = {c: slice(int(edges[i]), int(edges[i + 1])) for i, c in enumerate(self.cases)}
 
     def residuals(self, unit: np.ndarray) -> np.ndarray:
-        """(B, d) → (B, r); an unstable loop scores its margins as measured (negative PM/GM)."""
-        values = self.free.values(unit)
-        columns = {key: values[:, j] for j, key in enumerate(self.free.keys)}
-        figs = {c: case_figures(self.problem, columns, c) for c in FITTED}
+        """(B, d) → (B, r)."""
+        cols = self.space.columns(self.space.values(unit))
+        figs = {c: case_figures(self.problem, cols, c, self.transparency) for c in self.cases}
         rows = []
-        for b in range(values.shape[0]):
-            r = [residuals(figures_row(figs[c], b), self.targets[c]) for c in FITTED]
-            # an unstable case is infeasible for a calibrated model: push it away
-            r.append(np.array([0.0 if all(figs[c].stable[b] for c in FITTED) else 10.0]))
+        for b in range(unit.shape[0]):
+            r = [residuals(figures_row(figs[c], b), self.targets[c]) for c in self.cases]
+            r.append(np.array([0.0 if all(figs[c].stable[b] for c in self.cases) else UNSTABLE_PENALTY]))
             rows.append(np.concatenate(r))
         return np.array(rows)
 
@@ -157,154 +180,545 @@ class Fit:
         return self.residuals(u[None])[0]
 
     def jac(self, u: np.ndarray, step: float = 1e-4) -> np.ndarray:
-        """Forward differences, all d perturbations in one batch (inward at the box edge)."""
+        """Forward differences, all d perturbations in one batch (inward at the box edge): (r, d)."""
         sign = np.where(u < 1 - step, 1.0, -1.0)
-        pts = np.vstack([u, u + np.diag(step * sign)])
-        r = self.residuals(pts)
+        r = self.residuals(np.vstack([u, u + np.diag(step * sign)]))
         return ((r[1:] - r[0]) / (step * sign[:, None])).T
+
+    def restrict(self, cases) -> Fit:
+        return Fit(self.problem, self.space, cases, self.transparency)
+
+    def columns(self, cases) -> np.ndarray:
+        """Indices of the residuals of ``cases`` and of the stability residual: (r',)."""
+        idx = [np.arange(self.slices[c].start, self.slices[c].stop) for c in cases]
+        return np.concatenate([*idx, [sum(len(t) for t in self.targets.values())]])
+
+
+def screen(fit: Fit, samples: int, seed: int, progress: Callable | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Scrambled-Sobol points of the unit box (N, d) and their residuals (N, r)."""
+    from scipy.stats import qmc
+
+    unit = qmc.Sobol(fit.space.dim, scramble=True, seed=np.random.default_rng(seed)).random(samples)
+    rows = []
+    for s in range(0, samples, SCREEN_CHUNK):
+        rows.append(fit.residuals(unit[s : s + SCREEN_CHUNK]))
+        if progress:
+            progress(min(s + SCREEN_CHUNK, samples), samples)
+    return unit, np.vstack(rows)
+
+
+def distinct_best(unit: np.ndarray, cost: np.ndarray, count: int) -> list[np.ndarray]:
+    """The ``count`` lowest-cost points, no two closer than ``START_SEPARATION``."""
+    chosen: list[int] = []
+    for i in np.argsort(cost, kind="stable"):
+        if all(np.linalg.norm(unit[i] - unit[j]) > START_SEPARATION for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == count:
+            break
+    return [unit[i] for i in chosen]
+
+
+def local_fits(fit: Fit, starts: list[np.ndarray], progress: Callable | None = None, keep: int = FINALISTS):
+    """Bounded trust-region least squares: ``PROBE_NFEV`` steps from every start, then the ``keep``
+    best continued to convergence; the best result (scipy OptimizeResult)."""
+    from scipy.optimize import least_squares
+
+    def solve(u0, nfev):
+        return least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", max_nfev=nfev)
+
+    probes = []
+    for i, u0 in enumerate(starts):
+        probes.append(solve(u0, PROBE_NFEV))
+        if progress:
+            progress(i + 1, len(starts) + keep)
+    probes.sort(key=lambda r: r.cost)
+    best = probes[0]
+    for i, r in enumerate(probes[:keep]):
+        res = r if r.status != 0 else solve(r.x, MAX_NFEV)  # status 0: the probe ran out of steps
+        if res.cost < best.cost:
+            best = res
+        if progress:
+            progress(len(starts) + i + 1, len(starts) + keep)
+    return best
 
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Fitted parameters and the target-vs-model table of all four cases."""
+    """Fitted parameters, their uncertainty, and target vs model for every case.
+
+    Attributes
+    ----------
+    axis : the problem's name
+    fitted : the cases fitted
+    transparency : the band definition compared with the band targets
+    keys, values : the free parameters and their fitted values
+    bounds : key → (low, high)
+    cost : ½·Σ r² at the optimum
+    starts : local fits run
+    estimate : standard errors, intervals, determination and bound flags
+    bootstrap : the parametric bootstrap's standard errors beside the Jacobian's
+    cases : case → {"target", "model", "difference", "residual", "fitted", ...}
+    leave_one_out : case → the same for a fit on the other cases, with its parameters
+    consistency : model-free checks between the measurements (:func:`measurement_consistency`)
+    seed : the random seed of the screening and bootstrap
+    passed : every fitted case within PM ±10°, GM ±3 dB and stable
+    """
 
     axis: str
-    keys: tuple
-    values: tuple
+    fitted: tuple[str, ...]
+    transparency: str
+    keys: tuple[str, ...]
+    values: tuple[float, ...]
     bounds: dict
     cost: float
     starts: int
-    cases: dict  #: case → {"target": {...}, "model": {...}, "residual": {...}, "fitted": bool}
-    passed: bool  #: A and C within PM ±10°, GM ±3 dB
+    estimate: Estimate
+    bootstrap: dict | None
+    cases: dict
+    leave_one_out: dict = field(default_factory=dict)
+    consistency: list = field(default_factory=list)
+    seed: int = 0
+    passed: bool = False
+
+    @property
+    def on_bound(self) -> list[str]:
+        return self.estimate.on_bound
 
     def to_dict(self) -> dict:
-        return {"axis": self.axis, "parameters": dict(zip(self.keys, self.values)),
+        return {"axis": self.axis, "fitted_cases": list(self.fitted), "transparency": self.transparency,
+                "parameters": dict(zip(self.keys, self.values)),
                 "bounds": {k: list(v) for k, v in self.bounds.items()}, "cost": self.cost, "starts": self.starts,
-                "cases": self.cases, "required": {"pm_tol_deg": PM_TOL_DEG, "gm_tol_db": GM_TOL_DB,
-                                                  "cases": list(FITTED)}, "passed": self.passed}
+                "uncertainty": self.estimate.to_dict(), "bootstrap": self.bootstrap,
+                "on_bound": {k: b for k, b in zip(self.keys, self.estimate.bound) if b},
+                "near_bound": {k: b for k, b in zip(self.keys, self.estimate.near) if b},
+                "cases": self.cases, "leave_one_out": self.leave_one_out, "consistency": self.consistency,
+                "seed": self.seed,
+                "required": {"pm_tol_deg": PM_TOL_DEG, "gm_tol_db": GM_TOL_DB, "cases": list(self.fitted)},
+                "passed": self.passed}
 
 
-def calibrate(problem, starts: int | None = None, seed: int = 0, progress=None) -> CalibrationResult:
-    """Fit the free parameters of ``problem`` to cases A and C; report A to D.
+def calibrate(problem, cases=None, keys=None, bounds: dict | None = None, starts: int | None = None, seed: int = 0,
+              human_range: str = HUMAN_RANGE, validate: bool = True, bootstrap_samples: int = BOOTSTRAP_SAMPLES,
+              screen_samples: int = SCREEN_SAMPLES,
+              progress: Callable[[str, int, int], None] | None = None) -> CalibrationResult:
+    """Fit the free parameters of ``problem`` to its measured cases; report every case.
 
-    ``progress(i, n)`` is called after each start.
+    Parameters
+    ----------
+    problem : a Problem with a ``[calibration]`` table
+    cases : cases to fit (default: every case with targets)
+    keys, bounds, human_range : the free parameters (:func:`free_parameters`)
+    starts : local fits (default ``[calibration].starts``): the problem's values and the best distinct
+        screening points
+    seed : seed of the screening's scrambled Sobol points and of the bootstrap
+    validate : also run the leave-one-case-out fits
+    bootstrap_samples : parametric bootstrap replicates (0: none)
+    screen_samples : space-filling points screened for starts
+    progress : ``progress(stage, i, n)`` after each step of a stage
     """
-    from scipy.optimize import least_squares
-
-    from compdesign.model.sampling import halton
-
-    fit = Fit(problem)
+    if problem.calibration is None:
+        raise ProblemError(f"{problem.source}: no [calibration] table: nothing to calibrate")
+    targets = problem.calibration.targets
+    if not targets:
+        raise ProblemError(f"{problem.source}: no calibration.targets: no measured case to calibrate to")
+    cases = tuple(cases) if cases else tuple(c for c in CALIBRATION_CASES if c in targets)
+    for c in cases:
+        if c not in targets:
+            raise ProblemError(f"--cases {c}: {problem.source} has no calibration.targets.{c}")
+    space = free_parameters(problem, keys, bounds, human_range)
+    fit = Fit(problem, space, cases, problem.calibration.transparency)
     n_starts = starts or problem.calibration.starts
-    current = fit.free.unit(np.array([_value(problem, k) for k in fit.free.keys]))
-    pts = np.vstack([current, halton(n_starts - 1, len(fit.free.keys), seed)]) if n_starts > 1 else current[None]
-    best = None
-    for i, u0 in enumerate(pts):
-        res = least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", max_nfev=80)
-        if best is None or res.cost < best.cost:
-            best = res
-        if progress:
-            progress(i + 1, len(pts))
-    values = fit.free.values(best.x)
-    cases = report_cases(with_values(problem, fit.free, values))
+
+    def stage(name):
+        return (lambda i, n: progress(name, i, n)) if progress else None
+
+    unit, screened = screen(fit, screen_samples, seed, stage("screen"))
+    cost = 0.5 * np.sum(screened**2, axis=1)
+    current = space.unit(current_values(problem, space.keys))
+    pts = [current, *distinct_best(unit, cost, n_starts - 1)] if n_starts > 1 else [current]
+    best = local_fits(fit, pts, stage("fit"))
+    x = best.x
+    jac = jacobian(fit.residuals, x)
+    est = estimate(space, x, jac, fit.fun(x))
+    boot = None
+    if bootstrap_samples:
+        boot = bootstrap(fit.fun, fit.jac, x, est, space, bootstrap_samples, seed, stage("bootstrap"))
+        est = with_bootstrap(est, boot)
+    values = space.values(x[None])[0]
+    fitted_problem = with_values(problem, space.keys, values)
+    report = report_cases(fitted_problem, cases)
+    loo = {}
+    if validate and len(cases) > 1:
+        loo = leave_one_out(fit, unit, screened, x, stage("leave-one-out"))
     return CalibrationResult(
-        axis=problem.name, keys=fit.free.keys, values=tuple(float(v) for v in values),
-        bounds=dict(problem.calibration.bounds), cost=float(best.cost), starts=len(pts),
-        cases=cases, passed=meets_requirement(cases))
+        axis=problem.name, fitted=cases, transparency=fit.transparency, keys=space.keys,
+        values=tuple(float(v) for v in values), bounds={k: (float(lo), float(hi)) for k, lo, hi in
+                                                         zip(space.keys, space.low, space.high)},
+        cost=float(best.cost), starts=len(pts), estimate=est, bootstrap=boot, cases=report, leave_one_out=loo,
+        consistency=measurement_consistency(problem), seed=seed, passed=meets_requirement(report, cases))
 
 
-def _value(problem, dotted: str) -> float:
-    table, key = dotted.split(".")
-    return float(problem.data[table][key])
+def leave_one_out(fit: Fit, unit: np.ndarray, screened: np.ndarray, x_all: np.ndarray,
+                  progress: Callable | None = None) -> dict:
+    """For each fitted case, fit the others and predict it.
 
-
-def report_cases(problem) -> dict:
-    """Target vs model for every case A–D with targets (B and D with the thesis's compensators)."""
+    Starts: the all-case optimum and the best distinct screening points re-ranked on
+    the remaining cases' residuals (the screening is not repeated).
+    """
     out = {}
-    for case in CALIBRATION_CASES:
-        target = problem.calibration.targets.get(case)
-        if not target:
-            continue
-        model = figures_row(case_figures(problem, {}, case), 0)
-        res = residuals(model, target)
-        diff = {k: (None if model[k] is None else model[k] - v) for k, v in target.items()}
-        out[case] = {"architecture": CASES[case][0], "compensator": CASES[case][1], "fitted": case in FITTED,
-                     "target": target, "model": model, "difference": diff,
-                     "residual": dict(zip(target, (float(x) for x in res)))}
+    for i, held in enumerate(fit.cases):
+        rest = tuple(c for c in fit.cases if c != held)
+        sub = fit.restrict(rest)
+        cost = 0.5 * np.sum(screened[:, fit.columns(rest)] ** 2, axis=1)
+        best = local_fits(sub, [x_all, *distinct_best(unit, cost, LOO_STARTS - 1)], keep=2)
+        values = fit.space.values(best.x[None])[0]
+        predicted = report_cases(with_values(fit.problem, fit.space.keys, values), rest, (held,))[held]
+        out[held] = {**predicted, "fitted_on": list(rest), "parameters": dict(zip(fit.space.keys, map(float, values))),
+                     "cost": float(best.cost)}
+        if progress:
+            progress(i + 1, len(fit.cases))
     return out
 
 
-def meets_requirement(cases: dict) -> bool:
-    ok = True
-    for case in FITTED:
-        d = cases[case]["difference"]
-        ok &= d["pm_deg"] is not None and abs(d["pm_deg"]) <= PM_TOL_DEG
-        ok &= d["gm_db"] is not None and abs(d["gm_db"]) <= GM_TOL_DB
-        ok &= cases[case]["model"]["stable"]
+def report_cases(problem, fitted, cases=None) -> dict:
+    """Target vs model for ``cases`` (default every case with targets); ``fitted`` marks the fitted ones."""
+    out = {}
+    targets = problem.calibration.targets
+    transparency = problem.calibration.transparency
+    for case in cases or [c for c in CALIBRATION_CASES if c in targets]:
+        target = targets[case]
+        model = figures_row(case_figures(problem, {}, case, transparency), 0)
+        res = residuals(model, target)
+        diff = {k: (None if model[k] is None else model[k] - v) for k, v in target.items()}
+        out[case] = {"architecture": CASES[case][0], "compensator": CASES[case][1], "fitted": case in fitted,
+                     "target": target, "model": model, "difference": diff,
+                     "residual": dict(zip(target, (float(r) for r in res)))}
+    return out
+
+
+def case_ok(case: dict) -> bool:
+    """A case within PM ±10°, GM ±3 dB (where measured) and stable."""
+    d = case["difference"]
+    ok = case["model"]["stable"]
+    for key, tol in (("pm_deg", PM_TOL_DEG), ("gm_db", GM_TOL_DB)):
+        if key in d:
+            ok = ok and d[key] is not None and abs(d[key]) <= tol
     return bool(ok)
 
 
+def meets_requirement(cases: dict, fitted) -> bool:
+    return all(case_ok(cases[c]) for c in fitted)
+
+
+#: the thesis's cases that differ only by its compensator: (uncompensated, compensated, architecture)
+PAIRS = (("A", "B", "open"), ("C", "D", "closed"))
+#: a compensator phase within this of 0 leaves a phase crossover where it was (the phase measurement's resolution)
+FLAT_PHASE_DEG = 5.0
+
+
+def measurement_consistency(problem) -> list[dict]:
+    """Model-free checks between cases that differ only by the thesis's compensator C.
+
+    For cases U (uncompensated) and K = C·U (the same loop with C), a measured phase
+    crossover of one at f gives the other's loop there: L_K(f) = C(f)·L_U(f). Where
+    ∠C(f) is within ``FLAT_PHASE_DEG`` of 0, the other case has a phase crossover at f
+    too (within the phase resolution), so its GM can be at most the implied value
+    −20·log10|L(f)|; a measured GM above that by more than the required 3 dB means the
+    two measurements cannot come from one linear loop. C is evaluated as it ran (Tustin).
+    """
+    from compdesign.model import compensator as comp_mod
+
+    out = []
+    targets = problem.calibration.targets
+    for unc, comp, arch in PAIRS:
+        if unc not in targets or comp not in targets:
+            continue
+        c = problem.reference(arch)
+        gain, zeros, poles = c.arrays()
+        for at, other, sign in ((unc, comp, 1.0), (comp, unc, -1.0)):
+            f, gm_at, gm_other = targets[at].get("gm_hz"), targets[at].get("gm_db"), targets[other].get("gm_db")
+            if f is None or gm_at is None or gm_other is None:
+                continue
+            omega = 2 * np.pi * f
+            s = 1j * (2 / problem.T) * np.tan(omega * problem.T / 2)
+            cf = complex(comp_mod.response(np.array([[s]]), gain, zeros, poles)[0, 0])
+            c_db, c_deg = float(20 * np.log10(abs(cf))), float(np.degrees(np.angle(cf)))
+            implied = float(gm_at - sign * c_db)  # GM of `other` at f if f is a phase crossover of it
+            flat = abs(c_deg) <= FLAT_PHASE_DEG
+            excess = gm_other - implied
+            out.append({"at_case": at, "freq_hz": f, "other_case": other, "compensator_db": c_db,
+                        "compensator_deg": c_deg, "implied_gm_db": implied, "measured_gm_db": gm_other,
+                        "inconsistent_by_db": excess if flat and excess > GM_TOL_DB else None})
+    return out
+
+
+# --------------------------------------------------------------------------- scenarios
+def region_scenarios(problem, samples: int, seed: int) -> dict:
+    """Draws from the problem's stored confidence region (``[calibration.region]``).
+
+    Coordinates (ln θ or θ) are drawn from N(θ̂, Σ), kept inside the 95 % ellipsoid
+    (χ²_p quantile) and the bounds, by rejection. A parameter the data do not confine —
+    infinite variance, or a standard deviation above half its bounds' width — is drawn
+    uniformly within its bounds instead, independently (its correlations are dropped:
+    the region only gets wider). Returns key → (samples,).
+    """
+    from scipy.stats import chi2
+
+    region = problem.calibration.region if problem.calibration else None
+    if not region:
+        raise ProblemError(f"{problem.source}: no [calibration.region]: run `compdesign calibrate --write` or "
+                           "`compdesign identify --out` first")
+    keys = tuple(region["keys"])
+    space = ParameterSpace(keys, np.array(region["low"], float), np.array(region["high"], float))
+    log = np.array(region["log"], bool)
+    centre = np.where(log, np.log(np.maximum(current_values(problem, keys), 1e-300)), current_values(problem, keys))
+    cov = np.array(region["covariance"], float)
+    lo = np.where(log, np.log(np.maximum(space.low, 1e-300)), space.low)
+    hi = np.where(log, np.log(space.high), space.high)
+    var = np.diag(cov)
+    inf = ~np.isfinite(var) | (np.sqrt(np.where(np.isfinite(var), var, 0.0)) > 0.5 * (hi - lo))
+    fin = np.flatnonzero(~inf & (var > 0))
+    rng = np.random.default_rng(seed)
+    limit = chi2.ppf(0.95, max(len(fin), 1))
+    sub = cov[np.ix_(fin, fin)]
+    chol = None
+    if len(fin):  # a square root of Σ; rounding in the file may leave tiny negative eigenvalues: dropped
+        lam, vec = np.linalg.eigh(0.5 * (sub + sub.T))
+        chol = vec * np.sqrt(np.clip(lam, 0.0, None))
+    out = np.zeros((0, len(keys)))
+    for _ in range(200):
+        m = 4 * samples
+        draw = np.tile(centre, (m, 1))
+        if chol is not None:
+            z = rng.standard_normal((m, len(fin)))
+            z = z[np.sum(z**2, axis=1) <= limit]
+            draw = draw[: z.shape[0]]
+            draw[:, fin] += z @ chol.T
+        draw[:, inf] = lo[inf] + rng.random((draw.shape[0], int(inf.sum()))) * (hi - lo)[inf]
+        inside = np.all((draw >= lo - 1e-12) & (draw <= hi + 1e-12), axis=1)
+        out = np.vstack([out, draw[inside]])
+        if out.shape[0] >= samples:
+            break
+    if out.shape[0] < samples:
+        raise ProblemError(f"{problem.source}: calibration.region: fewer than {samples} draws inside the bounds")
+    values = np.where(log, np.exp(out[:samples]), out[:samples])
+    return {k: values[:, j] for j, k in enumerate(keys)}
+
+
+def robust_request(problem, scenarios: int, verify_samples: int, seed: int, objective: str = "worst",
+                   human_range: str | None = None) -> dict:
+    """The ``robust`` request of :func:`compdesign.optimize.design` from the confidence region.
+
+    Scenarios: the nominal (the fitted values) first, then ``scenarios − 1`` draws of
+    :func:`region_scenarios`; the population that verifies the design: ``verify_samples``
+    independent draws. With ``human_range``, the human's values are drawn from that
+    named range on top (replacing any human keys of the region).
+    """
+    from compdesign.errors import CompdesignError
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.optimize.robust import FRESH_SEED_OFFSET
+
+    if scenarios < 2:
+        raise CompdesignError(f"--scenarios {scenarios}: need at least 2 (the nominal and one more)")
+    if verify_samples < 1000:
+        raise CompdesignError(f"--verify-samples {verify_samples}: at least 1000 draws verify a robust design")
+    draws = region_scenarios(problem, scenarios - 1, seed)
+    population = region_scenarios(problem, verify_samples, seed + FRESH_SEED_OFFSET)
+    name = "calibration"
+    if human_range:
+        rng = load_ranges(human_range, SWEEPABLE)
+        for table, n, s in ((draws, scenarios - 1, seed), (population, verify_samples, seed + FRESH_SEED_OFFSET)):
+            for k in [k for k in table if k.startswith("human.")]:
+                del table[k]
+            table.update(SampleSpace(rng.name, rng.parameters, "sobol", samples=n, seed=s).table())
+        name = f"calibration+{rng.name}"
+    nominal = dict(zip(draws, current_values(problem, list(draws))))
+    table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
+    return {"scenarios": table, "population": population, "objective": objective, "range": name,
+            "sampler": "confidence region", "seed": seed, "fresh_seed": seed + FRESH_SEED_OFFSET}
+
+
 # --------------------------------------------------------------------------- reports
-def markdown(result: CalibrationResult) -> str:
-    """The calibration report as Markdown."""
-    lines = [f"# Calibration of axis `{result.axis}`", "",
-             "Fitted by `compdesign calibrate` on the exact discrete loop: bounded least squares on the thesis's "
-             "uncompensated cases A and C (chapter IV); B and D use the thesis's own compensators and are "
-             "validation only.", "",
-             f"Required fit on A and C: PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB — "
-             f"**{'met' if result.passed else 'NOT met'}** (cost {result.cost:.4g}, {result.starts} starts).", "",
-             "| parameter | value | bounds |", "|---|---|---|"]
-    for k, v in zip(result.keys, result.values):
-        lo, hi = result.bounds[k]
-        lines.append(f"| `{k}` | {v:.6g} | [{lo:g}, {hi:g}] |")
-    lines += ["", "| case | fitted | figure | thesis | model | difference |", "|---|---|---|---|---|---|"]
-    units = {"pm_deg": "°", "gm_db": " dB", "pm_hz": " Hz", "gm_hz": " Hz", "band_hz": " Hz"}
-    names = {"pm_deg": "PM", "gm_db": "GM", "pm_hz": "PM crossover", "gm_hz": "GM crossover", "band_hz": "band"}
-    for case, c in result.cases.items():
+UNITS = {"pm_deg": "°", "gm_db": " dB", "pm_hz": " Hz", "gm_hz": " Hz", "band_hz": " Hz"}
+NAMES = {"pm_deg": "PM", "gm_db": "GM", "pm_hz": "PM crossover", "gm_hz": "GM crossover", "band_hz": "band"}
+
+
+def _case_lines(cases: dict, fitted_label) -> list[str]:
+    lines = []
+    for case, c in cases.items():
         for key, want in c["target"].items():
             got, diff = c["model"][key], c["difference"][key]
-            got_s = "none" if got is None else f"{got:.3g}{units[key]}"
-            diff_s = "-" if diff is None else f"{diff:+.3g}{units[key]}"
-            lines.append(f"| {case} | {'yes' if c['fitted'] else 'no'} | {names[key]} | {want:g}{units[key]} | "
-                         f"{got_s} | {diff_s} |")
+            got_s = "none" if got is None else f"{got:.3g}{UNITS[key]}"
+            diff_s = "-" if diff is None else f"{diff:+.3g}{UNITS[key]}"
+            lines.append(f"| {case} | {fitted_label(case, c)} | {NAMES[key]} | {want:g}{UNITS[key]} | {got_s} | "
+                         f"{diff_s} |")
         if not c["model"]["stable"]:
             lines.append(f"| {case} | | stability | stable | **unstable** | |")
+    return lines
+
+
+def markdown(result: CalibrationResult) -> str:
+    """The calibration report as Markdown: parameters with uncertainty, cases, leave-one-out."""
+    est = result.estimate
+    fitted = ", ".join(result.fitted)
+    lines = [f"# Calibration of axis `{result.axis}`", "",
+             f"Fitted by `compdesign calibrate` on the exact discrete loop: bounded least squares on cases {fitted} "
+             "of the thesis's experiments (chapter IV, Tables 4-1 to 4-4; cases B and D with the thesis's own "
+             f"compensators); band targets compared with the **{result.transparency}** transparency definition.",
+             "",
+             f"Required fit on every fitted case: PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB, stable — "
+             f"**{'met' if result.passed else 'NOT met'}** (cost {result.cost:.4g}, {result.starts} starts).", ""]
+    if result.on_bound:
+        lines += ["**On a bound:** " + ", ".join(f"`{k}` ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
+                                                for k, b in zip(result.keys, est.bound) if b) + ".", ""]
+    else:
+        lines += ["No fitted value is on a bound.", ""]
+    if est.near_bound:
+        lines += ["**Near a bound** (within 2 % of the searched range): " + ", ".join(
+            f"`{k}` = {v:.4g} ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
+            for k, v, b in zip(result.keys, result.values, est.near) if b) + ".", ""]
+    lines += ["## Parameters", "",
+              "Standard errors and 95 % intervals from the Jacobian at the optimum (Gauss–Newton covariance, "
+              f"variance factor {est.s2:.3g}, {est.residuals} residuals, {est.parameters} estimated parameters), "
+              "in ln θ for parameters searched logarithmically. *Determined*: relative standard error ≤ "
+              "2.5 %; *loose*: ≤ 25 %; *undetermined*: wider — the data do not pin it down. The bootstrap column "
+              "is the ratio of the parametric bootstrap's standard error to the Jacobian's "
+              f"({result.bootstrap['samples'] if result.bootstrap else 0} replicates, each refitted from the "
+              "optimum; 1 where the linearisation holds). The status takes the larger of the two. Far below 1, "
+              "the linearisation overstates an undetermined parameter's spread and the bootstrap, confined near "
+              "the optimum and by the bounds, understates it: the data do not determine it either way.", "",
+              "| parameter | value | std. error | 95 % interval | bounds | status | bootstrap / Jacobian |",
+              "|---|---|---|---|---|---|---|"]
+    boot = (result.bootstrap or {}).get("parameters", {})
+    for j, k in enumerate(result.keys):
+        lo, hi = result.bounds[k]
+        sd = "∞" if not np.isfinite(est.std[j]) else f"{est.std[j]:.3g}"
+        ratio = boot.get(k, {}).get("ratio")
+        lines.append(f"| `{k}` | {result.values[j]:.6g} | {sd} | [{est.low[j]:.4g}, {est.high[j]:.4g}] | "
+                     f"[{lo:g}, {hi:g}] | {est.status[j]} | {'-' if ratio is None else f'{ratio:.2f}'} |")
+    lines += ["", "## Cases", "", "| case | fitted | figure | thesis | model | difference |", "|---|---|---|---|---|---|"]
+    lines += _case_lines(result.cases, lambda case, c: "yes" if c["fitted"] else "no")
+    if result.consistency:
+        lines += ["", "## Consistency of the measurements", "",
+                  "Cases B and D are A and C with the thesis's compensator C: L_B = C·L_A, L_D = C·L_C. At a "
+                  "measured phase crossover of one case, C (as it ran, Tustin) gives the other's loop; where "
+                  f"|∠C| ≤ {FLAT_PHASE_DEG:g}° that frequency is a phase crossover of the other too, whose GM can "
+                  "then be at most the implied value — whatever the plant.", "",
+                  "| at | f | C there | implies for | GM at f | measured GM | verdict |", "|---|---|---|---|---|---|---|"]
+        for c in result.consistency:
+            verdict = ("inconsistent by {:+.1f} dB".format(c["inconsistent_by_db"]) if c["inconsistent_by_db"]
+                       else "no conflict" if abs(c["compensator_deg"]) <= FLAT_PHASE_DEG else "C shifts the phase: no bound")
+            lines.append(f"| {c['at_case']} | {c['freq_hz']:g} Hz | {c['compensator_db']:+.2f} dB, "
+                         f"{c['compensator_deg']:+.1f}° | {c['other_case']} | {c['implied_gm_db']:.1f} dB | "
+                         f"{c['measured_gm_db']:g} dB | {verdict} |")
+    if result.leave_one_out:
+        lines += ["", "## Leave-one-case-out validation", "",
+                  "Each case predicted by a fit on the other cases (same free parameters, bounds and starts).", "",
+                  "| case | fitted on | figure | thesis | predicted | difference |", "|---|---|---|---|---|---|"]
+        lines += _case_lines(result.leave_one_out, lambda case, c: ",".join(c["fitted_on"]))
+        lines += ["", consistency(result)]
     return "\n".join(lines) + "\n"
+
+
+def consistency(result: CalibrationResult) -> str:
+    """One paragraph: which left-out cases the others do not predict within PM ±10°, GM ±3 dB, and by how much."""
+    bad = []
+    for case, c in result.leave_one_out.items():
+        if not case_ok(c):
+            d = c["difference"]
+            parts = [f"{NAMES[k]} {d[k]:+.3g}{UNITS[k]}" for k in ("pm_deg", "gm_db") if k in d and d[k] is not None]
+            bad.append(f"case {case} ({', '.join(parts) or 'no margin'}{'' if c['model']['stable'] else ', unstable'})")
+    if not bad:
+        return ("Every case is predicted within PM ±10° and GM ±3 dB by a fit on the others: the cases are "
+                "consistent under this model.")
+    return ("Predicted from the other cases outside PM ±10° / GM ±3 dB: " + "; ".join(bad) +
+            ". Those cases carry information the others do not; where the all-case fit still meets the "
+            "requirement, the data are consistent but the model is weakly determined without them.")
 
 
 def update_problem_text(text: str, updates: dict) -> str:
     """Set ``table.key = value`` lines in TOML text, keeping comments and layout.
 
-    A key missing from its table is added right after the table header.
+    A key missing from its table is added right after the table header; a missing table
+    is appended at the end.
     """
     for dotted, value in updates.items():
         table, key = dotted.split(".")
         header = re.compile(rf"^\[{re.escape(table)}\][^\n]*$", re.M)
         m = header.search(text)
-        if m is None:
-            raise ProblemError(f"cannot write {dotted}: no [{table}] table in the problem file")
+        if m is None:  # a table the file leaves to its defaults (e.g. [actuator]): append it
+            text = text.rstrip("\n") + f"\n\n[{table}]\n"
+            m = header.search(text)
+            assert m is not None
         start = m.end()
         nxt = re.compile(r"^\[", re.M).search(text, start)
         end = nxt.start() if nxt else len(text)
         body = text[start:end]
         line = re.compile(rf"^(\s*{re.escape(key)}\s*=\s*)([^#\n]*?)(\s*(#[^\n]*)?)$", re.M)
-        formatted = f"{value:.6g}" if "e" not in f"{value:.6g}" else repr(float(value))
-        if "." not in formatted and "e" not in formatted and "inf" not in formatted:
-            formatted += ".0"
+        formatted = format_value(value)
         if line.search(body):
-            body = line.sub(lambda mm: mm.group(1) + formatted + mm.group(3), body, count=1)
+            body = line.sub(partial(_keep_comment, formatted), body, count=1)
         else:
             body = f"\n{key} = {formatted}" + body
         text = text[:start] + body + text[end:]
     return text
 
 
+def _keep_comment(value: str, m: re.Match) -> str:
+    return m.group(1) + value + m.group(3)
+
+
+def format_value(value: float) -> str:
+    """A float as TOML, 6 significant digits."""
+    formatted = f"{value:.6g}"
+    if "e" in formatted:
+        formatted = repr(float(f"{value:.6g}"))
+    if "." not in formatted and "e" not in formatted and "inf" not in formatted:
+        formatted += ".0"
+    return formatted
+
+
+def region_text(est: Estimate, bounds: dict, note: str) -> str:
+    """A ``[calibration.region]`` table: the confidence region of the fit, ``note`` its provenance comment."""
+    keep = [j for j, b in enumerate(est.bound) if not b]
+    cov = est.covariance[np.ix_(keep, keep)]
+
+    def num(x):
+        return "inf" if not np.isfinite(x) else f"{x:.6g}"
+
+    rows = ",\n    ".join("[" + ", ".join(num(x) for x in row) + "]" for row in cov)
+    keys = ", ".join(f'"{est.keys[j]}"' for j in keep)
+    log = ", ".join("true" if est.logarithmic[j] else "false" for j in keep)
+    low = ", ".join(format_value(bounds[est.keys[j]][0]) for j in keep)
+    high = ", ".join(format_value(bounds[est.keys[j]][1]) for j in keep)
+    return (f"\n[calibration.region]   # {note}\n"
+            "# the 95 % confidence region of the fitted values: covariance of their coordinates\n"
+            "# (ln of the value where log = true), from the Jacobian at the optimum (inf: undetermined),\n"
+            "# within the fit's bounds low..high; values held on a bound are left out\n"
+            f"keys = [{keys}]\nlog = [{log}]\nlow = [{low}]\nhigh = [{high}]\ncovariance = [\n    {rows},\n]\n")
+
+
+def replace_region(text: str, region: str) -> str:
+    """``text`` with its ``[calibration.region]`` table (if any) replaced by ``region``, appended at the end."""
+    m = re.search(r"^\n?\[calibration\.region\][^\n]*\n", text, re.M)
+    if m:
+        nxt = re.compile(r"^\[", re.M).search(text, m.end())
+        text = text[: m.start()] + (text[nxt.start():] if nxt else "")
+    return text.rstrip("\n") + "\n" + region
+
+
 def write_problem(path: str | Path, result: CalibrationResult) -> Path:
-    """Write the fitted values into the problem file (comments kept), atomically, and re-validate."""
+    """Write the fitted values and their confidence region into the problem file (comments kept),
+    atomically, re-validated first."""
     import tomllib
 
     from compdesign._util import write_atomic
 
     path = Path(path)
     text = update_problem_text(path.read_text(encoding="utf-8"), dict(zip(result.keys, result.values)))
+    note = (f"written by `compdesign calibrate` (cases {','.join(result.fitted)}, "
+            f"{result.transparency} transparency)")
+    text = replace_region(text, region_text(result.estimate, result.bounds, note))
     from_dict(tomllib.loads(text), str(path), path.stem)  # never write a file that would not load
     return write_atomic(path, text)
