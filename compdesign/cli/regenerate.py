@@ -12,9 +12,13 @@ from compdesign.cli.common import RAW
 #: output folder; steps that read an earlier step's output come after it
 STEPS: tuple[tuple[str, ...], ...] = (
     ("reproduce", "--plot", "DIR/reproduce-phi.png"),
-    *(("calibrate", "--axis", axis, "--out", "DIR") for axis in ("x", "y", "z")),
+    *(("calibrate", "--axis", axis, "--seed", "1", "--out", "DIR") for axis in ("x", "y", "z")),
     *(("design", "--axis", axis, "--arch", arch, "--out", "DIR", "--export", "json,csv,c")
       for axis in ("phi", "x", "y", "z") for arch in ("open", "closed")),
+    *(("design", "--axis", "phi", "--arch", arch, "--transparency", "impedance", "--out", "DIR")
+      for arch in ("open", "closed")),
+    ("evaluate", "--axis", "phi", "--arch", "closed", "--design", "DIR/phi-closed.json",
+     "--plot", "DIR/transparency-phi-closed.png"),
     ("design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "64",
      "--out", "DIR"),
     *(("sweep", "evaluate", "--axis", "phi", "--arch", "closed", *which, "--ranges", "thesis-neighbourhood",
@@ -33,13 +37,17 @@ def add_parser(sub) -> None:
                        description="Run, in order, every command whose output is committed in results/: the "
                                    "reproduction of the thesis's simulation cases, the calibration reports, the "
                                    "nominal designs of every axis and architecture with their coefficient "
-                                   "exports, the robust design, the sweeps and the summary README. Stops at the "
-                                   "first command that fails and exits with its code.",
-                       epilog="example: compdesign regenerate            # about 2 minutes on 2 cores\n"
+                                   "exports, the impedance-definition designs, the robust design, the sweeps, the "
+                                   "Z-width regions and the summary README. Stops at the first command that "
+                                   "fails and exits with its code (a calibration that misses its tolerance is "
+                                   "reported, not a failure).",
+                       epilog="example: compdesign regenerate            # about 15 minutes on 2 cores (calibration most)\n"
                               "         compdesign regenerate --dry-run  # print the commands only",
                        formatter_class=RAW)
     p.add_argument("dir", nargs="?", default="results", help="output folder (default results/)")
     p.add_argument("--dry-run", action="store_true", help="print the commands without running them")
+    p.add_argument("--skip", action="append", default=[], metavar="COMMAND",
+                   help="leave out the steps of one command, e.g. --skip calibrate (repeatable)")
     p.set_defaults(func=run)
 
 
@@ -51,7 +59,7 @@ def commands(folder: str) -> list[list[str]]:
 def run(args: argparse.Namespace) -> int:
     from compdesign.cli import main
 
-    steps = commands(args.dir)
+    steps = [argv for argv in commands(args.dir) if argv[0] not in args.skip]
     for i, argv in enumerate(steps, 1):
         line = "compdesign " + " ".join(argv)
         print(f"[{i}/{len(steps)}] {line}", file=sys.stderr if not args.dry_run else sys.stdout, flush=True)
@@ -59,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         t0 = time.perf_counter()
         code = main(argv)
-        if code not in (0,):
+        # calibrate exits 1 when a fit misses the required tolerance: its report says so
+        if code != 0 and not (code == 1 and argv[0] == "calibrate"):
             print(f"compdesign: regenerate: step {i} failed with exit {code}: {line}", file=sys.stderr)
             return code
         print(f"      {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
