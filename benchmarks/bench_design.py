@@ -42,15 +42,18 @@ def row(label, r, seconds, baseline_s, best=None):
     v = r.verification
     share = f"{r.band_hz / best:7.1%}" if best else "       "
     ratio = f"{seconds / baseline_s:6.3f}" if baseline_s else "     -"
-    print(f"  {label:18s} band {r.band_hz:8.3f} Hz {share}  GM {v['gm_db']:6.2f} dB  PM {v['pm_deg']:7.2f}°  "
-          f"peak {v['peak_gain_db']:6.2f} dB  {'verified' if r.verified else 'NOT VERIFIED'}  "
-          f"{seconds:7.3f} s  ×{ratio} of DE")
+    print(
+        f"  {label:18s} band {r.band_hz:8.3f} Hz {share}  GM {v['gm_db']:6.2f} dB  PM {v['pm_deg']:7.2f}°  "
+        f"peak {v['peak_gain_db']:6.2f} dB  {'verified' if r.verified else 'NOT VERIFIED'}  "
+        f"{seconds:7.3f} s  ×{ratio} of DE"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="baseline with 60 generations instead of 300, and no scipy-default DE run")
+    ap.add_argument(
+        "--quick", action="store_true", help="baseline with 60 generations instead of 300, and no scipy-default DE run"
+    )
     args = ap.parse_args()
     phi = load_problem("phi")
     gens = 60 if args.quick else 300
@@ -70,8 +73,10 @@ def main() -> None:
             r, t = timed(lambda: design(phi, arch, backend=backend))
             row(backend, r, t, t_de, BEST_KNOWN_HZ[arch])
         if not args.quick:
-            print(f"  auto against scipy's default DE ({t_classic:.1f} s, one candidate per call, immediate "
-                  f"updating): cold ×{t_cold / t_classic:.4f}, warm ×{t_warm / t_classic:.4f}")
+            print(
+                f"  auto against scipy's default DE ({t_classic:.1f} s, one candidate per call, immediate "
+                f"updating): cold ×{t_cold / t_classic:.4f}, warm ×{t_warm / t_classic:.4f}"
+            )
 
     print("\nconstraints set to the thesis compensators' own discrete margins and peak gain")
     for arch, seed_band in (("open", 4.6), ("closed", 35.6)):
@@ -79,13 +84,26 @@ def main() -> None:
         disc = evaluate(phi, arch, ref).loops["discrete"]
         pk = 20 * __import__("numpy").log10(peak_gain(*ref.arrays())[0][0])
         # on the exact discrete loop and without design guards, so that the thesis's design is itself feasible
-        r, t = timed(lambda: design(phi, arch, loop="discrete", gm_guard_db=0.0, pm_guard_deg=0.0,
-                                    min_gm_db=float(abs(disc.gm_db[0])) - 1e-6,
-                                    min_pm_deg=float(disc.pm_deg[0]) - 1e-6, max_gain_db=float(pk) + 1e-6))
-        print(f"  {arch:6s} seed C: band {disc.band_hz[0]:.3f} Hz (published {seed_band} Hz), GM "
-              f"{disc.gm_db[0]:.2f} dB, PM {disc.pm_deg[0]:.2f}°, peak {pk:.2f} dB")
+        r, t = timed(
+            lambda: design(
+                phi,
+                arch,
+                loop="discrete",
+                gm_guard_db=0.0,
+                pm_guard_deg=0.0,
+                min_gm_db=float(abs(disc.gm_db[0])) - 1e-6,
+                min_pm_deg=float(disc.pm_deg[0]) - 1e-6,
+                max_gain_db=float(pk) + 1e-6,
+            )
+        )
+        print(
+            f"  {arch:6s} seed C: band {disc.band_hz[0]:.3f} Hz (published {seed_band} Hz), GM "
+            f"{disc.gm_db[0]:.2f} dB, PM {disc.pm_deg[0]:.2f}°, peak {pk:.2f} dB"
+        )
         row(f"auto, {arch}", r, t, None)
-        print(f"           compensator {r.compensator.zpk_string()}; band {r.band_hz / disc.band_hz[0]:.3f}× the thesis's")
+        print(
+            f"           compensator {r.compensator.zpk_string()}; band {r.band_hz / disc.band_hz[0]:.3f}× the thesis's"
+        )
 
 
 def _de(phi, arch, gens, vectorized):

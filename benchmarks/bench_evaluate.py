@@ -72,8 +72,10 @@ def main() -> None:
     args = ap.parse_args()
     problem = load_problem("phi")
     rng = np.random.default_rng(0)
-    print(f"{'arch':6s} {'loop':10s} {'python-control':>15s} {'ours B=1':>10s} {'ours/loop B=' + str(args.batch):>18s}"
-          f" {'speed-up B=1':>12s} {'speed-up batch':>14s}  max deviation vs dense grid")
+    print(
+        f"{'arch':6s} {'loop':10s} {'python-control':>15s} {'ours B=1':>10s} {'ours/loop B=' + str(args.batch):>18s}"
+        f" {'speed-up B=1':>12s} {'speed-up batch':>14s}  max deviation vs dense grid"
+    )
     for arch in ("open", "closed"):
         comp = problem.reference(arch)
         g, z, p = comp.arrays()
@@ -87,19 +89,27 @@ def main() -> None:
             t_ct = best_time(lambda: [ct.stability_margins(tf) for _ in range(n_ct)], args.repeat) / n_ct
             evaluator(problem, arch, loop)  # build the cached plant response once, as design does
             n_one = 20
-            t_one = best_time(lambda: [evaluate_batch(problem, arch, g, z, p, loop=loop) for _ in range(n_one)],
-                              args.repeat) / n_one
+            t_one = (
+                best_time(
+                    lambda: [evaluate_batch(problem, arch, g, z, p, loop=loop) for _ in range(n_one)], args.repeat
+                )
+                / n_one
+            )
             t_batch = best_time(lambda: evaluate_batch(problem, arch, gb, zb, pb, loop=loop), args.repeat) / args.batch
             ours = evaluate_batch(problem, arch, gb, zb, pb, loop=loop)
-            dense = Evaluator.for_problem(problem, arch, loop, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(gb, zb, pb)
+            dense = Evaluator.for_problem(problem, arch, loop, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(
+                gb, zb, pb
+            )
             dev_band = np.max(np.abs(ours.band_hz - dense.band_hz) / np.maximum(dense.band_hz, 1e-12))
             fin = np.isfinite(dense.gm_db)
             dev_gm = np.max(np.abs(ours.gm_db[fin] - dense.gm_db[fin]), initial=0.0)
             dev_pm = np.max(np.abs(ours.pm_deg - dense.pm_deg))
             ok = dev_band <= 0.02 and dev_gm <= 0.5 and dev_pm <= 0.5 and np.all(ours.stable == dense.stable)
-            print(f"{arch:6s} {loop:10s} {t_ct * 1e3:12.3f} ms {t_one * 1e3:7.3f} ms {t_batch * 1e6:15.2f} µs"
-                  f" {t_ct / t_one:11.1f}× {t_ct / t_batch:13.0f}×  band {dev_band:.1e}, GM {dev_gm:.1e} dB,"
-                  f" PM {dev_pm:.1e}° {'ok' if ok else 'FAIL'}")
+            print(
+                f"{arch:6s} {loop:10s} {t_ct * 1e3:12.3f} ms {t_one * 1e3:7.3f} ms {t_batch * 1e6:15.2f} µs"
+                f" {t_ct / t_one:11.1f}× {t_ct / t_batch:13.0f}×  band {dev_band:.1e}, GM {dev_gm:.1e} dB,"
+                f" PM {dev_pm:.1e}° {'ok' if ok else 'FAIL'}"
+            )
 
 
 if __name__ == "__main__":

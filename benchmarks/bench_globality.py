@@ -54,8 +54,11 @@ def main() -> None:
             reference = max(reference, float(de.band_hz[0]) if de.feasible[0] else 0.0)
             ratio = ours / reference if reference > 0 else 1.0
             worst = min(worst, ratio)
-            print(f"  human {i}: " + ", ".join(f"{k} {v:.3g}" for k, v in human.items())
-                  + f" — auto {ours:.3f} Hz in {t_ours:.2f} s, reference {reference:.3f} Hz, ratio {ratio:.4f}")
+            print(
+                f"  human {i}: "
+                + ", ".join(f"{k} {v:.3g}" for k, v in human.items())
+                + f" — auto {ours:.3f} Hz in {t_ours:.2f} s, reference {reference:.3f} Hz, ratio {ratio:.4f}"
+            )
         print(f"  worst ratio {worst:.4f} (required ≥ 0.99)")
 
 

@@ -34,8 +34,13 @@ import time
 from pathlib import Path
 
 REQUIRED_S = 10.0
-TRUTH = {"manipulator.Mm": 0.27, "manipulator.bm": 8.0, "actuator.bandwidth_hz": 18.0, "actuator.delay_s": 0.0025,
-         "actuator.force_gain": 0.9}
+TRUTH = {
+    "manipulator.Mm": 0.27,
+    "manipulator.bm": 8.0,
+    "actuator.bandwidth_hz": 18.0,
+    "actuator.delay_s": 0.0025,
+    "actuator.force_gain": 0.9,
+}
 FREE = (*TRUTH, "human.kf")
 
 
@@ -58,9 +63,31 @@ def cpu_of(fn) -> float:
 
 def simulate(folder: Path, excitation: str) -> None:
     sets = [f"--set={k}={v}" for k, v in TRUTH.items()]
-    subprocess.run([sys.executable, "-m", "compdesign", "simulate", "--axis", "y", "--arch", "open", "--excitation",
-                    excitation, "--duration", "60", "--trials", "4", "--seed", "3", "--out", str(folder), "--quiet",
-                    *sets], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "compdesign",
+            "simulate",
+            "--axis",
+            "y",
+            "--arch",
+            "open",
+            "--excitation",
+            excitation,
+            "--duration",
+            "60",
+            "--trials",
+            "4",
+            "--seed",
+            "3",
+            "--out",
+            str(folder),
+            "--quiet",
+            *sets,
+        ],
+        check=True,
+    )
 
 
 def main() -> None:
@@ -90,26 +117,46 @@ def main() -> None:
         base, base_med, _ = best_of(args.repeat, estimate)
         best, med, result = best_of(args.repeat, lambda: identify(y, folders, FREE))
         cpu = cpu_of(lambda: identify(y, folders, FREE))
-        cli = [sys.executable, "-m", "compdesign", "identify", *map(str, folders), "--axis", "y", "--free",
-               ",".join(FREE), "--out", str(Path(tmp) / "identified.toml")]
+        cli = [
+            sys.executable,
+            "-m",
+            "compdesign",
+            "identify",
+            *map(str, folders),
+            "--axis",
+            "y",
+            "--free",
+            ",".join(FREE),
+            "--out",
+            str(Path(tmp) / "identified.toml"),
+        ]
         cli_best, cli_med, _ = best_of(args.repeat, lambda: subprocess.run(cli, check=True, capture_output=True))
-        bare_best, bare_med, _ = best_of(args.repeat, lambda: subprocess.run([*cli, "--no-plot"], check=True,
-                                                                             capture_output=True))
+        bare_best, bare_med, _ = best_of(
+            args.repeat, lambda: subprocess.run([*cli, "--no-plot"], check=True, capture_output=True)
+        )
 
-    print(f"identification from 2 folders × 4 trials × 60 s at 1 kHz, {len(FREE)} free parameters "
-          f"(best of {args.repeat}, median in brackets)")
+    print(
+        f"identification from 2 folders × 4 trials × 60 s at 1 kHz, {len(FREE)} free parameters "
+        f"(best of {args.repeat}, median in brackets)"
+    )
     print(f"  estimate (baseline: read + Welch H1)  {base:7.3f} s  [{base_med:.3f}]")
-    print(f"  identify (library, end to end)        {best:7.3f} s  [{med:.3f}]   {best / base:5.2f} × baseline; "
-          f"CPU {cpu:.3f} s")
-    print(f"  compdesign identify (CLI, files)      {cli_best:7.3f} s  [{cli_med:.3f}]   required ≤ {REQUIRED_S:g} s: "
-          f"{'met' if cli_best <= REQUIRED_S else 'NOT met'}")
+    print(
+        f"  identify (library, end to end)        {best:7.3f} s  [{med:.3f}]   {best / base:5.2f} × baseline; "
+        f"CPU {cpu:.3f} s"
+    )
+    print(
+        f"  compdesign identify (CLI, files)      {cli_best:7.3f} s  [{cli_med:.3f}]   required ≤ {REQUIRED_S:g} s: "
+        f"{'met' if cli_best <= REQUIRED_S else 'NOT met'}"
+    )
     print(f"  the same, --no-plot                   {bare_best:7.3f} s  [{bare_med:.3f}]")
     print(f"  stages of the last library run: {result.seconds}")
     truth = {**TRUTH, "human.kf": load_problem("y").human.kf}
     est = result.estimate
     for j, key in enumerate(est.keys):
-        print(f"  {key:24s} {est.values[j]:11.5g}  truth {truth[key]:9.4g}  error {100 * (est.values[j] / truth[key] - 1):+6.2f} %"
-              f"  95 % [{est.low[j]:.4g}, {est.high[j]:.4g}]  {est.status[j]}")
+        print(
+            f"  {key:24s} {est.values[j]:11.5g}  truth {truth[key]:9.4g}  error {100 * (est.values[j] / truth[key] - 1):+6.2f} %"
+            f"  95 % [{est.low[j]:.4g}, {est.high[j]:.4g}]  {est.status[j]}"
+        )
 
 
 if __name__ == "__main__":

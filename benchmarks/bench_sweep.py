@@ -43,8 +43,24 @@ REQUIRED_S, TARGET_S, DASK_RATIO = 10.0, 3.0, 0.6
 
 def sweep_args(samples: int, out: Path) -> list[str]:
     design = ["--design", str(DESIGN)] if DESIGN.is_file() else ["--compensator", "reference"]
-    return ["sweep", "evaluate", "--axis", "phi", "--arch", "closed", *design, "--ranges", "thesis-neighbourhood",
-            "--samples", str(samples), "--seed", "1", "--out", str(out), "--quiet"]
+    return [
+        "sweep",
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        *design,
+        "--ranges",
+        "thesis-neighbourhood",
+        "--samples",
+        str(samples),
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
 
 
 def best_of(repeat: int, fn) -> tuple[float, float]:
@@ -66,10 +82,13 @@ def section_cli(args) -> None:
     print(f"\ncompdesign sweep evaluate, {args.samples} samples, end to end (start-up, figures and files included)")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "sweep.parquet"
-        cases = (("default workers (every core)", [], {}),
-                 ("--workers 1 (in-process)", ["--workers", "1"], {}),
-                 ("--workers 1, OPENBLAS_NUM_THREADS=1", ["--workers", "1"], {"OPENBLAS_NUM_THREADS": "1"}))
+        cases = (
+            ("default workers (every core)", [], {}),
+            ("--workers 1 (in-process)", ["--workers", "1"], {}),
+            ("--workers 1, OPENBLAS_NUM_THREADS=1", ["--workers", "1"], {"OPENBLAS_NUM_THREADS": "1"}),
+        )
         for label, extra, env in cases:
+
             def once():
                 cmd = [sys.executable, "-m", "compdesign", *sweep_args(args.samples, out), *extra]
                 done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **env}, cwd=tmp)
@@ -79,14 +98,19 @@ def section_cli(args) -> None:
             best, median = best_of(args.repeat, once)
             note = ""
             if not extra:
-                verdict = "meets the target" if best <= TARGET_S else (
-                    "meets the requirement" if best <= REQUIRED_S else "FAILS the requirement")
+                verdict = (
+                    "meets the target"
+                    if best <= TARGET_S
+                    else ("meets the requirement" if best <= REQUIRED_S else "FAILS the requirement")
+                )
                 note = f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}"
             line(label, best, median, note)
         summary = json.loads(out.with_suffix(".summary.json").read_text())
     band, frac = summary["metrics"]["band_hz"], summary["fraction"]
-    print(f"  figures of the sweep: band min {band['min']:.3f} Hz, p5 {band['p5']:.3f} Hz, median "
-          f"{band['median']:.3f} Hz; meets the constraints {frac['meets_constraints']:.1%}")
+    print(
+        f"  figures of the sweep: band min {band['min']:.3f} Hz, p5 {band['p5']:.3f} Hz, median "
+        f"{band['median']:.3f} Hz; meets the constraints {frac['meets_constraints']:.1%}"
+    )
 
 
 def section_dask(args) -> None:
@@ -100,27 +124,36 @@ def section_dask(args) -> None:
     from compdesign.sweep.scheduler import Execution
 
     phi = load_problem("phi")
-    comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference(
-        "closed")
+    comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference("closed")
     rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
     print(f"\nDask LocalCluster, {args.samples} samples (no figures; cluster start-up and warm-up excluded)")
     times = {}
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
-            with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                              silence_logs=40) as cluster:
+            with LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+            ) as cluster:
                 execution = Execution(scheduler=cluster.scheduler_address)
 
                 def once(samples=args.samples):
-                    sweep_evaluate(phi, "closed", comp, SampleSpace(rng.name, rng.parameters, "sobol", samples, 1),
-                                   Path(tmp) / f"dask-{workers}.parquet", execution=execution, plot=False)
+                    sweep_evaluate(
+                        phi,
+                        "closed",
+                        comp,
+                        SampleSpace(rng.name, rng.parameters, "sobol", samples, 1),
+                        Path(tmp) / f"dask-{workers}.parquet",
+                        execution=execution,
+                        plot=False,
+                    )
 
                 once(samples=200 * workers)  # every worker imports compdesign once
                 times[workers] = best_of(args.repeat, once)
             line(f"{workers} worker{'s' if workers > 1 else ''}", *times[workers])
     ratio = times[2][0] / times[1][0]
-    print(f"  2 workers / 1 worker: {ratio:.2f} (required ≤ {DASK_RATIO:g}: "
-          f"{'met' if ratio <= DASK_RATIO else 'NOT met'})")
+    print(
+        f"  2 workers / 1 worker: {ratio:.2f} (required ≤ {DASK_RATIO:g}: "
+        f"{'met' if ratio <= DASK_RATIO else 'NOT met'})"
+    )
 
 
 #: every section, in the order they run; add a ``name: function(args)`` entry for a new one
@@ -132,9 +165,25 @@ def section_robust(args) -> None:
             out = Path(tmp)
 
             def once():
-                cmd = [sys.executable, "-m", "compdesign", "design", "--axis", "phi", "--arch", "closed", "--robust",
-                       "thesis-neighbourhood", "--scenarios", str(scenarios), "--robust-objective", objective, "--out",
-                       str(out), "--no-plot"]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "compdesign",
+                    "design",
+                    "--axis",
+                    "phi",
+                    "--arch",
+                    "closed",
+                    "--robust",
+                    "thesis-neighbourhood",
+                    "--scenarios",
+                    str(scenarios),
+                    "--robust-objective",
+                    objective,
+                    "--out",
+                    str(out),
+                    "--no-plot",
+                ]
                 done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
                 if done.returncode != 0:
                     raise SystemExit(done.stderr)
@@ -142,9 +191,13 @@ def section_robust(args) -> None:
             best, median = best_of(args.repeat, once)
             data = json.loads((out / "phi-closed-robust-thesis-neighbourhood.json").read_text())
             fresh = data["robust"]["fresh_sample"]
-            line(f"--robust-objective {objective}, {scenarios} scenarios", best, median,
-                 f"target ≤ 10 s (64 scenarios); fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
-                 f"{fresh['band_median_hz']:.2f} Hz, meeting {fresh['fraction_meeting_constraints']:.1%} (≥ 99 %)")
+            line(
+                f"--robust-objective {objective}, {scenarios} scenarios",
+                best,
+                median,
+                f"target ≤ 10 s (64 scenarios); fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
+                f"{fresh['band_median_hz']:.2f} Hz, meeting {fresh['fraction_meeting_constraints']:.1%} (≥ 99 %)",
+            )
 
 
 SECTIONS = {"cli": section_cli, "dask": section_dask, "robust": section_robust}

@@ -16,7 +16,7 @@ import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -91,7 +91,7 @@ MAX_INPUT_BYTES = 16 * 2**20
 def shown(path: str | Path, limit: int = 120) -> str:
     """``path`` for a one-line message: at most ``limit`` characters (the middle elided)."""
     text = str(path)
-    return text if len(text) <= limit else f"{text[:limit // 2 - 1]}…{text[-(limit // 2):]}"
+    return text if len(text) <= limit else f"{text[: limit // 2 - 1]}…{text[-(limit // 2) :]}"
 
 
 def warn(message: str) -> None:
@@ -121,8 +121,9 @@ def read_text(path: str | Path, what: str, max_bytes: int = MAX_INPUT_BYTES) -> 
     if not stat.S_ISREG(info.st_mode):
         raise CompdesignError(f"{shown(what)}: not a regular file (a pipe or device?)")
     if info.st_size > max_bytes:
-        raise CompdesignError(f"{shown(what)}: {info.st_size} bytes, larger than any input compdesign reads "
-                              f"({max_bytes // 2**20} MiB)")
+        raise CompdesignError(
+            f"{shown(what)}: {info.st_size} bytes, larger than any input compdesign reads ({max_bytes // 2**20} MiB)"
+        )
     try:
         raw = path.read_bytes()
     except OSError as exc:
@@ -163,8 +164,9 @@ def check_output(path: str | Path, flag: str, kind: str = "file") -> Path:
         try:
             fd, tmp = tempfile.mkstemp(prefix=".compdesign-probe-", dir=probe)
         except OSError as exc:
-            raise CompdesignError(f"{flag} {shown(path)}: cannot create files in {shown(probe)}: "
-                                  f"{_reason(exc)}") from None
+            raise CompdesignError(
+                f"{flag} {shown(path)}: cannot create files in {shown(probe)}: {_reason(exc)}"
+            ) from None
         os.close(fd)
         os.unlink(tmp)
     except OSError as exc:
@@ -243,9 +245,11 @@ def exclusive_lock(target: str | Path, flag: str) -> Iterator[Path]:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
             os.close(fd)
             if exc.errno in (errno.EAGAIN, errno.EACCES):
-                raise CompdesignError(f"{flag} {shown(target)}: another compdesign run is writing it"
-                                      f"{f' (pid {holder})' if holder else ''}; wait for it or use another "
-                                      f"--out") from None
+                raise CompdesignError(
+                    f"{flag} {shown(target)}: another compdesign run is writing it"
+                    f"{f' (pid {holder})' if holder else ''}; wait for it or use another "
+                    f"--out"
+                ) from None
             raise
         try:
             same = os.fstat(fd).st_ino == os.stat(lock).st_ino
@@ -332,7 +336,7 @@ def provenance() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "dependencies": versions,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
 
@@ -352,8 +356,13 @@ def _git_state() -> tuple[str | None, bool | None]:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
         if out.returncode != 0:
             return None, None
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", *_CODE_PATHS],
-                                cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", *_CODE_PATHS],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None, None
     return out.stdout.strip(), bool(status)

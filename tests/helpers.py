@@ -10,10 +10,12 @@ from compdesign import Compensator
 #: the default phi designs (`compdesign design --axis phi --arch ARCH`, random seed 0), pinned so
 #: that tests do not follow the optimiser; both hold the peak-gain constraint 1e-4 dB below 20 dB
 DESIGNS = {
-    "open": Compensator(0.9664904644122607, (3.4674219866771048, 1999.9999626047806),
-                        (96.82543584844578, 96.82543584844578)),
-    "closed": Compensator(3.907002144294552, (17.38959416128779, 1806.7115238256022),
-                          (360.57782580180316, 360.57782576663027)),
+    "open": Compensator(
+        0.9664904644122607, (3.4674219866771048, 1999.9999626047806), (96.82543584844578, 96.82543584844578)
+    ),
+    "closed": Compensator(
+        3.907002144294552, (17.38959416128779, 1806.7115238256022), (360.57782580180316, 360.57782576663027)
+    ),
 }
 
 

@@ -88,8 +88,9 @@ def test_measurements_checked_against_each_other_without_a_model():
 # --------------------------------------------------------------------------- uncertainty
 def _linear(a: np.ndarray, y: np.ndarray, low, high):
     """A linear fit r(θ) = A θ − y in a linear-coordinate space, solved exactly; (space, unit, jac, r)."""
-    space = ParameterSpace(tuple(f"human.{k}" for k in ("Ma", "ba", "ka")[: a.shape[1]]), np.array(low, float),
-                           np.array(high, float))
+    space = ParameterSpace(
+        tuple(f"human.{k}" for k in ("Ma", "ba", "ka")[: a.shape[1]]), np.array(low, float), np.array(high, float)
+    )
     theta = np.linalg.lstsq(a, y, rcond=None)[0]
     lo, span = space.scale()
     unit = (theta - lo) / span
@@ -149,8 +150,9 @@ def test_human_keys_take_their_bounds_from_the_literature_range():
 
 def test_calibration_reports_uncertainty_bounds_and_leave_one_out():
     y = load_problem("y")
-    result = calibrate(y, cases="AC", keys=["manipulator.Mm", "actuator.force_gain"], starts=2,
-                       bootstrap_samples=4, screen_samples=32)
+    result = calibrate(
+        y, cases="AC", keys=["manipulator.Mm", "actuator.force_gain"], starts=2, bootstrap_samples=4, screen_samples=32
+    )
     data = json.loads(json.dumps(result.to_dict()))
     assert data["fitted_cases"] == ["A", "C"] and set(data["cases"]) == {"A", "B", "C", "D"}
     assert data["cases"]["B"]["fitted"] is False
@@ -172,21 +174,24 @@ def _raw(axis="y"):
     return load_problem(axis).to_dict()
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (lambda d: d["calibration"]["bounds"].update({"manipulator.Mm": [2.0, 5.0]}), "outside [2.0, 5.0]"),
-    (lambda d: d["calibration"]["bounds"].update({"manipulator.mass": [0.1, 1.0]}), "not a problem value"),
-    (lambda d: d["calibration"]["bounds"].update({"manipulator.bm": [3.0, 1.0]}), "0 <= low < high"),
-    (lambda d: d["calibration"].pop("bounds"), "calibration.bounds: missing"),
-    (lambda d: d["calibration"]["targets"].update({"A": {}}), "targets.A: empty"),
-    (lambda d: d["calibration"]["targets"].update({"E": {"pm_deg": 1.0}}), "unknown case"),
-    (lambda d: d["calibration"]["targets"]["B"].update({"phase": 3.0}), "targets.B.phase: unknown key"),
-    (lambda d: d["calibration"].update({"starts": 0}), "starts: must be a positive integer"),
-    (lambda d: d["calibration"].update({"transparency": "wrong"}), "transparency: must be one of"),
-    (lambda d: d["calibration"]["region"].update({"keys": ["manipulator.mass"]}), "region.keys"),
-    (lambda d: d["calibration"]["region"].update({"covariance": [[1.0]]}), "region.covariance"),
-    (lambda d: d["calibration"]["region"].update({"log": [1]}), "region.log"),
-    (lambda d: d["calibration"]["region"].pop("low"), "region: missing low"),
-])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d["calibration"]["bounds"].update({"manipulator.Mm": [2.0, 5.0]}), "outside [2.0, 5.0]"),
+        (lambda d: d["calibration"]["bounds"].update({"manipulator.mass": [0.1, 1.0]}), "not a problem value"),
+        (lambda d: d["calibration"]["bounds"].update({"manipulator.bm": [3.0, 1.0]}), "0 <= low < high"),
+        (lambda d: d["calibration"].pop("bounds"), "calibration.bounds: missing"),
+        (lambda d: d["calibration"]["targets"].update({"A": {}}), "targets.A: empty"),
+        (lambda d: d["calibration"]["targets"].update({"E": {"pm_deg": 1.0}}), "unknown case"),
+        (lambda d: d["calibration"]["targets"]["B"].update({"phase": 3.0}), "targets.B.phase: unknown key"),
+        (lambda d: d["calibration"].update({"starts": 0}), "starts: must be a positive integer"),
+        (lambda d: d["calibration"].update({"transparency": "wrong"}), "transparency: must be one of"),
+        (lambda d: d["calibration"]["region"].update({"keys": ["manipulator.mass"]}), "region.keys"),
+        (lambda d: d["calibration"]["region"].update({"covariance": [[1.0]]}), "region.covariance"),
+        (lambda d: d["calibration"]["region"].update({"log": [1]}), "region.log"),
+        (lambda d: d["calibration"]["region"].pop("low"), "region: missing low"),
+    ],
+)
 def test_bad_calibration_entries(mutate, message):
     raw = _raw()
     mutate(raw)
@@ -218,8 +223,9 @@ def test_region_round_trips_and_scenarios_stay_inside_it(tmp_path):
     keys = ["manipulator.Mm", "actuator.force_gain"]
     space, est = _estimate_of(y, keys, [0.04, 0.0025])
     src = Path(y.source).read_text(encoding="utf-8")
-    text = replace_region(src, region_text(est, {k: (lo, hi) for k, lo, hi in zip(keys, space.low, space.high)},
-                                           "test"))
+    text = replace_region(
+        src, region_text(est, {k: (lo, hi) for k, lo, hi in zip(keys, space.low, space.high)}, "test")
+    )
     assert text.count("[calibration.region]") == 1 and replace_region(text, "").count("[calibration.region]") == 0
     path = tmp_path / "y.toml"
     path.write_text(text)
@@ -257,37 +263,74 @@ def _without_region():
 def test_cli_calibrate_writes_reports_and_the_region(tmp_path):
     prob = tmp_path / "y.toml"
     prob.write_text(Path(load_problem("y").source).read_text(encoding="utf-8"))
-    out = run("calibrate", "--problem", str(prob), "--cases", "A,C", "--free", "manipulator.Mm,actuator.force_gain",
-              "--starts", "1", "--screen", "16", "--bootstrap", "0", "--no-validate", "--out", str(tmp_path),
-              "--write")
+    out = run(
+        "calibrate",
+        "--problem",
+        str(prob),
+        "--cases",
+        "A,C",
+        "--free",
+        "manipulator.Mm,actuator.force_gain",
+        "--starts",
+        "1",
+        "--screen",
+        "16",
+        "--bootstrap",
+        "0",
+        "--no-validate",
+        "--out",
+        str(tmp_path),
+        "--write",
+    )
     assert out.returncode in (0, 1), out.stderr
     data = json.loads((tmp_path / "calibration-y.json").read_text())
     assert data["fitted_cases"] == ["A", "C"] and set(data["cases"]) == {"A", "B", "C", "D"}
     assert "| A | yes | PM |" in (tmp_path / "calibration-y.md").read_text()
     p = load_problem(prob)  # still a valid problem after --write
     assert set(p.calibration.region["keys"]) <= {"manipulator.Mm", "actuator.force_gain"}
-    assert tomllib.loads(prob.read_text())["manipulator"]["Mm"] == pytest.approx(data["parameters"]["manipulator.Mm"],
-                                                                              rel=1e-5)
+    assert tomllib.loads(prob.read_text())["manipulator"]["Mm"] == pytest.approx(
+        data["parameters"]["manipulator.Mm"], rel=1e-5
+    )
 
 
 def test_cli_calibrate_flags_values_on_a_bound(tmp_path):
     prob = tmp_path / "y.toml"
     prob.write_text(Path(load_problem("y").source).read_text(encoding="utf-8"))
-    out = run("calibrate", "--problem", str(prob), "--cases", "C", "--free", "actuator.force_gain",
-              "--bounds", "actuator.force_gain=0.9:0.95", "--starts", "1", "--screen", "8", "--bootstrap", "0",
-              "--no-validate", "--out", str(tmp_path))
+    out = run(
+        "calibrate",
+        "--problem",
+        str(prob),
+        "--cases",
+        "C",
+        "--free",
+        "actuator.force_gain",
+        "--bounds",
+        "actuator.force_gain=0.9:0.95",
+        "--starts",
+        "1",
+        "--screen",
+        "8",
+        "--bootstrap",
+        "0",
+        "--no-validate",
+        "--out",
+        str(tmp_path),
+    )
     data = json.loads((tmp_path / "calibration-y.json").read_text())
     assert data["on_bound"] == {"actuator.force_gain": data["uncertainty"]["on_bound"]["actuator.force_gain"]}
     assert "on a bound: actuator.force_gain" in out.stderr
     assert "**On a bound:**" in (tmp_path / "calibration-y.md").read_text()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--cases", "A,Q"], "--cases expects"),
-    (["--bounds", "manipulator.Mm=1"], "expected KEY=LOW:HIGH"),
-    (["--free", "environment.Ze"], "no bounds"),
-    (["--bootstrap", "1"], "--bootstrap 1"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--cases", "A,Q"], "--cases expects"),
+        (["--bounds", "manipulator.Mm=1"], "expected KEY=LOW:HIGH"),
+        (["--free", "environment.Ze"], "no bounds"),
+        (["--bootstrap", "1"], "--bootstrap 1"),
+    ],
+)
 def test_cli_calibrate_bad_flags(args, message, tmp_path):
     out = run("calibrate", "--axis", "y", "--out", str(tmp_path), *args)
     assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
@@ -312,8 +355,21 @@ def test_calibration_from_scratch_meets_the_requirement(axis):
 
 @pytest.mark.slow
 def test_design_robust_calibration_holds_on_every_scenario(tmp_path):
-    out = run("design", "--axis", "y", "--arch", "closed", "--robust", "calibration", "--scenarios", "8",
-              "--out", str(tmp_path), "--json", "--no-plot")
+    out = run(
+        "design",
+        "--axis",
+        "y",
+        "--arch",
+        "closed",
+        "--robust",
+        "calibration",
+        "--scenarios",
+        "8",
+        "--out",
+        str(tmp_path),
+        "--json",
+        "--no-plot",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert data["robust"]["range"] == "calibration"

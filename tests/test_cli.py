@@ -25,8 +25,20 @@ def test_evaluate_json_is_strict(tmp_path):
 
 
 def test_evaluate_explicit_compensator_and_set():
-    out = run("evaluate", "--arch", "open", "--gain", "5.9", "--zeros", "1.4,3.46", "--poles", "0.95,32",
-              "--set", "human.kf=46", "--json")
+    out = run(
+        "evaluate",
+        "--arch",
+        "open",
+        "--gain",
+        "5.9",
+        "--zeros",
+        "1.4,3.46",
+        "--poles",
+        "0.95,32",
+        "--set",
+        "human.kf=46",
+        "--json",
+    )
     assert json.loads(out.stdout)["loops"]["continuous"]["pm_deg"] == pytest.approx(84.82, abs=0.01)
 
 
@@ -41,8 +53,10 @@ def test_evaluate_explicit_compensator_and_set():
         (("evaluate", "--arch", "open", "--zeros", "1,x"), "--zeros expects comma-separated numbers"),
         (("evaluate", "--arch", "sideways"), "invalid choice"),
         (("evaluate", "--problem", "missing.toml", "--arch", "open"), "missing.toml: problem file not found"),
-        (("evaluate", "--arch", "closed", "--set", "force_control.Kp=0", "--set", "force_control.Ki=0"),
-         "no force loop"),
+        (
+            ("evaluate", "--arch", "closed", "--set", "force_control.Kp=0", "--set", "force_control.Ki=0"),
+            "no force loop",
+        ),
     ],
 )
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):

@@ -113,14 +113,23 @@ def test_same_seed_same_design(phi):
 
 def test_result_json_holds_what_the_issue_lists(phi):
     d = design(phi, "open").to_dict()
-    for key in ("compensator", "transparency", "loops", "verified", "constraints", "solver", "problem",
-                "provenance", "verification", "active_constraints", "timings_s"):
+    for key in (
+        "compensator",
+        "transparency",
+        "loops",
+        "verified",
+        "constraints",
+        "solver",
+        "problem",
+        "provenance",
+        "verification",
+        "active_constraints",
+        "timings_s",
+    ):
         assert key in d
     assert d["problem"]["hash"] == phi.hash
     assert d["provenance"]["dependencies"]["casadi"]
     json.dumps(d, allow_nan=False)
-
-
 
 
 def test_cli_design_writes_result_and_plot(tmp_path):
@@ -135,8 +144,18 @@ def test_cli_design_writes_result_and_plot(tmp_path):
 
 
 def test_cli_infeasible_exits_3_and_writes_unverified(tmp_path):
-    out = run("design", "--axis", "phi", "--arch", "closed", "--set", "force_control.Kp=2000", "--out",
-              str(tmp_path), "--no-plot")
+    out = run(
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--set",
+        "force_control.Kp=2000",
+        "--out",
+        str(tmp_path),
+        "--no-plot",
+    )
     assert out.returncode == 3
     assert "no design meets the constraints" in out.stderr and "stable" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
@@ -145,12 +164,15 @@ def test_cli_infeasible_exits_3_and_writes_unverified(tmp_path):
     assert not (tmp_path / "phi-closed.json").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--backend", "magic"), "invalid choice"),
-    (("--max-gain-db", "loud"), "--max-gain-db expects a number"),
-    (("--sections", "0"), "--sections 0: must be in [1, 7]"),
-    (("--loop", "pade"), "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--backend", "magic"), "invalid choice"),
+        (("--max-gain-db", "loud"), "--max-gain-db expects a number"),
+        (("--sections", "0"), "--sections 0: must be in [1, 7]"),
+        (("--loop", "pade"), "invalid choice"),
+    ],
+)
 def test_cli_design_bad_flags(tmp_path, args, message):
     out = run("design", "--axis", "phi", "--arch", "open", "--out", str(tmp_path), *args)
     assert out.returncode == 2

@@ -56,8 +56,11 @@ def test_batch_equals_one_by_one(phi, rng):
                 assert a == o or np.isclose(a, o, rtol=1e-12), (loop, name, a, o)
 
 
-comps = st.tuples(st.floats(0.05, 20.0), st.lists(st.floats(0.3, 1500.0), min_size=2, max_size=2),
-                  st.lists(st.floats(0.3, 1500.0), min_size=2, max_size=2))
+comps = st.tuples(
+    st.floats(0.05, 20.0),
+    st.lists(st.floats(0.3, 1500.0), min_size=2, max_size=2),
+    st.lists(st.floats(0.3, 1500.0), min_size=2, max_size=2),
+)
 
 
 @settings(max_examples=40, deadline=None)
@@ -89,14 +92,16 @@ def test_uncompensated_dc_and_band_definition(phi):
     ev = evaluate_batch(phi, "closed", [1.0], np.zeros((1, 0)), np.zeros((1, 0)), loop="continuous")
     assert ev.dc_db[0] == pytest.approx(0.0, abs=1e-6)
     # a gain of 10 dB puts DC outside the ±3 dB corridor: band 0
-    ev = evaluate_batch(phi, "closed", [10 ** 0.5], np.zeros((1, 0)), np.zeros((1, 0)), loop="continuous")
+    ev = evaluate_batch(phi, "closed", [10**0.5], np.zeros((1, 0)), np.zeros((1, 0)), loop="continuous")
     assert ev.band_hz[0] == 0.0
     assert not ev.capped[0]
 
 
 def test_band_is_capped_at_nyquist(phi):
     """A pure environment (transparency identically 1) reaches the Nyquist cap."""
-    flat = phi.with_overrides(["human.kf=1e7", "human.bf=1e5", "manipulator.Mm=1e-4", "manipulator.bm=1e-4"])  # range ends
+    flat = phi.with_overrides(
+        ["human.kf=1e7", "human.bf=1e5", "manipulator.Mm=1e-4", "manipulator.bm=1e-4"]
+    )  # range ends
     ev = evaluate_batch(flat, "open", [1.0], np.zeros((1, 0)), np.zeros((1, 0)), loop="continuous")
     assert ev.capped[0]
     assert ev.band_hz[0] == pytest.approx(flat.nyquist_hz)

@@ -26,8 +26,6 @@ T = 1e-3
 OMEGA = np.linspace(0.0, 2 * np.pi / T, 8192, endpoint=False)
 
 
-
-
 def copy_result(results, arch, tmp_path, edit=None):
     """A copy of a result in its own folder, optionally edited in place by ``edit(data)``."""
     data = json.loads(results[arch].read_text())
@@ -86,8 +84,10 @@ def test_sos_matches_tustin_for_any_compensator_in_the_box(phi, gain, sections):
 
 
 @settings(max_examples=60, deadline=None)
-@given(gain=st.floats(0.01, 100.0),
-       sections=st.lists(st.tuples(st.floats(0.1, 2000.0), st.floats(0.1, 2000.0)), min_size=1, max_size=4))
+@given(
+    gain=st.floats(0.01, 100.0),
+    sections=st.lists(st.tuples(st.floats(0.1, 2000.0), st.floats(0.1, 2000.0)), min_size=1, max_size=4),
+)
 def test_first_order_stages_match_tustin_down_to_the_lowest_root(phi, gain, sections):
     comp = Compensator(gain, [z for z, _ in sections], [p for _, p in sections])
     sos = co.first_order_sos(*co.discrete_zpk(comp, T, "tustin"))
@@ -103,7 +103,8 @@ def test_equivalent_compensator_inverts_both_discretisations(phi):
     matched = co.equivalent_compensator(zeros, poles, k, T)
     # the equivalent's Tustin image is the matched C(z), whose DC gain is C(0)
     assert tustin_oracle(phi, "open", matched, np.array([0.0]))[0].real == pytest.approx(
-        comp.gain * np.prod(np.array(comp.zeros) / comp.poles), rel=1e-12)
+        comp.gain * np.prod(np.array(comp.zeros) / comp.poles), rel=1e-12
+    )
     z = np.exp(1j * OMEGA * T)
     direct = k * np.prod([(z - a) / (z - b) for a, b in zip(zeros, poles)], axis=0)
     assert np.max(np.abs(tustin_oracle(phi, "open", matched) / direct - 1)) < 1e-9
@@ -160,7 +161,7 @@ def test_json_round_trip_is_the_designs_discrete_compensator(results, exported, 
     cmsis = np.array(data["cmsis_df2t_f32"])
     assert len(cmsis) == 5 * data["num_stages"] == 5 * len(data["sos"])
     assert np.all(cmsis.astype(np.float32) == cmsis)
-    np.testing.assert_allclose(co.from_cmsis_df2t(cmsis), data["sos"], rtol=2 ** -23, atol=0)
+    np.testing.assert_allclose(co.from_cmsis_df2t(cmsis), data["sos"], rtol=2**-23, atol=0)
     csv = np.loadtxt(exported[arch]["csv"], delimiter=",", skiprows=1, ndmin=2)
     assert exported[arch]["csv"].read_text().splitlines()[0] == "b0,b1,b2,a0,a1,a2"
     np.testing.assert_array_equal(csv, data["sos"])
@@ -195,9 +196,13 @@ def test_header_prefix_and_layout(results, tmp_path):
     (path,) = export_result(results["open"], ["c"], tmp_path, prefix="PHI_OPEN")
     text = path.read_text()
     assert path.name == "phi-open.h"
-    for line in ("#ifndef PHI_OPEN_COEFFS_H", "#define PHI_OPEN_NUM_STAGES 2",
-                 "static const float PHI_OPEN_COEFFS[5*PHI_OPEN_NUM_STAGES] = {", "#define PHI_OPEN_SAMPLE_PERIOD_S",
-                 "#define PHI_OPEN_ENVIRONMENT_GAIN 100.0f"):
+    for line in (
+        "#ifndef PHI_OPEN_COEFFS_H",
+        "#define PHI_OPEN_NUM_STAGES 2",
+        "static const float PHI_OPEN_COEFFS[5*PHI_OPEN_NUM_STAGES] = {",
+        "#define PHI_OPEN_SAMPLE_PERIOD_S",
+        "#define PHI_OPEN_ENVIRONMENT_GAIN 100.0f",
+    ):
         assert line in text
     assert "PI_KP" not in text and "float32: band" in text and text.isascii()
 
@@ -276,8 +281,12 @@ def test_header_compiles_and_runs_like_sosfilt(results, tmp_path, arch, stages):
     (tmp_path / "only.c").write_text(f'#include "{header.name}"\nint main(void) {{ return 0; }}\n')
     strict = ["-Wextra", "-Wpedantic", "-Wconversion", "-Wdouble-promotion"]
     for source, flags in (("runner.c", []), ("only.c", strict)):
-        build = subprocess.run([gcc, "-std=c99", "-Wall", "-Werror", *flags, source, "-o", source[:-2]],
-                               cwd=tmp_path, capture_output=True, text=True)
+        build = subprocess.run(
+            [gcc, "-std=c99", "-Wall", "-Werror", *flags, source, "-o", source[:-2]],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+        )
         assert build.returncode == 0, build.stderr
     out = subprocess.run(["./runner"], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
     lines = dict(line.split(" ", 1) for line in out.strip().splitlines())
@@ -301,6 +310,7 @@ def test_header_compiles_and_runs_like_sosfilt(results, tmp_path, arch, stages):
 # --------------------------------------------------------------------------- refusals and bad input
 def test_destabilising_gain_is_an_edit_and_exits_2(results, tmp_path):
     """×100 on the gain of a result, even re-hashed: the compensator no longer gives the claimed figures."""
+
     def destabilise(data):
         data["compensator"]["gain"] *= 100  # GM ≈ 34 dB, so ×100 (40 dB) is past it
 
@@ -330,9 +340,19 @@ def test_unverified_result_is_refused_and_nothing_written(phi, tmp_path):
 
 #: the z model this design was made on (the calibration to cases A and C only), pinned so that the
 #: test does not follow later fits of problems/z.toml
-Z_AS_DESIGNED = ["human.Ma=3.25", "human.ba=93.0", "human.ka=4.3", "human.bf=9.8", "human.kf=46.0",
-                 "manipulator.Mm=2.87958", "manipulator.bm=0.1", "actuator.bandwidth_hz=21.2683",
-                 "actuator.delay_s=1.5235458226078768e-11", "actuator.force_gain=1.22062", "force_control.Kp=2.33678"]
+Z_AS_DESIGNED = [
+    "human.Ma=3.25",
+    "human.ba=93.0",
+    "human.ka=4.3",
+    "human.bf=9.8",
+    "human.kf=46.0",
+    "manipulator.Mm=2.87958",
+    "manipulator.bm=0.1",
+    "actuator.bandwidth_hz=21.2683",
+    "actuator.delay_s=1.5235458226078768e-11",
+    "actuator.force_gain=1.22062",
+    "force_control.Kp=2.33678",
+]
 
 
 def test_float32_biquad_that_loses_the_band_is_refused(tmp_path):
@@ -341,15 +361,19 @@ def test_float32_biquad_that_loses_the_band_is_refused(tmp_path):
     biquad the zeros split to 4.95 and 5.75 rad/s, the DC transparency leaves the corridor and the band
     drops from 7.04 Hz to 0 while every margin holds. First-order stages keep it."""
     z_axis = load_problem("z", Z_AS_DESIGNED)
-    comp = Compensator(9.999884871857132, (5.350320801330681, 5.350320801330681),
-                       (22.197079075785684, 22.197079075785684))
+    comp = Compensator(
+        9.999884871857132, (5.350320801330681, 5.350320801330681), (22.197079075785684, 22.197079075785684)
+    )
     spec = DesignSpec.from_problem(z_axis, "open")
     result = finalize(z_axis, "z", spec, "auto", spec.theta(comp), {}, {})
     assert result.verified and result.band_hz > 7.0
     path = tmp_path / "z-open.json"
     path.write_text(to_json(result.to_dict()))
-    with pytest.raises(InfeasibleError, match=r"float32 realisation \(tustin, biquad stages\) fails on the exact "
-                                              r"discrete loop: no band"):
+    with pytest.raises(
+        InfeasibleError,
+        match=r"float32 realisation \(tustin, biquad stages\) fails on the exact "
+        r"discrete loop: no band",
+    ):
         export_result(path, ["json", "c"], stages="biquad")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["z-open.json"]
     (written,) = export_result(path, ["json"])
@@ -385,19 +409,22 @@ def _drop(*keys):
     return edit
 
 
-@pytest.mark.parametrize("edit, message", [
-    (_drop("compensator"), "compensator: missing"),
-    (_drop("problem", "hash"), "problem.hash: missing"),
-    (_set(["schema_version"], 7), "schema_version 7: unknown"),
-    (_set(["problem", "echo", "human", "kf"], 120.0), "problem.echo: does not match problem.hash"),
-    (_set(["spec", "min_gm_db"], "ten"), "spec.min_gm_db: must be a finite number"),
-    (_set(["spec", "colour"], "red"), "spec.colour: unknown key"),
-    (_set(["constraints", "min_pm_deg"], 30.0), "constraints.min_pm_deg = 30.0 disagrees with spec.min_pm_deg"),
-    (_set(["compensator", "zeros"], [1.0]), "equal counts"),
-    (_set(["compensator", "gain"], -1.0), "compensator.gain: must be a positive"),
-    (_set(["axis"], "../up"), "axis: must be a problem name"),
-    (_set(["arch"], "closed"), "spec.arch: must be the result's arch 'closed'"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (_drop("compensator"), "compensator: missing"),
+        (_drop("problem", "hash"), "problem.hash: missing"),
+        (_set(["schema_version"], 7), "schema_version 7: unknown"),
+        (_set(["problem", "echo", "human", "kf"], 120.0), "problem.echo: does not match problem.hash"),
+        (_set(["spec", "min_gm_db"], "ten"), "spec.min_gm_db: must be a finite number"),
+        (_set(["spec", "colour"], "red"), "spec.colour: unknown key"),
+        (_set(["constraints", "min_pm_deg"], 30.0), "constraints.min_pm_deg = 30.0 disagrees with spec.min_pm_deg"),
+        (_set(["compensator", "zeros"], [1.0]), "equal counts"),
+        (_set(["compensator", "gain"], -1.0), "compensator.gain: must be a positive"),
+        (_set(["axis"], "../up"), "axis: must be a problem name"),
+        (_set(["arch"], "closed"), "spec.arch: must be the result's arch 'closed'"),
+    ],
+)
 def test_malformed_result_exits_2(results, tmp_path, edit, message):
     path = copy_result(results, "open", tmp_path, edit)
     with pytest.raises(CompdesignError, match=message) as err:
@@ -406,12 +433,15 @@ def test_malformed_result_exits_2(results, tmp_path, edit, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["phi-open.json"]
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--format", "xml"), "argument --format: unknown format 'xml'"),
-    (("--format", "c", "--prefix", "phi"), "--prefix phi: must be an upper-case C identifier"),
-    (("--format", "c", "--prefix", "_PHI"), "--prefix _PHI: must be"),
-    (("--format", "c", "--method", "euler"), "argument --method: invalid choice: 'euler'"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--format", "xml"), "argument --format: unknown format 'xml'"),
+        (("--format", "c", "--prefix", "phi"), "--prefix phi: must be an upper-case C identifier"),
+        (("--format", "c", "--prefix", "_PHI"), "--prefix _PHI: must be"),
+        (("--format", "c", "--method", "euler"), "argument --method: invalid choice: 'euler'"),
+    ],
+)
 def test_bad_flags_exit_2(results, tmp_path, args, message):
     path = copy_result(results, "open", tmp_path)
     out = run("export", str(path), *args)
@@ -421,8 +451,10 @@ def test_bad_flags_exit_2(results, tmp_path, args, message):
 
 def test_unknown_method_or_layout_exits_2(results, tmp_path):
     path = copy_result(results, "open", tmp_path)
-    for kwargs, message in (({"method": "euler"}, "--method euler: unknown method"),
-                            ({"stages": "triple"}, "--stages triple: unknown stage layout")):
+    for kwargs, message in (
+        ({"method": "euler"}, "--method euler: unknown method"),
+        ({"stages": "triple"}, "--stages triple: unknown stage layout"),
+    ):
         with pytest.raises(CompdesignError, match=message) as err:
             export_result(path, ["json"], **kwargs)
         assert err.value.exit_code == 2
@@ -448,7 +480,8 @@ def test_echo_of_an_older_compdesign_is_recognised_by_its_own_hash(results, tmp_
         echo = data["problem"]["echo"]
         del echo["analysis"]
         data["problem"]["hash"] = hashlib.sha256(
-            json.dumps(echo, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+            json.dumps(echo, sort_keys=True, separators=(",", ":")).encode()
+        ).hexdigest()
 
     path = copy_result(results, "open", tmp_path, older)
     assert [p.name for p in export_result(path, ["json"])] == ["phi-open.coeffs.json"]

@@ -178,69 +178,184 @@ SWEEP_FILES = ("s.parquet", "s.summary.json", "s.png", "s.chunks", "s.parquet.lo
 
 CASES = [
     # ---- problem files the validator must refuse at load time
-    Case("binary-problem", [*E, "--problem", "bin.toml"], 2, "not UTF-8 text", setup=files(**{"bin.toml": b"\x00\xff\xfe\x80"})),
-    Case("utf16-problem", [*E, "--problem", "u16.toml"], 2, "not UTF-8 text (UTF-16",
-         setup=files(**{"u16.toml": PROBLEM.encode("utf-16")})),
+    Case(
+        "binary-problem",
+        [*E, "--problem", "bin.toml"],
+        2,
+        "not UTF-8 text",
+        setup=files(**{"bin.toml": b"\x00\xff\xfe\x80"}),
+    ),
+    Case(
+        "utf16-problem",
+        [*E, "--problem", "u16.toml"],
+        2,
+        "not UTF-8 text (UTF-16",
+        setup=files(**{"u16.toml": PROBLEM.encode("utf-16")}),
+    ),
     Case("long-path", [*E, "--problem", f"{LONG}.toml"], 2, "cannot read: File name too long"),
-    Case("folder-as-problem", [*E, "--problem", "adir.toml"], 2, "is a folder, not a problem file",
-         setup=files(**{"adir.toml": None})),
-    Case("folder-as-problem-no-suffix", [*E, "--problem", "adir"], 2, "adir: is a folder, not a problem file",
-         setup=files(adir=None)),
+    Case(
+        "folder-as-problem",
+        [*E, "--problem", "adir.toml"],
+        2,
+        "is a folder, not a problem file",
+        setup=files(**{"adir.toml": None}),
+    ),
+    Case(
+        "folder-as-problem-no-suffix",
+        [*E, "--problem", "adir"],
+        2,
+        "adir: is a folder, not a problem file",
+        setup=files(adir=None),
+    ),
     Case("fifo-as-problem", [*E, "--problem", "p.toml"], 2, "not a regular file", setup=fifo("p.toml")),
     Case("kf-1e300", [*E, "--set", "human.kf=1e300"], 2, "human.kf: must be a positive number in [0.0001, 1e+07] N/m"),
     Case("Ma-1e-300", [*E, "--set", "human.Ma=1e-300"], 2, "human.Ma: must be a positive number in [0.0001, 1000] kg"),
     Case("band_db-1e9", [*E, "--set", "analysis.band_db=1e9"], 2, "analysis.band_db: must be a positive number in"),
     Case("delay-1e6", [*E, "--set", "actuator.delay_s=1e6"], 2, "actuator.delay_s: must be a non-negative number"),
-    Case("delay-5s", [*E, "--set", "actuator.delay_s=0.9", "--set", "sampling.T=1e-4"], 2,
-         "actuator.delay_s: at most 1000 sampling periods"),
+    Case(
+        "delay-5s",
+        [*E, "--set", "actuator.delay_s=0.9", "--set", "sampling.T=1e-4"],
+        2,
+        "actuator.delay_s: at most 1000 sampling periods",
+    ),
     Case("f_min-above-nyquist", [*E, "--set", "analysis.f_min_hz=600"], 2, "below the Nyquist frequency"),
     Case("T-1e-9", [*E, "--set", "sampling.T=1e-9"], 2, "sampling.T: must be a positive number in [1e-06, 1] s"),
-    Case("huge-integer", [*E, "--set", "design.sections=100000000000000000000000000000"], 2,
-         "design.sections: must be an integer in [1, 7]"),
-    Case("gain-1e300", [*E, "--gain", "1e300", "--zeros", "14,94", "--poles", "84,122"], 2,
-         "gain: must be a positive finite number in [1e-08, 1e+08]"),
-    Case("zero-1e300", [*E, "--gain", "1", "--zeros", "1e300,94", "--poles", "84,122"], 2,
-         "zeros: every value must be positive [rad/s]"),
-    Case("negative-zeros", [*E, "--gain", "1", "--zeros", "-14,94", "--poles", "84,122"], 2,
-         "zeros: every value must be positive"),
+    Case(
+        "huge-integer",
+        [*E, "--set", "design.sections=100000000000000000000000000000"],
+        2,
+        "design.sections: must be an integer in [1, 7]",
+    ),
+    Case(
+        "gain-1e300",
+        [*E, "--gain", "1e300", "--zeros", "14,94", "--poles", "84,122"],
+        2,
+        "gain: must be a positive finite number in [1e-08, 1e+08]",
+    ),
+    Case(
+        "zero-1e300",
+        [*E, "--gain", "1", "--zeros", "1e300,94", "--poles", "84,122"],
+        2,
+        "zeros: every value must be positive [rad/s]",
+    ),
+    Case(
+        "negative-zeros",
+        [*E, "--gain", "1", "--zeros", "-14,94", "--poles", "84,122"],
+        2,
+        "zeros: every value must be positive",
+    ),
     # ---- design flags, validated like the problem file, before any work
     Case("sections-8", [*D, "--sections", "8"], 2, "--sections 8: must be in [1, 7]", ("out",)),
-    Case("set-sections-8", [*D, "--set", "design.sections=8"], 2, "design.sections: must be an integer in [1, 7]",
-         ("out",)),
+    Case(
+        "set-sections-8",
+        [*D, "--set", "design.sections=8"],
+        2,
+        "design.sections: must be an integer in [1, 7]",
+        ("out",),
+    ),
     Case("min-gm-nan", [*D, "--min-gm", "nan"], 2, "--min-gm nan: must be", ("out",)),
     Case("max-gain-nan", [*D, "--max-gain-db", "nan"], 2, "--max-gain-db nan: must be", ("out",)),
-    Case("min-gm-negative", [*D, "--min-gm", "-10"], 2, "--min-gm -10.0: must be a non-negative number in [0, 60] dB",
-         ("out",)),
-    Case("min-pm-180", [*D, "--min-pm", "180"], 2, "--min-pm 180.0: must be a non-negative number in [0, 180) deg",
-         ("out",)),
+    Case(
+        "min-gm-negative",
+        [*D, "--min-gm", "-10"],
+        2,
+        "--min-gm -10.0: must be a non-negative number in [0, 60] dB",
+        ("out",),
+    ),
+    Case(
+        "min-pm-180",
+        [*D, "--min-pm", "180"],
+        2,
+        "--min-pm 180.0: must be a non-negative number in [0, 180) deg",
+        ("out",),
+    ),
     Case("seed-negative", [*D, "--seed", "-1"], 2, "--seed -1: must be in [0, 4294967295]", ("out",)),
     Case("robust-nosuch", [*D, "--robust", "nosuch"], 2, "--robust nosuch:", ("out",)),
-    Case("scenarios-1", [*D, "--robust", "thesis-neighbourhood", "--scenarios", "1"], 2, "--scenarios 1: need at least 2",
-         ("out",)),
-    Case("verify-samples-1e9", [*D, "--robust", "thesis-neighbourhood", "--verify-samples", "1000000000"], 2,
-         "of memory", ("out",)),
-    Case("out-is-a-file", ["design", "--arch", "closed", "--out", "f"], 2, "--out f: exists and is not a folder",
-         setup=files(f=b"x")),
-    Case("out-under-proc", ["design", "--arch", "closed", "--out", "/proc/compdesign-out"], 2,
-         "cannot create files in /proc"),
+    Case(
+        "scenarios-1",
+        [*D, "--robust", "thesis-neighbourhood", "--scenarios", "1"],
+        2,
+        "--scenarios 1: need at least 2",
+        ("out",),
+    ),
+    Case(
+        "verify-samples-1e9",
+        [*D, "--robust", "thesis-neighbourhood", "--verify-samples", "1000000000"],
+        2,
+        "of memory",
+        ("out",),
+    ),
+    Case(
+        "out-is-a-file",
+        ["design", "--arch", "closed", "--out", "f"],
+        2,
+        "--out f: exists and is not a folder",
+        setup=files(f=b"x"),
+    ),
+    Case(
+        "out-under-proc",
+        ["design", "--arch", "closed", "--out", "/proc/compdesign-out"],
+        2,
+        "cannot create files in /proc",
+    ),
     Case("out-dash-export", [*D[:-3], "--out", "-", "--export", "json"], 2, "--export needs --out DIR"),
-    Case("export-target-is-folder", [*D, "--export", "json,csv,c"], 2, "--out out/phi-closed.h: is a folder",
-         setup=files(**{"out__phi-closed.h": None})),
+    Case(
+        "export-target-is-folder",
+        [*D, "--export", "json,csv,c"],
+        2,
+        "--out out/phi-closed.h: is a folder",
+        setup=files(**{"out__phi-closed.h": None}),
+    ),
     # ---- export integrity and output paths
     Case("export-edited-zeros", X, 2, "result_hash: does not match", EXPORTS, edited("phi-closed.json", _zeros)),
-    Case("export-edited-zeros-rehashed", X, 2, "verification.band_hz: the result claims", EXPORTS,
-         edited("phi-closed.json", _zeros, rehash=True)),
-    Case("export-legacy-edited-zeros", X, 2, "verification.band_hz: the result claims", EXPORTS,
-         edited("phi-closed.json", lambda d: (_zeros(d), d.pop("result_hash", None)))),
-    Case("export-tripled-gain-loosened", X, 2, "disagrees with the problem echo's design.max_gain_db", EXPORTS,
-         edited("phi-closed.json", _triple_and_loosen, rehash=True)),
+    Case(
+        "export-edited-zeros-rehashed",
+        X,
+        2,
+        "verification.band_hz: the result claims",
+        EXPORTS,
+        edited("phi-closed.json", _zeros, rehash=True),
+    ),
+    Case(
+        "export-legacy-edited-zeros",
+        X,
+        2,
+        "verification.band_hz: the result claims",
+        EXPORTS,
+        edited("phi-closed.json", lambda d: (_zeros(d), d.pop("result_hash", None))),
+    ),
+    Case(
+        "export-tripled-gain-loosened",
+        X,
+        2,
+        "disagrees with the problem echo's design.max_gain_db",
+        EXPORTS,
+        edited("phi-closed.json", _triple_and_loosen, rehash=True),
+    ),
     Case("export-edited-claim", X, 2, "result_hash: does not match", EXPORTS, edited("phi-closed.json", _claim)),
-    Case("export-edited-claim-rehashed", X, 2, "the result claims", EXPORTS,
-         edited("phi-closed.json", _claim, rehash=True)),
-    Case("export-third-target-folder", X, 2, "phi-closed.h: is a folder", EXPORTS[:2],
-         both(result_copy(), files(**{"phi-closed.h": None}))),
-    Case("export-out-file", [*X, "--out", "f"], 2, "--out f: exists and is not a folder", setup=both(
-        result_copy(), files(f=b"x"))),
+    Case(
+        "export-edited-claim-rehashed",
+        X,
+        2,
+        "the result claims",
+        EXPORTS,
+        edited("phi-closed.json", _claim, rehash=True),
+    ),
+    Case(
+        "export-third-target-folder",
+        X,
+        2,
+        "phi-closed.h: is a folder",
+        EXPORTS[:2],
+        both(result_copy(), files(**{"phi-closed.h": None})),
+    ),
+    Case(
+        "export-out-file",
+        [*X, "--out", "f"],
+        2,
+        "--out f: exists and is not a folder",
+        setup=both(result_copy(), files(f=b"x")),
+    ),
     Case("export-out-proc", [*X, "--out", "/proc/compdesign"], 2, "cannot create files in /proc", setup=result_copy()),
     Case("export-out-dash", [*X, "--out", "-"], 2, "--out -: export writes coefficient files", setup=result_copy()),
     Case("export-fifo", ["export", "r.json", "--format", "json"], 2, "not a regular file", setup=fifo("r.json")),
@@ -250,40 +365,82 @@ CASES = [
     Case("samples-0", [*SE, "--samples", "0"], 2, "--samples 0: need at least one sample", SWEEP_FILES),
     Case("sweep-seed-negative", [*SE, "--seed", "-1"], 2, "--seed -1: must be in", SWEEP_FILES),
     Case("chunk-size-0", [*SE, "--chunk-size", "0"], 2, "--chunk-size 0: need at least one row per chunk", SWEEP_FILES),
-    Case("ranges-fifo", [*SE[:4], "--ranges", "r.toml:x", *SE[6:]], 2, "not a regular file", SWEEP_FILES,
-         fifo("r.toml")),
-    Case("ranges-delay-too-long", [*SE[:4], "--ranges", "r.toml:x", "--set", "sampling.T=1e-4", *SE[6:]], 2,
-         "actuator.delay_s from 0.001 to 0.5: --set actuator.delay_s=0.5: actuator.delay_s: at most 1000 sampling",
-         SWEEP_FILES, files(**{"r.toml": b'[x."actuator.delay_s"]\nlow = 0.001\nhigh = 0.5\nsource = "test"\n'})),
+    Case(
+        "ranges-fifo", [*SE[:4], "--ranges", "r.toml:x", *SE[6:]], 2, "not a regular file", SWEEP_FILES, fifo("r.toml")
+    ),
+    Case(
+        "ranges-delay-too-long",
+        [*SE[:4], "--ranges", "r.toml:x", "--set", "sampling.T=1e-4", *SE[6:]],
+        2,
+        "actuator.delay_s from 0.001 to 0.5: --set actuator.delay_s=0.5: actuator.delay_s: at most 1000 sampling",
+        SWEEP_FILES,
+        files(**{"r.toml": b'[x."actuator.delay_s"]\nlow = 0.001\nhigh = 0.5\nsource = "test"\n'}),
+    ),
     Case("grid-pm-200", [*SD, "--grid", "design.min_pm_deg=0:200:2"], 2, "design.min_pm_deg", SWEEP_FILES),
-    Case("grid-sections-fractional", [*SD, "--grid", "design.sections=1:3:4:lin"], 2, "design.sections takes integers",
-         SWEEP_FILES),
-    Case("sweep-out-folder", [*SE[:-3], "--out", "d.parquet", "--quiet"], 2, "d.parquet: is a folder",
-         setup=files(**{"d.parquet": None})),
+    Case(
+        "grid-sections-fractional",
+        [*SD, "--grid", "design.sections=1:3:4:lin"],
+        2,
+        "design.sections takes integers",
+        SWEEP_FILES,
+    ),
+    Case(
+        "sweep-out-folder",
+        [*SE[:-3], "--out", "d.parquet", "--quiet"],
+        2,
+        "d.parquet: is a folder",
+        setup=files(**{"d.parquet": None}),
+    ),
     Case("sweep-out-proc", [*SE[:-3], "--out", "/proc/x/s.parquet", "--quiet"], 2, "cannot create files in /proc"),
     Case("scheduler-bogus", [*SE, "--scheduler", "bogus://x"], 2, "unknown protocol 'bogus'", SWEEP_FILES),
     Case("scheduler-no-port", [*SE, "--scheduler", "tcp://localhost"], 2, "expected tcp://HOST:PORT", SWEEP_FILES),
     Case("scheduler-refused", [*SE, "--scheduler", "tcp://127.0.0.1:1"], 2, "connection refused", SWEEP_FILES),
     # ---- summarize
-    Case("summarize-no-axis", ["summarize", "r"], 2, "axis: missing", ("r/README.md",),
-         edited("r/phi-closed.json", _drop_axis)),
+    Case(
+        "summarize-no-axis",
+        ["summarize", "r"],
+        2,
+        "axis: missing",
+        ("r/README.md",),
+        edited("r/phi-closed.json", _drop_axis),
+    ),
     Case("summarize-file", ["summarize", "f"], 2, "f: not a folder of results", setup=files(f=b"x")),
     # ---- reproduce / calibrate outputs, checked before the work
     Case("reproduce-plot-folder", ["reproduce", "--plot", "d"], 2, "--plot d: is a folder", setup=files(d=None)),
     Case("reproduce-plot-dash", ["reproduce", "--plot", "-"], 2, "--plot -: the figure needs a file name"),
     Case("reproduce-plot-proc", ["reproduce", "--plot", "/proc/x.png"], 2, "cannot create files in /proc"),
-    Case("calibrate-out-file", ["calibrate", "--axis", "y", "--out", "f"], 2, "--out f: exists and is not a folder",
-         setup=files(f=b"x")),
+    Case(
+        "calibrate-out-file",
+        ["calibrate", "--axis", "y", "--out", "f"],
+        2,
+        "--out f: exists and is not a folder",
+        setup=files(f=b"x"),
+    ),
     Case("calibrate-seed", ["calibrate", "--axis", "y", "--seed", "-3"], 2, "--seed -3: must be in"),
     # ---- the newer commands share the same flag and output checks
-    Case("simulate-seed", ["simulate", "--arch", "closed", "--duration", "0.1", "--seed", "-1", "--out", "s"], 2,
-         "--seed -1: must be in", ("s",)),
-    Case("simulate-out-proc", ["simulate", "--arch", "closed", "--duration", "0.1", "--quiet", "--out", "/proc/x"], 2,
-         "cannot create files in /proc"),
-    Case("zwidth-seed", ["zwidth", "--arch", "closed", "--seed", "-1", "--out", "z"], 2, "--seed -1: must be in",
-         ("z",)),
-    Case("zwidth-out-file", ["zwidth", "--arch", "closed", "--out", "f"], 2, "--out f: exists and is not a folder",
-         setup=files(f=b"x")),
+    Case(
+        "simulate-seed",
+        ["simulate", "--arch", "closed", "--duration", "0.1", "--seed", "-1", "--out", "s"],
+        2,
+        "--seed -1: must be in",
+        ("s",),
+    ),
+    Case(
+        "simulate-out-proc",
+        ["simulate", "--arch", "closed", "--duration", "0.1", "--quiet", "--out", "/proc/x"],
+        2,
+        "cannot create files in /proc",
+    ),
+    Case(
+        "zwidth-seed", ["zwidth", "--arch", "closed", "--seed", "-1", "--out", "z"], 2, "--seed -1: must be in", ("z",)
+    ),
+    Case(
+        "zwidth-out-file",
+        ["zwidth", "--arch", "closed", "--out", "f"],
+        2,
+        "--out f: exists and is not a folder",
+        setup=files(f=b"x"),
+    ),
 ]
 
 
@@ -308,8 +465,18 @@ def test_bad_input_is_one_line_and_writes_nothing(workdir, case):
 
 def test_the_table_covers_every_command():
     commands = {c.argv[0] if c.argv[0] != "sweep" else f"sweep {c.argv[1]}" for c in CASES}
-    assert commands == {"evaluate", "design", "export", "sweep evaluate", "sweep design", "summarize", "reproduce",
-                        "calibrate", "simulate", "zwidth"}
+    assert commands == {
+        "evaluate",
+        "design",
+        "export",
+        "sweep evaluate",
+        "sweep design",
+        "summarize",
+        "reproduce",
+        "calibrate",
+        "simulate",
+        "zwidth",
+    }
     assert len({c.id for c in CASES}) == len(CASES)
 
 
@@ -409,8 +576,10 @@ def test_axis_path_names_outputs_by_the_file_stem():
 def test_integer_grid_values_are_integers():
     from compdesign.sweep.run import assignments
 
-    assert assignments({"design.sections": [1.0, 2.0], "human.kf": [46.0, 50.5]}, 1) == \
-        ["design.sections=2", "human.kf=50.5"]
+    assert assignments({"design.sections": [1.0, 2.0], "human.kf": [46.0, 50.5]}, 1) == [
+        "design.sections=2",
+        "human.kf=50.5",
+    ]
 
 
 def test_write_atomic_keeps_a_symlink(tmp_path):
@@ -439,7 +608,10 @@ def test_chunks_of_another_sweep_are_refused_at_assembly(tmp_path):
     from compdesign.errors import CompdesignError
     from compdesign.sweep.scheduler import ChunkStore
 
-    ours, theirs = ChunkStore(tmp_path / "x.chunks", "a" * 64, {}, 2), ChunkStore(tmp_path / "x.chunks", "b" * 64, {}, 2)
+    ours, theirs = (
+        ChunkStore(tmp_path / "x.chunks", "a" * 64, {}, 2),
+        ChunkStore(tmp_path / "x.chunks", "b" * 64, {}, 2),
+    )
     ours.write(0, {"sample": [0, 1]})
     theirs.write(1, {"sample": [2, 3]})  # a second writer slipped a chunk in
     with pytest.raises(CompdesignError, match=r"chunk-00001.parquet: not chunk 1 of this sweep"):
@@ -455,8 +627,15 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def spawn(args: list[str], cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "compdesign", *args], cwd=cwd, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "compdesign", *args],
+        cwd=cwd,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def run_sub(args: list[str], cwd: Path) -> tuple[int, str, str]:
@@ -491,8 +670,25 @@ def session_processes(sid: int) -> list[int]:
 
 
 def sweep_args(out: str, seed: int, samples: int, *extra: str) -> list[str]:
-    return ["sweep", "evaluate", "--axis", "phi", "--arch", "closed", "--ranges", "thesis-neighbourhood",
-            "--samples", str(samples), "--seed", str(seed), "--out", out, "--no-plot", "--quiet", *extra]
+    return [
+        "sweep",
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--ranges",
+        "thesis-neighbourhood",
+        "--samples",
+        str(samples),
+        "--seed",
+        str(seed),
+        "--out",
+        out,
+        "--no-plot",
+        "--quiet",
+        *extra,
+    ]
 
 
 def table_rows(path: Path):
@@ -573,11 +769,27 @@ def test_dask_dashboard_and_a_killed_scheduler(workdir):
             return s.getsockname()[1]
 
     port, dash = free_port(), free_port()
-    sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
-                              str(port), "--dashboard-address", f"127.0.0.1:{dash}"], cwd=workdir, env=ENV,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    sched = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "distributed.cli.dask_scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--dashboard-address",
+            f"127.0.0.1:{dash}",
+        ],
+        cwd=workdir,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     worker = None
     try:
+
         def listening(p: int) -> bool:
             try:
                 socket.create_connection(("127.0.0.1", p), timeout=0.5).close()
@@ -590,11 +802,26 @@ def test_dask_dashboard_and_a_killed_scheduler(workdir):
         code, _, err = run_inprocess(sweep_args("s.parquet", 1, 500, "--scheduler", f"tcp://127.0.0.1:{dash}"))
         assert code == 2 and time.perf_counter() - t0 < 10
         assert_one_line(err, "an HTTP server answered")
-        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}",
-                                   "--nworkers", "1", "--nthreads", "1"], cwd=workdir, env=ENV,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        proc = spawn(sweep_args("s.parquet", 1, 20000, "--scheduler", f"tcp://127.0.0.1:{port}", "--chunk-size", "100"),
-                     workdir)
+        worker = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_worker",
+                f"tcp://127.0.0.1:{port}",
+                "--nworkers",
+                "1",
+                "--nthreads",
+                "1",
+            ],
+            cwd=workdir,
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        proc = spawn(
+            sweep_args("s.parquet", 1, 20000, "--scheduler", f"tcp://127.0.0.1:{port}", "--chunk-size", "100"), workdir
+        )
         wait_for(lambda: len(list((workdir / "s.chunks").glob("chunk-*.parquet"))) >= 2, 120, proc)
         os.killpg(sched.pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=60)
@@ -625,7 +852,19 @@ def test_sweep_design_with_every_point_infeasible_exits_3(workdir):
 
 @pytest.mark.slow
 def test_axis_path_honours_out(workdir):
-    code, _, err = run_inprocess(["design", "--axis", str(ROOT / "problems" / "phi.toml"), "--arch", "open", "--out",
-                                  "o", "--no-plot", "--export", "json"])
+    code, _, err = run_inprocess(
+        [
+            "design",
+            "--axis",
+            str(ROOT / "problems" / "phi.toml"),
+            "--arch",
+            "open",
+            "--out",
+            "o",
+            "--no-plot",
+            "--export",
+            "json",
+        ]
+    )
     assert code == 0, err
     assert sorted(p.name for p in (workdir / "o").iterdir()) == ["phi-open.coeffs.json", "phi-open.json"]

@@ -15,20 +15,35 @@ from compdesign.studies.identify import Experiment, fit_experiments, markdown, m
 
 DEVICE = ("manipulator.Mm", "manipulator.bm", "actuator.bandwidth_hz", "actuator.delay_s", "actuator.force_gain")
 #: the device the tests' data come from (the fit starts from problems/y.toml and is not told these)
-TRUTH = {"manipulator.Mm": 0.21, "manipulator.bm": 17.0, "actuator.bandwidth_hz": 22.0, "actuator.delay_s": 0.0035,
-         "actuator.force_gain": 0.8}
+TRUTH = {
+    "manipulator.Mm": 0.21,
+    "manipulator.bm": 17.0,
+    "actuator.bandwidth_hz": 22.0,
+    "actuator.delay_s": 0.0035,
+    "actuator.force_gain": 0.8,
+}
 
 
 def _synthetic(problem, space, truth: np.ndarray, kind: str, rel_error: float, seed: int) -> Experiment:
     """A measured response of ``kind`` made from the model at ``truth`` with log-normal noise of ``rel_error``."""
     f = np.geomspace(0.1, 60.0, 90)
-    probe = Experiment("synthetic", kind, "open", Compensator(1.0), f, np.ones(f.size, complex),
-                       np.full(f.size, rel_error), np.full(f.size, 0.99), np.ones(f.size, bool))
+    probe = Experiment(
+        "synthetic",
+        kind,
+        "open",
+        Compensator(1.0),
+        f,
+        np.ones(f.size, complex),
+        np.full(f.size, rel_error),
+        np.full(f.size, 0.99),
+        np.ones(f.size, bool),
+    )
     exact = model_response(problem, space, truth[None], probe)[0]
     rng = np.random.default_rng(seed)
     noisy = exact * np.exp(rel_error * (rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size)))
-    return Experiment(f"synthetic-{kind}", kind, "open", Compensator(1.0), f, noisy, probe.error, probe.coherence,
-                      probe.used)
+    return Experiment(
+        f"synthetic-{kind}", kind, "open", Compensator(1.0), f, noisy, probe.error, probe.coherence, probe.used
+    )
 
 
 def test_synthetic_frfs_identify_the_truth_within_their_intervals():
@@ -95,8 +110,25 @@ def test_read_experiment_needs_its_metadata(tmp_path):
 # --------------------------------------------------------------------------- simulated logs
 def _simulate(folder, excitation: str, duration: str = "30", trials: str = "2"):
     sets = [f"--set={k}={v}" for k, v in TRUTH.items()]
-    out = run("simulate", "--axis", "y", "--arch", "open", "--excitation", excitation, "--duration", duration,
-              "--trials", trials, "--seed", "5", "--out", str(folder), "--quiet", *sets)
+    out = run(
+        "simulate",
+        "--axis",
+        "y",
+        "--arch",
+        "open",
+        "--excitation",
+        excitation,
+        "--duration",
+        duration,
+        "--trials",
+        trials,
+        "--seed",
+        "5",
+        "--out",
+        str(folder),
+        "--quiet",
+        *sets,
+    )
     assert out.returncode == 0, out.stderr
 
 
@@ -104,8 +136,18 @@ def _simulate(folder, excitation: str, duration: str = "30", trials: str = "2"):
 def test_simulated_logs_identify_every_determined_parameter_within_10_percent(tmp_path):
     _simulate(tmp_path / "human", "human-noise")
     _simulate(tmp_path / "loop", "loop-noise")
-    out = run("identify", str(tmp_path / "human"), str(tmp_path / "loop"), "--axis", "y", "--free",
-              ",".join((*DEVICE, "human.kf")), "--out", str(tmp_path / "identified.toml"), "--json")
+    out = run(
+        "identify",
+        str(tmp_path / "human"),
+        str(tmp_path / "loop"),
+        "--axis",
+        "y",
+        "--free",
+        ",".join((*DEVICE, "human.kf")),
+        "--out",
+        str(tmp_path / "identified.toml"),
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert set(data) >= {"parameters", "intervals", "determined", "cost"}
@@ -147,8 +189,18 @@ def test_robust_design_on_the_identified_model_holds_on_the_truth(tmp_path):
 
     _simulate(tmp_path / "human", "human-noise", duration="60", trials="4")
     _simulate(tmp_path / "loop", "loop-noise", duration="60", trials="4")
-    out = run("identify", str(tmp_path / "human"), str(tmp_path / "loop"), "--axis", "y", "--free", ",".join(DEVICE),
-              "--out", str(tmp_path / "identified.toml"), "--no-plot")
+    out = run(
+        "identify",
+        str(tmp_path / "human"),
+        str(tmp_path / "loop"),
+        "--axis",
+        "y",
+        "--free",
+        ",".join(DEVICE),
+        "--out",
+        str(tmp_path / "identified.toml"),
+        "--no-plot",
+    )
     assert out.returncode == 0, out.stderr
     y = load_problem("y")
     truth_path = tmp_path / "truth.toml"
@@ -163,4 +215,6 @@ def test_robust_design_on_the_identified_model_holds_on_the_truth(tmp_path):
     assert robust.verified
     check = on_truth(robust.compensator)
     assert check.band_hz[0] >= 0.9 * reference
-    assert check.stable[0] and abs(check.gm_db[0]) >= robust.spec.min_gm_db and check.pm_deg[0] >= robust.spec.min_pm_deg
+    assert (
+        check.stable[0] and abs(check.gm_db[0]) >= robust.spec.min_gm_db and check.pm_deg[0] >= robust.spec.min_pm_deg
+    )

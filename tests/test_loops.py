@@ -15,8 +15,9 @@ NEIGHBOURHOOD = dict(Ma=3.25, ba=93.0, ka=4.3, bf=9.8, kf=46.0)
 def random_case(phi, rng):
     human = {k: v * 2.0 ** rng.uniform(-1, 1) for k, v in NEIGHBOURHOOD.items()}
     prob = phi.with_overrides([f"human.{k}={v!r}" for k, v in human.items()])
-    comp = Compensator(10 ** rng.uniform(-1, 1), tuple(10 ** rng.uniform(-0.3, 2.7, 2)),
-                       tuple(10 ** rng.uniform(-0.3, 2.7, 2)))
+    comp = Compensator(
+        10 ** rng.uniform(-1, 1), tuple(10 ** rng.uniform(-0.3, 2.7, 2)), tuple(10 ** rng.uniform(-0.3, 2.7, 2))
+    )
     return prob, comp
 
 
@@ -29,8 +30,11 @@ def oracle_crossings(loop_ss, f_max_hz):
     """
     gm, pm, _, wpc, wgc, _ = ct.stability_margins(loop_ss, returnall=True)
     gains = sorted((w / (2 * np.pi), p) for w, p in zip(wgc, pm) if w / (2 * np.pi) < f_max_hz)
-    phases = sorted((w / (2 * np.pi), 20 * np.log10(g)) for w, g in zip(wpc, gm)
-                    if w / (2 * np.pi) < f_max_hz and 20 * np.log10(g) < 100 and w > 0)
+    phases = sorted(
+        (w / (2 * np.pi), 20 * np.log10(g))
+        for w, g in zip(wpc, gm)
+        if w / (2 * np.pi) < f_max_hz and 20 * np.log10(g) < 100 and w > 0
+    )
     return gains, phases
 
 

@@ -17,8 +17,13 @@ NO_SECTIONS = np.zeros((1, 0))
 
 def test_refine_roots_converges_to_machine_precision():
     targets = np.array([1.7, 33.0, 410.0])
-    roots = refine_roots(lambda sel, w: np.log(w / targets[sel]), targets * 0.8, targets * 1.3,
-                         np.log(0.8) * np.ones(3), np.log(1.3) * np.ones(3))
+    roots = refine_roots(
+        lambda sel, w: np.log(w / targets[sel]),
+        targets * 0.8,
+        targets * 1.3,
+        np.log(0.8) * np.ones(3),
+        np.log(1.3) * np.ones(3),
+    )
     np.testing.assert_allclose(roots, targets, rtol=1e-12)
 
 
@@ -34,6 +39,7 @@ def exact_of(fun, gain, zeros, poles):
 
     def ev(rows, w):
         return response(1j * w[:, None], gain[rows], zeros[rows], poles[rows])[:, 0] * fun(w)
+
     return ev
 
 
@@ -43,9 +49,19 @@ def test_band_of_first_order_lag_is_exact(wc):
     fac = factors_for(fun)
     gain = np.array([1.0])
     bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
-    band = transparency_band(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS,
-                             NO_SECTIONS), 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1))
-    assert band.band_hz[0] == pytest.approx(wc * np.sqrt(10 ** 0.3 - 1) / (2 * np.pi), rel=1e-12)
+    band = transparency_band(
+        fac,
+        bounds,
+        gain,
+        NO_SECTIONS,
+        NO_SECTIONS,
+        exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS),
+        2 * np.pi * 1e-3,
+        2 * np.pi * 1e3,
+        3.0,
+        np.ones(1),
+    )
+    assert band.band_hz[0] == pytest.approx(wc * np.sqrt(10**0.3 - 1) / (2 * np.pi), rel=1e-12)
     assert band.exit_db[0] == -3.0 and not band.capped[0]
 
 
@@ -56,8 +72,18 @@ def test_band_sees_a_narrow_bump_between_coarse_points():
     fac = factors_for(fun, ppd=4, m=400)
     gain = np.array([1.0])
     bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
-    band = transparency_band(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS,
-                             NO_SECTIONS), 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1))
+    band = transparency_band(
+        fac,
+        bounds,
+        gain,
+        NO_SECTIONS,
+        NO_SECTIONS,
+        exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS),
+        2 * np.pi * 1e-3,
+        2 * np.pi * 1e3,
+        3.0,
+        np.ones(1),
+    )
     w = np.linspace(0.5 * w0, w0, 200001)
     first = w[np.argmax(20 * np.log10(np.abs(fun(w))) > 3)] / (2 * np.pi)
     assert band.band_hz[0] == pytest.approx(first, rel=1e-5)
@@ -99,6 +125,7 @@ def test_interval_bounds_contain_the_dense_response(rng):
     zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
     bounds = coarse_bounds(fac, gain, zeros, poles)
     from compdesign.model.compensator import response
+
     c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
     m2 = np.abs(c) ** 2
     assert np.all(m2 <= bounds.mag2[..., 1:2] * (1 + 1e-12))

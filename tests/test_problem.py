@@ -1,5 +1,6 @@
 """Problem files: schema, validation at load time, overrides, location."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -23,8 +24,8 @@ def test_phi_matches_table_2_1(phi):
 
 
 def test_problem_is_frozen_and_hash_is_stable(phi):
-    with pytest.raises(Exception):
-        phi.Ze = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        phi.Ze = 1.0  # type: ignore[misc]
     assert phi.hash == load_problem("phi").hash
     assert phi.with_overrides(["human.kf=47"]).hash != phi.hash
 
@@ -81,7 +82,12 @@ def test_unknown_axis_lists_known_axes():
 
 def test_axis_resolves_from_any_directory(tmp_path):
     code = "import compdesign; print(compdesign.load_problem('phi').Ze)"
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "100.0"

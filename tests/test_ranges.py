@@ -52,31 +52,39 @@ def test_default_file_is_found_from_any_directory(tmp_path, monkeypatch):
 
 
 def test_own_file_any_sweepable_key_and_nested_tables(tmp_path):
-    path = write(tmp_path, '[stiff]\ndescription = "x"\n[stiff."environment.Ze"]\nlow = 50\nhigh = 400\n'
-                           'distribution = "uniform"\nsource = "CHAI3D limits"\n'
-                           '[stiff.force_control.Ki]\nlow = 0\nhigh = 50\ndistribution = "uniform"\n')
+    path = write(
+        tmp_path,
+        '[stiff]\ndescription = "x"\n[stiff."environment.Ze"]\nlow = 50\nhigh = 400\n'
+        'distribution = "uniform"\nsource = "CHAI3D limits"\n'
+        '[stiff.force_control.Ki]\nlow = 0\nhigh = 50\ndistribution = "uniform"\n',
+    )
     rng = load_ranges(f"{path}:stiff", SWEEPABLE)
     assert [(p.key, p.low, p.high, p.distribution) for p in rng.parameters] == [
-        ("environment.Ze", 50.0, 400.0, "uniform"), ("force_control.Ki", 0.0, 50.0, "uniform")]
+        ("environment.Ze", 50.0, 400.0, "uniform"),
+        ("force_control.Ki", 0.0, 50.0, "uniform"),
+    ]
     assert rng.parameters[0].source == "CHAI3D limits"
 
 
-@pytest.mark.parametrize("body, message", [
-    ('[r."human.kq"]\nlow = 1\nhigh = 2\n', 'r.human.kq: human.kq cannot be swept'),
-    ('[r."design.min_pm_deg"]\nlow = 1\nhigh = 2\n', "r.design.min_pm_deg: design.min_pm_deg cannot be swept"),
-    ('[r."human.kf"]\nlow = 5\nhigh = 2\n', "r.human.kf: needs low < high"),
-    ('[r."human.kf"]\nlow = 2\nhigh = 2\n', "r.human.kf: needs low < high"),
-    ('[r."force_control.Ki"]\nlow = 0\nhigh = 2\n', "r.force_control.Ki: a log-uniform range needs low > 0"),
-    ('[r."human.kf"]\nlow = -1\nhigh = 2\ndistribution = "uniform"\n', "r.human.kf: human.kf must be a positive"),
-    ('[r."human.kf"]\nlow = 1\nhigh = 2\ndistribution = "normal"\n', "unknown distribution 'normal'"),
-    ('[r."human.kf"]\nlow = 1\nhigh = 2\nmean = 3\n', "r.human.kf: unknown field 'mean'"),
-    ('[r."human.kf"]\nlow = 1\n', "r.human.kf: missing high"),
-    ('[r."human.kf"]\nlow = "a"\nhigh = 2\n', "r.human.kf: low must be a finite number"),
-    ('[r."human.kf"]\nlow = 1\nhigh = 2\nsource = 3\n', "r.human.kf: source must be a string"),
-    ('[r]\ndescription = "empty"\n', "r: no parameters"),
-    ('[r]\n"human.kf" = 3\n', "r.human.kf: must be a table"),
-    ("[r\nlow = 1\n", "malformed TOML"),
-])
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ('[r."human.kq"]\nlow = 1\nhigh = 2\n', "r.human.kq: human.kq cannot be swept"),
+        ('[r."design.min_pm_deg"]\nlow = 1\nhigh = 2\n', "r.design.min_pm_deg: design.min_pm_deg cannot be swept"),
+        ('[r."human.kf"]\nlow = 5\nhigh = 2\n', "r.human.kf: needs low < high"),
+        ('[r."human.kf"]\nlow = 2\nhigh = 2\n', "r.human.kf: needs low < high"),
+        ('[r."force_control.Ki"]\nlow = 0\nhigh = 2\n', "r.force_control.Ki: a log-uniform range needs low > 0"),
+        ('[r."human.kf"]\nlow = -1\nhigh = 2\ndistribution = "uniform"\n', "r.human.kf: human.kf must be a positive"),
+        ('[r."human.kf"]\nlow = 1\nhigh = 2\ndistribution = "normal"\n', "unknown distribution 'normal'"),
+        ('[r."human.kf"]\nlow = 1\nhigh = 2\nmean = 3\n', "r.human.kf: unknown field 'mean'"),
+        ('[r."human.kf"]\nlow = 1\n', "r.human.kf: missing high"),
+        ('[r."human.kf"]\nlow = "a"\nhigh = 2\n', "r.human.kf: low must be a finite number"),
+        ('[r."human.kf"]\nlow = 1\nhigh = 2\nsource = 3\n', "r.human.kf: source must be a string"),
+        ('[r]\ndescription = "empty"\n', "r: no parameters"),
+        ('[r]\n"human.kf" = 3\n', "r.human.kf: must be a table"),
+        ("[r\nlow = 1\n", "malformed TOML"),
+    ],
+)
 def test_bad_ranges_file_names_file_range_and_key(tmp_path, body, message):
     path = write(tmp_path, body)
     with pytest.raises(CompdesignError) as err:
@@ -123,8 +131,13 @@ def test_latin_hypercube_fills_every_stratum_once_in_log_space():
 
 
 @settings(max_examples=40, deadline=None)
-@given(low=st.floats(1e-3, 1e3), ratio=st.floats(1.01, 1e4), seed=st.integers(0, 2**31),
-       samples=st.integers(1, 300), uniform=st.booleans())
+@given(
+    low=st.floats(1e-3, 1e3),
+    ratio=st.floats(1.01, 1e4),
+    seed=st.integers(0, 2**31),
+    samples=st.integers(1, 300),
+    uniform=st.booleans(),
+)
 def test_samples_stay_in_range(low, ratio, seed, samples, uniform):
     p = ParameterRange("human.kf", low, low * ratio, "uniform" if uniform else "log-uniform")
     values = SampleSpace("r", (p,), "sobol", samples, seed).table()["human.kf"]
@@ -154,16 +167,19 @@ def test_grid_spacing_order_and_ends():
     assert np.allclose(np.diff(np.log(np.unique(table["human.kf"]))), np.log(50) / 7)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("human.kf=20:1000", "expected KEY=LOW:HIGH:N"),
-    ("human.kf", "expected KEY=LOW:HIGH:N"),
-    ("human.kf=a:1000:8", "expected KEY=LOW:HIGH:N"),
-    ("human.kf=20:1000:1", "needs N >= 2"),
-    ("human.kf=20:1000:8:cubic", "unknown spacing 'cubic'"),
-    ("human.kf=1000:20:8", "needs low < high"),
-    ("force_control.Ki=0:50:4:log", "a log-uniform range needs low > 0"),
-    ("human.kq=1:2:3", "human.kq cannot be swept"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("human.kf=20:1000", "expected KEY=LOW:HIGH:N"),
+        ("human.kf", "expected KEY=LOW:HIGH:N"),
+        ("human.kf=a:1000:8", "expected KEY=LOW:HIGH:N"),
+        ("human.kf=20:1000:1", "needs N >= 2"),
+        ("human.kf=20:1000:8:cubic", "unknown spacing 'cubic'"),
+        ("human.kf=1000:20:8", "needs low < high"),
+        ("force_control.Ki=0:50:4:log", "a log-uniform range needs low > 0"),
+        ("human.kq=1:2:3", "human.kq cannot be swept"),
+    ],
+)
 def test_bad_grid(text, message):
     with pytest.raises(CompdesignError) as err:
         parse_grid(text, SWEEPABLE)

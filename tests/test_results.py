@@ -13,9 +13,11 @@ from compdesign.optimize.stored import read_design
 from compdesign.report.summary import collect, collect_zwidth, summary_markdown
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
-DESIGN_FILES = sorted(p for p in RESULTS.glob("*-*.json")
-                      if not p.name.startswith(("calibration-", "sweep-", "zwidth-"))
-                      and not p.name.endswith(".coeffs.json"))
+DESIGN_FILES = sorted(
+    p
+    for p in RESULTS.glob("*-*.json")
+    if not p.name.startswith(("calibration-", "sweep-", "zwidth-")) and not p.name.endswith(".coeffs.json")
+)
 REL = 1e-9
 
 
@@ -27,8 +29,9 @@ def close(a, b) -> bool:
 
 def test_results_readme_is_the_summary_of_the_files():
     results, sweeps = collect(RESULTS)
-    assert (RESULTS / "README.md").read_text(encoding="utf-8") == summary_markdown(results, sweeps,
-                                                                                 collect_zwidth(RESULTS))
+    assert (RESULTS / "README.md").read_text(encoding="utf-8") == summary_markdown(
+        results, sweeps, collect_zwidth(RESULTS)
+    )
 
 
 def test_there_are_results_to_check():
@@ -66,7 +69,9 @@ def test_the_design_command_reproduces_the_committed_design(stem):
     again = design(stored.problem, stored.spec.arch, spec=stored.spec).to_dict()
     for key in ("gain",):
         assert close(again["compensator"][key], data["compensator"][key])
-    for a, b in zip(again["compensator"]["zeros"] + again["compensator"]["poles"],
-                    data["compensator"]["zeros"] + data["compensator"]["poles"]):
+    for a, b in zip(
+        again["compensator"]["zeros"] + again["compensator"]["poles"],
+        data["compensator"]["zeros"] + data["compensator"]["poles"],
+    ):
         assert math.isclose(a, b, rel_tol=REL)
     assert close(again["verification"]["band_hz"], data["verification"]["band_hz"])

@@ -15,9 +15,12 @@ def request(problem, scenarios, samples=1000, seed=0, objective="worst"):
     rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
     draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
     nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
-    return {"scenarios": {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()},
-            "population": SampleSpace(rng.name, rng.parameters, "sobol", samples=samples, seed=seed + 17).table(),
-            "objective": objective, "range": rng.name}
+    return {
+        "scenarios": {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()},
+        "population": SampleSpace(rng.name, rng.parameters, "sobol", samples=samples, seed=seed + 17).table(),
+        "objective": objective,
+        "range": rng.name,
+    }
 
 
 def test_robust_design_holds_every_scenario(phi):
@@ -32,8 +35,10 @@ def test_robust_design_holds_every_scenario(phi):
     from compdesign.optimize.robust import population_check
 
     pop = request(phi, 16)["population"]
-    assert rob["fresh_sample"]["band_p5_hz"] > 2 * population_check(phi, nominal.spec, nominal.compensator,
-                                                                    pop)["band_p5_hz"]
+    assert (
+        rob["fresh_sample"]["band_p5_hz"]
+        > 2 * population_check(phi, nominal.spec, nominal.compensator, pop)["band_p5_hz"]
+    )
     assert r.to_dict()["robust"]["fresh_sample"]["worst"]["band_hz"] == rob["fresh_sample"]["band_min_hz"]
 
 
@@ -47,14 +52,15 @@ def test_robust_requirement_on_phi_closed(phi, seed):
     assert fresh["fraction_meeting_constraints"] >= 0.99
 
 
-
-
-@pytest.mark.parametrize("args, message", [
-    (("--robust", "nowhere"), "no range 'nowhere'"),
-    (("--robust", "thesis-neighbourhood", "--scenarios", "1"), "--scenarios 1: need at least 2"),
-    (("--robust", "thesis-neighbourhood", "--verify-samples", "10"), "at least 1000 humans"),
-    (("--robust", "thesis-neighbourhood", "--robust-objective", "median"), "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--robust", "nowhere"), "no range 'nowhere'"),
+        (("--robust", "thesis-neighbourhood", "--scenarios", "1"), "--scenarios 1: need at least 2"),
+        (("--robust", "thesis-neighbourhood", "--verify-samples", "10"), "at least 1000 humans"),
+        (("--robust", "thesis-neighbourhood", "--robust-objective", "median"), "invalid choice"),
+    ],
+)
 def test_cli_robust_bad_input(tmp_path, args, message):
     out = run("design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path), *args)
     assert out.returncode == 2
@@ -63,8 +69,20 @@ def test_cli_robust_bad_input(tmp_path, args, message):
 
 
 def test_cli_robust_writes_its_own_result(tmp_path):
-    out = run("design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "8",
-              "--out", str(tmp_path), "--no-plot")
+    out = run(
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "thesis-neighbourhood",
+        "--scenarios",
+        "8",
+        "--out",
+        str(tmp_path),
+        "--no-plot",
+    )
     assert out.returncode == 0, out.stderr
     assert "fresh sample of 1000 humans" in out.stdout
     data = json.loads((tmp_path / "phi-closed-robust-thesis-neighbourhood.json").read_text())

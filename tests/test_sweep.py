@@ -23,8 +23,6 @@ from compdesign.sweep.scheduler import Execution
 NOMINAL_CLOSED = DESIGNS["closed"].to_dict()
 
 
-
-
 def columns(path) -> dict:
     table = pq.read_table(path)
     return {name: table.column(name).to_numpy() for name in table.column_names}
@@ -38,8 +36,9 @@ def thesis(samples, seed=5, method="sobol"):
 def sweep(tmp, name, problem, execution, samples=600, arch="closed", comp="reference", chunk_rows=100):
     out = tmp / f"{name}.parquet"
     compensator = problem.reference(arch) if comp == "reference" else comp
-    summary = sweep_evaluate(problem, arch, compensator, thesis(samples), out, execution=execution,
-                             chunk_rows=chunk_rows, plot=False)
+    summary = sweep_evaluate(
+        problem, arch, compensator, thesis(samples), out, execution=execution, chunk_rows=chunk_rows, plot=False
+    )
     return out, summary
 
 
@@ -72,8 +71,9 @@ def test_local_pool_is_identical_row_for_row(in_process, tmp_path, phi):
 
 def test_dask_cluster_is_identical_row_for_row(in_process, tmp_path, phi):
     distributed = pytest.importorskip("dask.distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  silence_logs=40) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+    ) as cluster:
         path, summary = sweep(tmp_path, "dask", phi, Execution(scheduler=cluster.scheduler_address))
     assert pq.read_table(path).equals(pq.read_table(in_process[0]))
     assert summary["execution"].startswith("Dask scheduler tcp://")
@@ -114,12 +114,32 @@ def test_summary_matches_an_independent_computation(in_process, phi):
 
 # --------------------------------------------------------------------------- resume
 def test_resume_after_a_kill_gives_exactly_the_uninterrupted_rows(tmp_path):
-    args = ["sweep", "evaluate", "--arch", "open", "--ranges", "thesis-neighbourhood", "--samples", "1500",
-            "--seed", "2", "--chunk-size", "50", "--workers", "1", "--no-plot"]
+    args = [
+        "sweep",
+        "evaluate",
+        "--arch",
+        "open",
+        "--ranges",
+        "thesis-neighbourhood",
+        "--samples",
+        "1500",
+        "--seed",
+        "2",
+        "--chunk-size",
+        "50",
+        "--workers",
+        "1",
+        "--no-plot",
+    ]
     out = tmp_path / "killed.parquet"
     chunks = out.with_suffix(".chunks")
-    proc = subprocess.Popen([sys.executable, "-m", "compdesign", *args, "--quiet", "--out", str(out)], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "compdesign", *args, "--quiet", "--out", str(out)],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 60
     while len(list(chunks.glob("chunk-*.parquet"))) < 3 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.01)
@@ -142,9 +162,27 @@ def test_resume_after_a_kill_gives_exactly_the_uninterrupted_rows(tmp_path):
 # --------------------------------------------------------------------------- CLI
 def test_cli_writes_table_summary_and_figures_with_progress(tmp_path):
     write_result(tmp_path / "d.json", "closed", min_pm_deg=90.0)
-    out = run("sweep", "evaluate", "--axis", "phi", "--arch", "closed", "--design", "d.json", "--ranges",
-              "literature", "--samples", "300", "--sampler", "lhs", "--chunk-size", "100", "--out", "o/s.parquet",
-              cwd=tmp_path)
+    out = run(
+        "sweep",
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--design",
+        "d.json",
+        "--ranges",
+        "literature",
+        "--samples",
+        "300",
+        "--sampler",
+        "lhs",
+        "--chunk-size",
+        "100",
+        "--out",
+        "o/s.parquet",
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr
     assert "300/300" in out.stderr  # the progress bar
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["s.parquet", "s.png", "s.summary.json"]
@@ -157,13 +195,35 @@ def test_cli_writes_table_summary_and_figures_with_progress(tmp_path):
 
 
 def test_cli_quiet_and_json_are_silent_on_stderr(tmp_path):
-    quiet = run("sweep", "evaluate", "--arch", "open", "--grid", "human.kf=20:1000:4", "--grid",
-                "environment.Ze=50:400:3:lin", "--no-plot", "--quiet", cwd=tmp_path)
+    quiet = run(
+        "sweep",
+        "evaluate",
+        "--arch",
+        "open",
+        "--grid",
+        "human.kf=20:1000:4",
+        "--grid",
+        "environment.Ze=50:400:3:lin",
+        "--no-plot",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == ""
     table = columns(tmp_path / "results" / "sweep-phi-open.parquet")  # the default --out
     assert table["human.kf"].size == 12 and table["environment.Ze"][:3].tolist() == [50.0, 225.0, 400.0]
-    js = run("sweep", "evaluate", "--arch", "open", "--grid", "human.kf=20:1000:4", "--no-plot", "--json",
-             "--out", "j.parquet", cwd=tmp_path)
+    js = run(
+        "sweep",
+        "evaluate",
+        "--arch",
+        "open",
+        "--grid",
+        "human.kf=20:1000:4",
+        "--no-plot",
+        "--json",
+        "--out",
+        "j.parquet",
+        cwd=tmp_path,
+    )
     assert js.returncode == 0 and js.stderr == ""
     assert json.loads(js.stdout)["rows"] == 4
 
@@ -189,30 +249,56 @@ def _other_sweep(tmp_path):
 EVALUATE = ("sweep", "evaluate", "--arch", "closed")
 
 
-@pytest.mark.parametrize("args, prepare, message", [
-    ((*EVALUATE, "--ranges", "nope"), None, "no range 'nope' (known: thesis-neighbourhood, literature, virtual-walls)"),
-    ((*EVALUATE, "--ranges", "bad.toml:r"), _bad_ranges,
-     "bad.toml: r.design.min_pm_deg: design.min_pm_deg cannot be swept"),
-    ((*EVALUATE, "--ranges", "bad.toml:r"), _malformed_ranges, "bad.toml: malformed TOML"),
-    ((*EVALUATE, "--grid", "human.kf=20:1000"), None, "--grid human.kf=20:1000: expected KEY=LOW:HIGH:N"),
-    ((*EVALUATE, "--grid", "human.kf=20:1000:3", "--samples", "9"), None, "go with --ranges, not --grid"),
-    ((*EVALUATE, "--ranges", "literature", "--samples", "0"), None, "--samples 0: need at least one sample"),
-    ((*EVALUATE, "--ranges", "literature", "--design", "open.json"), _open_design,
-     "open.json: designed for --arch open, not closed"),
-    ((*EVALUATE, "--ranges", "literature", "--design", "none.json"), None, "--design none.json: file not found"),
-    ((*EVALUATE, "--ranges", "literature", "--out", "s.csv"), None, "--out s.csv: must name a .parquet file"),
-    ((*EVALUATE, "--ranges", "literature", "--workers", "0"), None, "--workers 0: need at least one worker"),
-    ((*EVALUATE, "--ranges", "literature", "--chunk-size", "0"), None, "--chunk-size 0: need at least one row"),
-    ((*EVALUATE, "--ranges", "literature", "--scheduler", "localhost"), None, "expected an address such as tcp://"),
-    ((*EVALUATE, "--ranges", "literature", "--set", "human.kf=0"), None, "human.kf: must be a positive"),
-    ((*EVALUATE, "--ranges", "literature", "--out", "s.parquet"), _other_sweep,
-     "s.chunks: chunks of an unfinished sweep are there: add --resume"),
-    ((*EVALUATE, "--ranges", "literature", "--out", "s.parquet", "--resume"), _other_sweep,
-     "s.chunks: the chunks belong to a different sweep"),
-    (("sweep", "design", "--arch", "closed", "--grid", "human.kf=-1:5:3:lin"), None,
-     "--grid human.kf=-1:5:3:lin: human.kf must be a positive"),
-    (("sweep", "design", "--arch", "closed", "--grid", "analysis.nope=1:5:3"), None, "analysis.nope cannot be swept"),
-])
+@pytest.mark.parametrize(
+    "args, prepare, message",
+    [
+        (
+            (*EVALUATE, "--ranges", "nope"),
+            None,
+            "no range 'nope' (known: thesis-neighbourhood, literature, virtual-walls)",
+        ),
+        (
+            (*EVALUATE, "--ranges", "bad.toml:r"),
+            _bad_ranges,
+            "bad.toml: r.design.min_pm_deg: design.min_pm_deg cannot be swept",
+        ),
+        ((*EVALUATE, "--ranges", "bad.toml:r"), _malformed_ranges, "bad.toml: malformed TOML"),
+        ((*EVALUATE, "--grid", "human.kf=20:1000"), None, "--grid human.kf=20:1000: expected KEY=LOW:HIGH:N"),
+        ((*EVALUATE, "--grid", "human.kf=20:1000:3", "--samples", "9"), None, "go with --ranges, not --grid"),
+        ((*EVALUATE, "--ranges", "literature", "--samples", "0"), None, "--samples 0: need at least one sample"),
+        (
+            (*EVALUATE, "--ranges", "literature", "--design", "open.json"),
+            _open_design,
+            "open.json: designed for --arch open, not closed",
+        ),
+        ((*EVALUATE, "--ranges", "literature", "--design", "none.json"), None, "--design none.json: file not found"),
+        ((*EVALUATE, "--ranges", "literature", "--out", "s.csv"), None, "--out s.csv: must name a .parquet file"),
+        ((*EVALUATE, "--ranges", "literature", "--workers", "0"), None, "--workers 0: need at least one worker"),
+        ((*EVALUATE, "--ranges", "literature", "--chunk-size", "0"), None, "--chunk-size 0: need at least one row"),
+        ((*EVALUATE, "--ranges", "literature", "--scheduler", "localhost"), None, "expected an address such as tcp://"),
+        ((*EVALUATE, "--ranges", "literature", "--set", "human.kf=0"), None, "human.kf: must be a positive"),
+        (
+            (*EVALUATE, "--ranges", "literature", "--out", "s.parquet"),
+            _other_sweep,
+            "s.chunks: chunks of an unfinished sweep are there: add --resume",
+        ),
+        (
+            (*EVALUATE, "--ranges", "literature", "--out", "s.parquet", "--resume"),
+            _other_sweep,
+            "s.chunks: the chunks belong to a different sweep",
+        ),
+        (
+            ("sweep", "design", "--arch", "closed", "--grid", "human.kf=-1:5:3:lin"),
+            None,
+            "--grid human.kf=-1:5:3:lin: human.kf must be a positive",
+        ),
+        (
+            ("sweep", "design", "--arch", "closed", "--grid", "analysis.nope=1:5:3"),
+            None,
+            "analysis.nope cannot be swept",
+        ),
+    ],
+)
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, args, prepare, message):
     if prepare:
         prepare(tmp_path)
@@ -231,8 +317,11 @@ def phi_sweeps(tmp_path_factory, phi):
     tmp = tmp_path_factory.mktemp("phi")
     from compdesign import Compensator
 
-    cases = {"closed-none": ("closed", None), "open-none": ("open", None),
-             "closed-nominal": ("closed", Compensator(**NOMINAL_CLOSED))}
+    cases = {
+        "closed-none": ("closed", None),
+        "open-none": ("open", None),
+        "closed-nominal": ("closed", Compensator(**NOMINAL_CLOSED)),
+    }
     out = {}
     for name, (arch, comp) in cases.items():
         out[name] = sweep_evaluate(phi, arch, comp, thesis(2000, seed=1), tmp / f"{name}.parquet", plot=False)
@@ -256,8 +345,22 @@ def test_nominal_design_is_worse_than_none_at_the_5th_percentile(phi_sweeps):
 
 # --------------------------------------------------------------------------- sweep design
 def test_sweep_design_grid_gives_the_designs_of_each_point(tmp_path, phi):
-    out = run("sweep", "design", "--arch", "closed", "--grid", "human.kf=20:1000:2", "--grid", "human.bf=5:20:2",
-              "--workers", "2", "--json", "--out", "d.parquet", cwd=tmp_path)
+    out = run(
+        "sweep",
+        "design",
+        "--arch",
+        "closed",
+        "--grid",
+        "human.kf=20:1000:2",
+        "--grid",
+        "human.bf=5:20:2",
+        "--workers",
+        "2",
+        "--json",
+        "--out",
+        "d.parquet",
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     cols = columns(tmp_path / "d.parquet")
@@ -270,6 +373,11 @@ def test_sweep_design_grid_gives_the_designs_of_each_point(tmp_path, phi):
     assert summary["best"]["band_hz"]["band_hz"] == cols["band_hz"].max()
     # the designed compensator reproduces its band on that point's problem
     point = phi.with_overrides(["human.kf=1000.0", "human.bf=20.0"])
-    ev = evaluate_batch(point, "closed", cols["gain"][3:4], np.array([[cols["z1"][3], cols["z2"][3]]]),
-                        np.array([[cols["p1"][3], cols["p2"][3]]]))
+    ev = evaluate_batch(
+        point,
+        "closed",
+        cols["gain"][3:4],
+        np.array([[cols["z1"][3], cols["z2"][3]]]),
+        np.array([[cols["p1"][3], cols["p2"][3]]]),
+    )
     assert ev.band_hz[0] == pytest.approx(cols["band_hz"][3], rel=1e-6)

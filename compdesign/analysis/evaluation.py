@@ -75,8 +75,10 @@ class BatchEvaluation:
         """JSON-ready metrics of row ``b``; infinite margins become ``None``."""
         return {
             "definition": self.transparency,
-            "bands": {name: {"band_hz": float(v.band_hz[b]), "dc_db": float(v.dc_db[b]), "capped": bool(v.capped[b])}
-                      for name, v in self.bands.items()},
+            "bands": {
+                name: {"band_hz": float(v.band_hz[b]), "dc_db": float(v.dc_db[b]), "capped": bool(v.capped[b])}
+                for name, v in self.bands.items()
+            },
             "band_hz": float(self.band_hz[b]),
             "capped": bool(self.capped[b]),
             "dc_db": float(self.dc_db[b]),
@@ -102,12 +104,19 @@ class Evaluator:
     definition's factors are built on first use (:meth:`band`).
     """
 
-    def __init__(self, loop: HapticLoop, f_min_hz: float, band_db: float,
-                 points_per_decade: int = POINTS_PER_DECADE, subdivisions: int = SUBDIVISIONS,
-                 transparency: str = "thesis"):
+    def __init__(
+        self,
+        loop: HapticLoop,
+        f_min_hz: float,
+        band_db: float,
+        points_per_decade: int = POINTS_PER_DECADE,
+        subdivisions: int = SUBDIVISIONS,
+        transparency: str = "thesis",
+    ):
         if transparency not in TRANSPARENCY_DEFINITIONS:
-            raise ProblemError(f"--transparency {transparency}: unknown definition "
-                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+            raise ProblemError(
+                f"--transparency {transparency}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
+            )
         self.loop, self.f_min_hz, self.band_db, self.transparency = loop, f_min_hz, band_db, transparency
         self.grid = loop.grid(MARGIN_GRID_LOW * f_min_hz, points_per_decade, subdivisions, include_hz=(f_min_hz,))
         self._factors: dict[str, tuple[LoopFactors, np.ndarray, np.ndarray | None]] = {}
@@ -120,8 +129,13 @@ class Evaluator:
             flat = omega.reshape(omega.shape[0], -1)
             t0, l0, b = loop.transparency_factors(definition, flat)
             shape = omega.shape
-            factors = LoopFactors.build(omega, loop.compensator_frequency(omega), t0.reshape(shape),
-                                        l0.reshape(shape), None if b is None else b.reshape(shape))
+            factors = LoopFactors.build(
+                omega,
+                loop.compensator_frequency(omega),
+                t0.reshape(shape),
+                l0.reshape(shape),
+                None if b is None else b.reshape(shape),
+            )
             dc_omega = np.full((omega.shape[0], 1), 2 * np.pi * DC_HZ)
             dc0, _, dc_b = loop.transparency_factors(definition, dc_omega)
             self._factors[definition] = (factors, dc0[:, 0], None if dc_b is None else dc_b[:, 0])
@@ -133,25 +147,52 @@ class Evaluator:
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
         bounds = coarse_bounds(factors, gain, zeros, poles) if bounds is None else bounds
         dc = comp_mod.dc_gain(gain, zeros, poles) * dc0 + (0.0 if dc_b is None else dc_b)
-        return transparency_band(factors, bounds, gain, zeros, poles,
-                                 self.loop.exact(gain, zeros, poles, 0, definition),
-                                 2 * np.pi * self.f_min_hz, self.loop.nyquist, self.band_db, dc)
+        return transparency_band(
+            factors,
+            bounds,
+            gain,
+            zeros,
+            poles,
+            self.loop.exact(gain, zeros, poles, 0, definition),
+            2 * np.pi * self.f_min_hz,
+            self.loop.nyquist,
+            self.band_db,
+            dc,
+        )
 
     @classmethod
-    def for_problem(cls, problem, arch: str, loop: str, points_per_decade: int = POINTS_PER_DECADE,
-                    subdivisions: int = SUBDIVISIONS, transparency: str = "thesis") -> "Evaluator":
-        return cls(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, problem.band_db,
-                   points_per_decade, subdivisions, transparency)
+    def for_problem(
+        cls,
+        problem,
+        arch: str,
+        loop: str,
+        points_per_decade: int = POINTS_PER_DECADE,
+        subdivisions: int = SUBDIVISIONS,
+        transparency: str = "thesis",
+    ) -> Evaluator:
+        return cls(
+            HapticLoop.from_problem(problem, arch, loop),
+            problem.f_min_hz,
+            problem.band_db,
+            points_per_decade,
+            subdivisions,
+            transparency,
+        )
 
     @classmethod
-    def for_values(cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None,
-                   transparency: str = "thesis") -> "Evaluator":
+    def for_values(
+        cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None, transparency: str = "thesis"
+    ) -> Evaluator:
         """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
 
         See :meth:`HapticLoop.from_values`; an empty ``values`` is the problem itself.
         """
-        return cls(HapticLoop.from_values(problem, arch, loop, values), problem.f_min_hz,
-                   problem.band_db if band_db is None else band_db, transparency=transparency)
+        return cls(
+            HapticLoop.from_values(problem, arch, loop, values),
+            problem.f_min_hz,
+            problem.band_db if band_db is None else band_db,
+            transparency=transparency,
+        )
 
     def population(self, comp: Compensator, both: bool = False) -> BatchEvaluation:
         """One compensator on every plant of the batch: arrays (P,)."""
@@ -175,21 +216,47 @@ class Evaluator:
                 if other != self.transparency:
                     bands[other] = self.band(other, gain, zeros, poles, bounds)
             bands = {name: bands[name] for name in TRANSPARENCY_DEFINITIONS}
-        margins = loop_margins(self.factors, bounds, gain, zeros, poles, loop.exact(gain, zeros, poles, 1),
-                               loop.nyquist if loop.is_discrete else None)
+        margins = loop_margins(
+            self.factors,
+            bounds,
+            gain,
+            zeros,
+            poles,
+            loop.exact(gain, zeros, poles, 1),
+            loop.nyquist if loop.is_discrete else None,
+        )
         stable, abscissa = loop.stability(gain, zeros, poles)
-        return BatchEvaluation(loop.kind, band.band_hz, band.capped, band.dc_db, margins.gm_db, margins.gm_hz,
-                               margins.pm_deg, margins.pm_hz, stable, abscissa, margins.crossings,
-                               self.grid.points, self.transparency, bands)
+        return BatchEvaluation(
+            loop.kind,
+            band.band_hz,
+            band.capped,
+            band.dc_db,
+            margins.gm_db,
+            margins.gm_hz,
+            margins.pm_deg,
+            margins.pm_hz,
+            stable,
+            abscissa,
+            margins.crossings,
+            self.grid.points,
+            self.transparency,
+            bands,
+        )
 
 
 _CACHE: dict[tuple, Evaluator] = {}
 _CACHE_SIZE = 64
 
 
-def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int = POINTS_PER_DECADE,
-              subdivisions: int = SUBDIVISIONS, band_db: float | None = None,
-              transparency: str = "thesis") -> Evaluator:
+def evaluator(
+    problem,
+    arch: str,
+    loop: str = "discrete",
+    points_per_decade: int = POINTS_PER_DECADE,
+    subdivisions: int = SUBDIVISIONS,
+    band_db: float | None = None,
+    transparency: str = "thesis",
+) -> Evaluator:
     """A cached :class:`Evaluator` for (problem, arch, loop, grid, corridor half-width [dB], definition)."""
     band_db = problem.band_db if band_db is None else band_db
     key = (problem.hash, arch, loop, points_per_decade, subdivisions, band_db, transparency)
@@ -197,14 +264,28 @@ def evaluator(problem, arch: str, loop: str = "discrete", points_per_decade: int
     if ev is None:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        ev = _CACHE[key] = Evaluator(HapticLoop.from_problem(problem, arch, loop), problem.f_min_hz, band_db,
-                                     points_per_decade, subdivisions, transparency)
+        ev = _CACHE[key] = Evaluator(
+            HapticLoop.from_problem(problem, arch, loop),
+            problem.f_min_hz,
+            band_db,
+            points_per_decade,
+            subdivisions,
+            transparency,
+        )
     return ev
 
 
-def evaluate_batch(problem, arch: str, gain, zeros, poles, loop: str = "discrete",
-                   points_per_decade: int = POINTS_PER_DECADE, transparency: str = "thesis",
-                   both: bool = False) -> BatchEvaluation:
+def evaluate_batch(
+    problem,
+    arch: str,
+    gain,
+    zeros,
+    poles,
+    loop: str = "discrete",
+    points_per_decade: int = POINTS_PER_DECADE,
+    transparency: str = "thesis",
+    both: bool = False,
+) -> BatchEvaluation:
     """Band, margins and stability of B compensators on one loop of a problem.
 
     Parameters
@@ -261,15 +342,27 @@ class Evaluation:
             "axis": axis,
             "arch": self.arch,
             "compensator": self.compensator.to_dict() if self.compensator else None,
-            "transparency": {"loop": "discrete", "definition": self.transparency, "band_hz": disc["band_hz"],
-                             "dc_db": disc["dc_db"], "capped": disc["capped"], "bands": disc["bands"]},
+            "transparency": {
+                "loop": "discrete",
+                "definition": self.transparency,
+                "band_hz": disc["band_hz"],
+                "dc_db": disc["dc_db"],
+                "capped": disc["capped"],
+                "bands": disc["bands"],
+            },
             "loops": {kind: {**ev.row(0), "verification": self.verification[kind]} for kind, ev in self.loops.items()},
             "verified": self.verified,
         }
 
 
-def evaluate(problem, arch: str, compensator: Compensator | None, loops=REPORTED_LOOPS,
-             verify: bool = True, transparency: str = "thesis") -> Evaluation:
+def evaluate(
+    problem,
+    arch: str,
+    compensator: Compensator | None,
+    loops=REPORTED_LOOPS,
+    verify: bool = True,
+    transparency: str = "thesis",
+) -> Evaluation:
     """Full report of one compensator (``None``: uncompensated) on each loop.
 
     ``band_hz`` follows ``transparency`` (``thesis`` or ``impedance``); both
@@ -284,8 +377,9 @@ def evaluate(problem, arch: str, compensator: Compensator | None, loops=REPORTED
         ev = evaluate_batch(problem, arch, *arrays, loop=kind, transparency=transparency, both=True)
         results[kind] = ev
         if verify:
-            dense = Evaluator.for_problem(problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS,
-                                          transparency)(*arrays, both=True)
+            dense = Evaluator.for_problem(
+                problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency
+            )(*arrays, both=True)
             checks[kind] = compare(ev, dense)
     return Evaluation(arch, compensator, results, checks, transparency)
 
@@ -299,11 +393,22 @@ def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
             d = np.where(same_inf, 0.0, np.abs(a - b))
         return float(np.max(np.where(np.isnan(d), np.inf, d), initial=0.0))
 
-    band = max((diff(b.band_hz, dense.bands[name].band_hz)
-                / max(float(np.max(dense.bands[name].band_hz, initial=0.0)), 1e-12)
-                for name, b in coarse.bands.items() if name in dense.bands), default=0.0)
+    band = max(
+        (
+            diff(b.band_hz, dense.bands[name].band_hz)
+            / max(float(np.max(dense.bands[name].band_hz, initial=0.0)), 1e-12)
+            for name, b in coarse.bands.items()
+            if name in dense.bands
+        ),
+        default=0.0,
+    )
     gm, pm = diff(coarse.gm_db, dense.gm_db), diff(coarse.pm_deg, dense.pm_deg)
     same_stability = bool(np.all(coarse.stable == dense.stable))
     ok = band <= VERIFY_TOL["band_hz"] and gm <= VERIFY_TOL["gm_db"] and pm <= VERIFY_TOL["pm_deg"] and same_stability
-    return {"grid_points": dense.grid_points, "band_rel_change": band, "gm_db_change": gm, "pm_deg_change": pm,
-            "ok": ok}
+    return {
+        "grid_points": dense.grid_points,
+        "band_rel_change": band,
+        "gm_db_change": gm,
+        "pm_deg_change": pm,
+        "ok": ok,
+    }

@@ -54,8 +54,7 @@ class IntervalGrid:
 
     def flat(self) -> np.ndarray:
         """All distinct dense points in order, (G, K·m + 1) [rad/s]."""
-        return np.concatenate([self.omega[:, :, :-1].reshape(self.omega.shape[0], -1), self.omega[:, -1:, -1]],
-                              axis=1)
+        return np.concatenate([self.omega[:, :, :-1].reshape(self.omega.shape[0], -1), self.omega[:, -1:, -1]], axis=1)
 
 
 def log_grid_hz(f_lo_hz: float, f_hi_hz: float, points_per_decade: int) -> np.ndarray:
@@ -65,8 +64,14 @@ def log_grid_hz(f_lo_hz: float, f_hi_hz: float, points_per_decade: int) -> np.nd
     return np.logspace(np.log10(f_lo_hz), np.log10(f_hi_hz), count)
 
 
-def build_grid(f_lo_hz: float, f_hi_hz: float, modes: np.ndarray, points_per_decade: int = POINTS_PER_DECADE,
-               subdivisions: int = SUBDIVISIONS, include_hz: tuple[float, ...] = ()) -> IntervalGrid:
+def build_grid(
+    f_lo_hz: float,
+    f_hi_hz: float,
+    modes: np.ndarray,
+    points_per_decade: int = POINTS_PER_DECADE,
+    subdivisions: int = SUBDIVISIONS,
+    include_hz: tuple[float, ...] = (),
+) -> IntervalGrid:
     """Interval grid over [f_lo_hz, f_hi_hz] with clusters at lightly damped modes.
 
     Parameters
@@ -95,8 +100,10 @@ def build_grid(f_lo_hz: float, f_hi_hz: float, modes: np.ndarray, points_per_dec
     rows = np.arange(modes.shape[0])[:, None]
     wn, width, light = (x[rows, order][:, :keep] for x in (wn, width, light))
     cluster = np.where(light[..., None], wn[..., None] * np.exp(width[..., None] * u), lo)
-    coarse = np.concatenate([np.broadcast_to(base, (modes.shape[0], base.size)),
-                             np.clip(cluster.reshape(modes.shape[0], -1), lo, hi)], axis=1)
+    coarse = np.concatenate(
+        [np.broadcast_to(base, (modes.shape[0], base.size)), np.clip(cluster.reshape(modes.shape[0], -1), lo, hi)],
+        axis=1,
+    )
     coarse = np.sort(coarse, axis=1)
     t = np.linspace(0.0, 1.0, subdivisions + 1)
     log_a, log_b = np.log(coarse[:, :-1, None]), np.log(coarse[:, 1:, None])

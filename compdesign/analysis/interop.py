@@ -54,8 +54,11 @@ def to_control(problem, arch: str, compensator: Compensator | None = None) -> di
     out["transparency"] = c_sys * transparency
     # Z_e = Ze + Be·s; s·X_m is the state-space derivative C·A (X_m does not see the input directly)
     to_velocity = ct.ss(to_position.A, to_position.B, to_position.C @ to_position.A, to_position.C @ to_position.B)
-    out["loop"] = c_sys * (problem.Ze * to_position + problem.Be * to_velocity) if problem.Be else \
-        problem.Ze * c_sys * to_position
+    out["loop"] = (
+        c_sys * (problem.Ze * to_position + problem.Be * to_velocity)
+        if problem.Be
+        else problem.Ze * c_sys * to_position
+    )
     return out
 
 

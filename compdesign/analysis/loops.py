@@ -246,22 +246,23 @@ class HapticLoop:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_problem(cls, problem, arch: str, kind: str) -> "HapticLoop":
+    def from_problem(cls, problem, arch: str, kind: str) -> HapticLoop:
         return cls.from_problems([problem], arch, kind)
 
     @classmethod
-    def from_problems(cls, problems, arch: str, kind: str) -> "HapticLoop":
+    def from_problems(cls, problems, arch: str, kind: str) -> HapticLoop:
         """One loop over several problems that share the sampling period."""
         problems = list(problems)
         first = problems[0]
         if any(prob.T != first.T for prob in problems[1:]):
             raise ProblemError("a batch of problems must share sampling.T")
-        constants = LoopConstants(*(np.array([getattr(p, k) for p in problems], float)
-                                    for k in ("Ze", "Kp", "Ki", "Be")))
+        constants = LoopConstants(
+            *(np.array([getattr(p, k) for p in problems], float) for k in ("Ze", "Kp", "Ki", "Be"))
+        )
         return cls(PlantParameters.from_problems(problems), constants, first.T, arch, kind)
 
     @classmethod
-    def from_values(cls, problem, arch: str, kind: str, values: dict) -> "HapticLoop":
+    def from_values(cls, problem, arch: str, kind: str, values: dict) -> HapticLoop:
         """A batch of N plants: ``problem`` with some values replaced by arrays.
 
         ``values`` maps dotted keys (``human.kf``, ``manipulator.Mm``,
@@ -279,8 +280,7 @@ class HapticLoop:
                 raise ProblemError(f"{dotted}: every swept value needs the same number of samples ({n})")
             field = check_swept(dotted, arr)
             (consts if field in consts else cols)[field] = arr
-        return cls(PlantParameters(**cols), LoopConstants(**consts), problem.T,
-                   arch, kind)
+        return cls(PlantParameters(**cols), LoopConstants(**consts), problem.T, arch, kind)
 
     # ------------------------------------------------------------------ properties
     def with_environment(self, ze: np.ndarray, be: np.ndarray) -> HapticLoop:
@@ -302,8 +302,13 @@ class HapticLoop:
     def batch(self) -> int:
         return self.params.batch
 
-    def grid(self, f_lo_hz: float, points_per_decade: int = grid_mod.POINTS_PER_DECADE,
-             subdivisions: int = grid_mod.SUBDIVISIONS, include_hz: tuple[float, ...] = ()) -> grid_mod.IntervalGrid:
+    def grid(
+        self,
+        f_lo_hz: float,
+        points_per_decade: int = grid_mod.POINTS_PER_DECADE,
+        subdivisions: int = grid_mod.SUBDIVISIONS,
+        include_hz: tuple[float, ...] = (),
+    ) -> grid_mod.IntervalGrid:
         """Interval grid for this loop, one row per plant.
 
         It runs from ``f_lo_hz`` to just below Nyquist (discrete) or to
@@ -319,8 +324,9 @@ class HapticLoop:
         if self.arch == "closed":
             modes.append(self.force_loop_poles())
         include = tuple(f for f in (*include_hz, *extra) if f_lo_hz <= f <= f_hi)
-        return grid_mod.build_grid(f_lo_hz, f_hi, np.concatenate(modes, axis=1), points_per_decade, subdivisions,
-                                   include)
+        return grid_mod.build_grid(
+            f_lo_hz, f_hi, np.concatenate(modes, axis=1), points_per_decade, subdivisions, include
+        )
 
     def force_loop_poles(self) -> np.ndarray:
         """Continuous poles of the PI force loop closed around G_m: (P, 5) [rad/s]."""
@@ -333,8 +339,9 @@ class HapticLoop:
         """s = jω, or z = e^{jωT} for the discrete loop."""
         return np.exp(1j * omega * self.T) if self.is_discrete else 1j * omega
 
-    def plant_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
-                       x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def plant_response(
+        self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """P_f = F_h/F_m and P_x = X_m/F_m, hold and transport delay included: each (R, F).
 
         The delay τ is e^{−jωτ} on the continuous and zoh loops, its (4, 4) Padé
@@ -376,8 +383,9 @@ class HapticLoop:
         """C(jω), or the Tustin-discretised C(e^{jωT}): (R, F)."""
         return comp_mod.response(1j * self.compensator_frequency(omega), gain, zeros, poles)
 
-    def force_controller_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
-                                  x: np.ndarray | None = None) -> np.ndarray:
+    def force_controller_response(
+        self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None
+    ) -> np.ndarray:
         """C_m = Kp + Ki/s (eq. 2-15), Tustin on the discrete loop: (R, F)."""
         r = self._plant_rows(omega.shape[0], rows)
         kp, ki = self.constants.Kp[r][:, None], self.constants.Ki[r][:, None]
@@ -418,8 +426,9 @@ class HapticLoop:
         Z_t/Z_e = a·C + b (:func:`impedance_factors`).
         """
         if definition not in TRANSPARENCY_DEFINITIONS:
-            raise ProblemError(f"--transparency {definition}: unknown definition "
-                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+            raise ProblemError(
+                f"--transparency {definition}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
+            )
         x = self._variable(omega)
         pf, px = self.plant_response(omega, rows, x)
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
@@ -431,16 +440,18 @@ class HapticLoop:
         a, b = impedance_factors(self.arch, pf, px, gf, gx, cm, ze)
         return a, l0, b
 
-    def environment_response(self, omega: np.ndarray, rows: np.ndarray | None = None,
-                             x: np.ndarray | None = None) -> np.ndarray:
+    def environment_response(
+        self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None
+    ) -> np.ndarray:
         """Z_e = Ze + Be·s, backward difference on the discrete loop (:func:`environment_response`): (R, F) [N/m]."""
         r = self._plant_rows(omega.shape[0], rows)
         x = self._variable(omega) if x is None else x
         c = self.constants
         return environment_response(c.Ze[r][:, None], c.Be[r][:, None], x, self.T, self.is_discrete)
 
-    def transparency_response(self, definition: str, omega: np.ndarray, gain, zeros, poles,
-                              rows: np.ndarray | None = None) -> np.ndarray:
+    def transparency_response(
+        self, definition: str, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None
+    ) -> np.ndarray:
         """The transparency of either definition at ``omega``: (max(R, B), F) complex.
 
         ``thesis``: G_transp = C·G_m (eq. 2-13) or C·G_m' (eq. 2-19); ``impedance``:
@@ -449,8 +460,7 @@ class HapticLoop:
         """
         return self.responses(omega, gain, zeros, poles, rows, definition)[0]
 
-    def force_position_ratio(self, omega: np.ndarray, gain, zeros, poles,
-                             rows: np.ndarray | None = None) -> np.ndarray:
+    def force_position_ratio(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None) -> np.ndarray:
         """F_h/X_m [N/m] under voluntary motion, (max(R, B), F): what S_xF/S_xx of the logs estimates.
 
         It is −Z_t: F_h is the handle's force on the finger (eq. 2-1), so a spring
@@ -459,8 +469,9 @@ class HapticLoop:
         t = self.transparency_response("impedance", omega, gain, zeros, poles, rows)
         return -self.environment_response(np.broadcast_to(omega, t.shape), rows) * t
 
-    def responses(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None,
-                  transparency: str = "thesis"):
+    def responses(
+        self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None, transparency: str = "thesis"
+    ):
         """Transparency G_transp and loop L at ``omega``.
 
         Parameters
@@ -559,8 +570,9 @@ def _no_sections(batch: int):
     return empty, empty, empty
 
 
-def _controller(n_plant: int, arch: str, sections, gain: np.ndarray, c: LoopConstants, dt: float | None,
-                pi_only: bool = False) -> StateSpaceBatch:
+def _controller(
+    n_plant: int, arch: str, sections, gain: np.ndarray, c: LoopConstants, dt: float | None, pi_only: bool = False
+) -> StateSpaceBatch:
     """The digital side as one state space from y = [F_h, X_m] to u = F_m.
 
     ``sections`` = (α, β, δ), each (B, n): section i is x' = α x + u_i,

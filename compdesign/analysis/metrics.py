@@ -32,8 +32,8 @@ Conventions (docs/references.md §1, MATLAB ``allmargin``):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -47,8 +47,13 @@ REFINE_ITERATIONS = 40
 REFINE_RTOL = 1e-13
 
 
-def refine_roots(h: Callable[[np.ndarray, np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray,
-                 h_lo: np.ndarray, h_hi: np.ndarray) -> np.ndarray:
+def refine_roots(
+    h: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    h_lo: np.ndarray,
+    h_hi: np.ndarray,
+) -> np.ndarray:
     """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
 
     Illinois (modified regula falsi) in log-frequency: superlinear, and it never
@@ -101,7 +106,7 @@ class LoopFactors:
     offset_mag2: np.ndarray | None = None
 
     @classmethod
-    def build(cls, omega, comp_omega, transparency, loop, offset=None) -> "LoopFactors":
+    def build(cls, omega, comp_omega, transparency, loop, offset=None) -> LoopFactors:
         t2, l2 = np.abs(transparency) ** 2, np.abs(loop) ** 2
         flat = np.concatenate([loop[:, :, :-1].reshape(loop.shape[0], -1), loop[:, -1:, -1]], axis=1)
         phase = np.unwrap(np.angle(flat), axis=1)
@@ -109,8 +114,17 @@ class LoopFactors:
         idx = np.arange(k)[:, None] * (m1 - 1) + np.arange(m1)[None, :]
         ph = phase[:, idx]  # (G, K, m+1)
         var = _reduce_last(np.maximum, np.abs(ph - ph[:, :, :1]))
-        return cls(omega, comp_omega, transparency, loop, _extremes(t2), _extremes(l2), var, offset,
-                   None if offset is None else _extremes(np.abs(offset) ** 2))
+        return cls(
+            omega,
+            comp_omega,
+            transparency,
+            loop,
+            _extremes(t2),
+            _extremes(l2),
+            var,
+            offset,
+            None if offset is None else _extremes(np.abs(offset) ** 2),
+        )
 
     @property
     def coarse_omega(self) -> np.ndarray:
@@ -224,8 +238,18 @@ class Band:
     exit_db: np.ndarray
 
 
-def transparency_band(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact,
-                      omega_min: float, omega_cap: float, band_db: float, dc: np.ndarray) -> Band:
+def transparency_band(
+    factors: LoopFactors,
+    bounds: CoarseBounds,
+    gain,
+    zeros,
+    poles,
+    exact: Exact,
+    omega_min: float,
+    omega_cap: float,
+    band_db: float,
+    dc: np.ndarray,
+) -> Band:
     """±``band_db`` band of the transparency (the thesis's ±3 dB band, §II), either definition.
 
     ``omega_min`` [rad/s] must be a coarse point; the band is capped at
@@ -299,8 +323,14 @@ class Crossings:
         for k in sel:
             if self.kind[k] == "gain":
                 dm = self.delay_margin_s[k]
-                out.append({"type": "gain", "freq_hz": float(self.freq_hz[k]), "pm_deg": float(self.value[k]),
-                            "delay_margin_s": float(dm) if np.isfinite(dm) else None})
+                out.append(
+                    {
+                        "type": "gain",
+                        "freq_hz": float(self.freq_hz[k]),
+                        "pm_deg": float(self.value[k]),
+                        "delay_margin_s": float(dm) if np.isfinite(dm) else None,
+                    }
+                )
             else:
                 out.append({"type": "phase", "freq_hz": float(self.freq_hz[k]), "gm_db": float(self.value[k])})
         return out
@@ -337,8 +367,9 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.nonzero(hit)
 
 
-def loop_margins(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact,
-                 nyquist: float | None = None) -> Margins:
+def loop_margins(
+    factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact, nyquist: float | None = None
+) -> Margins:
     """All gain and phase crossovers of L with refined frequencies, and the worst margins.
 
     ``nyquist`` [rad/s] marks a discrete loop whose grid stops just short of
@@ -354,8 +385,9 @@ def loop_margins(factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles,
     lg = np.log(np.abs(lo))
     q, j = _dense_brackets(lg)
     rows_g = rows[q]
-    wg = refine_roots(lambda sel, w: np.log(np.abs(exact(rows_g[sel], w))), omega[q, j], omega[q, j + 1],
-                      lg[q, j], lg[q, j + 1])
+    wg = refine_roots(
+        lambda sel, w: np.log(np.abs(exact(rows_g[sel], w))), omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1]
+    )
     l_gain = exact(rows_g, wg)
     pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
     pm = np.where(pm == -180.0, 180.0, pm)

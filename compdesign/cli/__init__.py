@@ -31,8 +31,20 @@ from compdesign.cli.common import EPILOG, RAW, Parser
 from compdesign.errors import CompdesignError, Interrupted
 
 #: the commands in the order ``--help`` lists them
-COMMANDS = (evaluate, design, export, sweep, zwidth, simulate, measure, calibrate, identify, summarize, reproduce,
-            regenerate)
+COMMANDS = (
+    evaluate,
+    design,
+    export,
+    sweep,
+    zwidth,
+    simulate,
+    measure,
+    calibrate,
+    identify,
+    summarize,
+    reproduce,
+    regenerate,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,8 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="compdesign",
         description="Design and verify lead/lag compensators for haptic interfaces: the ±3 dB transparency "
-                    "band against gain and phase margins, on continuous, Padé and exact sampled-data loops.",
-        epilog=EPILOG, formatter_class=RAW)
+        "band against gain and phase margins, on continuous, Padé and exact sampled-data loops.",
+        epilog=EPILOG,
+        formatter_class=RAW,
+    )
     parser.add_argument("--version", action="version", version=f"compdesign {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True

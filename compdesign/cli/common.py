@@ -28,7 +28,7 @@ class Parser(argparse.ArgumentParser):
         # argparse takes "-14,94" for an unknown option ("expected one argument"): numbers, lists of numbers
         self._negative_number_matcher = re.compile(r"^-\.?\d[\d.,eE+-]*$")
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
@@ -109,35 +109,58 @@ def max_gain_db(text: str) -> float | str:
 def add_problem_args(p: argparse.ArgumentParser, arch: bool = True) -> None:
     """``--axis`` | ``--problem``, ``--set`` and (optionally) ``--arch``."""
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--axis", default=None,
-                       help="device axis: loads problems/AXIS.toml (default: phi, the thesis's simulation model)")
+    group.add_argument(
+        "--axis",
+        default=None,
+        help="device axis: loads problems/AXIS.toml (default: phi, the thesis's simulation model)",
+    )
     group.add_argument("--problem", metavar="PATH", help="load any problem file instead of --axis")
-    p.add_argument("--set", dest="overrides", metavar="TABLE.KEY=VALUE", action="append", default=[],
-                   help="override a problem value, validated like the file (repeatable), e.g. human.kf=120")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="TABLE.KEY=VALUE",
+        action="append",
+        default=[],
+        help="override a problem value, validated like the file (repeatable), e.g. human.kf=120",
+    )
     if arch:
-        p.add_argument("--arch", choices=("open", "closed"), required=True,
-                       help="open- or closed-loop force control (Figure 2-5 of the thesis)")
+        p.add_argument(
+            "--arch",
+            choices=("open", "closed"),
+            required=True,
+            help="open- or closed-loop force control (Figure 2-5 of the thesis)",
+        )
 
 
 def add_compensator_args(p: argparse.ArgumentParser, design: bool = False) -> None:
     """``--compensator none|reference``, ``--gain/--zeros/--poles`` and (optionally) ``--design``."""
-    p.add_argument("--compensator", choices=("none", "reference"), default="none",
-                   help="none: C = 1 (default); reference: the problem's [reference.ARCH] (the thesis's)")
+    p.add_argument(
+        "--compensator",
+        choices=("none", "reference"),
+        default="none",
+        help="none: C = 1 (default); reference: the problem's [reference.ARCH] (the thesis's)",
+    )
     p.add_argument("--gain", type=float, help="compensator gain K (overrides --compensator)")
-    p.add_argument("--zeros", type=float_list("--zeros"), default=[], metavar="Z1,Z2",
-                   help="zeros z_i [rad/s]: roots at s = -z_i")
-    p.add_argument("--poles", type=float_list("--poles"), default=[], metavar="P1,P2",
-                   help="poles p_i [rad/s]: roots at s = -p_i")
+    p.add_argument(
+        "--zeros", type=float_list("--zeros"), default=[], metavar="Z1,Z2", help="zeros z_i [rad/s]: roots at s = -z_i"
+    )
+    p.add_argument(
+        "--poles", type=float_list("--poles"), default=[], metavar="P1,P2", help="poles p_i [rad/s]: roots at s = -p_i"
+    )
     if design:
         p.add_argument("--design", metavar="RESULT.json", help="the compensator of a design result (same --arch)")
 
 
 def add_transparency_arg(p: argparse.ArgumentParser, what: str = "reported as band_hz") -> None:
     """``--transparency thesis|impedance``: the definition of the band (docs/transparency.md)."""
-    p.add_argument("--transparency", choices=("thesis", "impedance"), default="thesis",
-                   help=f"the transparency whose ±3 dB band is {what}: thesis = G_transp = C·G_m (eqs. 2-13, "
-                        "2-19; default), impedance = Z_t/Z_e, the impedance a force/position measurement sees "
-                        "(Z_t = -F_h/x_m under the human's voluntary motion). Both bands are always reported")
+    p.add_argument(
+        "--transparency",
+        choices=("thesis", "impedance"),
+        default="thesis",
+        help=f"the transparency whose ±3 dB band is {what}: thesis = G_transp = C·G_m (eqs. 2-13, "
+        "2-19; default), impedance = Z_t/Z_e, the impedance a force/position measurement sees "
+        "(Z_t = -F_h/x_m under the human's voluntary motion). Both bands are always reported",
+    )
 
 
 def load_from_args(args: argparse.Namespace) -> Problem:
@@ -148,8 +171,10 @@ def load_from_args(args: argparse.Namespace) -> Problem:
     problem = load_problem(args.problem or args.axis or "phi", args.overrides)
     samples = problem.actuator.delay_s / problem.T
     if samples > SLOW_DELAY_SAMPLES:
-        warn(f"actuator.delay_s = {problem.actuator.delay_s:g} s is {samples:.0f} sampling periods: the exact "
-             f"discrete loop grows by one state per period, each evaluation takes seconds")
+        warn(
+            f"actuator.delay_s = {problem.actuator.delay_s:g} s is {samples:.0f} sampling periods: the exact "
+            f"discrete loop grows by one state per period, each evaluation takes seconds"
+        )
     return problem
 
 

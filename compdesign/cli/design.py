@@ -24,59 +24,116 @@ BYTES_PER_HUMAN = 64 * 1024
 def add_parser(sub) -> None:
     from compdesign.cli.export import format_list
 
-    p = sub.add_parser("design", help="optimise the lead/lag compensator for the widest verified band",
-                       description="Maximise the ±3 dB transparency band over C(s) = K·∏(s+z_i)/(s+p_i) subject "
-                                   "to GM/PM, closed-loop stability and a peak-gain limit, then verify on the exact "
-                                   "discrete loop on a refined grid. Defaults come from the problem's [design] "
-                                   "table; flags override them.",
-                       epilog="example: compdesign design --axis phi --arch closed --backend auto --seed 0\n"
-                              "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible;\n"
-                              "with --transparency impedance DIR/<axis>-<arch>-impedance.json",
-                       formatter_class=RAW)
+    p = sub.add_parser(
+        "design",
+        help="optimise the lead/lag compensator for the widest verified band",
+        description="Maximise the ±3 dB transparency band over C(s) = K·∏(s+z_i)/(s+p_i) subject "
+        "to GM/PM, closed-loop stability and a peak-gain limit, then verify on the exact "
+        "discrete loop on a refined grid. Defaults come from the problem's [design] "
+        "table; flags override them.",
+        epilog="example: compdesign design --axis phi --arch closed --backend auto --seed 0\n"
+        "writes DIR/<axis>-<arch>.json (the DesignResult) and .png; exit 3 if infeasible;\n"
+        "with --transparency impedance DIR/<axis>-<arch>-impedance.json",
+        formatter_class=RAW,
+    )
     add_problem_args(p)
-    p.add_argument("--backend", choices=("auto", "casadi", "scipy", "cvxpy"), default="auto",
-                   help="auto (default): screening + multistart IPOPT + discrete polish; casadi: IPOPT only; "
-                        "scipy: differential evolution; cvxpy: convex numerator design")
+    p.add_argument(
+        "--backend",
+        choices=("auto", "casadi", "scipy", "cvxpy"),
+        default="auto",
+        help="auto (default): screening + multistart IPOPT + discrete polish; casadi: IPOPT only; "
+        "scipy: differential evolution; cvxpy: convex numerator design",
+    )
     from compdesign.model.problem import MAX_SECTIONS
 
     p.add_argument("--seed", type=seed, default=0, help="random seed of every random choice, 0 to 2**32-1 (default 0)")
-    p.add_argument("--sections", type=count("--sections", 1, MAX_SECTIONS),
-                   help=f"number of lead/lag sections n, 1 to {MAX_SECTIONS} (default: [design].sections)")
-    p.add_argument("--min-gm", type=float, metavar="DB",
-                   help="minimum |GM| [dB] at every phase crossover, 0 to 60 (default: [design].min_gm_db)")
-    p.add_argument("--min-pm", type=float, metavar="DEG",
-                   help="minimum PM [deg] at every gain crossover, 0 to below 180 (default: [design].min_pm_deg)")
-    p.add_argument("--max-gain-db", type=max_gain_db, metavar="DB|none",
-                   help="peak |C(jω)| [dB], -100 to 200, or none (default: [design].max_gain_db)")
+    p.add_argument(
+        "--sections",
+        type=count("--sections", 1, MAX_SECTIONS),
+        help=f"number of lead/lag sections n, 1 to {MAX_SECTIONS} (default: [design].sections)",
+    )
+    p.add_argument(
+        "--min-gm",
+        type=float,
+        metavar="DB",
+        help="minimum |GM| [dB] at every phase crossover, 0 to 60 (default: [design].min_gm_db)",
+    )
+    p.add_argument(
+        "--min-pm",
+        type=float,
+        metavar="DEG",
+        help="minimum PM [deg] at every gain crossover, 0 to below 180 (default: [design].min_pm_deg)",
+    )
+    p.add_argument(
+        "--max-gain-db",
+        type=max_gain_db,
+        metavar="DB|none",
+        help="peak |C(jω)| [dB], -100 to 200, or none (default: [design].max_gain_db)",
+    )
     add_transparency_arg(p, "maximised (the objective)")
-    p.add_argument("--loop", choices=("zoh", "discrete", "continuous"), default=None,
-                   help="design loop: zoh = continuous × exact ZOH, the exact discrete loop, or the continuous loop "
-                        "(default: zoh for --transparency thesis and for --robust, continuous for impedance, whose "
-                        "band the hold's half-sample lag moves; see docs/transparency.md). Every design is verified "
-                        "on the exact discrete loop")
-    p.add_argument("--robust", metavar="RANGE",
-                   help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
-                        "or FILE:NAME): the band every scenario keeps, margins on all of them; 'calibration' draws "
-                        "the scenarios from the problem's fitted confidence region ([calibration.region], written "
-                        "by calibrate --write or identify --out)")
-    p.add_argument("--human-range", metavar="NAME",
-                   help="with --robust calibration: draw the human's values from this named range on top")
-    p.add_argument("--scenarios", type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"), default=64,
-                   help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)")
-    p.add_argument("--robust-objective", choices=("worst", "p5"), default="worst",
-                   help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
-                        "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)")
-    p.add_argument("--verify-samples", type=count("--verify-samples", 1000, why="at least 1000 humans verify a robust design"), default=1000,
-                   help="fresh, independent humans that verify a --robust design (default 1000)")
-    p.add_argument("--out", default="results", metavar="DIR",
-                   help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing); with --set the "
-                        "names end in the modified problem's hash, <axis>-<arch>-<hash8>.json, so a result of the "
-                        "unmodified problem is never overwritten")
+    p.add_argument(
+        "--loop",
+        choices=("zoh", "discrete", "continuous"),
+        default=None,
+        help="design loop: zoh = continuous × exact ZOH, the exact discrete loop, or the continuous loop "
+        "(default: zoh for --transparency thesis and for --robust, continuous for impedance, whose "
+        "band the hold's half-sample lag moves; see docs/transparency.md). Every design is verified "
+        "on the exact discrete loop",
+    )
+    p.add_argument(
+        "--robust",
+        metavar="RANGE",
+        help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
+        "or FILE:NAME): the band every scenario keeps, margins on all of them; 'calibration' draws "
+        "the scenarios from the problem's fitted confidence region ([calibration.region], written "
+        "by calibrate --write or identify --out)",
+    )
+    p.add_argument(
+        "--human-range",
+        metavar="NAME",
+        help="with --robust calibration: draw the human's values from this named range on top",
+    )
+    p.add_argument(
+        "--scenarios",
+        type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"),
+        default=64,
+        help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)",
+    )
+    p.add_argument(
+        "--robust-objective",
+        choices=("worst", "p5"),
+        default="worst",
+        help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
+        "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)",
+    )
+    p.add_argument(
+        "--verify-samples",
+        type=count("--verify-samples", 1000, why="at least 1000 humans verify a robust design"),
+        default=1000,
+        help="fresh, independent humans that verify a --robust design (default 1000)",
+    )
+    p.add_argument(
+        "--out",
+        default="results",
+        metavar="DIR",
+        help="write DIR/<axis>-<arch>.json and .png (default results/; '-' writes nothing); with --set the "
+        "names end in the modified problem's hash, <axis>-<arch>-<hash8>.json, so a result of the "
+        "unmodified problem is never overwritten",
+    )
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the summary")
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
-                   help="write the Bode/Nyquist figure next to the JSON (default on)")
-    p.add_argument("--export", type=format_list, default=[], metavar="json,csv,c",
-                   help="once verified, also export the coefficients next to the JSON (compdesign export)")
+    p.add_argument(
+        "--plot",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the Bode/Nyquist figure next to the JSON (default on)",
+    )
+    p.add_argument(
+        "--export",
+        type=format_list,
+        default=[],
+        metavar="json,csv,c",
+        help="once verified, also export the coefficients next to the JSON (compdesign export)",
+    )
     p.set_defaults(func=run)
 
 
@@ -97,8 +154,14 @@ def run(args: argparse.Namespace) -> int:
     if args.max_gain_db != "none":
         check_flag("--max-gain-db", "design.max_gain_db", args.max_gain_db)
     problem = load_from_args(args)
-    overrides = {"loop": args.loop, "sections": args.sections, "min_gm_db": args.min_gm, "min_pm_deg": args.min_pm,
-                 "seed": args.seed, "transparency": args.transparency}
+    overrides = {
+        "loop": args.loop,
+        "sections": args.sections,
+        "min_gm_db": args.min_gm,
+        "min_pm_deg": args.min_pm,
+        "seed": args.seed,
+        "transparency": args.transparency,
+    }
     if args.max_gain_db is not None:  # "none" lifts the limit
         overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
     axis = axis_name(args, problem)
@@ -121,16 +184,20 @@ def run(args: argparse.Namespace) -> int:
         from compdesign._util import check_memory
         from compdesign.optimize.robust import scenario_request
 
-        check_memory((args.scenarios + args.verify_samples) * BYTES_PER_HUMAN,
-                     f"--scenarios {args.scenarios} --verify-samples {args.verify_samples}")
+        check_memory(
+            (args.scenarios + args.verify_samples) * BYTES_PER_HUMAN,
+            f"--scenarios {args.scenarios} --verify-samples {args.verify_samples}",
+        )
         if args.robust == "calibration":
             from compdesign.studies.calibrate import robust_request
 
-            robust = robust_request(problem, args.scenarios, args.verify_samples, args.seed, args.robust_objective,
-                                    args.human_range)
+            robust = robust_request(
+                problem, args.scenarios, args.verify_samples, args.seed, args.robust_objective, args.human_range
+            )
         else:
-            robust = scenario_request(problem, args.robust, args.scenarios, args.verify_samples, args.seed,
-                                      args.robust_objective)
+            robust = scenario_request(
+                problem, args.robust, args.scenarios, args.verify_samples, args.seed, args.robust_objective
+            )
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()
     data["zwidth"] = report_summary(problem, args.arch, result.compensator)
@@ -150,7 +217,8 @@ def run(args: argparse.Namespace) -> int:
         raise InfeasibleError(
             f"no design meets the constraints (binding: {', '.join(failed) or 'design-loop guards'}); best "
             f"infeasible design: band {v['band_hz']:.3f} Hz, GM {fmt(v['gm_db'])} dB, PM {fmt(v['pm_deg'])}°, "
-            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'}{written}")
+            f"peak {v['peak_gain_db']:.2f} dB, {'stable' if v['stable'] else 'unstable'}{written}"
+        )
     if args.export:
         from compdesign.export.formats import export_result
 

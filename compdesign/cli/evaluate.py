@@ -16,18 +16,24 @@ from compdesign.cli.common import (
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("evaluate", help="band, margins and stability of one compensator on every loop",
-                       description="Evaluate one compensator (or none) on the continuous, Padé-ZOH and exact "
-                                   "discrete loops: ±3 dB transparency band, every gain and phase crossover "
-                                   "(GM/PM/delay margin), and closed-loop stability from eigenvalues. Every "
-                                   "figure is re-checked on a 40× denser grid; exit 1 if that check fails.",
-                       epilog="example: compdesign evaluate --axis phi --arch closed --compensator reference",
-                       formatter_class=RAW)
+    p = sub.add_parser(
+        "evaluate",
+        help="band, margins and stability of one compensator on every loop",
+        description="Evaluate one compensator (or none) on the continuous, Padé-ZOH and exact "
+        "discrete loops: ±3 dB transparency band, every gain and phase crossover "
+        "(GM/PM/delay margin), and closed-loop stability from eigenvalues. Every "
+        "figure is re-checked on a 40× denser grid; exit 1 if that check fails.",
+        epilog="example: compdesign evaluate --axis phi --arch closed --compensator reference",
+        formatter_class=RAW,
+    )
     add_problem_args(p)
     add_compensator_args(p, design=True)
     add_transparency_arg(p)
-    p.add_argument("--plot", metavar="PNG",
-                   help="also draw both transparencies (thesis and impedance, compensated and uncompensated) to PNG")
+    p.add_argument(
+        "--plot",
+        metavar="PNG",
+        help="also draw both transparencies (thesis and impedance, compensated and uncompensated) to PNG",
+    )
     p.add_argument("--json", action="store_true", help="print one strict-JSON object instead of the table")
     p.set_defaults(func=run)
 

@@ -10,39 +10,67 @@ from compdesign.errors import CompdesignError
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
-        "identify", help="fit problem values to the frequency responses measured in log folders",
+        "identify",
+        help="fit problem values to the frequency responses measured in log folders",
         description="Estimate, from each log folder, the impedance transparency (human-noise logs) or the loop "
-                    "FRF (loop-noise logs) with its coherence, and fit the --free parameters (any sweepable key, the "
-                    "human's included) by weighted least squares of log-magnitude and phase on the exact discrete-"
-                    "loop model, each point weighted by its coherence-based standard error, from several starts. "
-                    "Prints the estimates with 95 %% intervals; --out writes the problem file with the identified "
-                    "values (comments say where each came from) and its confidence region, and a report (.md, "
-                    ".json, .png: measured against identified responses, residuals against frequency) beside it.",
+        "FRF (loop-noise logs) with its coherence, and fit the --free parameters (any sweepable key, the "
+        "human's included) by weighted least squares of log-magnitude and phase on the exact discrete-"
+        "loop model, each point weighted by its coherence-based standard error, from several starts. "
+        "Prints the estimates with 95 %% intervals; --out writes the problem file with the identified "
+        "values (comments say where each came from) and its confidence region, and a report (.md, "
+        ".json, .png: measured against identified responses, residuals against frequency) beside it.",
         epilog="example:\n  compdesign identify logs/y-human logs/y-loop --problem start.toml \\\n"
-               "      --free manipulator.Mm,manipulator.bm,actuator.bandwidth_hz,actuator.delay_s,actuator.force_gain \\\n"
-               "      --out identified.toml\n"
-               "Each folder's simulation.json (or one written next to device logs) gives arch, compensator and\n"
-               "excitation.kind; nothing else of it is read.",
-        formatter_class=RAW)
+        "      --free manipulator.Mm,manipulator.bm,actuator.bandwidth_hz,actuator.delay_s,actuator.force_gain \\\n"
+        "      --out identified.toml\n"
+        "Each folder's simulation.json (or one written next to device logs) gives arch, compensator and\n"
+        "excitation.kind; nothing else of it is read.",
+        formatter_class=RAW,
+    )
     p.add_argument("dirs", nargs="+", metavar="DIR", help="log folders (trial-*.parquet or *.csv with simulation.json)")
     add_problem_args(p, arch=False)
-    p.add_argument("--free", type=key_list("--free"), required=True, metavar="KEY,KEY",
-                   help="parameters to identify, any sweepable key (e.g. manipulator.Mm,actuator.delay_s,human.kf)")
-    p.add_argument("--bounds", action="append", default=[], metavar="KEY=LOW:HIGH",
-                   help="bounds of a free parameter (repeatable); default the start problem's [calibration.bounds], "
-                        "and for human.* keys the literature range")
-    p.add_argument("--min-coherence", type=float, default=0.9, metavar="G2",
-                   help="fit only points whose coherence γ² reaches this (default 0.9)")
+    p.add_argument(
+        "--free",
+        type=key_list("--free"),
+        required=True,
+        metavar="KEY,KEY",
+        help="parameters to identify, any sweepable key (e.g. manipulator.Mm,actuator.delay_s,human.kf)",
+    )
+    p.add_argument(
+        "--bounds",
+        action="append",
+        default=[],
+        metavar="KEY=LOW:HIGH",
+        help="bounds of a free parameter (repeatable); default the start problem's [calibration.bounds], "
+        "and for human.* keys the literature range",
+    )
+    p.add_argument(
+        "--min-coherence",
+        type=float,
+        default=0.9,
+        metavar="G2",
+        help="fit only points whose coherence γ² reaches this (default 0.9)",
+    )
     p.add_argument("--segment", type=float, default=16.0, metavar="S", help="Welch segment length [s] (default 16)")
-    p.add_argument("--starts", type=int, default=4,
-                   help="local fits: the start problem's values and the best distinct screening points (default 4)")
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=4,
+        help="local fits: the start problem's values and the best distinct screening points (default 4)",
+    )
     p.add_argument("--seed", type=seed, default=0, help="random seed of the screening (default 0)")
-    p.add_argument("--out", metavar="FILE.toml",
-                   help="write the identified problem file, and FILE.md, FILE.json and FILE.png beside it")
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
-                   help="with --out, write the figure (default on)")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON object: parameters, intervals, determined, cost (and the full uncertainty)")
+    p.add_argument(
+        "--out",
+        metavar="FILE.toml",
+        help="write the identified problem file, and FILE.md, FILE.json and FILE.png beside it",
+    )
+    p.add_argument(
+        "--plot", action=argparse.BooleanOptionalAction, default=True, help="with --out, write the figure (default on)"
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object: parameters, intervals, determined, cost (and the full uncertainty)",
+    )
     p.set_defaults(func=run)
 
 
@@ -64,8 +92,17 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         for suffix in (".toml", ".md", ".json", *((".png",) if args.plot else ())):
             check_output(out.with_suffix(suffix), "--out", "file")
-    result = identify(start, args.dirs, args.free, parse_bounds(args.bounds), args.min_coherence, args.starts,
-                      args.seed, args.segment, progress_bars(not args.json))
+    result = identify(
+        start,
+        args.dirs,
+        args.free,
+        parse_bounds(args.bounds),
+        args.min_coherence,
+        args.starts,
+        args.seed,
+        args.segment,
+        progress_bars(not args.json),
+    )
     data = result.to_dict()
     paths = []
     if args.out:

@@ -13,41 +13,109 @@ from compdesign.cli.common import RAW
 STEPS: tuple[tuple[str, ...], ...] = (
     ("reproduce", "--plot", "DIR/reproduce-phi.png"),
     *(("calibrate", "--axis", axis, "--seed", "1", "--out", "DIR") for axis in ("x", "y", "z")),
-    *(("design", "--axis", axis, "--arch", arch, "--out", "DIR", "--export", "json,csv,c")
-      for axis in ("phi", "x", "y", "z") for arch in ("open", "closed")),
-    *(("design", "--axis", "phi", "--arch", arch, "--transparency", "impedance", "--out", "DIR")
-      for arch in ("open", "closed")),
-    ("evaluate", "--axis", "phi", "--arch", "closed", "--design", "DIR/phi-closed.json",
-     "--plot", "DIR/transparency-phi-closed.png"),
-    ("design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "64",
-     "--out", "DIR"),
-    *(("sweep", "evaluate", "--axis", "phi", "--arch", "closed", *which, "--ranges", "thesis-neighbourhood",
-       "--samples", "10000", "--seed", "1", "--out", f"DIR/sweep-phi-closed{suffix}.parquet", "--quiet")
-      for which, suffix in ((("--compensator", "none"), "-none"), (("--design", "DIR/phi-closed.json"), ""),
-                            (("--design", "DIR/phi-closed-robust-thesis-neighbourhood.json"), "-robust"))),
-    *(("zwidth", "--axis", "phi", "--arch", "closed", "--compensator", "none", "--compare",
-       "reference,DIR/phi-closed.json,DIR/phi-closed-robust-thesis-neighbourhood.json", *human, "--out", "DIR")
-      for human in ((), ("--human", "thesis-neighbourhood"))),
+    *(
+        ("design", "--axis", axis, "--arch", arch, "--out", "DIR", "--export", "json,csv,c")
+        for axis in ("phi", "x", "y", "z")
+        for arch in ("open", "closed")
+    ),
+    *(
+        ("design", "--axis", "phi", "--arch", arch, "--transparency", "impedance", "--out", "DIR")
+        for arch in ("open", "closed")
+    ),
+    (
+        "evaluate",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--design",
+        "DIR/phi-closed.json",
+        "--plot",
+        "DIR/transparency-phi-closed.png",
+    ),
+    (
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "thesis-neighbourhood",
+        "--scenarios",
+        "64",
+        "--out",
+        "DIR",
+    ),
+    *(
+        (
+            "sweep",
+            "evaluate",
+            "--axis",
+            "phi",
+            "--arch",
+            "closed",
+            *which,
+            "--ranges",
+            "thesis-neighbourhood",
+            "--samples",
+            "10000",
+            "--seed",
+            "1",
+            "--out",
+            f"DIR/sweep-phi-closed{suffix}.parquet",
+            "--quiet",
+        )
+        for which, suffix in (
+            (("--compensator", "none"), "-none"),
+            (("--design", "DIR/phi-closed.json"), ""),
+            (("--design", "DIR/phi-closed-robust-thesis-neighbourhood.json"), "-robust"),
+        )
+    ),
+    *(
+        (
+            "zwidth",
+            "--axis",
+            "phi",
+            "--arch",
+            "closed",
+            "--compensator",
+            "none",
+            "--compare",
+            "reference,DIR/phi-closed.json,DIR/phi-closed-robust-thesis-neighbourhood.json",
+            *human,
+            "--out",
+            "DIR",
+        )
+        for human in ((), ("--human", "thesis-neighbourhood"))
+    ),
     ("summarize", "DIR"),
 )
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("regenerate", help="rebuild every file of results/ with the commands that make it",
-                       description="Run, in order, every command whose output is committed in results/: the "
-                                   "reproduction of the thesis's simulation cases, the calibration reports, the "
-                                   "nominal designs of every axis and architecture with their coefficient "
-                                   "exports, the impedance-definition designs, the robust design, the sweeps, the "
-                                   "Z-width regions and the summary README. Stops at the first command that "
-                                   "fails and exits with its code (a calibration that misses its tolerance is "
-                                   "reported, not a failure).",
-                       epilog="example: compdesign regenerate            # about 15 minutes on 2 cores (calibration most)\n"
-                              "         compdesign regenerate --dry-run  # print the commands only",
-                       formatter_class=RAW)
+    p = sub.add_parser(
+        "regenerate",
+        help="rebuild every file of results/ with the commands that make it",
+        description="Run, in order, every command whose output is committed in results/: the "
+        "reproduction of the thesis's simulation cases, the calibration reports, the "
+        "nominal designs of every axis and architecture with their coefficient "
+        "exports, the impedance-definition designs, the robust design, the sweeps, the "
+        "Z-width regions and the summary README. Stops at the first command that "
+        "fails and exits with its code (a calibration that misses its tolerance is "
+        "reported, not a failure).",
+        epilog="example: compdesign regenerate            # about 15 minutes on 2 cores (calibration most)\n"
+        "         compdesign regenerate --dry-run  # print the commands only",
+        formatter_class=RAW,
+    )
     p.add_argument("dir", nargs="?", default="results", help="output folder (default results/)")
     p.add_argument("--dry-run", action="store_true", help="print the commands without running them")
-    p.add_argument("--skip", action="append", default=[], metavar="COMMAND",
-                   help="leave out the steps of one command, e.g. --skip calibrate (repeatable)")
+    p.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        metavar="COMMAND",
+        help="leave out the steps of one command, e.g. --skip calibrate (repeatable)",
+    )
     p.set_defaults(func=run)
 
 

@@ -6,10 +6,13 @@ import argparse
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("summarize", help="tabulate the design results of a folder into its README.md",
-                       description="Read DIR/<axis>-<arch>.json design results and sweep summaries and write "
-                                   "DIR/README.md: one table of our designs against each problem's own "
-                                   "(the thesis's) compensator.")
+    p = sub.add_parser(
+        "summarize",
+        help="tabulate the design results of a folder into its README.md",
+        description="Read DIR/<axis>-<arch>.json design results and sweep summaries and write "
+        "DIR/README.md: one table of our designs against each problem's own "
+        "(the thesis's) compensator.",
+    )
     p.add_argument("dir", nargs="?", default="results", help="results folder (default results/)")
     p.set_defaults(func=run)
 

@@ -61,8 +61,9 @@ def add_parser(sub) -> None:
         default=DEFAULT_SAMPLES,
         help=f"humans of --human RANGE: the nominal and Sobol draws (default {DEFAULT_SAMPLES})",
     )
-    p.add_argument("--seed", type=seed, default=0,
-                   help="seed of the Sobol draws of --human RANGE, 0 to 2**32-1 (default 0)")
+    p.add_argument(
+        "--seed", type=seed, default=0, help="seed of the Sobol draws of --human RANGE, 0 to 2**32-1 (default 0)"
+    )
     p.add_argument(
         "--criterion", choices=CRITERIA, default="stable", help="stable (default), margins or passive (see below)"
     )

@@ -154,8 +154,9 @@ def _round_float32(x: np.ndarray, away: bool) -> np.ndarray:
     return np.where(wrong, np.nextafter(nearest, target.astype(np.float32)), nearest).astype(float)
 
 
-def equivalent_compensator(zeros: np.ndarray, poles: np.ndarray, k: float, T: float,
-                           labels: tuple[list[str], list[str]] | None = None) -> Compensator:
+def equivalent_compensator(
+    zeros: np.ndarray, poles: np.ndarray, k: float, T: float, labels: tuple[list[str], list[str]] | None = None
+) -> Compensator:
     """The continuous compensator whose Tustin image is k·∏(z − z_i)/(z − p_i).
 
     A root s = −r maps to z_r = (1 − rT/2)/(1 + rT/2), so r = (2/T)(1 − z_r)/(1 + z_r),
@@ -175,8 +176,10 @@ def equivalent_compensator(zeros: np.ndarray, poles: np.ndarray, k: float, T: fl
         naming the first root that is complex or outside (−1, 1)
     """
     zeros, poles = np.asarray(zeros), np.asarray(poles)
-    zero_labels, pole_labels = labels or ([f"zero {i + 1}" for i in range(len(zeros))],
-                                          [f"pole {i + 1}" for i in range(len(poles))])
+    zero_labels, pole_labels = labels or (
+        [f"zero {i + 1}" for i in range(len(zeros))],
+        [f"pole {i + 1}" for i in range(len(poles))],
+    )
     for roots, names in ((zeros, zero_labels), (poles, pole_labels)):
         for root, name in zip(roots, names):
             if np.iscomplexobj(root) and root.imag != 0:
@@ -185,8 +188,9 @@ def equivalent_compensator(zeros: np.ndarray, poles: np.ndarray, k: float, T: fl
                 raise ValueError(f"{name} at z = {root.real:.9g} is outside (-1, 1)")
     zr, pr = zeros.real.astype(float), poles.real.astype(float)
     gain = k * float(np.prod((1 + zr) / (1 + pr)))
-    return Compensator.from_values(gain, 2 / T * (1 - zr) / (1 + zr), 2 / T * (1 - pr) / (1 + pr),
-                                   "equivalent compensator")
+    return Compensator.from_values(
+        gain, 2 / T * (1 - zr) / (1 + zr), 2 / T * (1 - pr) / (1 + pr), "equivalent compensator"
+    )
 
 
 def sos_zpk(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, tuple[list[str], list[str]]]:

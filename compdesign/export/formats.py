@@ -126,20 +126,38 @@ class CoefficientExport:
 
         d, problem = self.design, self.design.problem
         pi = None
-        if self.pi_sos is not None:
-            pi = {"Kp": problem.Kp, "Ki": problem.Ki, "method": "tustin", "sos": self.pi_sos.tolist(),
-                  "cmsis_df2t_f32": self.pi_cmsis_f32.tolist(),
-                  "note": "marginally stable integrator, pole at z = 1"}
+        if self.pi_sos is not None and self.pi_cmsis_f32 is not None:
+            pi = {
+                "Kp": problem.Kp,
+                "Ki": problem.Ki,
+                "method": "tustin",
+                "sos": self.pi_sos.tolist(),
+                "cmsis_df2t_f32": self.pi_cmsis_f32.tolist(),
+                "note": "marginally stable integrator, pole at z = 1",
+            }
         return {
-            "format": "compdesign-coefficients", "schema_version": COEFFS_SCHEMA_VERSION,
-            "axis": d.data["axis"], "arch": d.spec.arch, "sample_period_s": problem.T,
-            "method": self.method, "stages": self.stages, "continuous": d.compensator.to_dict(),
-            "num_stages": len(self.sos), "sos": self.sos.tolist(), "cmsis_df2t_f32": self.cmsis_f32.tolist(),
-            "environment_gain": problem.Ze, "force_controller": pi,
-            "environment": {"Ze": problem.Ze, "Be": problem.Be, "method": "backward-difference",
-                            "taps": self.environment_taps.tolist(),
-                            "taps_f32": self.environment_taps.astype(np.float32).astype(float).tolist()},
-            "verification": self.verification, "provenance": self.provenance,
+            "format": "compdesign-coefficients",
+            "schema_version": COEFFS_SCHEMA_VERSION,
+            "axis": d.data["axis"],
+            "arch": d.spec.arch,
+            "sample_period_s": problem.T,
+            "method": self.method,
+            "stages": self.stages,
+            "continuous": d.compensator.to_dict(),
+            "num_stages": len(self.sos),
+            "sos": self.sos.tolist(),
+            "cmsis_df2t_f32": self.cmsis_f32.tolist(),
+            "environment_gain": problem.Ze,
+            "force_controller": pi,
+            "environment": {
+                "Ze": problem.Ze,
+                "Be": problem.Be,
+                "method": "backward-difference",
+                "taps": self.environment_taps.tolist(),
+                "taps_f32": self.environment_taps.astype(np.float32).astype(float).tolist(),
+            },
+            "verification": self.verification,
+            "provenance": self.provenance,
         }
 
 
@@ -165,10 +183,12 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     cmsis32 = co.cmsis_df2t(co.round_float32(sos))
     closed = spec.arch == "closed"
     pi = co.pi_sos(problem.Kp, problem.Ki, T) if closed else None
-    pi32 = pi.astype(np.float32).astype(float) if closed else None  # its roots are real whatever the rounding
+    pi32 = None if pi is None else pi.astype(np.float32).astype(float)  # its roots are real whatever the rounding
 
-    what = {"float64": f"the float64 discrete compensator ({method})",
-            "float32": f"the float32 realisation ({method}, {stages} stages)"}
+    what: dict[str, str] = {
+        "float64": f"the float64 discrete compensator ({method})",
+        "float32": f"the float32 realisation ({method}, {stages} stages)",
+    }
 
     def refusal(label: str, reason: str) -> InfeasibleError:
         return InfeasibleError(f"{design.source}: refused, no coefficient file written: {what[label]} {reason}")
@@ -187,30 +207,41 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     echo32 = problem.to_dict()
     # the environment as the controller holds it: two float32 taps (Ze alone when Be = 0)
     echo32["environment"]["Ze"], echo32["environment"]["Be"] = co.environment_values(
-        co.environment_fir(problem.Ze, problem.Be, T).astype(np.float32), T)
-    if closed:
+        co.environment_fir(problem.Ze, problem.Be, T).astype(np.float32), T
+    )
+    if pi32 is not None:
         echo32["force_control"]["Kp"], echo32["force_control"]["Ki"] = co.pi_gains(pi32, T)
     problem32 = from_dict(echo32, f"{design.source}: float32 problem", problem.name)
 
-    verification = {"loop": "discrete", "constraints": {key: getattr(spec, key) for key in stored.CONSTRAINT_KEYS}}
+    verification: dict = {"loop": "discrete", "constraints": {k: getattr(spec, k) for k in stored.CONSTRAINT_KEYS}}
     for label, prob, comp in (("float64", problem, realised64), ("float32", problem32, realised32)):
         figures = verify(prob, spec, comp)
-        figures["realised"] = {"compensator": comp.to_dict(), "environment_gain": prob.Ze,
-                               "environment_damping": prob.Be,
-                               "force_controller": {"Kp": prob.Kp, "Ki": prob.Ki} if closed else None}
+        figures["realised"] = {
+            "compensator": comp.to_dict(),
+            "environment_gain": prob.Ze,
+            "environment_damping": prob.Be,
+            "force_controller": {"Kp": prob.Kp, "Ki": prob.Ki} if closed else None,
+        }
         verification[label] = figures
         if not figures["passed"]:
             raise refusal(label, f"fails on the exact discrete loop: {_failures(figures, spec)}")
     band64, band32 = verification["float64"]["band_hz"], verification["float32"]["band_hz"]
     verification["float32"]["band_loss_rel"] = (band64 - band32) / band64 if band64 > 0 else 0.0
     if verification["float32"]["band_loss_rel"] > BAND_LOSS_REL:
-        raise refusal("float32", f"loses the band: {band32:.4f} Hz against {band64:.4f} Hz at float64 (more than "
-                                 f"{BAND_LOSS_REL:.1%} short)" + ("; try --stages first-order" if stages == "biquad"
-                                                                  else ""))
-    provenance = {"compdesign": __version__, "problem_hash": design.data["problem"]["hash"],
-                  "result_hash": result_hash(design.data), "result_file": _file_name(design.source)}
-    return CoefficientExport(design, method, stages, sos, cmsis32, pi,
-                             co.cmsis_df2t(pi32) if closed else None, verification, provenance)
+        raise refusal(
+            "float32",
+            f"loses the band: {band32:.4f} Hz against {band64:.4f} Hz at float64 (more than "
+            f"{BAND_LOSS_REL:.1%} short)" + ("; try --stages first-order" if stages == "biquad" else ""),
+        )
+    provenance = {
+        "compdesign": __version__,
+        "problem_hash": design.data["problem"]["hash"],
+        "result_hash": result_hash(design.data),
+        "result_file": _file_name(design.source),
+    }
+    return CoefficientExport(
+        design, method, stages, sos, cmsis32, pi, None if pi32 is None else co.cmsis_df2t(pi32), verification, provenance
+    )
 
 
 def _failures(figures: dict, spec) -> str:
@@ -271,8 +302,10 @@ def render_header(export: CoefficientExport, prefix: str = DEFAULT_PREFIX) -> st
     ]
     for label in ("float64", "float32"):
         v = ver[label]
-        lines.append(f" *   {label}: band {v['band_hz']:.6f} Hz, GM {_fmt(v['gm_db'])} dB, PM {_fmt(v['pm_deg'])} deg, "
-                     f"peak {v['peak_gain_db']:.6f} dB, {'stable' if v['stable'] else 'UNSTABLE'}")
+        lines.append(
+            f" *   {label}: band {v['band_hz']:.6f} Hz, GM {_fmt(v['gm_db'])} dB, PM {_fmt(v['pm_deg'])} deg, "
+            f"peak {v['peak_gain_db']:.6f} dB, {'stable' if v['stable'] else 'UNSTABLE'}"
+        )
     lines += [
         f" * Provenance: problem sha256 {prov['problem_hash']}",
         f" *   result sha256 {prov['result_hash']} ({prov['result_file'] or d.name})",
@@ -285,14 +318,16 @@ def render_header(export: CoefficientExport, prefix: str = DEFAULT_PREFIX) -> st
         f"#define {prefix}_ENVIRONMENT_GAIN {_c_float(problem.Ze)} /* Ze [N/m] */",
         f"#define {prefix}_ENVIRONMENT_DAMPING {_c_float(problem.Be)} /* Be [N*s/m] */",
         "/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */",
-        *[f"#define {prefix}_ENVIRONMENT_B{i} {_c_float(v)} /* [N/m] */"
-          for i, v in enumerate(export.environment_taps)],
+        *[
+            f"#define {prefix}_ENVIRONMENT_B{i} {_c_float(v)} /* [N/m] */"
+            for i, v in enumerate(export.environment_taps)
+        ],
         "",
         f"static const float {prefix}_COEFFS[5*{prefix}_NUM_STAGES] = {{",
-        *[f"    {', '.join(_c_float(v) for v in export.cmsis_f32[5 * s:5 * s + 5])}," for s in range(n)],
+        *[f"    {', '.join(_c_float(v) for v in export.cmsis_f32[5 * s : 5 * s + 5])}," for s in range(n)],
         "};",
     ]
-    if export.pi_sos is not None:
+    if export.pi_cmsis_f32 is not None:
         lines += [
             "",
             "/* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally",
@@ -341,13 +376,16 @@ def check_formats(formats) -> list[str]:
 
 def check_prefix(prefix: str) -> str:
     if not isinstance(prefix, str) or not PREFIX_PATTERN.fullmatch(prefix):
-        raise CompdesignError(f"--prefix {prefix}: must be an upper-case C identifier (A-Z, 0-9 and single "
-                              f"underscores, starting with a letter), e.g. {DEFAULT_PREFIX}")
+        raise CompdesignError(
+            f"--prefix {prefix}: must be an upper-case C identifier (A-Z, 0-9 and single "
+            f"underscores, starting with a letter), e.g. {DEFAULT_PREFIX}"
+        )
     return prefix
 
 
-def export_result(result, formats, out_dir=None, prefix: str = DEFAULT_PREFIX, method: str = "tustin",
-                  stages: str = "first-order") -> list[Path]:
+def export_result(
+    result, formats, out_dir=None, prefix: str = DEFAULT_PREFIX, method: str = "tustin", stages: str = "first-order"
+) -> list[Path]:
     """Validate a result, re-verify its realisation and write the coefficient files.
 
     Parameters

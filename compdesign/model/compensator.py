@@ -20,6 +20,7 @@ from compdesign.errors import ProblemError
 GAIN_RANGE = (1e-8, 1e8)
 ROOT_RANGE_RAD_S = (1e-6, 1e7)
 
+
 @dataclass(frozen=True)
 class Compensator:
     """One lead/lag compensator.
@@ -44,7 +45,7 @@ class Compensator:
         object.__setattr__(self, "poles", tuple(float(v) for v in self.poles))
 
     @classmethod
-    def from_values(cls, gain, zeros, poles, where: str = "compensator") -> "Compensator":
+    def from_values(cls, gain, zeros, poles, where: str = "compensator") -> Compensator:
         """Validate raw values and build a compensator; errors name ``where``."""
         try:
             gain_f = float(gain)
@@ -53,12 +54,13 @@ class Compensator:
         except (TypeError, ValueError):
             raise ProblemError(f"{where}: gain, zeros and poles must be numbers") from None
         if not (np.isfinite(gain_f) and GAIN_RANGE[0] <= gain_f <= GAIN_RANGE[1]):
-            raise ProblemError(f"{where}.gain: must be a positive finite number in [{GAIN_RANGE[0]:g}, "
-                               f"{GAIN_RANGE[1]:g}], got {gain!r}")
+            raise ProblemError(
+                f"{where}.gain: must be a positive finite number in [{GAIN_RANGE[0]:g}, "
+                f"{GAIN_RANGE[1]:g}], got {gain!r}"
+            )
         if len(zeros_t) != len(poles_t):
             raise ProblemError(
-                f"{where}: zeros and poles must come in equal counts, got {len(zeros_t)} zeros "
-                f"and {len(poles_t)} poles"
+                f"{where}: zeros and poles must come in equal counts, got {len(zeros_t)} zeros and {len(poles_t)} poles"
             )
         for key, values in (("zeros", zeros_t), ("poles", poles_t)):
             if not all(np.isfinite(v) and ROOT_RANGE_RAD_S[0] <= v <= ROOT_RANGE_RAD_S[1] for v in values):
@@ -91,9 +93,7 @@ class Compensator:
             kind = "lead" if z < p else ("lag" if z > p else "flat")
             w_mid = np.sqrt(z * p)
             phase = np.degrees(np.arctan(w_mid / z) - np.arctan(w_mid / p))
-            lines.append(
-                f"{kind:4s} (s+{z:.4g})/(s+{p:.4g}): {phase:+.1f}° at {w_mid / (2 * np.pi):.3g} Hz"
-            )
+            lines.append(f"{kind:4s} (s+{z:.4g})/(s+{p:.4g}): {phase:+.1f}° at {w_mid / (2 * np.pi):.3g} Hz")
         return lines
 
     def zpk_string(self) -> str:
@@ -116,8 +116,7 @@ def as_batch(gain, zeros, poles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         poles = np.broadcast_to(poles, (gain.shape[0], poles.shape[0]))
     if zeros.shape != poles.shape or zeros.shape[0] != gain.shape[0] or gain.ndim != 1:
         raise ValueError(
-            f"expected gain (B,), zeros (B, n) and poles (B, n); got {gain.shape}, "
-            f"{zeros.shape}, {poles.shape}"
+            f"expected gain (B,), zeros (B, n) and poles (B, n); got {gain.shape}, {zeros.shape}, {poles.shape}"
         )
     return gain, zeros, poles
 
@@ -188,7 +187,7 @@ def _stationary_points(z2: np.ndarray, p2: np.ndarray) -> np.ndarray:
         for j in range(n):
             if j != i:
                 term = _polymul(term, quad[:, j])
-        num[:, -term.shape[1]:] += term
+        num[:, -term.shape[1] :] += term
     deg = 2 * n - 2
     if deg == 0:
         return np.full((nb, 0), np.nan)

@@ -41,9 +41,10 @@ class PlantParameters:
     kf: np.ndarray  #: finger stiffness [N/m]
     Mm: np.ndarray  #: manipulator inertia [kg]
     bm: np.ndarray  #: manipulator damping [N·s/m]
-    actuator_bandwidth_hz: np.ndarray | None = None  #: first-order actuator lag [Hz]; inf = ideal
-    delay_s: np.ndarray | None = None  #: transport delay of the force command [s]
-    force_gain: np.ndarray | None = None  #: static gain from commanded to applied force [-]
+    # optional on construction (None: an ideal actuator); always (P,) arrays after __post_init__
+    actuator_bandwidth_hz: np.ndarray = None  # type: ignore[assignment]  #: first-order actuator lag [Hz]; inf = ideal
+    delay_s: np.ndarray = None  # type: ignore[assignment]  #: transport delay of the force command [s]
+    force_gain: np.ndarray = None  # type: ignore[assignment]  #: static gain from commanded to applied force [-]
 
     def __post_init__(self):
         shape = np.shape(self.Ma)
@@ -52,9 +53,9 @@ class PlantParameters:
             object.__setattr__(self, name, np.broadcast_to(default if value is None else value, shape).astype(float))
 
     @classmethod
-    def from_problems(cls, problems) -> "PlantParameters":
+    def from_problems(cls, problems) -> PlantParameters:
         """Stack the plants of a sequence of :class:`~compdesign.model.problem.Problem`."""
-        cols = {f.name: [] for f in fields(cls)}
+        cols: dict[str, list[float]] = {f.name: [] for f in fields(cls)}
         for prob in problems:
             for name in ("Ma", "ba", "ka", "bf", "kf"):
                 cols[name].append(getattr(prob.human, name))

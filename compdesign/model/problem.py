@@ -14,10 +14,11 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -129,8 +130,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "environment": {
         "Ze": Field(_STIFFNESS, unit="N/m", doc="virtual environment stiffness"),
-        "Be": Field(Range(-1e5, 1e5, "N·s/m"), 0.0, "N·s/m",
-                    "virtual environment damping: Ze + Be·s, backward difference when sampled"),
+        "Be": Field(
+            Range(-1e5, 1e5, "N·s/m"),
+            0.0,
+            "N·s/m",
+            "virtual environment damping: Ze + Be·s, backward difference when sampled",
+        ),
     },
     "force_control": {  # eq. 2-15
         "Kp": Field(Range(0, 1e4, "N/N"), unit="N/N", doc="proportional gain of the PI force loop"),
@@ -144,8 +149,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "band_db": Field(Range(0.01, 20.0, "dB"), 3.0, "dB", "half-width of the transparency corridor"),
     },
     "actuator": {  # optional model elements: all default to an ideal actuator
-        "bandwidth_hz": Field(Range(1e-3, 1e7, "Hz", none=True), "none", "Hz",
-                              "first-order actuator/amplifier bandwidth"),
+        "bandwidth_hz": Field(
+            Range(1e-3, 1e7, "Hz", none=True), "none", "Hz", "first-order actuator/amplifier bandwidth"
+        ),
         # at most MAX_DELAY_SAMPLES sampling periods, too
         "delay_s": Field(Range(0, 1.0, "s"), 0.0, "s", "transport delay of the force command (whole or fractional T)"),
         "force_gain": Field(Range(1e-3, 1e3, "-"), 1.0, "-", "static gain from commanded to applied force"),
@@ -156,16 +162,22 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "min_pm_deg": Field(Range(0, 180.0, "deg", high_open=True), 45.0, "deg", "minimum phase margin"),
         "max_gain_db": Field(Range(-100.0, 200.0, "dB", none=True), 20.0, "dB", "peak compensator gain"),
         "gain_bounds": Field(_bounds(Range(1e-8, 1e8)), [0.01, 100.0], "-", "box bounds on K"),
-        "root_bounds_rad_s": Field(_bounds(Range(1e-6, 1e7, "rad/s")), [0.1, 2000.0], "rad/s",
-                                   "box bounds on every z_i and p_i"),
+        "root_bounds_rad_s": Field(
+            _bounds(Range(1e-6, 1e7, "rad/s")), [0.1, 2000.0], "rad/s", "box bounds on every z_i and p_i"
+        ),
     },
 }
 #: problem values that may differ across a batch of plants, and their field
 SWEEPABLE = {
     **{f"human.{k}": k for k in ("Ma", "ba", "ka", "bf", "kf")},
-    "manipulator.Mm": "Mm", "manipulator.bm": "bm",
-    "environment.Ze": "Ze", "environment.Be": "Be", "force_control.Kp": "Kp", "force_control.Ki": "Ki",
-    "actuator.bandwidth_hz": "actuator_bandwidth_hz", "actuator.delay_s": "delay_s",
+    "manipulator.Mm": "Mm",
+    "manipulator.bm": "bm",
+    "environment.Ze": "Ze",
+    "environment.Be": "Be",
+    "force_control.Kp": "Kp",
+    "force_control.Ki": "Ki",
+    "actuator.bandwidth_hz": "actuator_bandwidth_hz",
+    "actuator.delay_s": "delay_s",
     "actuator.force_gain": "force_gain",
 }
 
@@ -244,13 +256,17 @@ class CalibrationSettings:
     region: dict | None = None
 
     def to_dict(self) -> dict:
-        out = {"starts": self.starts, "bounds": {k: list(v) for k, v in self.bounds.items()},
-               "targets": {k: dict(v) for k, v in self.targets.items()}}
+        out = {
+            "starts": self.starts,
+            "bounds": {k: list(v) for k, v in self.bounds.items()},
+            "targets": {k: dict(v) for k, v in self.targets.items()},
+        }
         if self.transparency != "thesis":
             out["transparency"] = self.transparency
         if self.region is not None:
-            out["region"] = {k: (list(v) if k != "covariance" else [list(r) for r in v])
-                             for k, v in self.region.items()}
+            out["region"] = {
+                k: (list(v) if k != "covariance" else [list(r) for r in v]) for k, v in self.region.items()
+            }
         return out
 
 
@@ -310,7 +326,7 @@ class Problem:
         """sha256 of the canonical JSON echo: identifies the problem in results."""
         return content_hash(self.data)
 
-    def with_overrides(self, assignments: list[str]) -> "Problem":
+    def with_overrides(self, assignments: list[str]) -> Problem:
         """A new problem with ``TABLE.KEY=VALUE`` overrides, validated like the file.
 
         An invalid override is reported as ``--set TABLE.KEY=VALUE: <reason>``.
@@ -336,7 +352,7 @@ def problems_dirs() -> list[Path]:
 
 
 def available_axes() -> list[str]:
-    names = set()
+    names: set[str] = set()
     for d in problems_dirs():
         if d.is_dir():
             names.update(p.stem for p in d.glob("*.toml") if p.stem != "human-ranges")
@@ -480,8 +496,12 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         Ki=data["force_control"]["Ki"],
         T=data["sampling"]["T"],
         actuator=Actuator(
-            bandwidth_hz=np.inf if data["actuator"]["bandwidth_hz"] == "none" else float(data["actuator"]["bandwidth_hz"]),
-            delay_s=float(data["actuator"]["delay_s"]), force_gain=float(data["actuator"]["force_gain"])),
+            bandwidth_hz=np.inf
+            if data["actuator"]["bandwidth_hz"] == "none"
+            else float(data["actuator"]["bandwidth_hz"]),
+            delay_s=float(data["actuator"]["delay_s"]),
+            force_gain=float(data["actuator"]["force_gain"]),
+        ),
         f_min_hz=data["analysis"]["f_min_hz"],
         band_db=data["analysis"]["band_db"],
         design=DesignSettings(
@@ -489,8 +509,8 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
             min_gm_db=float(design["min_gm_db"]),
             min_pm_deg=float(design["min_pm_deg"]),
             max_gain_db=None if design["max_gain_db"] == "none" else float(design["max_gain_db"]),
-            gain_bounds=tuple(float(v) for v in design["gain_bounds"]),
-            root_bounds_rad_s=tuple(float(v) for v in design["root_bounds_rad_s"]),
+            gain_bounds=(float(design["gain_bounds"][0]), float(design["gain_bounds"][1])),
+            root_bounds_rad_s=(float(design["root_bounds_rad_s"][0]), float(design["root_bounds_rad_s"][1])),
         ),
         references=tuple(references),
         calibration=calibration,
@@ -502,36 +522,47 @@ def _check_together(data: dict, source: str) -> None:
     """The checks that involve two values: the band starts below Nyquist; the delay fits the discrete loop."""
     T = data["sampling"]["T"]
     if data["analysis"]["f_min_hz"] >= 0.5 / T:
-        raise ProblemError(f"{source}: analysis.f_min_hz: must lie below the Nyquist frequency 1/(2T) = "
-                           f"{0.5 / T:g} Hz, got {data['analysis']['f_min_hz']!r}")
+        raise ProblemError(
+            f"{source}: analysis.f_min_hz: must lie below the Nyquist frequency 1/(2T) = "
+            f"{0.5 / T:g} Hz, got {data['analysis']['f_min_hz']!r}"
+        )
     delay = data["actuator"]["delay_s"]
     if delay > MAX_DELAY_SAMPLES * T:
-        raise ProblemError(f"{source}: actuator.delay_s: at most {MAX_DELAY_SAMPLES} sampling periods "
-                           f"({MAX_DELAY_SAMPLES * T:g} s at T = {T:g} s), got {delay!r}")
+        raise ProblemError(
+            f"{source}: actuator.delay_s: at most {MAX_DELAY_SAMPLES} sampling periods "
+            f"({MAX_DELAY_SAMPLES * T:g} s at T = {T:g} s), got {delay!r}"
+        )
 
 
-def _calibration(raw, data: dict, source: str) -> "CalibrationSettings":
+def _calibration(raw, data: dict, source: str) -> CalibrationSettings:
     """Validate ``[calibration]``: starts, free-parameter bounds and the thesis's targets."""
     where = f"{source}: calibration"
     _check_table(raw, where, ("starts", "bounds", "targets", "transparency", "region"))
     transparency = raw.get("transparency", "thesis")
     if transparency not in TRANSPARENCY_DEFINITIONS:
-        raise ProblemError(f"{where}.transparency: must be one of {', '.join(TRANSPARENCY_DEFINITIONS)}, "
-                           f"got {transparency!r}")
+        raise ProblemError(
+            f"{where}.transparency: must be one of {', '.join(TRANSPARENCY_DEFINITIONS)}, got {transparency!r}"
+        )
     starts = raw.get("starts", 8)
     if not (isinstance(starts, int) and not isinstance(starts, bool) and starts >= 1):
         raise ProblemError(f"{where}.starts: must be a positive integer, got {starts!r}")
     bounds_raw = raw.get("bounds")
     if not isinstance(bounds_raw, dict) or not bounds_raw:
-        raise ProblemError(f"{where}.bounds: missing (a table of \"table.key\" = [low, high] free parameters)")
+        raise ProblemError(f'{where}.bounds: missing (a table of "table.key" = [low, high] free parameters)')
     bounds = {}
     for dotted, pair in bounds_raw.items():
         parts = dotted.split(".")
         spec = SCHEMA.get(parts[0], {}).get(parts[1]) if len(parts) == 2 else None
         if spec is None:
-            raise ProblemError(f"{where}.bounds.{dotted}: not a problem value (expected table.key, e.g. manipulator.Mm)")
-        ok = (isinstance(pair, list) and len(pair) == 2 and all(_is_number(v) and math.isfinite(v) for v in pair)
-              and 0 <= pair[0] < pair[1])
+            raise ProblemError(
+                f"{where}.bounds.{dotted}: not a problem value (expected table.key, e.g. manipulator.Mm)"
+            )
+        ok = (
+            isinstance(pair, list)
+            and len(pair) == 2
+            and all(_is_number(v) and math.isfinite(v) for v in pair)
+            and 0 <= pair[0] < pair[1]
+        )
         if not ok:
             raise ProblemError(f"{where}.bounds.{dotted}: must be [low, high] with 0 <= low < high, got {pair!r}")
         value = data[parts[0]][parts[1]]
@@ -586,8 +617,13 @@ def _region(raw, where: str) -> dict:
             raise ProblemError(f"{where}.{name}: must be {n} finite numbers, one per key")
     if any(not 0 <= lo < hi or (g and lo <= 0) for lo, hi, g in zip(low, high, log)):
         raise ProblemError(f"{where}: needs 0 <= low < high per key (low > 0 where log = true)")
-    ok = (isinstance(cov, list) and len(cov) == n and
-          all(isinstance(r, list) and len(r) == n and all(_is_number(v) and not math.isnan(v) for v in r) for r in cov))
+    ok = (
+        isinstance(cov, list)
+        and len(cov) == n
+        and all(
+            isinstance(r, list) and len(r) == n and all(_is_number(v) and not math.isnan(v) for v in r) for r in cov
+        )
+    )
     if not ok:
         raise ProblemError(f"{where}.covariance: must be a {n}x{n} matrix of numbers")
     m = np.array(cov, float)
@@ -595,5 +631,10 @@ def _region(raw, where: str) -> dict:
         sym = np.all((m == m.T) | (np.abs(m - m.T) <= 1e-9 * np.maximum(np.abs(m), 1e-300)))
     if not sym or np.any(np.diag(m) < 0):
         raise ProblemError(f"{where}.covariance: must be symmetric with a non-negative diagonal")
-    return {"keys": list(keys), "log": list(log), "low": [float(v) for v in low], "high": [float(v) for v in high],
-            "covariance": [[float(v) for v in r] for r in cov]}
+    return {
+        "keys": list(keys),
+        "log": list(log),
+        "low": [float(v) for v in low],
+        "high": [float(v) for v in high],
+        "covariance": [[float(v) for v in r] for r in cov],
+    }

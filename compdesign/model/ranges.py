@@ -78,8 +78,13 @@ class ParameterRange:
         return space(self.low, self.high, points)
 
     def to_dict(self) -> dict:
-        return {"key": self.key, "low": self.low, "high": self.high, "distribution": self.distribution,
-                "source": self.source}
+        return {
+            "key": self.key,
+            "low": self.low,
+            "high": self.high,
+            "distribution": self.distribution,
+            "source": self.source,
+        }
 
 
 def check_parameter(where: str, key: str, low, high, distribution: str, source: str, allowed) -> ParameterRange:
@@ -169,8 +174,11 @@ def load_ranges(spec: str, allowed, flag: str = "--ranges") -> NamedRange:
         source = entry.get("source", "")
         if not isinstance(source, str):
             raise CompdesignError(f"{where}: source must be a string (a citation)")
-        parameters.append(check_parameter(where, key, entry["low"], entry["high"],
-                                          entry.get("distribution", "log-uniform"), source, allowed))
+        parameters.append(
+            check_parameter(
+                where, key, entry["low"], entry["high"], entry.get("distribution", "log-uniform"), source, allowed
+            )
+        )
     if not parameters:
         raise CompdesignError(f"{path}: {name}: no parameters")
     return NamedRange(name, str(path), description, tuple(parameters))
@@ -222,8 +230,10 @@ def parse_grid(text: str, allowed) -> tuple[ParameterRange, int]:
     if limits is not None and limits.integer:
         values = rng.grid(points)
         if not all(float(v).is_integer() for v in values):
-            raise CompdesignError(f"{where}: {key} takes integers, the grid gives "
-                                  f"{', '.join(f'{v:g}' for v in values)}: use e.g. {key}=1:3:3:lin")
+            raise CompdesignError(
+                f"{where}: {key} takes integers, the grid gives "
+                f"{', '.join(f'{v:g}' for v in values)}: use e.g. {key}=1:3:3:lin"
+            )
     return rng, points
 
 
@@ -264,7 +274,7 @@ class SampleSpace:
             raise CompdesignError(f"--seed {self.seed}: must be a non-negative integer")
 
     @classmethod
-    def grid(cls, axes: list[tuple[ParameterRange, int]]) -> "SampleSpace":
+    def grid(cls, axes: list[tuple[ParameterRange, int]]) -> SampleSpace:
         """The Cartesian product of ``parse_grid`` axes."""
         if not axes:
             raise CompdesignError("--grid: give at least one KEY=LOW:HIGH:N")
@@ -306,8 +316,13 @@ class SampleSpace:
         return qmc.LatinHypercube(d, seed=gen).random(n)
 
     def to_dict(self) -> dict:
-        out = {"name": self.name, "method": self.method, "rows": self.rows,
-               "parameters": [p.to_dict() for p in self.parameters]}
-        out.update({"points": list(self.points)} if self.method == "grid" else
-                   {"samples": self.samples, "seed": self.seed})
+        out = {
+            "name": self.name,
+            "method": self.method,
+            "rows": self.rows,
+            "parameters": [p.to_dict() for p in self.parameters],
+        }
+        out.update(
+            {"points": list(self.points)} if self.method == "grid" else {"samples": self.samples, "seed": self.seed}
+        )
         return out

@@ -27,8 +27,15 @@ def _backend_run(name: str) -> Callable:
     return runs[name]
 
 
-def design(problem, arch: str, backend: str = "auto", axis: str | None = None, spec: DesignSpec | None = None,
-           robust: dict | None = None, **overrides) -> DesignResult:
+def design(
+    problem,
+    arch: str,
+    backend: str = "auto",
+    axis: str | None = None,
+    spec: DesignSpec | None = None,
+    robust: dict | None = None,
+    **overrides,
+) -> DesignResult:
     """Design a lead/lag compensator that maximises the transparency band.
 
     Parameters
@@ -82,8 +89,7 @@ def _robust_report(result: DesignResult, robust: dict) -> dict:
     checks = {**verification["checks"], "every_scenario": scen["fraction_meeting_constraints"] == 1.0}
     verification.update(checks=checks, passed=all(checks.values()))
     meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population")}
-    report = {**meta, "objective": robust.get("objective", "worst"), "design_scenarios": scen,
-              "fresh_sample": pop}
+    report = {**meta, "objective": robust.get("objective", "worst"), "design_scenarios": scen, "fresh_sample": pop}
     status = result.status if verification["passed"] else "infeasible"
     return {"verification": verification, "status": status, "robust": report}
 

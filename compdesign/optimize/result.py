@@ -84,26 +84,30 @@ class DesignResult:
     def to_dict(self) -> dict:
         """The result JSON (keys of ``compdesign evaluate --json`` plus design fields)."""
         out = self.evaluation.to_dict(self.axis)
-        out.update({
-            "schema_version": RESULT_SCHEMA_VERSION,
-            "status": self.status,
-            "verified": self.verified,
-            "verification": self.verification,
-            "design_loop": self.design_loop,
-            "constraints": {
-                "min_gm_db": self.spec.min_gm_db, "min_pm_deg": self.spec.min_pm_deg,
-                "max_gain_db": self.spec.max_gain_db, "stable": True,
-            },
-            "active_constraints": self.active,
-            "spec": self.spec.to_dict(),
-            "sections": self.compensator.describe_sections(),
-            "solver": {"backend": self.backend, "seed": self.spec.seed, **self.solver},
-            "timings_s": self.timings,
-            "reference": self.reference,
-            "robust": self.robust,
-            "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
-            "provenance": provenance(),
-        })
+        out.update(
+            {
+                "schema_version": RESULT_SCHEMA_VERSION,
+                "status": self.status,
+                "verified": self.verified,
+                "verification": self.verification,
+                "design_loop": self.design_loop,
+                "constraints": {
+                    "min_gm_db": self.spec.min_gm_db,
+                    "min_pm_deg": self.spec.min_pm_deg,
+                    "max_gain_db": self.spec.max_gain_db,
+                    "stable": True,
+                },
+                "active_constraints": self.active,
+                "spec": self.spec.to_dict(),
+                "sections": self.compensator.describe_sections(),
+                "solver": {"backend": self.backend, "seed": self.spec.seed, **self.solver},
+                "timings_s": self.timings,
+                "reference": self.reference,
+                "robust": self.robust,
+                "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
+                "provenance": provenance(),
+            }
+        )
         return seal(out)
 
 
@@ -113,8 +117,9 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     The figures come from the verification grid (``VERIFY_POINTS_PER_DECADE`` ×
     ``VERIFY_SUBDIVISIONS``); the peak gain is exact (Tustin preserves it).
     """
-    ev = evaluator(problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS,
-                   transparency=spec.transparency)(*comp.arrays(), both=True)
+    ev = evaluator(
+        problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency=spec.transparency
+    )(*comp.arrays(), both=True)
     peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
     gm, pm = float(ev.gm_db[0]), float(ev.pm_deg[0])
     dc_db = float(ev.dc_db[0])
@@ -130,12 +135,21 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
         "peak_gain": spec.max_gain_db is None or peak_db <= spec.max_gain_db + VERIFY_TOL,
     }
     return {
-        "loop": "discrete", "sample_period_s": problem.T, "grid_points": ev.grid_points,
-        "band_hz": float(ev.band_hz[0]), "capped": bool(ev.capped[0]), "dc_db": dc_db,
-        "transparency": spec.transparency, "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
-        "gm_db": gm if np.isfinite(gm) else None, "pm_deg": pm if np.isfinite(pm) else None,
-        "peak_gain_db": peak_db, "stable": bool(ev.stable[0]), "spectral_radius": float(ev.abscissa[0]),
-        "checks": checks, "passed": all(checks.values()),
+        "loop": "discrete",
+        "sample_period_s": problem.T,
+        "grid_points": ev.grid_points,
+        "band_hz": float(ev.band_hz[0]),
+        "capped": bool(ev.capped[0]),
+        "dc_db": dc_db,
+        "transparency": spec.transparency,
+        "bands_hz": {name: float(b.band_hz[0]) for name, b in ev.bands.items()},
+        "gm_db": gm if np.isfinite(gm) else None,
+        "pm_deg": pm if np.isfinite(pm) else None,
+        "peak_gain_db": peak_db,
+        "stable": bool(ev.stable[0]),
+        "spectral_radius": float(ev.abscissa[0]),
+        "checks": checks,
+        "passed": all(checks.values()),
     }
 
 
@@ -179,10 +193,15 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
             if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= half - 0.01:
                 touches.append({"freq_hz": float(w[i]), "side_db": side * half})
     return {
-        "loop": spec.loop, "transparency": spec.transparency, "corridor_db": half, "band_hz": float(a.band_hz[0]),
+        "loop": spec.loop,
+        "transparency": spec.transparency,
+        "corridor_db": half,
+        "band_hz": float(a.band_hz[0]),
         "gm_db": float(a.gm_db[0]) if np.isfinite(a.gm_db[0]) else None,
         "pm_deg": float(a.pm_deg[0]) if np.isfinite(a.pm_deg[0]) else None,
-        "stable": bool(a.stable[0]), "peak_gain_db": float(a.peak_db[0]), "violation": float(a.violation[0]),
+        "stable": bool(a.stable[0]),
+        "peak_gain_db": float(a.peak_db[0]),
+        "violation": float(a.violation[0]),
         "corridor_touches": touches,
     }
 
@@ -203,8 +222,9 @@ def with_design_table(problem, spec: DesignSpec):
     return problem.with_overrides(assignments) if assignments else problem
 
 
-def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict,
-             timings: dict) -> DesignResult:
+def finalize(
+    problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict, timings: dict
+) -> DesignResult:
     """Build the :class:`DesignResult` of θ: exact figures, verification, active set.
 
     The result's problem carries the spec's constraints and bounds in its ``[design]`` table
@@ -221,11 +241,18 @@ def finalize(problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarr
         own = problem.reference(spec.arch)
         reference = {"compensator": own.to_dict(), **verify(problem, spec, own)}
     return DesignResult(
-        axis=axis, problem=problem, spec=spec, backend=backend,
-        status="optimal" if feasible else "infeasible", compensator=comp,
-        evaluation=evaluate(problem, spec.arch, comp, transparency=spec.transparency), design_loop=design,
+        axis=axis,
+        problem=problem,
+        spec=spec,
+        backend=backend,
+        status="optimal" if feasible else "infeasible",
+        compensator=comp,
+        evaluation=evaluate(problem, spec.arch, comp, transparency=spec.transparency),
+        design_loop=design,
         verification=verification,
-        active=active_constraints(problem, spec, theta, design), solver=solver, timings=timings,
+        active=active_constraints(problem, spec, theta, design),
+        solver=solver,
+        timings=timings,
         reference=reference,
     )
 

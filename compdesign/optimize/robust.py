@@ -66,14 +66,24 @@ def run(problem, spec: DesignSpec, scenarios: dict, objective: str = "worst"):
     # screening: the equal-section family short-listed on a subset and ranked on every scenario (a
     # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
     t0 = time.perf_counter()
-    per_scenario = [Evaluator.for_values(problem, spec.arch, spec.loop, {k: v[s : s + 1] for k, v in scenarios.items()},
-                                         problem.band_db - spec.band_guard_db, spec.transparency)
-                    for s in range(nsc)]
+    per_scenario = [
+        Evaluator.for_values(
+            problem,
+            spec.arch,
+            spec.loop,
+            {k: v[s : s + 1] for k, v in scenarios.items()},
+            problem.band_db - spec.band_guard_db,
+            spec.transparency,
+        )
+        for s in range(nsc)
+    ]
     equal = equal_sections(spec)
     shortlist = np.array(_best(equal, per_scenario[:EQUAL_SCENARIOS], spec, 0, EQUAL_SHORTLIST))
     general = screen(problem, spec, SCREEN_SAMPLES).theta
-    starts = [*_best(shortlist, per_scenario, spec, ignored, EQUAL_STARTS),
-              *_best(general, per_scenario[:SCREEN_SCENARIOS], spec, 0, STARTS - EQUAL_STARTS)]
+    starts = [
+        *_best(shortlist, per_scenario, spec, ignored, EQUAL_STARTS),
+        *_best(general, per_scenario[:SCREEN_SCENARIOS], spec, 0, STARTS - EQUAL_STARTS),
+    ]
     t_screen = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -81,13 +91,21 @@ def run(problem, spec: DesignSpec, scenarios: dict, objective: str = "worst"):
     best = min(results, key=lambda r: robust_merit(r.assessment, ignored))
     a = best.assessment
     stats = {
-        "objective": objective, "scenarios": nsc, "ignored_for_band": ignored, "slots": SLOTS,
-        "robust_band_hz": robust_band(a, ignored), "worst_band_hz": float(a.band_hz.min()),
+        "objective": objective,
+        "scenarios": nsc,
+        "ignored_for_band": ignored,
+        "slots": SLOTS,
+        "robust_band_hz": robust_band(a, ignored),
+        "worst_band_hz": float(a.band_hz.min()),
         "scenarios_meeting_constraints": int(np.sum(a.violation <= 0)),
-        "starts": len(results), "ipopt_iterations": int(sum(r.iterations for r in results)),
+        "starts": len(results),
+        "ipopt_iterations": int(sum(r.iterations for r in results)),
         "exchange_rounds": [r.rounds for r in results],
-        "seconds": {"nlp_build": round(t_build, 4), "screen": round(t_screen, 4),
-                    "polish": round(time.perf_counter() - t0, 4)},
+        "seconds": {
+            "nlp_build": round(t_build, 4),
+            "screen": round(t_screen, 4),
+            "polish": round(time.perf_counter() - t0, 4),
+        },
     }
     return best.theta, stats
 
@@ -131,12 +149,20 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
         return float(x) if np.isfinite(x) else None
 
     return {
-        "samples": n, "band_p5_hz": float(np.percentile(band, 5)), "band_median_hz": float(np.median(band)),
-        "band_min_hz": float(band.min()), "fraction_meeting_constraints": float(meets.mean()),
+        "samples": n,
+        "band_p5_hz": float(np.percentile(band, 5)),
+        "band_median_hz": float(np.median(band)),
+        "band_min_hz": float(band.min()),
+        "fraction_meeting_constraints": float(meets.mean()),
         "fraction_stable": float((stable > 0).mean()),
-        "worst": {**{k: float(np.asarray(v)[worst]) for k, v in values.items()}, "band_hz": float(band[worst]),
-                  "gm_db": finite(gm[worst]), "pm_deg": finite(pm[worst]), "stable": bool(stable[worst]),
-                  "meets_constraints": bool(meets[worst])},
+        "worst": {
+            **{k: float(np.asarray(v)[worst]) for k, v in values.items()},
+            "band_hz": float(band[worst]),
+            "gm_db": finite(gm[worst]),
+            "pm_deg": finite(pm[worst]),
+            "stable": bool(stable[worst]),
+            "meets_constraints": bool(meets[worst]),
+        },
     }
 
 
@@ -144,8 +170,9 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
 FRESH_SEED_OFFSET = 1_000_003
 
 
-def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: int, seed: int,
-                     objective: str = "worst") -> dict:
+def scenario_request(
+    problem, range_spec: str, scenarios: int, verify_samples: int, seed: int, objective: str = "worst"
+) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from a named range.
 
     Scenarios: the nominal first, then ``scenarios − 1`` scrambled Sobol draws of the
@@ -165,8 +192,16 @@ def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: i
     draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
     nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
     table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
-    population = SampleSpace(rng.name, rng.parameters, "sobol", samples=verify_samples,
-                             seed=seed + FRESH_SEED_OFFSET).table()
-    return {"scenarios": table, "population": population, "objective": objective,
-            "range": rng.name, "range_file": repo_relative(rng.path), "sampler": "sobol", "seed": seed,
-            "fresh_seed": seed + FRESH_SEED_OFFSET}
+    population = SampleSpace(
+        rng.name, rng.parameters, "sobol", samples=verify_samples, seed=seed + FRESH_SEED_OFFSET
+    ).table()
+    return {
+        "scenarios": table,
+        "population": population,
+        "objective": objective,
+        "range": rng.name,
+        "range_file": repo_relative(rng.path),
+        "sampler": "sobol",
+        "seed": seed,
+        "fresh_seed": seed + FRESH_SEED_OFFSET,
+    }

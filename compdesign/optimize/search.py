@@ -85,8 +85,9 @@ def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
         # the same roots with K raised to the peak-gain limit: band-optimal designs spend it
         g, z, p = spec.unpack(theta)
         saturated = theta.copy()
-        saturated[:, 0] = np.clip(np.log(10 ** (spec.max_gain_db / 20) / peak_gain(np.ones_like(g), z, p)[0]),
-                                  lo[0], hi[0])
+        saturated[:, 0] = np.clip(
+            np.log(10 ** (spec.max_gain_db / 20) / peak_gain(np.ones_like(g), z, p)[0]), lo[0], hi[0]
+        )
         theta = np.vstack([theta, saturated])
     extra = []
     for _, comp in problem.references:
@@ -97,8 +98,11 @@ def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
     extra.append(flat)
     theta = np.vstack([theta, *extra])
     equal = equal_sections(spec)
-    return Screen(np.vstack([equal, theta]), assess(design_evaluator(problem, spec), spec, np.vstack([equal, theta])),
-                  equal.shape[0])
+    return Screen(
+        np.vstack([equal, theta]),
+        assess(design_evaluator(problem, spec), spec, np.vstack([equal, theta])),
+        equal.shape[0],
+    )
 
 
 def equal_sections(spec: DesignSpec) -> np.ndarray:

@@ -71,10 +71,17 @@ class DesignSpec:
     transparency: str = "thesis"
 
     @classmethod
-    def from_problem(cls, problem, arch: str, **overrides) -> "DesignSpec":
+    def from_problem(cls, problem, arch: str, **overrides) -> DesignSpec:
         d = problem.design
-        base = cls(arch=arch, sections=d.sections, min_gm_db=d.min_gm_db, min_pm_deg=d.min_pm_deg,
-                   max_gain_db=d.max_gain_db, gain_bounds=d.gain_bounds, root_bounds_rad_s=d.root_bounds_rad_s)
+        base = cls(
+            arch=arch,
+            sections=d.sections,
+            min_gm_db=d.min_gm_db,
+            min_pm_deg=d.min_pm_deg,
+            max_gain_db=d.max_gain_db,
+            gain_bounds=d.gain_bounds,
+            root_bounds_rad_s=d.root_bounds_rad_s,
+        )
         spec = replace(base, **{k: v for k, v in overrides.items() if v is not None})
         if overrides.get("loop") is None:
             spec = replace(spec, loop=DEFAULT_DESIGN_LOOP.get(spec.transparency, spec.loop))
@@ -87,8 +94,9 @@ class DesignSpec:
         if self.sections < 1:
             raise ProblemError(f"--sections {self.sections}: need at least one lead/lag section")
         if self.transparency not in TRANSPARENCY_DEFINITIONS:
-            raise ProblemError(f"--transparency {self.transparency}: unknown definition "
-                               f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+            raise ProblemError(
+                f"--transparency {self.transparency}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
+            )
         if self.band_guard_db >= problem.band_db:
             raise ProblemError(f"band guard {self.band_guard_db} dB must be below analysis.band_db")
 
@@ -169,5 +177,10 @@ def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: b
 
 def design_evaluator(problem, spec: DesignSpec, loop: str | None = None) -> Evaluator:
     """The (cached) evaluator of the design loop, whose band uses the guarded corridor."""
-    return evaluator(problem, spec.arch, loop or spec.loop, band_db=problem.band_db - spec.band_guard_db,
-                     transparency=spec.transparency)
+    return evaluator(
+        problem,
+        spec.arch,
+        loop or spec.loop,
+        band_db=problem.band_db - spec.band_guard_db,
+        transparency=spec.transparency,
+    )

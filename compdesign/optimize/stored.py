@@ -86,8 +86,10 @@ def read_design(data, source: str, name: str | None = None) -> StoredDesign:
             raise CompdesignError(f"{source}: {key}: missing (is this a `compdesign design` result?)")
     version = data["schema_version"]
     if isinstance(version, bool) or version != RESULT_SCHEMA_VERSION:
-        raise CompdesignError(f"{source}: schema_version {version!r}: unknown (this compdesign reads result "
-                              f"schema {RESULT_SCHEMA_VERSION})")
+        raise CompdesignError(
+            f"{source}: schema_version {version!r}: unknown (this compdesign reads result "
+            f"schema {RESULT_SCHEMA_VERSION})"
+        )
     if not isinstance(data["axis"], str) or not AXIS_PATTERN.fullmatch(data["axis"]):
         raise CompdesignError(f"{source}: axis: must be a problem name (letters, digits, _ . -), got {data['axis']!r}")
     problem = _read_problem(data["problem"], source)
@@ -97,16 +99,19 @@ def read_design(data, source: str, name: str | None = None) -> StoredDesign:
         if key not in constraints:
             raise CompdesignError(f"{source}: constraints.{key}: missing")
         if constraints[key] != getattr(spec, key):
-            raise CompdesignError(f"{source}: constraints.{key} = {constraints[key]!r} disagrees with spec.{key} = "
-                                  f"{getattr(spec, key)!r} (edited result?)")
+            raise CompdesignError(
+                f"{source}: constraints.{key} = {constraints[key]!r} disagrees with spec.{key} = "
+                f"{getattr(spec, key)!r} (edited result?)"
+            )
     comp = _table(data["compensator"], "compensator", source)
     for key in ("gain", "zeros", "poles"):
         if key not in comp:
             raise CompdesignError(f"{source}: compensator.{key}: missing")
     compensator = Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"], f"{source}: compensator")
     if compensator.sections != spec.sections:
-        raise CompdesignError(f"{source}: compensator: {compensator.sections} sections, spec.sections = "
-                              f"{spec.sections} (edited result?)")
+        raise CompdesignError(
+            f"{source}: compensator: {compensator.sections} sections, spec.sections = {spec.sections} (edited result?)"
+        )
     _check_integrity(data, problem, spec, source)
     return StoredDesign(name or f"{data['axis']}-{data['arch']}", source, data, problem, spec, compensator)
 
@@ -122,13 +127,14 @@ def _check_integrity(data: dict, problem, spec, source: str) -> None:
     from compdesign.optimize.result import DESIGN_TABLE_KEYS, result_hash
 
     if "result_hash" in data and data["result_hash"] != result_hash(data):
-        raise CompdesignError(f"{source}: result_hash: does not match the result's content (edited after the "
-                              f"design?)")
+        raise CompdesignError(f"{source}: result_hash: does not match the result's content (edited after the design?)")
     for key in DESIGN_TABLE_KEYS:
         echo, given = getattr(problem.design, key), getattr(spec, key)
         if echo != given:
-            raise CompdesignError(f"{source}: spec.{key} = {given!r} disagrees with the problem echo's design.{key} "
-                                  f"= {echo!r} (edited result?)")
+            raise CompdesignError(
+                f"{source}: spec.{key} = {given!r} disagrees with the problem echo's design.{key} "
+                f"= {echo!r} (edited result?)"
+            )
 
 
 #: how closely a result's claimed figures must match the figures re-verified from its compensator
@@ -147,19 +153,23 @@ def check_claims(design: StoredDesign) -> dict:
 
     figures = verify(design.problem, design.spec, design.compensator)
     claims = _table(design.data.get("verification"), "verification", design.source)
-    for key, unit in (("band_hz", "Hz"), ("gm_db", "dB"), ("pm_deg", "deg"), ("peak_gain_db", "dB"),
-                      ("stable", "")):
+    for key, unit in (("band_hz", "Hz"), ("gm_db", "dB"), ("pm_deg", "deg"), ("peak_gain_db", "dB"), ("stable", "")):
         if key not in claims:
             raise CompdesignError(f"{design.source}: verification.{key}: missing")
         claimed, fresh = claims[key], figures[key]
         if key == "stable" or claimed is None or fresh is None:
             same = claimed == fresh
         else:
-            same = (isinstance(claimed, (int, float)) and not isinstance(claimed, bool)
-                    and math.isclose(claimed, fresh, rel_tol=CLAIM_REL, abs_tol=CLAIM_ABS))
+            same = (
+                isinstance(claimed, (int, float))
+                and not isinstance(claimed, bool)
+                and math.isclose(claimed, fresh, rel_tol=CLAIM_REL, abs_tol=CLAIM_ABS)
+            )
         if not same:
-            raise CompdesignError(f"{design.source}: verification.{key}: the result claims {claimed!r} {unit}, its "
-                                  f"compensator gives {fresh!r} {unit} (edited result?)")
+            raise CompdesignError(
+                f"{design.source}: verification.{key}: the result claims {claimed!r} {unit}, its "
+                f"compensator gives {fresh!r} {unit} (edited result?)"
+            )
     return figures
 
 
@@ -182,8 +192,9 @@ def _read_problem(block, source: str):
     # compdesign that fills in new defaults on validation still recognises an unedited echo
     digest = content_hash(echo)
     if digest != block["hash"]:
-        raise CompdesignError(f"{source}: problem.echo: does not match problem.hash (the problem was edited after "
-                              f"the design)")
+        raise CompdesignError(
+            f"{source}: problem.echo: does not match problem.hash (the problem was edited after the design)"
+        )
     return from_dict(echo, f"{source}: problem.echo", str(block["name"]))
 
 
@@ -214,25 +225,33 @@ def _read_spec(raw, arch, problem, source: str):
     bad = []
     if raw["arch"] not in ARCHITECTURES or raw["arch"] != arch:
         bad.append(("arch", f"must be the result's arch {arch!r}, one of {', '.join(ARCHITECTURES)}"))
-    bad += [(key, "must be a finite number") for key in ("min_gm_db", "min_pm_deg", "band_guard_db", "gm_guard_db",
-                                                       "pm_guard_deg") if not number(raw[key])]
+    bad += [
+        (key, "must be a finite number")
+        for key in ("min_gm_db", "min_pm_deg", "band_guard_db", "gm_guard_db", "pm_guard_deg")
+        if not number(raw[key])
+    ]
     if not isinstance(raw["transparency"], str):
         bad.append(("transparency", "must be a definition name (thesis or impedance)"))
     if raw["max_gain_db"] is not None and not number(raw["max_gain_db"]):
         bad.append(("max_gain_db", "must be a finite number [dB] or null"))
-    bad += [(key, "must be an integer") for key in ("sections", "seed")
-            if not isinstance(raw[key], int) or isinstance(raw[key], bool)]
-    bad += [(key, "must be [low, high]") for key in ("gain_bounds", "root_bounds_rad_s")
-            if not (isinstance(raw[key], list) and len(raw[key]) == 2 and all(number(v) for v in raw[key]))]
+    bad += [
+        (key, "must be an integer")
+        for key in ("sections", "seed")
+        if not isinstance(raw[key], int) or isinstance(raw[key], bool)
+    ]
+    bad += [
+        (key, "must be [low, high]")
+        for key in ("gain_bounds", "root_bounds_rad_s")
+        if not (isinstance(raw[key], list) and len(raw[key]) == 2 and all(number(v) for v in raw[key]))
+    ]
     if bad:
         key, reason = bad[0]
         raise CompdesignError(f"{source}: spec.{key}: {reason}, got {raw[key]!r}")
-    spec = DesignSpec(**{**raw, "gain_bounds": tuple(raw["gain_bounds"]),
-                         "root_bounds_rad_s": tuple(raw["root_bounds_rad_s"])})
+    spec = DesignSpec(
+        **{**raw, "gain_bounds": tuple(raw["gain_bounds"]), "root_bounds_rad_s": tuple(raw["root_bounds_rad_s"])}
+    )
     try:
         spec.validate(problem)
     except CompdesignError as exc:
         raise CompdesignError(f"{source}: spec: {exc}") from None
     return spec
-
-

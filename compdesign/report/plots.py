@@ -14,8 +14,9 @@ from compdesign.model.compensator import Compensator
 PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
 
 
-def responses(problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ,
-              transparency: str = "thesis"):
+def responses(
+    problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ, transparency: str = "thesis"
+):
     """The transparency (``thesis`` or ``impedance``) and L of one compensator on ``freq_hz`` (F,) [Hz]:
     two (F,) complex arrays."""
     comp = comp or Compensator(1.0)
@@ -29,8 +30,9 @@ DEFINITION_STYLE = {"thesis": "-", "impedance": "--"}
 DEFINITION_LABEL = {"thesis": "thesis G_transp", "impedance": "impedance Z_t/Z_e"}
 
 
-def plot_transparencies(problem, arch: str, comp: Compensator | None, evaluation: dict, path: str | Path,
-                        axis: str) -> Path:
+def plot_transparencies(
+    problem, arch: str, comp: Compensator | None, evaluation: dict, path: str | Path, axis: str
+) -> Path:
     """Both transparency definitions of one compensator (and of none) on the continuous loop, magnitude and phase.
 
     ``evaluation`` is the ``compdesign evaluate`` JSON of ``comp``: its continuous bands are marked.
@@ -46,10 +48,10 @@ def plot_transparencies(problem, arch: str, comp: Compensator | None, evaluation
             label = f"{DEFINITION_LABEL[name]}, {what}"
             if c is comp:  # the evaluated compensator: its band
                 label += f" (band {bands[name]['band_hz']:.2f} Hz)"
-            ax_m.semilogx(PLOT_HZ, 20 * np.log10(np.abs(t)), color=shade or color, ls=DEFINITION_STYLE[name],
-                          label=label)
-            ax_p.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(t))), color=shade or color,
-                          ls=DEFINITION_STYLE[name])
+            ax_m.semilogx(
+                PLOT_HZ, 20 * np.log10(np.abs(t)), color=shade or color, ls=DEFINITION_STYLE[name], label=label
+            )
+            ax_p.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(t))), color=shade or color, ls=DEFINITION_STYLE[name])
         ax_m.axvline(bands[name]["band_hz"], color=color, ls=":", lw=1)
     what = "no compensator" if comp is None else f"C(s) = {comp.zpk_string()}"
     ax_m.set_title(f"Two transparencies, continuous loop: {axis} · {arch} · {what}", fontsize=9)
@@ -71,7 +73,7 @@ def plot_thesis_cases(problem, rows: list[dict], path: str | Path) -> Path:
         comp = Compensator(**r["compensator"]) if r["compensator"] else None
         gt, _ = responses(problem, r["arch"], comp, "discrete")
         label = f"{r['case']}: {r['description']} (band {r['ours']['discrete_band_hz']:.2f} Hz)"
-        line, = ax_m.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt)), label=label)
+        (line,) = ax_m.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt)), label=label)
         ax_m.axvline(r["ours"]["discrete_band_hz"], color=line.get_color(), ls=":", lw=1)
         ax_p.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(gt))), color=line.get_color())
     ax_m.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB corridor")
@@ -109,13 +111,18 @@ def plot_design(result, path: str | Path) -> Path:
     ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
     ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
     other_band = ver.get("bands_hz", {}).get(other)
-    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_o)), color="C3", ls="--", lw=1,
-                  label=f"compensated, {DEFINITION_LABEL[other]}" + (f" (band {other_band:.2f} Hz)"
-                                                                     if other_band is not None else ""))
+    ax_t.semilogx(
+        PLOT_HZ,
+        20 * np.log10(np.abs(gt_o)),
+        color="C3",
+        ls="--",
+        lw=1,
+        label=f"compensated, {DEFINITION_LABEL[other]}"
+        + (f" (band {other_band:.2f} Hz)" if other_band is not None else ""),
+    )
     ax_t.axvspan(problem.f_min_hz, band, color="C0", alpha=0.08)
     ax_t.axvline(band, color="C0", ls="--", lw=1)
-    ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points",
-                  color="C0")
+    ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points", color="C0")
     ax_t.set_ylim(-20, 10)
     ax_t.set_ylabel(f"|{DEFINITION_LABEL[chosen].split()[-1]}| [dB]")
     ax_t.set_xlabel("frequency [Hz]")
@@ -131,12 +138,22 @@ def plot_design(result, path: str | Path) -> Path:
     for c in disc.crossings.for_row(0):
         if c["type"] == "gain":
             ax_lp.plot(c["freq_hz"], c["pm_deg"] - 180, "v", color="C1")
-            ax_lp.annotate(f"PM {c['pm_deg']:.1f}°", (c["freq_hz"], c["pm_deg"] - 180), xytext=(5, 5),
-                           textcoords="offset points", fontsize=8)
+            ax_lp.annotate(
+                f"PM {c['pm_deg']:.1f}°",
+                (c["freq_hz"], c["pm_deg"] - 180),
+                xytext=(5, 5),
+                textcoords="offset points",
+                fontsize=8,
+            )
         else:
             ax_lm.plot(c["freq_hz"], -c["gm_db"], "^", color="C1")
-            ax_lm.annotate(f"GM {c['gm_db']:.1f} dB", (c["freq_hz"], -c["gm_db"]), xytext=(5, -12),
-                           textcoords="offset points", fontsize=8)
+            ax_lm.annotate(
+                f"GM {c['gm_db']:.1f} dB",
+                (c["freq_hz"], -c["gm_db"]),
+                xytext=(5, -12),
+                textcoords="offset points",
+                fontsize=8,
+            )
     ax_lm.set_ylabel("|L| [dB]")
     ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
     ax_lm.legend(fontsize=8)

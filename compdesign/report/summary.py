@@ -50,51 +50,86 @@ def collect_zwidth(folder: Path) -> list[tuple[str, dict]]:
     return out
 
 
-def summary_markdown(results: list[dict], sweeps: list[tuple[str, dict]] = (),
-                     zwidths: Sequence[tuple[str, dict]] = ()) -> str:
+def summary_markdown(
+    results: list[dict], sweeps: Sequence[tuple[str, dict]] = (), zwidths: Sequence[tuple[str, dict]] = ()
+) -> str:
     """One table of designs (result JSONs), ours against the problem's own compensator; then the sweeps."""
-    default = all((r["constraints"]["min_gm_db"], r["constraints"]["min_pm_deg"], r["constraints"]["max_gain_db"])
-                  == DEFAULT_CONSTRAINTS for r in results)
-    constraints = ("with the default constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable)" if default else
-                   "with the constraints of its own result file (not all the defaults GM ≥ 10 dB, PM ≥ 45°, "
-                   "peak |C| ≤ 20 dB)")
-    verified = ("and is verified on the exact discrete loop" if all(r["verified"] for r in results) else
-                "and is checked on the exact discrete loop: \"verified\" NO means it fails its constraints there "
-                "and is no design to use")
-    lines = ["# Reference designs", "",
-             f"Every design below comes from `compdesign design --axis AXIS --arch ARCH` {constraints} "
-             f"{verified}. \"thesis\" is the thesis's own compensator for that case evaluated on the same "
-             "model (for x, y, z the calibrated models, see `calibration-<axis>.md`). Band on the exact "
-             "discrete loop, ±3 dB.", "",
-             "| axis | arch | ours: band Hz | GM dB | PM ° | peak dB | verified | thesis: band Hz | GM dB | PM ° "
-             "| peak dB | thesis's meets constraints |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    default = all(
+        (r["constraints"]["min_gm_db"], r["constraints"]["min_pm_deg"], r["constraints"]["max_gain_db"])
+        == DEFAULT_CONSTRAINTS
+        for r in results
+    )
+    constraints = (
+        "with the default constraints (GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB, stable)"
+        if default
+        else "with the constraints of its own result file (not all the defaults GM ≥ 10 dB, PM ≥ 45°, peak |C| ≤ 20 dB)"
+    )
+    verified = (
+        "and is verified on the exact discrete loop"
+        if all(r["verified"] for r in results)
+        else 'and is checked on the exact discrete loop: "verified" NO means it fails its constraints there '
+        "and is no design to use"
+    )
+    lines = [
+        "# Reference designs",
+        "",
+        f"Every design below comes from `compdesign design --axis AXIS --arch ARCH` {constraints} "
+        f'{verified}. "thesis" is the thesis\'s own compensator for that case evaluated on the same '
+        "model (for x, y, z the calibrated models, see `calibration-<axis>.md`). Band on the exact "
+        "discrete loop, ±3 dB.",
+        "",
+        "| axis | arch | ours: band Hz | GM dB | PM ° | peak dB | verified | thesis: band Hz | GM dB | PM ° "
+        "| peak dB | thesis's meets constraints |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         v, s = r["verification"], r.get("reference")
-        own = (f"{s['band_hz']:.2f} | {fmt(s['gm_db'])} | {fmt(s['pm_deg'])} | {s['peak_gain_db']:.2f} | "
-                f"{'yes' if s['passed'] else 'no (' + ', '.join(k for k, ok in s['checks'].items() if not ok) + ')'}"
-                if s else "- | - | - | - | -")
+        own = (
+            f"{s['band_hz']:.2f} | {fmt(s['gm_db'])} | {fmt(s['pm_deg'])} | {s['peak_gain_db']:.2f} | "
+            f"{'yes' if s['passed'] else 'no (' + ', '.join(k for k, ok in s['checks'].items() if not ok) + ')'}"
+            if s
+            else "- | - | - | - | -"
+        )
         arch = r["arch"] + (f" (robust, {r['robust']['range']})" if r.get("robust") else "")
-        lines.append(f"| {r['axis']} | {arch} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
-                     f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {own} |")
+        lines.append(
+            f"| {r['axis']} | {arch} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
+            f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {own} |"
+        )
     lines += ["", "Figures: `<axis>-<arch>.png` (transparency, loop Bode with margins, Nyquist)."]
     if sweeps:
-        lines += ["", "## Sweeps", "", "`compdesign sweep evaluate` on the exact discrete loop, one row per human "
-                  "(`<name>.parquet`, `<name>.summary.json`, `<name>.png`).", "",
-                  "| sweep | compensator | humans | band p5 Hz | median Hz | min Hz | meeting constraints |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Sweeps",
+            "",
+            "`compdesign sweep evaluate` on the exact discrete loop, one row per human "
+            "(`<name>.parquet`, `<name>.summary.json`, `<name>.png`).",
+            "",
+            "| sweep | compensator | humans | band p5 Hz | median Hz | min Hz | meeting constraints |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for name, s in sweeps:
             b = s["metrics"]["band_hz"]
-            lines.append(f"| {name} | {s.get('compensator_source') or 'none'} | {s['rows']} ({s['definition']['sampling']['name']}) "
-                         f"| {b['p5']:.2f} | {b['median']:.2f} | {b['min']:.2f} | {s['fraction']['meets_constraints']:.1%} |")
+            lines.append(
+                f"| {name} | {s.get('compensator_source') or 'none'} | {s['rows']} ({s['definition']['sampling']['name']}) "
+                f"| {b['p5']:.2f} | {b['median']:.2f} | {b['min']:.2f} | {s['fraction']['meets_constraints']:.1%} |"
+            )
     if zwidths:
-        lines += ["", "## Z-width", "", "`compdesign zwidth`: the largest environment stiffness K_max [N/m] at each "
-                  "virtual damping B; here K_max at B = 0 and the area of the region over the damping grid "
-                  "(`<name>.json`, one outline per compensator in `<name>.png`).", "",
-                  "| Z-width | criterion | humans | compensator | K_max at B = 0 N/m | area N²·s/m² |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Z-width",
+            "",
+            "`compdesign zwidth`: the largest environment stiffness K_max [N/m] at each "
+            "virtual damping B; here K_max at B = 0 and the area of the region over the damping grid "
+            "(`<name>.json`, one outline per compensator in `<name>.png`).",
+            "",
+            "| Z-width | criterion | humans | compensator | K_max at B = 0 N/m | area N²·s/m² |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, z in zwidths:
             for r in [z, *z.get("compare", [])]:
                 k0 = r["k_max_at_zero_damping"]
-                lines.append(f"| [{name}]({name}.png) | {z['criterion']} | {z['humans']} ({z['human']}) | "
-                             f"{r['label']} | {'none' if k0 is None else f'{k0:.0f}'} | {r['area']:.4g} |")
+                lines.append(
+                    f"| [{name}]({name}.png) | {z['criterion']} | {z['humans']} ({z['human']}) | "
+                    f"{r['label']} | {'none' if k0 is None else f'{k0:.0f}'} | {r['area']:.4g} |"
+                )
     return "\n".join(lines) + "\n"

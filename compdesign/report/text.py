@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from compdesign._util import fmt
@@ -16,8 +17,10 @@ def loops_table(loops: dict[str, dict]) -> str:
 
     The band of the row's chosen definition (``definition``, the objective) is marked with ``<``.
     """
-    lines = [f"  {'loop':11s} {'thesis Hz':>10s} {'imped. Hz':>10s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} "
-             f"{'PM deg':>8s} {'@ Hz':>7s}  stable"]
+    lines = [
+        f"  {'loop':11s} {'thesis Hz':>10s} {'imped. Hz':>10s} {'DC dB':>7s} {'GM dB':>8s} {'@ Hz':>8s} "
+        f"{'PM deg':>8s} {'@ Hz':>7s}  stable"
+    ]
     chosen = "thesis"
     for kind, m in loops.items():
         chosen = m.get("definition", "thesis")
@@ -33,8 +36,10 @@ def loops_table(loops: dict[str, dict]) -> str:
             f"{fmt(m['pm_deg']):>8s} {fmt(m['pm_hz'] if m['pm_hz'] is not None else float('nan'), '.2f'):>7s}  "
             f"{'yes' if m['stable'] else 'NO (margins meaningless)'}"
         )
-    lines.append(f"  bands ±3 dB: thesis = G_transp (eqs. 2-13, 2-19), impedance = Z_t/Z_e under voluntary motion "
-                 f"(docs/transparency.md); < the one reported as band_hz ({chosen})")
+    lines.append(
+        f"  bands ±3 dB: thesis = G_transp (eqs. 2-13, 2-19), impedance = Z_t/Z_e under voluntary motion "
+        f"(docs/transparency.md); < the one reported as band_hz ({chosen})"
+    )
     if any(b.get("capped") for m in loops.values() for b in (m.get("bands") or {"": m}).values()):
         lines.append("  * band capped at the Nyquist frequency")
     return "\n".join(lines)
@@ -74,10 +79,12 @@ def format_evaluation(result: dict) -> str:
     ver = {k: m["verification"] for k, m in result["loops"].items()}
     worst = max(ver.values(), key=lambda v: v["grid_points"])
     state = "ok" if result["verified"] else "FAILED"
-    lines.append(f"  grid verification ({worst['grid_points']} points): {state}; largest change "
-                 f"band {max(v['band_rel_change'] for v in ver.values()):.1e} rel, "
-                 f"GM {max(v['gm_db_change'] for v in ver.values()):.1e} dB, "
-                 f"PM {max(v['pm_deg_change'] for v in ver.values()):.1e}°")
+    lines.append(
+        f"  grid verification ({worst['grid_points']} points): {state}; largest change "
+        f"band {max(v['band_rel_change'] for v in ver.values()):.1e} rel, "
+        f"GM {max(v['gm_db_change'] for v in ver.values()):.1e} dB, "
+        f"PM {max(v['pm_deg_change'] for v in ver.values()):.1e}°"
+    )
     if result.get("zwidth"):
         lines.append(zwidth_line(result["zwidth"]))
     return "\n".join(lines)
@@ -97,7 +104,7 @@ def zwidth_line(z: dict) -> str:
     return f"  Z-width: largest stable stiffness at B = 0 with the nominal human {value} (exact discrete loop)"
 
 
-def format_design(result: dict, paths: list[str] = ()) -> str:
+def format_design(result: dict, paths: Sequence[str] = ()) -> str:
     """The readable summary of ``compdesign design`` (from the result JSON)."""
     from compdesign.model.compensator import Compensator
 
@@ -132,56 +139,79 @@ def format_design(result: dict, paths: list[str] = ()) -> str:
     rob = result.get("robust")
     if rob:
         scen, pop = rob["design_scenarios"], rob["fresh_sample"]
-        lines.append(f"  robust ({rob['objective']}) over {scen['samples']} humans of {rob['range']}: band p5 "
-                     f"{scen['band_p5_hz']:.2f} Hz, min {scen['band_min_hz']:.2f} Hz, meeting the constraints "
-                     f"{scen['fraction_meeting_constraints']:.1%}")
+        lines.append(
+            f"  robust ({rob['objective']}) over {scen['samples']} humans of {rob['range']}: band p5 "
+            f"{scen['band_p5_hz']:.2f} Hz, min {scen['band_min_hz']:.2f} Hz, meeting the constraints "
+            f"{scen['fraction_meeting_constraints']:.1%}"
+        )
         w = pop["worst"]
-        lines.append(f"  fresh sample of {pop['samples']} humans: band p5 {pop['band_p5_hz']:.2f} Hz, median "
-                     f"{pop['band_median_hz']:.2f} Hz, min {pop['band_min_hz']:.2f} Hz, meeting the constraints "
-                     f"{pop['fraction_meeting_constraints']:.1%}; worst human: "
-                     + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
-                     + f" (band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints)")
+        lines.append(
+            f"  fresh sample of {pop['samples']} humans: band p5 {pop['band_p5_hz']:.2f} Hz, median "
+            f"{pop['band_median_hz']:.2f} Hz, min {pop['band_min_hz']:.2f} Hz, meeting the constraints "
+            f"{pop['fraction_meeting_constraints']:.1%}; worst human: "
+            + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
+            + f" (band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints)"
+        )
     ref = result.get("reference")
     if ref:
         rc = Compensator(**ref["compensator"])
-        lines.append(f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz"
-                     f"{_other_band(ref)}, "
-                     f"GM {fmt(ref['gm_db'])} dB, PM {fmt(ref['pm_deg'])}°, peak {ref['peak_gain_db']:.2f} dB, "
-                     + ("meets the constraints" if ref["passed"] else
-                        "fails: " + ", ".join(k for k, v in ref["checks"].items() if not v)))
+        lines.append(
+            f"  the problem's own compensator {rc.zpk_string()}: band {ref['band_hz']:.3f} Hz"
+            f"{_other_band(ref)}, "
+            f"GM {fmt(ref['gm_db'])} dB, PM {fmt(ref['pm_deg'])}°, peak {ref['peak_gain_db']:.2f} dB, "
+            + (
+                "meets the constraints"
+                if ref["passed"]
+                else "fails: " + ", ".join(k for k, v in ref["checks"].items() if not v)
+            )
+        )
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
 
 
 def _stat_line(name: str, s: dict) -> str:
-    return (f"  {name:9s} min {fmt(s['min'], '.3f'):>8s}   p5 {fmt(s['p5'], '.3f'):>8s}   "
-            f"median {fmt(s['median'], '.3f'):>8s}   max {fmt(s['max'], '.3f'):>8s}")
+    return (
+        f"  {name:9s} min {fmt(s['min'], '.3f'):>8s}   p5 {fmt(s['p5'], '.3f'):>8s}   "
+        f"median {fmt(s['median'], '.3f'):>8s}   max {fmt(s['max'], '.3f'):>8s}"
+    )
 
 
 def format_sweep_summary(summary: dict) -> str:
     """The readable report of ``compdesign sweep evaluate|design``."""
     d = summary["definition"]
     s = d["sampling"]
-    how = (f"{s['name']}, {s['method']}, seed {s['seed']}" if s["method"] != "grid" else
-           "grid " + " × ".join(f"{p['key']} {p['low']:g}..{p['high']:g} ({n})"
-                                for p, n in zip(s["parameters"], s["points"])))
+    how = (
+        f"{s['name']}, {s['method']}, seed {s['seed']}"
+        if s["method"] != "grid"
+        else "grid "
+        + " × ".join(f"{p['key']} {p['low']:g}..{p['high']:g} ({n})" for p, n in zip(s["parameters"], s["points"]))
+    )
     lines = [f"{summary['command']} · axis {d['axis']} · arch {d['arch']} · {summary['rows']} rows ({how})"]
-    names = {"band_hz": "band Hz", "band_thesis_hz": "thesis Hz", "band_impedance_hz": "imped. Hz",
-             "gm_abs_db": "|GM| dB", "pm_deg": "PM deg"}
+    names = {
+        "band_hz": "band Hz",
+        "band_thesis_hz": "thesis Hz",
+        "band_impedance_hz": "imped. Hz",
+        "gm_abs_db": "|GM| dB",
+        "pm_deg": "PM deg",
+    }
     if summary["command"] == "sweep evaluate":
         from compdesign.model.compensator import Compensator
 
         comp, source = d["compensator"], summary["compensator_source"]
         lines.append("  compensator: " + (source if comp is None else f"{Compensator(**comp).zpk_string()} ({source})"))
-    lines.append(f"  band Hz is the {d.get('transparency', 'thesis')} transparency's; thesis Hz and imped. Hz: both "
-                 f"definitions (docs/transparency.md)")
+    lines.append(
+        f"  band Hz is the {d.get('transparency', 'thesis')} transparency's; thesis Hz and imped. Hz: both "
+        f"definitions (docs/transparency.md)"
+    )
     lines += [_stat_line(names.get(k, k), v) for k, v in summary["metrics"].items()]
     frac = summary["fraction"]
     if "meets_constraints" in frac:
         c = d["constraints"]
-        lines.append(f"  stable {frac['stable']:.1%} · |GM| ≥ {c['min_gm_db']:g} dB {frac['gm_ok']:.1%} · "
-                     f"PM ≥ {c['min_pm_deg']:g}° {frac['pm_ok']:.1%} · "
-                     f"all constraints {frac['meets_constraints']:.1%}")
+        lines.append(
+            f"  stable {frac['stable']:.1%} · |GM| ≥ {c['min_gm_db']:g} dB {frac['gm_ok']:.1%} · "
+            f"PM ≥ {c['min_pm_deg']:g}° {frac['pm_ok']:.1%} · "
+            f"all constraints {frac['meets_constraints']:.1%}"
+        )
     else:
         lines.append(f"  verified designs {frac['verified']:.1%}")
     worst = summary["worst"]["band_hz"]
@@ -209,8 +239,10 @@ def format_export_summary(export: CoefficientExport, paths: list[Path]) -> str:
     ]
     for label in ("float64", "float32"):
         v = ver[label]
-        lines.append(f"    {label:8s} {v['band_hz']:10.5f} {fmt(v['gm_db'], '.5f'):>10s} {fmt(v['pm_deg'], '.5f'):>10s} "
-                     f"{v['peak_gain_db']:10.5f}  {'yes' if v['stable'] else 'NO'}")
+        lines.append(
+            f"    {label:8s} {v['band_hz']:10.5f} {fmt(v['gm_db'], '.5f'):>10s} {fmt(v['pm_deg'], '.5f'):>10s} "
+            f"{v['peak_gain_db']:10.5f}  {'yes' if v['stable'] else 'NO'}"
+        )
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
 
@@ -220,10 +252,14 @@ def format_reproduction(rows: list[dict]) -> str:
     from compdesign.studies.reproduce import BAND_REL_TOL, GM_TOL_DB, PM_TOL_DEG
 
     definition = rows[0].get("definition", "thesis") if rows else "thesis"
-    head = (f"{'case':4s} {'architecture':34s} {'band Hz (cont.)':>24s} {'PM deg (cont.)':>22s} "
-            f"{'GM dB (discrete)':>22s}  ok   {'both bands, cont.':>18s}")
-    sub = f"{'':4s} {'':34s} {'thesis':>7s} {'ours':>7s} {'dev':>8s} {'thesis':>6s} {'ours':>7s} {'dev':>7s} " \
-          f"{'thesis':>6s} {'ours':>7s} {'dev':>7s}      {'thesis':>8s} {'imped.':>8s}"
+    head = (
+        f"{'case':4s} {'architecture':34s} {'band Hz (cont.)':>24s} {'PM deg (cont.)':>22s} "
+        f"{'GM dB (discrete)':>22s}  ok   {'both bands, cont.':>18s}"
+    )
+    sub = (
+        f"{'':4s} {'':34s} {'thesis':>7s} {'ours':>7s} {'dev':>8s} {'thesis':>6s} {'ours':>7s} {'dev':>7s} "
+        f"{'thesis':>6s} {'ours':>7s} {'dev':>7s}      {'thesis':>8s} {'imped.':>8s}"
+    )
     lines = ["Simulation results of the thesis (chapter II, Tables 2-2, 2-3) vs compdesign, phi axis", "", head, sub]
     for r in rows:
         s, o, d = r["thesis"], r["ours"], r["deviation"]
@@ -235,9 +271,14 @@ def format_reproduction(rows: list[dict]) -> str:
             f"{fmt(both.get('thesis', {}).get('continuous'), '.3f'):>8s} "
             f"{fmt(both.get('impedance', {}).get('continuous'), '.3f'):>8s}"
         )
-    lines += ["", f"tolerances: band ±{BAND_REL_TOL:.0%}, PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB; "
-              f"band and PM on the continuous loop, GM on the exact discrete loop"]
+    lines += [
+        "",
+        f"tolerances: band ±{BAND_REL_TOL:.0%}, PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB; "
+        f"band and PM on the continuous loop, GM on the exact discrete loop",
+    ]
     if definition != "thesis":
-        lines.append(f"'ours' band: the {definition} transparency. The thesis published bands of G_transp only, so the "
-                     f"band is not checked (ok: PM and GM).")
+        lines.append(
+            f"'ours' band: the {definition} transparency. The thesis published bands of G_transp only, so the "
+            f"band is not checked (ok: PM and GM)."
+        )
     return "\n".join(lines)

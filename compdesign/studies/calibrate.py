@@ -126,12 +126,18 @@ def case_figures(problem, values: dict, case: str, transparency: str = "thesis")
 
 def figures_row(ev, b: int) -> dict:
     """The figures of row b that the thesis measured (None where a margin does not exist)."""
+
     def finite(x):
         return float(x) if np.isfinite(x) else None
 
-    return {"pm_deg": finite(ev.pm_deg[b]), "pm_hz": finite(ev.pm_hz[b]),
-            "gm_db": finite(abs(ev.gm_db[b])) if np.isfinite(ev.gm_db[b]) else None,
-            "gm_hz": finite(ev.gm_hz[b]), "band_hz": float(ev.band_hz[b]), "stable": bool(ev.stable[b])}
+    return {
+        "pm_deg": finite(ev.pm_deg[b]),
+        "pm_hz": finite(ev.pm_hz[b]),
+        "gm_db": finite(abs(ev.gm_db[b])) if np.isfinite(ev.gm_db[b]) else None,
+        "gm_hz": finite(ev.gm_hz[b]),
+        "band_hz": float(ev.band_hz[b]),
+        "stable": bool(ev.stable[b]),
+    }
 
 
 def residuals(model: dict, target: dict) -> np.ndarray:
@@ -285,22 +291,40 @@ class CalibrationResult:
         return self.estimate.on_bound
 
     def to_dict(self) -> dict:
-        return {"axis": self.axis, "fitted_cases": list(self.fitted), "transparency": self.transparency,
-                "parameters": dict(zip(self.keys, self.values)),
-                "bounds": {k: list(v) for k, v in self.bounds.items()}, "cost": self.cost, "starts": self.starts,
-                "uncertainty": self.estimate.to_dict(), "bootstrap": self.bootstrap,
-                "on_bound": {k: b for k, b in zip(self.keys, self.estimate.bound) if b},
-                "near_bound": {k: b for k, b in zip(self.keys, self.estimate.near) if b},
-                "cases": self.cases, "leave_one_out": self.leave_one_out, "consistency": self.consistency,
-                "seed": self.seed,
-                "required": {"pm_tol_deg": PM_TOL_DEG, "gm_tol_db": GM_TOL_DB, "cases": list(self.fitted)},
-                "passed": self.passed}
+        return {
+            "axis": self.axis,
+            "fitted_cases": list(self.fitted),
+            "transparency": self.transparency,
+            "parameters": dict(zip(self.keys, self.values)),
+            "bounds": {k: list(v) for k, v in self.bounds.items()},
+            "cost": self.cost,
+            "starts": self.starts,
+            "uncertainty": self.estimate.to_dict(),
+            "bootstrap": self.bootstrap,
+            "on_bound": {k: b for k, b in zip(self.keys, self.estimate.bound) if b},
+            "near_bound": {k: b for k, b in zip(self.keys, self.estimate.near) if b},
+            "cases": self.cases,
+            "leave_one_out": self.leave_one_out,
+            "consistency": self.consistency,
+            "seed": self.seed,
+            "required": {"pm_tol_deg": PM_TOL_DEG, "gm_tol_db": GM_TOL_DB, "cases": list(self.fitted)},
+            "passed": self.passed,
+        }
 
 
-def calibrate(problem, cases=None, keys=None, bounds: dict | None = None, starts: int | None = None, seed: int = 0,
-              human_range: str = HUMAN_RANGE, validate: bool = True, bootstrap_samples: int = BOOTSTRAP_SAMPLES,
-              screen_samples: int = SCREEN_SAMPLES,
-              progress: Callable[[str, int, int], None] | None = None) -> CalibrationResult:
+def calibrate(
+    problem,
+    cases=None,
+    keys=None,
+    bounds: dict | None = None,
+    starts: int | None = None,
+    seed: int = 0,
+    human_range: str = HUMAN_RANGE,
+    validate: bool = True,
+    bootstrap_samples: int = BOOTSTRAP_SAMPLES,
+    screen_samples: int = SCREEN_SAMPLES,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> CalibrationResult:
     """Fit the free parameters of ``problem`` to its measured cases; report every case.
 
     Parameters
@@ -351,15 +375,27 @@ def calibrate(problem, cases=None, keys=None, bounds: dict | None = None, starts
     if validate and len(cases) > 1:
         loo = leave_one_out(fit, unit, screened, x, stage("leave-one-out"))
     return CalibrationResult(
-        axis=problem.name, fitted=cases, transparency=fit.transparency, keys=space.keys,
-        values=tuple(float(v) for v in values), bounds={k: (float(lo), float(hi)) for k, lo, hi in
-                                                         zip(space.keys, space.low, space.high)},
-        cost=float(best.cost), starts=len(pts), estimate=est, bootstrap=boot, cases=report, leave_one_out=loo,
-        consistency=measurement_consistency(problem), seed=seed, passed=meets_requirement(report, cases))
+        axis=problem.name,
+        fitted=cases,
+        transparency=fit.transparency,
+        keys=space.keys,
+        values=tuple(float(v) for v in values),
+        bounds={k: (float(lo), float(hi)) for k, lo, hi in zip(space.keys, space.low, space.high)},
+        cost=float(best.cost),
+        starts=len(pts),
+        estimate=est,
+        bootstrap=boot,
+        cases=report,
+        leave_one_out=loo,
+        consistency=measurement_consistency(problem),
+        seed=seed,
+        passed=meets_requirement(report, cases),
+    )
 
 
-def leave_one_out(fit: Fit, unit: np.ndarray, screened: np.ndarray, x_all: np.ndarray,
-                  progress: Callable | None = None) -> dict:
+def leave_one_out(
+    fit: Fit, unit: np.ndarray, screened: np.ndarray, x_all: np.ndarray, progress: Callable | None = None
+) -> dict:
     """For each fitted case, fit the others and predict it.
 
     Starts: the all-case optimum and the best distinct screening points re-ranked on
@@ -373,8 +409,12 @@ def leave_one_out(fit: Fit, unit: np.ndarray, screened: np.ndarray, x_all: np.nd
         best = local_fits(sub, [x_all, *distinct_best(unit, cost, LOO_STARTS - 1)], keep=2)
         values = fit.space.values(best.x[None])[0]
         predicted = report_cases(with_values(fit.problem, fit.space.keys, values), rest, (held,))[held]
-        out[held] = {**predicted, "fitted_on": list(rest), "parameters": dict(zip(fit.space.keys, map(float, values))),
-                     "cost": float(best.cost)}
+        out[held] = {
+            **predicted,
+            "fitted_on": list(rest),
+            "parameters": dict(zip(fit.space.keys, map(float, values))),
+            "cost": float(best.cost),
+        }
         if progress:
             progress(i + 1, len(fit.cases))
     return out
@@ -390,9 +430,15 @@ def report_cases(problem, fitted, cases=None) -> dict:
         model = figures_row(case_figures(problem, {}, case, transparency), 0)
         res = residuals(model, target)
         diff = {k: (None if model[k] is None else model[k] - v) for k, v in target.items()}
-        out[case] = {"architecture": CASES[case][0], "compensator": CASES[case][1], "fitted": case in fitted,
-                     "target": target, "model": model, "difference": diff,
-                     "residual": dict(zip(target, (float(r) for r in res)))}
+        out[case] = {
+            "architecture": CASES[case][0],
+            "compensator": CASES[case][1],
+            "fitted": case in fitted,
+            "target": target,
+            "model": model,
+            "difference": diff,
+            "residual": dict(zip(target, (float(r) for r in res))),
+        }
     return out
 
 
@@ -446,9 +492,18 @@ def measurement_consistency(problem) -> list[dict]:
             implied = float(gm_at - sign * c_db)  # GM of `other` at f if f is a phase crossover of it
             flat = abs(c_deg) <= FLAT_PHASE_DEG
             excess = gm_other - implied
-            out.append({"at_case": at, "freq_hz": f, "other_case": other, "compensator_db": c_db,
-                        "compensator_deg": c_deg, "implied_gm_db": implied, "measured_gm_db": gm_other,
-                        "inconsistent_by_db": excess if flat and excess > GM_TOL_DB else None})
+            out.append(
+                {
+                    "at_case": at,
+                    "freq_hz": f,
+                    "other_case": other,
+                    "compensator_db": c_db,
+                    "compensator_deg": c_deg,
+                    "implied_gm_db": implied,
+                    "measured_gm_db": gm_other,
+                    "inconsistent_by_db": excess if flat and excess > GM_TOL_DB else None,
+                }
+            )
     return out
 
 
@@ -466,8 +521,10 @@ def region_scenarios(problem, samples: int, seed: int) -> dict:
 
     region = problem.calibration.region if problem.calibration else None
     if not region:
-        raise ProblemError(f"{problem.source}: no [calibration.region]: run `compdesign calibrate --write` or "
-                           "`compdesign identify --out` first")
+        raise ProblemError(
+            f"{problem.source}: no [calibration.region]: run `compdesign calibrate --write` or "
+            "`compdesign identify --out` first"
+        )
     keys = tuple(region["keys"])
     space = ParameterSpace(keys, np.array(region["low"], float), np.array(region["high"], float))
     log = np.array(region["log"], bool)
@@ -505,8 +562,9 @@ def region_scenarios(problem, samples: int, seed: int) -> dict:
     return {k: values[:, j] for j, k in enumerate(keys)}
 
 
-def robust_request(problem, scenarios: int, verify_samples: int, seed: int, objective: str = "worst",
-                   human_range: str | None = None) -> dict:
+def robust_request(
+    problem, scenarios: int, verify_samples: int, seed: int, objective: str = "worst", human_range: str | None = None
+) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from the confidence region.
 
     Scenarios: the nominal (the fitted values) first, then ``scenarios − 1`` draws of
@@ -535,8 +593,15 @@ def robust_request(problem, scenarios: int, verify_samples: int, seed: int, obje
         name = f"calibration+{rng.name}"
     nominal = dict(zip(draws, current_values(problem, list(draws))))
     table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
-    return {"scenarios": table, "population": population, "objective": objective, "range": name,
-            "sampler": "confidence region", "seed": seed, "fresh_seed": seed + FRESH_SEED_OFFSET}
+    return {
+        "scenarios": table,
+        "population": population,
+        "objective": objective,
+        "range": name,
+        "sampler": "confidence region",
+        "seed": seed,
+        "fresh_seed": seed + FRESH_SEED_OFFSET,
+    }
 
 
 # --------------------------------------------------------------------------- reports
@@ -551,8 +616,9 @@ def _case_lines(cases: dict, fitted_label) -> list[str]:
             got, diff = c["model"][key], c["difference"][key]
             got_s = "none" if got is None else f"{got:.3g}{UNITS[key]}"
             diff_s = "-" if diff is None else f"{diff:+.3g}{UNITS[key]}"
-            lines.append(f"| {case} | {fitted_label(case, c)} | {NAMES[key]} | {want:g}{UNITS[key]} | {got_s} | "
-                         f"{diff_s} |")
+            lines.append(
+                f"| {case} | {fitted_label(case, c)} | {NAMES[key]} | {want:g}{UNITS[key]} | {got_s} | {diff_s} |"
+            )
         if not c["model"]["stable"]:
             lines.append(f"| {case} | | stability | stable | **unstable** | |")
     return lines
@@ -562,60 +628,110 @@ def markdown(result: CalibrationResult) -> str:
     """The calibration report as Markdown: parameters with uncertainty, cases, leave-one-out."""
     est = result.estimate
     fitted = ", ".join(result.fitted)
-    lines = [f"# Calibration of axis `{result.axis}`", "",
-             f"Fitted by `compdesign calibrate` on the exact discrete loop: bounded least squares on cases {fitted} "
-             "of the thesis's experiments (chapter IV, Tables 4-1 to 4-4; cases B and D with the thesis's own "
-             f"compensators); band targets compared with the **{result.transparency}** transparency definition.",
-             "",
-             f"Required fit on every fitted case: PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB, stable — "
-             f"**{'met' if result.passed else 'NOT met'}** (cost {result.cost:.4g}, {result.starts} starts).", ""]
+    lines = [
+        f"# Calibration of axis `{result.axis}`",
+        "",
+        f"Fitted by `compdesign calibrate` on the exact discrete loop: bounded least squares on cases {fitted} "
+        "of the thesis's experiments (chapter IV, Tables 4-1 to 4-4; cases B and D with the thesis's own "
+        f"compensators); band targets compared with the **{result.transparency}** transparency definition.",
+        "",
+        f"Required fit on every fitted case: PM ±{PM_TOL_DEG:g}°, GM ±{GM_TOL_DB:g} dB, stable — "
+        f"**{'met' if result.passed else 'NOT met'}** (cost {result.cost:.4g}, {result.starts} starts).",
+        "",
+    ]
     if result.on_bound:
-        lines += ["**On a bound:** " + ", ".join(f"`{k}` ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
-                                                for k, b in zip(result.keys, est.bound) if b) + ".", ""]
+        lines += [
+            "**On a bound:** "
+            + ", ".join(
+                f"`{k}` ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
+                for k, b in zip(result.keys, est.bound)
+                if b
+            )
+            + ".",
+            "",
+        ]
     else:
         lines += ["No fitted value is on a bound.", ""]
     if est.near_bound:
-        lines += ["**Near a bound** (within 2 % of the searched range): " + ", ".join(
-            f"`{k}` = {v:.4g} ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
-            for k, v, b in zip(result.keys, result.values, est.near) if b) + ".", ""]
-    lines += ["## Parameters", "",
-              "Standard errors and 95 % intervals from the Jacobian at the optimum (Gauss–Newton covariance, "
-              f"variance factor {est.s2:.3g}, {est.residuals} residuals, {est.parameters} estimated parameters), "
-              "in ln θ for parameters searched logarithmically. *Determined*: relative standard error ≤ "
-              "2.5 %; *loose*: ≤ 25 %; *undetermined*: wider — the data do not pin it down. The bootstrap column "
-              "is the ratio of the parametric bootstrap's standard error to the Jacobian's "
-              f"({result.bootstrap['samples'] if result.bootstrap else 0} replicates, each refitted from the "
-              "optimum; 1 where the linearisation holds). The status takes the larger of the two. Far below 1, "
-              "the linearisation overstates an undetermined parameter's spread and the bootstrap, confined near "
-              "the optimum and by the bounds, understates it: the data do not determine it either way.", "",
-              "| parameter | value | std. error | 95 % interval | bounds | status | bootstrap / Jacobian |",
-              "|---|---|---|---|---|---|---|"]
+        lines += [
+            "**Near a bound** (within 2 % of the searched range): "
+            + ", ".join(
+                f"`{k}` = {v:.4g} ({b} bound {result.bounds[k][0 if b == 'low' else 1]:g})"
+                for k, v, b in zip(result.keys, result.values, est.near)
+                if b
+            )
+            + ".",
+            "",
+        ]
+    lines += [
+        "## Parameters",
+        "",
+        "Standard errors and 95 % intervals from the Jacobian at the optimum (Gauss–Newton covariance, "
+        f"variance factor {est.s2:.3g}, {est.residuals} residuals, {est.parameters} estimated parameters), "
+        "in ln θ for parameters searched logarithmically. *Determined*: relative standard error ≤ "
+        "2.5 %; *loose*: ≤ 25 %; *undetermined*: wider — the data do not pin it down. The bootstrap column "
+        "is the ratio of the parametric bootstrap's standard error to the Jacobian's "
+        f"({result.bootstrap['samples'] if result.bootstrap else 0} replicates, each refitted from the "
+        "optimum; 1 where the linearisation holds). The status takes the larger of the two. Far below 1, "
+        "the linearisation overstates an undetermined parameter's spread and the bootstrap, confined near "
+        "the optimum and by the bounds, understates it: the data do not determine it either way.",
+        "",
+        "| parameter | value | std. error | 95 % interval | bounds | status | bootstrap / Jacobian |",
+        "|---|---|---|---|---|---|---|",
+    ]
     boot = (result.bootstrap or {}).get("parameters", {})
     for j, k in enumerate(result.keys):
         lo, hi = result.bounds[k]
         sd = "∞" if not np.isfinite(est.std[j]) else f"{est.std[j]:.3g}"
         ratio = boot.get(k, {}).get("ratio")
-        lines.append(f"| `{k}` | {result.values[j]:.6g} | {sd} | [{est.low[j]:.4g}, {est.high[j]:.4g}] | "
-                     f"[{lo:g}, {hi:g}] | {est.status[j]} | {'-' if ratio is None else f'{ratio:.2f}'} |")
-    lines += ["", "## Cases", "", "| case | fitted | figure | thesis | model | difference |", "|---|---|---|---|---|---|"]
+        lines.append(
+            f"| `{k}` | {result.values[j]:.6g} | {sd} | [{est.low[j]:.4g}, {est.high[j]:.4g}] | "
+            f"[{lo:g}, {hi:g}] | {est.status[j]} | {'-' if ratio is None else f'{ratio:.2f}'} |"
+        )
+    lines += [
+        "",
+        "## Cases",
+        "",
+        "| case | fitted | figure | thesis | model | difference |",
+        "|---|---|---|---|---|---|",
+    ]
     lines += _case_lines(result.cases, lambda case, c: "yes" if c["fitted"] else "no")
     if result.consistency:
-        lines += ["", "## Consistency of the measurements", "",
-                  "Cases B and D are A and C with the thesis's compensator C: L_B = C·L_A, L_D = C·L_C. At a "
-                  "measured phase crossover of one case, C (as it ran, Tustin) gives the other's loop; where "
-                  f"|∠C| ≤ {FLAT_PHASE_DEG:g}° that frequency is a phase crossover of the other too, whose GM can "
-                  "then be at most the implied value — whatever the plant.", "",
-                  "| at | f | C there | implies for | GM at f | measured GM | verdict |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Consistency of the measurements",
+            "",
+            "Cases B and D are A and C with the thesis's compensator C: L_B = C·L_A, L_D = C·L_C. At a "
+            "measured phase crossover of one case, C (as it ran, Tustin) gives the other's loop; where "
+            f"|∠C| ≤ {FLAT_PHASE_DEG:g}° that frequency is a phase crossover of the other too, whose GM can "
+            "then be at most the implied value — whatever the plant.",
+            "",
+            "| at | f | C there | implies for | GM at f | measured GM | verdict |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for c in result.consistency:
-            verdict = ("inconsistent by {:+.1f} dB".format(c["inconsistent_by_db"]) if c["inconsistent_by_db"]
-                       else "no conflict" if abs(c["compensator_deg"]) <= FLAT_PHASE_DEG else "C shifts the phase: no bound")
-            lines.append(f"| {c['at_case']} | {c['freq_hz']:g} Hz | {c['compensator_db']:+.2f} dB, "
-                         f"{c['compensator_deg']:+.1f}° | {c['other_case']} | {c['implied_gm_db']:.1f} dB | "
-                         f"{c['measured_gm_db']:g} dB | {verdict} |")
+            verdict = (
+                "inconsistent by {:+.1f} dB".format(c["inconsistent_by_db"])
+                if c["inconsistent_by_db"]
+                else "no conflict"
+                if abs(c["compensator_deg"]) <= FLAT_PHASE_DEG
+                else "C shifts the phase: no bound"
+            )
+            lines.append(
+                f"| {c['at_case']} | {c['freq_hz']:g} Hz | {c['compensator_db']:+.2f} dB, "
+                f"{c['compensator_deg']:+.1f}° | {c['other_case']} | {c['implied_gm_db']:.1f} dB | "
+                f"{c['measured_gm_db']:g} dB | {verdict} |"
+            )
     if result.leave_one_out:
-        lines += ["", "## Leave-one-case-out validation", "",
-                  "Each case predicted by a fit on the other cases (same free parameters, bounds and starts).", "",
-                  "| case | fitted on | figure | thesis | predicted | difference |", "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Leave-one-case-out validation",
+            "",
+            "Each case predicted by a fit on the other cases (same free parameters, bounds and starts).",
+            "",
+            "| case | fitted on | figure | thesis | predicted | difference |",
+            "|---|---|---|---|---|---|",
+        ]
         lines += _case_lines(result.leave_one_out, lambda case, c: ",".join(c["fitted_on"]))
         lines += ["", consistency(result)]
     return "\n".join(lines) + "\n"
@@ -630,11 +746,16 @@ def consistency(result: CalibrationResult) -> str:
             parts = [f"{NAMES[k]} {d[k]:+.3g}{UNITS[k]}" for k in ("pm_deg", "gm_db") if k in d and d[k] is not None]
             bad.append(f"case {case} ({', '.join(parts) or 'no margin'}{'' if c['model']['stable'] else ', unstable'})")
     if not bad:
-        return ("Every case is predicted within PM ±10° and GM ±3 dB by a fit on the others: the cases are "
-                "consistent under this model.")
-    return ("Predicted from the other cases outside PM ±10° / GM ±3 dB: " + "; ".join(bad) +
-            ". Those cases carry information the others do not; where the all-case fit still meets the "
-            "requirement, the data are consistent but the model is weakly determined without them.")
+        return (
+            "Every case is predicted within PM ±10° and GM ±3 dB by a fit on the others: the cases are "
+            "consistent under this model."
+        )
+    return (
+        "Predicted from the other cases outside PM ±10° / GM ±3 dB: "
+        + "; ".join(bad)
+        + ". Those cases carry information the others do not; where the all-case fit still meets the "
+        "requirement, the data are consistent but the model is weakly determined without them."
+    )
 
 
 def update_problem_text(text: str, updates: dict) -> str:
@@ -692,11 +813,13 @@ def region_text(est: Estimate, bounds: dict, note: str) -> str:
     log = ", ".join("true" if est.logarithmic[j] else "false" for j in keep)
     low = ", ".join(format_value(bounds[est.keys[j]][0]) for j in keep)
     high = ", ".join(format_value(bounds[est.keys[j]][1]) for j in keep)
-    return (f"\n[calibration.region]   # {note}\n"
-            "# the 95 % confidence region of the fitted values: covariance of their coordinates\n"
-            "# (ln of the value where log = true), from the Jacobian at the optimum (inf: undetermined),\n"
-            "# within the fit's bounds low..high; values held on a bound are left out\n"
-            f"keys = [{keys}]\nlog = [{log}]\nlow = [{low}]\nhigh = [{high}]\ncovariance = [\n    {rows},\n]\n")
+    return (
+        f"\n[calibration.region]   # {note}\n"
+        "# the 95 % confidence region of the fitted values: covariance of their coordinates\n"
+        "# (ln of the value where log = true), from the Jacobian at the optimum (inf: undetermined),\n"
+        "# within the fit's bounds low..high; values held on a bound are left out\n"
+        f"keys = [{keys}]\nlog = [{log}]\nlow = [{low}]\nhigh = [{high}]\ncovariance = [\n    {rows},\n]\n"
+    )
 
 
 def replace_region(text: str, region: str) -> str:
@@ -704,7 +827,7 @@ def replace_region(text: str, region: str) -> str:
     m = re.search(r"^\n?\[calibration\.region\][^\n]*\n", text, re.M)
     if m:
         nxt = re.compile(r"^\[", re.M).search(text, m.end())
-        text = text[: m.start()] + (text[nxt.start():] if nxt else "")
+        text = text[: m.start()] + (text[nxt.start() :] if nxt else "")
     return text.rstrip("\n") + "\n" + region
 
 
@@ -717,8 +840,7 @@ def write_problem(path: str | Path, result: CalibrationResult) -> Path:
 
     path = Path(path)
     text = update_problem_text(path.read_text(encoding="utf-8"), dict(zip(result.keys, result.values)))
-    note = (f"written by `compdesign calibrate` (cases {','.join(result.fitted)}, "
-            f"{result.transparency} transparency)")
+    note = f"written by `compdesign calibrate` (cases {','.join(result.fitted)}, {result.transparency} transparency)"
     text = replace_region(text, region_text(result.estimate, result.bounds, note))
     from_dict(tomllib.loads(text), str(path), path.stem)  # never write a file that would not load
     return write_atomic(path, text)

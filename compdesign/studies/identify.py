@@ -74,13 +74,24 @@ class Experiment:
     used: np.ndarray
 
     def to_dict(self) -> dict:
-        return {"folder": self.folder, "kind": self.kind, "arch": self.arch, "compensator": self.compensator.to_dict(),
-                "points": int(self.freq_hz.size), "fitted_points": int(self.used.sum()),
-                "fitted_hz": [float(self.freq_hz[self.used].min()), float(self.freq_hz[self.used].max())]}
+        return {
+            "folder": self.folder,
+            "kind": self.kind,
+            "arch": self.arch,
+            "compensator": self.compensator.to_dict(),
+            "points": int(self.freq_hz.size),
+            "fitted_points": int(self.used.sum()),
+            "fitted_hz": [float(self.freq_hz[self.used].min()), float(self.freq_hz[self.used].max())],
+        }
 
 
-def read_experiment(folder: str | Path, environment_gain: float, min_coherence: float = MIN_COHERENCE,
-                    segment_s: float | None = None, environment_damping: float = 0.0) -> Experiment:
+def read_experiment(
+    folder: str | Path,
+    environment_gain: float,
+    min_coherence: float = MIN_COHERENCE,
+    segment_s: float | None = None,
+    environment_damping: float = 0.0,
+) -> Experiment:
     """Read a log folder and estimate its response (:mod:`compdesign.measure.estimators`).
 
     What the folder holds comes from its ``simulation.json`` (written by ``compdesign
@@ -96,26 +107,33 @@ def read_experiment(folder: str | Path, environment_gain: float, min_coherence: 
     meta = logs.meta
     where = f"{folder}: simulation.json"
     if meta is None:
-        raise CompdesignError(f"{folder}: no simulation.json: device logs need one saying what they hold: "
-                              '{"arch": "open"|"closed", "compensator": null|{"gain", "zeros", "poles"}, '
-                              '"excitation": {"kind": "human-noise"|"loop-noise"}}')
+        raise CompdesignError(
+            f"{folder}: no simulation.json: device logs need one saying what they hold: "
+            '{"arch": "open"|"closed", "compensator": null|{"gain", "zeros", "poles"}, '
+            '"excitation": {"kind": "human-noise"|"loop-noise"}}'
+        )
     arch = meta.get("arch")
     if arch not in ("open", "closed"):
         raise CompdesignError(f"{where}: arch must be open or closed, got {arch!r}")
     excitation = (meta.get("excitation") or {}).get("kind") if isinstance(meta.get("excitation"), dict) else None
     if excitation not in EXCITATIONS:
-        raise CompdesignError(f"{where}: excitation.kind must be one of {', '.join(EXCITATIONS)} to identify from, "
-                              f"got {excitation!r}")
+        raise CompdesignError(
+            f"{where}: excitation.kind must be one of {', '.join(EXCITATIONS)} to identify from, got {excitation!r}"
+        )
     comp = meta.get("compensator")
     try:
-        compensator = Compensator(1.0) if comp is None else Compensator.from_values(
-            comp["gain"], comp["zeros"], comp["poles"], f"{where}: compensator")
+        compensator = (
+            Compensator(1.0)
+            if comp is None
+            else Compensator.from_values(comp["gain"], comp["zeros"], comp["poles"], f"{where}: compensator")
+        )
     except (KeyError, TypeError):
         raise CompdesignError(f"{where}: compensator must be null or {{gain, zeros, poles}}") from None
     seg = SEGMENT_S if segment_s is None else segment_s
     if EXCITATIONS[excitation] == "transparency":
-        tm = measure_transparency(logs, "impedance", environment_gain, environment_damping, min_coherence=min_coherence,
-                                  segment_s=seg)
+        tm = measure_transparency(
+            logs, "impedance", environment_gain, environment_damping, min_coherence=min_coherence, segment_s=seg
+        )
         est, response = tm.estimate, tm.transparency
     else:
         lm = measure_loop(logs, min_coherence=min_coherence, segment_s=seg)
@@ -124,12 +142,14 @@ def read_experiment(folder: str | Path, environment_gain: float, min_coherence: 
     used &= np.abs(response) > 0
     if not used.any():
         raise CompdesignError(f"{folder}: no point reaches coherence {min_coherence}: nothing to identify from")
-    return Experiment(str(folder), EXCITATIONS[excitation], arch, compensator, est.freq_hz, response, est.error,
-                      est.coherence, used)
+    return Experiment(
+        str(folder), EXCITATIONS[excitation], arch, compensator, est.freq_hz, response, est.error, est.coherence, used
+    )
 
 
-def model_response(problem, space: ParameterSpace, values: np.ndarray, exp: Experiment,
-                   freq_hz: np.ndarray | None = None) -> np.ndarray:
+def model_response(
+    problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
+) -> np.ndarray:
     """The exact discrete-loop response of ``exp``'s kind for B parameter sets ``values`` (B, d): (B, F)."""
     f = exp.freq_hz[exp.used] if freq_hz is None else freq_hz
     loop = HapticLoop.from_values(problem, exp.arch, "discrete", space.columns(values))
@@ -196,17 +216,34 @@ class IdentificationResult:
 
     def to_dict(self) -> dict:
         est = self.estimate.to_dict()
-        return {"parameters": est["parameters"], "intervals": est["intervals"], "determined": est["determined"],
-                "cost": self.cost, "bounds": {k: list(v) for k, v in self.bounds.items()}, "std": est["std"], "status": est["status"],
-                "on_bound": est["on_bound"], "near_bound": est["near_bound"],
-                "uncertainty": est, "experiments": [{**e.to_dict(), **r} for e, r in zip(self.experiments,
-                                                                                           self.residual_rms)],
-                "starts": self.starts, "seconds": self.seconds}
+        return {
+            "parameters": est["parameters"],
+            "intervals": est["intervals"],
+            "determined": est["determined"],
+            "cost": self.cost,
+            "bounds": {k: list(v) for k, v in self.bounds.items()},
+            "std": est["std"],
+            "status": est["status"],
+            "on_bound": est["on_bound"],
+            "near_bound": est["near_bound"],
+            "uncertainty": est,
+            "experiments": [{**e.to_dict(), **r} for e, r in zip(self.experiments, self.residual_rms)],
+            "starts": self.starts,
+            "seconds": self.seconds,
+        }
 
 
-def identify(problem, folders, keys, bounds: dict | None = None, min_coherence: float = MIN_COHERENCE,
-             starts: int = STARTS, seed: int = 0, segment_s: float | None = None,
-             progress: Callable[[str, int, int], None] | None = None) -> IdentificationResult:
+def identify(
+    problem,
+    folders,
+    keys,
+    bounds: dict | None = None,
+    min_coherence: float = MIN_COHERENCE,
+    starts: int = STARTS,
+    seed: int = 0,
+    segment_s: float | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> IdentificationResult:
     """Fit ``keys`` of ``problem`` to the responses measured in ``folders``.
 
     Parameters
@@ -227,12 +264,20 @@ def identify(problem, folders, keys, bounds: dict | None = None, min_coherence: 
     t0 = time.perf_counter()
     space = free_parameters(problem, keys, bounds)
     experiments = [read_experiment(f, problem.Ze, min_coherence, segment_s, problem.Be) for f in folders]
-    return fit_experiments(problem, space, experiments, starts, seed, progress, {"read_and_estimate": time.perf_counter() - t0})
+    return fit_experiments(
+        problem, space, experiments, starts, seed, progress, {"read_and_estimate": time.perf_counter() - t0}
+    )
 
 
-def fit_experiments(problem, space: ParameterSpace, experiments: list[Experiment], starts: int = STARTS, seed: int = 0,
-                    progress: Callable[[str, int, int], None] | None = None,
-                    seconds: dict | None = None) -> IdentificationResult:
+def fit_experiments(
+    problem,
+    space: ParameterSpace,
+    experiments: list[Experiment],
+    starts: int = STARTS,
+    seed: int = 0,
+    progress: Callable[[str, int, int], None] | None = None,
+    seconds: dict | None = None,
+) -> IdentificationResult:
     """The fit of :func:`identify` on measured responses already estimated."""
     from scipy.optimize import least_squares
     from scipy.stats import qmc
@@ -245,8 +290,7 @@ def fit_experiments(problem, space: ParameterSpace, experiments: list[Experiment
     t2 = time.perf_counter()
     best = None
     for i, u0 in enumerate(pts):
-        res = least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", x_scale="jac",
-                            max_nfev=MAX_NFEV)
+        res = least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", x_scale="jac", max_nfev=MAX_NFEV)
         if best is None or res.cost < best.cost:
             best = res
         if progress:
@@ -260,13 +304,23 @@ def fit_experiments(problem, space: ParameterSpace, experiments: list[Experiment
     for exp in experiments:
         n = int(exp.used.sum())
         mag, ph = r[start : start + n], r[start + n : start + 2 * n]
-        rms.append({"rms_log_magnitude": float(np.sqrt(np.mean(mag**2))), "rms_phase": float(np.sqrt(np.mean(ph**2))),
-                    "residual_freq_hz": exp.freq_hz[exp.used].tolist(), "residual_log_magnitude": mag.tolist(),
-                    "residual_phase": ph.tolist()})
+        rms.append(
+            {
+                "rms_log_magnitude": float(np.sqrt(np.mean(mag**2))),
+                "rms_phase": float(np.sqrt(np.mean(ph**2))),
+                "residual_freq_hz": exp.freq_hz[exp.used].tolist(),
+                "residual_log_magnitude": mag.tolist(),
+                "residual_phase": ph.tolist(),
+            }
+        )
         start += 2 * n
     identified = with_values(problem, space.keys, est.values)
-    seconds = {**{k: round(v, 4) for k, v in (seconds or {}).items()}, "screen": round(t2 - t1, 4),
-               "fit": round(t3 - t2, 4), "uncertainty": round(time.perf_counter() - t3, 4)}
+    seconds = {
+        **{k: round(v, 4) for k, v in (seconds or {}).items()},
+        "screen": round(t2 - t1, 4),
+        "fit": round(t3 - t2, 4),
+        "uncertainty": round(time.perf_counter() - t3, 4),
+    }
     bounds = {k: (float(lo), float(hi)) for k, lo, hi in zip(space.keys, space.low, space.high)}
     return IdentificationResult(identified, bounds, est, float(best.cost), experiments, rms, len(pts), seconds)
 
@@ -286,49 +340,69 @@ def problem_text(start_text: str, result: IdentificationResult, folders) -> str:
     where = ", ".join(Path(f).name for f in folders)
     for j, key in enumerate(est.keys):
         table, name = key.split(".")
-        note = (f"identified from {where}: 95 % [{est.low[j]:.4g}, {est.high[j]:.4g}], {est.status[j]}"
-                + (f" ({est.bound[j]} bound)" if est.bound[j] else ""))
+        note = f"identified from {where}: 95 % [{est.low[j]:.4g}, {est.high[j]:.4g}], {est.status[j]}" + (
+            f" ({est.bound[j]} bound)" if est.bound[j] else ""
+        )
         header = re.compile(rf"^\[{re.escape(table)}\][^\n]*$", re.M).search(text)
         assert header is not None  # update_problem_text found or made it
         nxt = re.compile(r"^\[", re.M).search(text, header.end())
         end = nxt.start() if nxt else len(text)
         line = re.compile(rf"^(\s*{re.escape(name)}\s*=\s*[^#\n]*?)(\s*#[^\n]*)?$", re.M)
-        body = line.sub(partial(_with_comment, note), text[header.end():end], count=1)
+        body = line.sub(partial(_with_comment, note), text[header.end() : end], count=1)
         text = text[: header.end()] + body + text[end:]
     bounds = result.bounds
     if not re.search(r"^\[calibration\]", text, re.M):
         lines = "\n".join(f'"{k}" = [{format_value(lo)}, {format_value(hi)}]' for k, (lo, hi) in bounds.items())
-        text = text.rstrip("\n") + ("\n\n[calibration]      # written by `compdesign identify`\n\n"
-                                    f"[calibration.bounds]   # the identification's bounds\n{lines}\n")
+        text = text.rstrip("\n") + (
+            "\n\n[calibration]      # written by `compdesign identify`\n\n"
+            f"[calibration.bounds]   # the identification's bounds\n{lines}\n"
+        )
     return replace_region(text, region_text(est, bounds, f"written by `compdesign identify` from {where}"))
 
 
 def markdown(result: IdentificationResult, folders) -> str:
     """The identification report: estimates with 95 % intervals, experiments and residuals."""
     est = result.estimate
-    lines = ["# Identification", "",
-             f"Fitted by `compdesign identify` to {', '.join(f'`{Path(f).name}`' for f in folders)}: weighted least "
-             "squares of the log-magnitude and phase of the exact discrete-loop model, each point weighted by its "
-             f"coherence-based standard error; cost {result.cost:.4g}, {result.starts} starts.", "",
-             "Standard errors and 95 % intervals from the Jacobian at the optimum (variance factor "
-             f"{est.s2:.3g}). *Determined*: relative standard error ≤ 2.5 %; *loose*: ≤ 25 %; *undetermined*: wider.",
-             "", "| parameter | value | std. error | 95 % interval | bounds | status |", "|---|---|---|---|---|---|"]
+    lines = [
+        "# Identification",
+        "",
+        f"Fitted by `compdesign identify` to {', '.join(f'`{Path(f).name}`' for f in folders)}: weighted least "
+        "squares of the log-magnitude and phase of the exact discrete-loop model, each point weighted by its "
+        f"coherence-based standard error; cost {result.cost:.4g}, {result.starts} starts.",
+        "",
+        "Standard errors and 95 % intervals from the Jacobian at the optimum (variance factor "
+        f"{est.s2:.3g}). *Determined*: relative standard error ≤ 2.5 %; *loose*: ≤ 25 %; *undetermined*: wider.",
+        "",
+        "| parameter | value | std. error | 95 % interval | bounds | status |",
+        "|---|---|---|---|---|---|",
+    ]
     for j, k in enumerate(est.keys):
         lo, hi = result.bounds[k]
         sd = "∞" if not np.isfinite(est.std[j]) else f"{est.std[j]:.3g}"
-        lines.append(f"| `{k}` | {est.values[j]:.6g} | {sd} | [{est.low[j]:.4g}, {est.high[j]:.4g}] | [{lo:g}, {hi:g}] | "
-                     f"{est.status[j]}{f' ({est.bound[j]})' if est.bound[j] else ''} |")
+        lines.append(
+            f"| `{k}` | {est.values[j]:.6g} | {sd} | [{est.low[j]:.4g}, {est.high[j]:.4g}] | [{lo:g}, {hi:g}] | "
+            f"{est.status[j]}{f' ({est.bound[j]})' if est.bound[j] else ''} |"
+        )
     if est.on_bound:
         lines += ["", "**On a bound:** " + ", ".join(f"`{k}`" for k in est.on_bound) + "."]
-    lines += ["", "| experiment | measures | arch | compensator | fitted points | fitted range [Hz] | rms residual log-magnitude | "
-              "rms residual phase |", "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| experiment | measures | arch | compensator | fitted points | fitted range [Hz] | rms residual log-magnitude | "
+        "rms residual phase |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for exp, r in zip(result.experiments, result.residual_rms):
         d = exp.to_dict()
-        lines.append(f"| `{Path(exp.folder).name}` | {exp.kind} | {exp.arch} | {exp.compensator.zpk_string()} | "
-                     f"{d['fitted_points']} of {d['points']} | {d['fitted_hz'][0]:.3g}–{d['fitted_hz'][1]:.3g} | "
-                     f"{r['rms_log_magnitude']:.3g} ε | {r['rms_phase']:.3g} ε |")
-    lines += ["", "Residuals in units of each point's standard error ε: an rms near 1 is a fit within the noise. "
-              "The residuals against frequency are in the JSON and the figure."]
+        lines.append(
+            f"| `{Path(exp.folder).name}` | {exp.kind} | {exp.arch} | {exp.compensator.zpk_string()} | "
+            f"{d['fitted_points']} of {d['points']} | {d['fitted_hz'][0]:.3g}–{d['fitted_hz'][1]:.3g} | "
+            f"{r['rms_log_magnitude']:.3g} ε | {r['rms_phase']:.3g} ε |"
+        )
+    lines += [
+        "",
+        "Residuals in units of each point's standard error ε: an rms near 1 is a fit within the noise. "
+        "The residuals against frequency are in the JSON and the figure.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -338,11 +412,13 @@ def plot(result: IdentificationResult, start, path: str | Path) -> Path:
 
     plt = pyplot()
     n = len(result.experiments)
-    fig, axes = plt.subplots(3, n, figsize=(6 * n, 9), sharex="col", squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 2, 1.6]})
+    fig, axes = plt.subplots(
+        3, n, figsize=(6 * n, 9), sharex="col", squeeze=False, gridspec_kw={"height_ratios": [3, 2, 1.6]}
+    )
     est = result.estimate
-    space = ParameterSpace(est.keys, np.array([result.bounds[k][0] for k in est.keys]),
-                           np.array([result.bounds[k][1] for k in est.keys]))
+    space = ParameterSpace(
+        est.keys, np.array([result.bounds[k][0] for k in est.keys]), np.array([result.bounds[k][1] for k in est.keys])
+    )
     for c, (exp, res) in enumerate(zip(result.experiments, result.residual_rms)):
         f, used = exp.freq_hz, exp.used
         ident = model_response(start, space, est.values[None], exp, f)[0]

@@ -55,22 +55,33 @@ def reproduce(problem, transparency: str = "thesis") -> list[dict]:
             "pm": pm is not None and abs(pm - case.pm_deg) <= PM_TOL_DEG,
             "gm": gm is not None and abs(gm - case.gm_db) <= GM_TOL_DB,
         }
-        rows.append({
-            "case": case.case,
-            "description": case.description,
-            "arch": case.arch,
-            "compensator": comp.to_dict() if comp else None,
-            "thesis": {"band_hz": case.band_hz, "pm_deg": case.pm_deg, "gm_db": case.gm_db},
-            "definition": transparency,
-            "ours": {"band_hz": band, "pm_deg": pm, "gm_db": gm,
-                     "discrete_band_hz": disc["band_hz"], "discrete_pm_deg": disc["pm_deg"],
-                     "bands": {name: {"continuous": cont["bands"][name]["band_hz"],
-                                      "discrete": disc["bands"][name]["band_hz"]} for name in cont["bands"]}},
-            "deviation": {"band_rel": (band - case.band_hz) / case.band_hz,
-                          "pm_deg": None if pm is None else pm - case.pm_deg,
-                          "gm_db": None if gm is None else gm - case.gm_db},
-            "pass": all(v for v in checks.values() if v is not None),
-            "checks": checks,
-            "verified": ev.verified,
-        })
+        rows.append(
+            {
+                "case": case.case,
+                "description": case.description,
+                "arch": case.arch,
+                "compensator": comp.to_dict() if comp else None,
+                "thesis": {"band_hz": case.band_hz, "pm_deg": case.pm_deg, "gm_db": case.gm_db},
+                "definition": transparency,
+                "ours": {
+                    "band_hz": band,
+                    "pm_deg": pm,
+                    "gm_db": gm,
+                    "discrete_band_hz": disc["band_hz"],
+                    "discrete_pm_deg": disc["pm_deg"],
+                    "bands": {
+                        name: {"continuous": cont["bands"][name]["band_hz"], "discrete": disc["bands"][name]["band_hz"]}
+                        for name in cont["bands"]
+                    },
+                },
+                "deviation": {
+                    "band_rel": (band - case.band_hz) / case.band_hz,
+                    "pm_deg": None if pm is None else pm - case.pm_deg,
+                    "gm_db": None if gm is None else gm - case.gm_db,
+                },
+                "pass": all(v for v in checks.values() if v is not None),
+                "checks": checks,
+                "verified": ev.verified,
+            }
+        )
     return rows

@@ -190,7 +190,9 @@ class Estimate:
             "near_bound": {k: b for k, b in zip(self.keys, self.near) if b},
             "coordinates": {k: ("ln" if g else "linear") for k, g in zip(self.keys, self.logarithmic)},
             "covariance": [[num(x) for x in row] for row in self.covariance],
-            "variance_factor": self.s2, "residuals": self.residuals, "estimated_parameters": self.parameters,
+            "variance_factor": self.s2,
+            "residuals": self.residuals,
+            "estimated_parameters": self.parameters,
             "rules": {"confidence": 0.95, "determined_rse": DETERMINED_RSE, "loose_rse": LOOSE_RSE},
         }
 
@@ -208,8 +210,9 @@ def estimate(space: ParameterSpace, unit: np.ndarray, jac_unit: np.ndarray, resi
     d, n = space.dim, residual.size
     lo_c, span = space.scale()
     bound = tuple("low" if u <= BOUND_TOL else "high" if u >= 1 - BOUND_TOL else "" for u in unit)
-    near = tuple("" if b else "low" if u <= NEAR_BOUND else "high" if u >= 1 - NEAR_BOUND else ""
-                 for u, b in zip(unit, bound))
+    near = tuple(
+        "" if b else "low" if u <= NEAR_BOUND else "high" if u >= 1 - NEAR_BOUND else "" for u, b in zip(unit, bound)
+    )
     free = np.array([not b for b in bound])
     jac = jac_unit[:, free] / span[free]  # with respect to the coordinates
     p = int(free.sum())
@@ -235,8 +238,10 @@ def estimate(space: ParameterSpace, unit: np.ndarray, jac_unit: np.ndarray, resi
         high = np.minimum(space.from_coordinates(coords + Z95 * sd_c), space.high)
     low = np.where(np.isnan(low), space.low, low)
     high = np.where(np.isnan(high), space.high, high)
-    status = tuple("on bound" if b else "determined" if r <= DETERMINED_RSE else "loose" if r <= LOOSE_RSE
-                   else "undetermined" for b, r in zip(bound, np.nan_to_num(rse, nan=np.inf)))
+    status = tuple(
+        "on bound" if b else "determined" if r <= DETERMINED_RSE else "loose" if r <= LOOSE_RSE else "undetermined"
+        for b, r in zip(bound, np.nan_to_num(rse, nan=np.inf))
+    )
     return Estimate(space.keys, values, std, rse, low, high, bound, near, status, log, cov, s2, n, p)
 
 
@@ -248,14 +253,24 @@ def jacobian(fun_batch: Callable[[np.ndarray], np.ndarray], unit: np.ndarray, st
     d = unit.size
     up = np.minimum(unit + step, 1.0)
     down = np.maximum(unit - step, 0.0)
-    pts = np.vstack([unit[None], np.where(np.eye(d, dtype=bool), up, unit), np.where(np.eye(d, dtype=bool), down, unit)])
+    pts = np.vstack(
+        [unit[None], np.where(np.eye(d, dtype=bool), up, unit), np.where(np.eye(d, dtype=bool), down, unit)]
+    )
     r = fun_batch(pts)
     return ((r[1 : d + 1] - r[d + 1 :]) / (up - down)[:, None]).T
 
 
-def bootstrap(fun: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray], np.ndarray], unit: np.ndarray,
-              est: Estimate, space: ParameterSpace, samples: int, seed: int,
-              progress: Callable[[int, int], None] | None = None, max_nfev: int = 40) -> dict:
+def bootstrap(
+    fun: Callable[[np.ndarray], np.ndarray],
+    jac: Callable[[np.ndarray], np.ndarray],
+    unit: np.ndarray,
+    est: Estimate,
+    space: ParameterSpace,
+    samples: int,
+    seed: int,
+    progress: Callable[[int, int], None] | None = None,
+    max_nfev: int = 40,
+) -> dict:
     """Parametric bootstrap of the fit: the standard errors it finds beside the Jacobian's.
 
     Each replicate perturbs the scaled residuals by ε ~ N(0, s²) — new measurements
@@ -272,7 +287,9 @@ def bootstrap(fun: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray
     coords = np.zeros((samples, unit.size))
     for i in range(samples):
         eps = rng.normal(0.0, np.sqrt(est.s2), base.size)
-        res = least_squares(lambda u, eps=eps: fun(u) - eps, unit, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=max_nfev)
+        res = least_squares(
+            lambda u, eps=eps: fun(u) - eps, unit, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=max_nfev
+        )
         coords[i] = lo_c + res.x * span
         if progress:
             progress(i + 1, samples)
@@ -281,9 +298,11 @@ def bootstrap(fun: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray
     out = {}
     for j, key in enumerate(space.keys):
         ok = np.isfinite(sd_jac[j]) and sd_jac[j] > 0 and not est.bound[j]
-        out[key] = {"std_coordinate": float(sd_boot[j]),
-                    "std_coordinate_jacobian": float(sd_jac[j]) if np.isfinite(sd_jac[j]) else None,
-                    "ratio": float(sd_boot[j] / sd_jac[j]) if ok else None}
+        out[key] = {
+            "std_coordinate": float(sd_boot[j]),
+            "std_coordinate_jacobian": float(sd_jac[j]) if np.isfinite(sd_jac[j]) else None,
+            "ratio": float(sd_boot[j] / sd_jac[j]) if ok else None,
+        }
     return {"samples": samples, "seed": seed, "parameters": out}
 
 
@@ -297,6 +316,13 @@ def with_bootstrap(est: Estimate, boot: dict) -> Estimate:
         sd_boot = boot["parameters"][key]["std_coordinate"]
         rse_boot = sd_boot if est.logarithmic[j] else sd_boot / max(abs(float(est.values[j])), 1e-300)
         rse = max(float(np.nan_to_num(est.rse[j], nan=np.inf)), rse_boot)
-        status.append("on bound" if est.bound[j] else "determined" if rse <= DETERMINED_RSE else
-                      "loose" if rse <= LOOSE_RSE else "undetermined")
+        status.append(
+            "on bound"
+            if est.bound[j]
+            else "determined"
+            if rse <= DETERMINED_RSE
+            else "loose"
+            if rse <= LOOSE_RSE
+            else "undetermined"
+        )
     return dataclasses.replace(est, status=tuple(status))

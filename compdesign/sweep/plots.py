@@ -62,8 +62,9 @@ def _histogram(ax, values: np.ndarray, label: str, floor: float | None) -> None:
     ax.legend(fontsize=7)
 
 
-def _band_against(ax, x: np.ndarray, band: np.ndarray, ok: np.ndarray, parameter, ok_label: str,
-                  ms: float = MARKER_SIZE) -> None:
+def _band_against(
+    ax, x: np.ndarray, band: np.ndarray, ok: np.ndarray, parameter, ok_label: str, ms: float = MARKER_SIZE
+) -> None:
     """Band [Hz] against one swept value; rows failing ``ok`` in red; markers of ``ms`` points."""
     ax.plot(x[ok], band[ok], ".", ms=ms, color="C0", alpha=0.6, label=ok_label)
     if not ok.all():
@@ -97,7 +98,7 @@ def plot_evaluate_sweep(columns: dict, parameters, constraints: dict, path: str 
     band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
     for ax, parameter in zip(axes[COLUMNS:], parameters):
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
-    for ax in axes[COLUMNS + len(parameters):]:
+    for ax in axes[COLUMNS + len(parameters) :]:
         ax.set_visible(False)
     fig.subplots_adjust(wspace=0.3, hspace=0.35, top=0.94)  # fixed: tight_layout would measure every tick label
     return save_figure(fig, path)
@@ -116,8 +117,9 @@ def plot_design_sweep(columns: dict, parameters, points: tuple[int, ...], path: 
     if len(parameters) != 2:
         fig, axes = _panels(plt, len(parameters), title)
         for ax, parameter in zip(axes, parameters):
-            _band_against(ax, np.asarray(columns[parameter.key], float), band, verified, parameter, "verified",
-                          ms=3 * MARKER_SIZE)
+            _band_against(
+                ax, np.asarray(columns[parameter.key], float), band, verified, parameter, "verified", ms=3 * MARKER_SIZE
+            )
         fig.tight_layout()
         return save_figure(fig, path)
     fig, ax = plt.subplots(figsize=(7, 5))
@@ -131,8 +133,14 @@ def plot_design_sweep(columns: dict, parameters, points: tuple[int, ...], path: 
     middle = (np.nanmin(grid) + np.nanmax(grid)) / 2  # dark text on the light half of viridis
     for i, xv in enumerate(xs):
         for j, yv in enumerate(ys):
-            ax.annotate(f"{grid[i, j]:.3g}" + ("" if ok[i, j] else "*"), (xv, yv), ha="center", va="center",
-                        fontsize=7, color="k" if grid[i, j] > middle else "w")
+            ax.annotate(
+                f"{grid[i, j]:.3g}" + ("" if ok[i, j] else "*"),
+                (xv, yv),
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="k" if grid[i, j] > middle else "w",
+            )
     _log_axis(ax, px, "x")
     _log_axis(ax, py, "y")
     ax.set_xlabel(px.key)

@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Final, TYPE_CHECKING
 
 from compdesign._util import content_hash, exclusive_lock
 from compdesign.errors import CompdesignError
@@ -61,7 +61,7 @@ EVALUATE_CHUNK_ROWS = 250
 DESIGN_CHUNK_ROWS = 1
 #: rows of ``sweep evaluate --ranges`` unless ``--samples`` says otherwise
 DEFAULT_SAMPLES = 1024
-PERCENTILE_METHOD = "inverted_cdf"
+PERCENTILE_METHOD: Final = "inverted_cdf"
 #: schema of the summary JSON (bumped on incompatible changes)
 SUMMARY_SCHEMA_VERSION = 1
 
@@ -76,7 +76,7 @@ class ProblemData:
     name: str
 
     @classmethod
-    def of(cls, problem) -> "ProblemData":
+    def of(cls, problem) -> ProblemData:
         return cls(problem.to_dict(), problem.source, problem.name)
 
     def load(self):
@@ -147,15 +147,28 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
 
     problem = task.problem.load()
     n = _rows(task.values)
-    m = Evaluator.for_values(problem, task.arch, "discrete", task.values,
-                             transparency=task.transparency).population(task.compensator, both=True)
+    m = Evaluator.for_values(problem, task.arch, "discrete", task.values, transparency=task.transparency).population(
+        task.compensator, both=True
+    )
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - VERIFY_TOL
     pm_ok = m.pm_deg >= task.min_pm_deg - VERIFY_TOL
-    return {"sample": np.arange(task.start, task.start + n), **task.values,
-            "band_hz": m.band_hz, **{f"band_{name}_hz": b.band_hz for name, b in m.bands.items()},
-            "capped": m.capped, "dc_db": m.dc_db, "gm_db": m.gm_db, "gm_hz": m.gm_hz,
-            "pm_deg": m.pm_deg, "pm_hz": m.pm_hz, "stable": m.stable, "spectral_radius": m.abscissa,
-            "gm_ok": gm_ok, "pm_ok": pm_ok, "meets_constraints": m.stable & gm_ok & pm_ok}
+    return {
+        "sample": np.arange(task.start, task.start + n),
+        **task.values,
+        "band_hz": m.band_hz,
+        **{f"band_{name}_hz": b.band_hz for name, b in m.bands.items()},
+        "capped": m.capped,
+        "dc_db": m.dc_db,
+        "gm_db": m.gm_db,
+        "gm_hz": m.gm_hz,
+        "pm_deg": m.pm_deg,
+        "pm_hz": m.pm_hz,
+        "stable": m.stable,
+        "spectral_radius": m.abscissa,
+        "gm_ok": gm_ok,
+        "pm_ok": pm_ok,
+        "meets_constraints": m.stable & gm_ok & pm_ok,
+    }
 
 
 def assignments(values: dict, row: int) -> list[str]:
@@ -185,16 +198,31 @@ def design_chunk(task: DesignTask) -> dict:
     problem = task.problem.load()
     out = []
     for row in range(_rows(task.values)):
-        result = design(problem.with_overrides(assignments(task.values, row)), task.arch, backend=task.backend,
-                        axis=task.axis, seed=task.seed, transparency=task.transparency)
+        result = design(
+            problem.with_overrides(assignments(task.values, row)),
+            task.arch,
+            backend=task.backend,
+            axis=task.axis,
+            seed=task.seed,
+            transparency=task.transparency,
+        )
         c, ver = result.compensator, result.verification
         pad = [float("nan")] * max(0, task.sections - c.sections)
-        out.append({"gain": c.gain, **{f"z{i + 1}": z for i, z in enumerate([*c.zeros, *pad])},
-                    **{f"p{i + 1}": p for i, p in enumerate([*c.poles, *pad])},
-                    "band_hz": ver["band_hz"], **{f"band_{k}_hz": v for k, v in ver["bands_hz"].items()},
-                    "gm_db": _inf(ver["gm_db"]), "pm_deg": _inf(ver["pm_deg"]),
-                    "peak_gain_db": ver["peak_gain_db"], "stable": ver["stable"], "verified": result.verified,
-                    "status": result.status})
+        out.append(
+            {
+                "gain": c.gain,
+                **{f"z{i + 1}": z for i, z in enumerate([*c.zeros, *pad])},
+                **{f"p{i + 1}": p for i, p in enumerate([*c.poles, *pad])},
+                "band_hz": ver["band_hz"],
+                **{f"band_{k}_hz": v for k, v in ver["bands_hz"].items()},
+                "gm_db": _inf(ver["gm_db"]),
+                "pm_deg": _inf(ver["pm_deg"]),
+                "peak_gain_db": ver["peak_gain_db"],
+                "stable": ver["stable"],
+                "verified": result.verified,
+                "status": result.status,
+            }
+        )
     columns = {k: np.array([r[k] for r in out]) for k in out[0]}
     return {"sample": np.arange(task.start, task.start + len(out)), **task.values, **columns}
 
@@ -211,7 +239,7 @@ class SweepPaths:
     table: Path
 
     @classmethod
-    def of(cls, out: str | Path) -> "SweepPaths":
+    def of(cls, out: str | Path) -> SweepPaths:
         """The files of ``--out X.parquet``, each checked writable before any work (nothing is created)."""
         from compdesign._util import check_output, shown
 
@@ -265,8 +293,18 @@ class SweepRun:
     started: float
 
 
-def _execute(definition: dict, space: SampleSpace, make_task, fn, paths: SweepPaths, execution: Execution,
-             resume: bool, chunk_rows: int, label: str, started: float) -> SweepRun:
+def _execute(
+    definition: dict,
+    space: SampleSpace,
+    make_task,
+    fn,
+    paths: SweepPaths,
+    execution: Execution,
+    resume: bool,
+    chunk_rows: int,
+    label: str,
+    started: float,
+) -> SweepRun:
     """Run every chunk (skipping finished ones) and write the table.
 
     The chunk store is left in place: :func:`_finish` removes it once summary and
@@ -327,8 +365,10 @@ def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, executio
     check_memory(table_bytes + chunk_bytes, f"{what}: {rows} rows of {chunk_rows} per chunk")
     seconds = rows * SECONDS_PER_ROW[kind] * (1 + states / 100) ** 2 / (workers if not execution.scheduler else 1)
     if seconds > SLOW_SWEEP_S:
-        warn(f"{rows} rows will take about {seconds / 60:.0f} min here ({'Dask: depends on its workers; ' if execution.scheduler else ''}"
-             f"finished chunks are kept: --resume continues after an interruption)")
+        warn(
+            f"{rows} rows will take about {seconds / 60:.0f} min here ({'Dask: depends on its workers; ' if execution.scheduler else ''}"
+            f"finished chunks are kept: --resume continues after an interruption)"
+        )
 
 
 def check_extremes(problem, space: SampleSpace) -> None:
@@ -348,17 +388,26 @@ def percentiles(values) -> dict:
 
     x = np.asarray(values, float)
     p5, p50 = np.percentile(x, [5, 50], method=PERCENTILE_METHOD)
-    return {"min": float(x.min()), "p5": float(p5), "median": float(p50), "max": float(x.max()),
-            "mean": float(x.mean())}
+    return {
+        "min": float(x.min()),
+        "p5": float(p5),
+        "median": float(p50),
+        "max": float(x.max()),
+        "mean": float(x.mean()),
+    }
 
 
 def _sample(columns: dict, keys: list[str], row: int, fields: tuple[str, ...]) -> dict:
     """One row of the table: its sample index, swept values and ``fields``."""
+
     def plain(v):
         return v.item() if hasattr(v, "item") else v
 
-    return {"sample": int(columns["sample"][row]), "parameters": {k: float(columns[k][row]) for k in keys},
-            **{f: plain(columns[f][row]) for f in fields}}
+    return {
+        "sample": int(columns["sample"][row]),
+        "parameters": {k: float(columns[k][row]) for k in keys},
+        **{f: plain(columns[f][row]) for f in fields},
+    }
 
 
 def evaluate_summary(columns: dict, space: SampleSpace) -> dict:
@@ -366,8 +415,12 @@ def evaluate_summary(columns: dict, space: SampleSpace) -> dict:
     import numpy as np
 
     bands = {k: columns[k] for k in ("band_thesis_hz", "band_impedance_hz") if k in columns}
-    metrics = {"band_hz": columns["band_hz"], **bands, "gm_abs_db": np.abs(columns["gm_db"]),
-               "pm_deg": columns["pm_deg"]}
+    metrics = {
+        "band_hz": columns["band_hz"],
+        **bands,
+        "gm_abs_db": np.abs(columns["gm_db"]),
+        "pm_deg": columns["pm_deg"],
+    }
     shown = ("band_hz", *bands, "gm_db", "pm_deg", "stable", "meets_constraints")
     return {
         "metrics": {name: percentiles(v) for name, v in metrics.items()},
@@ -399,13 +452,21 @@ def _finish(run: SweepRun, summary: dict, draw) -> dict:
     from compdesign._util import to_json, write_atomic
 
     written = [draw(run)] if draw else []
-    summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "command": run.definition["command"],
-               "rows": run.space.rows, **summary, "definition": run.definition, "hash": run.digest,
-               "table": str(run.paths.table), "summary": str(run.paths.summary),
-               "figures": [str(f) for f in written],
-               "execution": run.execution.describe(),
-               "chunks": {"count": run.store.chunks, "rows": run.definition["chunk_rows"], "reused": run.reused},
-               "timings_s": {"total": round(time.perf_counter() - run.started, 3)}, "provenance": run.provenance}
+    summary = {
+        "schema_version": SUMMARY_SCHEMA_VERSION,
+        "command": run.definition["command"],
+        "rows": run.space.rows,
+        **summary,
+        "definition": run.definition,
+        "hash": run.digest,
+        "table": str(run.paths.table),
+        "summary": str(run.paths.summary),
+        "figures": [str(f) for f in written],
+        "execution": run.execution.describe(),
+        "chunks": {"count": run.store.chunks, "rows": run.definition["chunk_rows"], "reused": run.reused},
+        "timings_s": {"total": round(time.perf_counter() - run.started, 3)},
+        "provenance": run.provenance,
+    }
     write_atomic(run.paths.summary, to_json(summary) + "\n")
     run.store.remove()
     return summary
@@ -418,23 +479,41 @@ def _base_definition(kind: str, problem, arch: str, axis: str, space: SampleSpac
 
     HapticLoop.from_problem(problem, arch, "discrete")
 
-    return {"command": f"sweep {kind}", "compdesign": __version__, "axis": axis, "arch": arch,
-            "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
-            "sampling": space.to_dict()}
+    return {
+        "command": f"sweep {kind}",
+        "compdesign": __version__,
+        "axis": axis,
+        "arch": arch,
+        "problem": {"name": problem.name, "hash": problem.hash, "echo": problem.to_dict()},
+        "sampling": space.to_dict(),
+    }
 
 
 def _check_definition(transparency: str) -> None:
     from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
 
     if transparency not in TRANSPARENCY_DEFINITIONS:
-        raise CompdesignError(f"--transparency {transparency}: unknown definition "
-                              f"(known: {', '.join(TRANSPARENCY_DEFINITIONS)})")
+        raise CompdesignError(
+            f"--transparency {transparency}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
+        )
 
 
-def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: SampleSpace, out: str | Path, *,
-                   axis: str | None = None, label: str = "", constraints: dict | None = None,
-                   execution: Execution = Execution(), chunk_rows: int = EVALUATE_CHUNK_ROWS, resume: bool = False,
-                   plot: bool = True, transparency: str = "thesis") -> dict:
+def sweep_evaluate(
+    problem,
+    arch: str,
+    compensator: Compensator | None,
+    space: SampleSpace,
+    out: str | Path,
+    *,
+    axis: str | None = None,
+    label: str = "",
+    constraints: dict | None = None,
+    execution: Execution = Execution(),
+    chunk_rows: int = EVALUATE_CHUNK_ROWS,
+    resume: bool = False,
+    plot: bool = True,
+    transparency: str = "thesis",
+) -> dict:
     """Evaluate one compensator on every row of ``space``; write table, summary and figures.
 
     Parameters
@@ -463,10 +542,13 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
     cons = constraints or {"min_gm_db": problem.design.min_gm_db, "min_pm_deg": problem.design.min_pm_deg}
     min_gm_db, min_pm_deg = float(cons["min_gm_db"]), float(cons["min_pm_deg"])
     _check_definition(transparency)
-    definition = {**_base_definition("evaluate", problem, arch, axis, space), "loop": "discrete",
-                  "transparency": transparency,
-                  "compensator": compensator.to_dict() if compensator else None,
-                  "constraints": {"min_gm_db": min_gm_db, "min_pm_deg": min_pm_deg, "stable": True}}
+    definition = {
+        **_base_definition("evaluate", problem, arch, axis, space),
+        "loop": "discrete",
+        "transparency": transparency,
+        "compensator": compensator.to_dict() if compensator else None,
+        "constraints": {"min_gm_db": min_gm_db, "min_pm_deg": min_pm_deg, "stable": True},
+    }
     data, comp = ProblemData.of(problem), compensator or Compensator(1.0)
 
     def make_task(start, values):
@@ -483,17 +565,40 @@ def sweep_evaluate(problem, arch: str, compensator: Compensator | None, space: S
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
     with exclusive_lock(paths.table, "--out"):
-        run = _execute(definition, space, make_task, evaluate_chunk, paths, execution, resume, chunk_rows,
-                       f"sweep {axis}/{arch}", started)
-        summary = {"compensator_source": label or ("none" if compensator is None else "given"),
-                   **evaluate_summary(run.columns, space)}
+        run = _execute(
+            definition,
+            space,
+            make_task,
+            evaluate_chunk,
+            paths,
+            execution,
+            resume,
+            chunk_rows,
+            f"sweep {axis}/{arch}",
+            started,
+        )
+        summary = {
+            "compensator_source": label or ("none" if compensator is None else "given"),
+            **evaluate_summary(run.columns, space),
+        }
         return _finish(run, summary, draw if plot else None)
 
 
-def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axis: str | None = None,
-                 backend: str = "auto", seed: int = 0, execution: Execution = Execution(),
-                 chunk_rows: int = DESIGN_CHUNK_ROWS, resume: bool = False, plot: bool = True,
-                 transparency: str = "thesis") -> dict:
+def sweep_design(
+    problem,
+    arch: str,
+    space: SampleSpace,
+    out: str | Path,
+    *,
+    axis: str | None = None,
+    backend: str = "auto",
+    seed: int = 0,
+    execution: Execution = Execution(),
+    chunk_rows: int = DESIGN_CHUNK_ROWS,
+    resume: bool = False,
+    plot: bool = True,
+    transparency: str = "thesis",
+) -> dict:
     """One design per row of ``space`` (a grid); write table, summary and the band map.
 
     Every grid point's problem is built and validated before anything runs, so
@@ -512,8 +617,12 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
     table = space.table()
     sections = max(problem.with_overrides(assignments(table, row)).design.sections for row in range(space.rows))
     _check_definition(transparency)
-    definition = {**_base_definition("design", problem, arch, axis, space), "backend": backend, "seed": seed,
-                  "transparency": transparency}
+    definition = {
+        **_base_definition("design", problem, arch, axis, space),
+        "backend": backend,
+        "seed": seed,
+        "transparency": transparency,
+    }
     data = ProblemData.of(problem)
 
     def make_task(start, values):
@@ -527,6 +636,16 @@ def sweep_design(problem, arch: str, space: SampleSpace, out: str | Path, *, axi
         return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
 
     with exclusive_lock(paths.table, "--out"):
-        run = _execute(definition, space, make_task, design_chunk, paths, execution, resume, chunk_rows,
-                       f"design {axis}/{arch}", started)
+        run = _execute(
+            definition,
+            space,
+            make_task,
+            design_chunk,
+            paths,
+            execution,
+            resume,
+            chunk_rows,
+            f"design {axis}/{arch}",
+            started,
+        )
         return _finish(run, design_summary(run.columns, space), draw if plot else None)

@@ -94,17 +94,22 @@ class ChunkStore:
         if not self.folder.exists() or not manifest.exists() and not any(self.folder.glob("chunk-*.parquet")):
             return  # nothing there, or a folder killed before its manifest was in place
         if not resume:
-            raise CompdesignError(f"{self.folder}: chunks of an unfinished sweep are there: add --resume to "
-                                  f"continue it, or delete the folder to start over")
+            raise CompdesignError(
+                f"{self.folder}: chunks of an unfinished sweep are there: add --resume to "
+                f"continue it, or delete the folder to start over"
+            )
         try:
             stored = json.loads(manifest.read_text(encoding="utf-8"))["hash"]
         except (OSError, ValueError, KeyError, TypeError):
-            raise CompdesignError(f"{manifest}: missing or unreadable: not a sweep's chunk folder "
-                                  f"(delete it to start over)") from None
+            raise CompdesignError(
+                f"{manifest}: missing or unreadable: not a sweep's chunk folder (delete it to start over)"
+            ) from None
         if stored != self.digest:
-            raise CompdesignError(f"{self.folder}: the chunks belong to a different sweep (definition "
-                                  f"{stored[:12]}, this one {self.digest[:12]}): rerun that sweep's command "
-                                  f"with --resume, or delete the folder")
+            raise CompdesignError(
+                f"{self.folder}: the chunks belong to a different sweep (definition "
+                f"{stored[:12]}, this one {self.digest[:12]}): rerun that sweep's command "
+                f"with --resume, or delete the folder"
+            )
 
     def finished(self) -> set[int]:
         """Indices of the chunks already written (by this sweep)."""
@@ -135,10 +140,13 @@ class ChunkStore:
         from compdesign._util import to_json
 
         if not (self.folder / MANIFEST).exists():
-            write_atomic(self.folder / MANIFEST, to_json({"hash": self.digest, "chunks": self.chunks,
-                                                          "definition": self.definition}) + "\n")
-        table = pa.table(columns).replace_schema_metadata({HASH_KEY: self.digest.encode(),
-                                                           CHUNK_KEY: str(index).encode()})
+            write_atomic(
+                self.folder / MANIFEST,
+                to_json({"hash": self.digest, "chunks": self.chunks, "definition": self.definition}) + "\n",
+            )
+        table = pa.table(columns).replace_schema_metadata(
+            {HASH_KEY: self.digest.encode(), CHUNK_KEY: str(index).encode()}
+        )
         write_atomic(self.path(index), parquet_bytes(table))
 
     def table(self, metadata: dict, rows: dict | None = None):
@@ -159,14 +167,20 @@ class ChunkStore:
             try:
                 part = pq.read_table(path)
             except (OSError, ValueError) as exc:
-                raise CompdesignError(f"{path}: unreadable chunk ({exc}): rerun with --resume to recompute it") from None
+                raise CompdesignError(
+                    f"{path}: unreadable chunk ({exc}): rerun with --resume to recompute it"
+                ) from None
             meta = part.schema.metadata or {}
             if meta.get(HASH_KEY) != self.digest.encode() or meta.get(CHUNK_KEY) != str(i).encode():
-                raise CompdesignError(f"{path}: not chunk {i} of this sweep (definition {self.digest[:12]}): "
-                                      f"another run wrote into {self.folder}; delete it and rerun")
+                raise CompdesignError(
+                    f"{path}: not chunk {i} of this sweep (definition {self.digest[:12]}): "
+                    f"another run wrote into {self.folder}; delete it and rerun"
+                )
             if rows is not None and part.num_rows != rows[i]:
-                raise CompdesignError(f"{path}: {part.num_rows} rows, chunk {i} of this sweep has {rows[i]}: "
-                                      f"delete {self.folder} and rerun")
+                raise CompdesignError(
+                    f"{path}: {part.num_rows} rows, chunk {i} of this sweep has {rows[i]}: "
+                    f"delete {self.folder} and rerun"
+                )
             parts.append(part.replace_schema_metadata(None))
         return pa.concat_tables(parts).replace_schema_metadata({b"compdesign": to_json(metadata).encode()})
 
@@ -205,8 +219,15 @@ def run_chunks(fn, tasks: dict, store: ChunkStore, execution: Execution, rows: d
     done = store.finished()
     pending = {i: t for i, t in tasks.items() if i not in done}
     results = _results(fn, pending, execution, store.digest)
-    bar = tqdm(total=sum(rows.values()), initial=sum(rows[i] for i in done), unit="row", desc=label,
-               file=sys.stderr, disable=not execution.progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=sum(rows.values()),
+        initial=sum(rows[i] for i in done),
+        unit="row",
+        desc=label,
+        file=sys.stderr,
+        disable=not execution.progress,
+        dynamic_ncols=True,
+    )
     with bar:
         for index, columns in results:
             store.write(index, columns)
@@ -351,16 +372,20 @@ def _dask(fn, pending: dict, client, digest: str):
 
     address = client.scheduler.address
     try:
-        futures = {client.submit(fn, task, key=f"compdesign-sweep-{digest[:16]}-{index:05d}", pure=False): index
-                   for index, task in pending.items()}
+        futures = {
+            client.submit(fn, task, key=f"compdesign-sweep-{digest[:16]}-{index:05d}", pure=False): index
+            for index, task in pending.items()
+        }
         by_key = {f.key: i for f, i in futures.items()}
         try:
             for future in as_completed(list(futures), loop=client.loop):
                 yield by_key[future.key], future.result()
         except (CancelledError, OSError, TimeoutError) as exc:
             reason = " ".join(str(exc).split())[:200]
-            raise CompdesignError(f"--scheduler {address}: lost the cluster mid-sweep ({type(exc).__name__}: "
-                                  f"{reason}); the finished chunks are kept: rerun with --resume") from None
+            raise CompdesignError(
+                f"--scheduler {address}: lost the cluster mid-sweep ({type(exc).__name__}: "
+                f"{reason}); the finished chunks are kept: rerun with --resume"
+            ) from None
     finally:
         try:
             client.close(timeout=CLOSE_TIMEOUT_S)
@@ -378,6 +403,7 @@ PROTOCOLS = ("tcp", "tls")
 #: seconds to wait for a connection, then for the scheduler's greeting
 PROBE_TIMEOUT_S = 3.0
 
+
 def parse_address(address: str) -> tuple[str, str, int]:
     """(protocol, host, port) of ``tcp://HOST:PORT``; exit 2 on anything else."""
     where = f"--scheduler {address}"
@@ -389,8 +415,10 @@ def parse_address(address: str) -> tuple[str, str, int]:
     except ValueError as exc:
         raise CompdesignError(f"{where}: not an address ({exc})") from None
     if parts.scheme not in PROTOCOLS:
-        raise CompdesignError(f"{where}: unknown protocol {parts.scheme!r} (a Dask scheduler listens on "
-                              f"{' or '.join(p + '://' for p in PROTOCOLS)})")
+        raise CompdesignError(
+            f"{where}: unknown protocol {parts.scheme!r} (a Dask scheduler listens on "
+            f"{' or '.join(p + '://' for p in PROTOCOLS)})"
+        )
     if not parts.hostname or port is None or parts.path not in ("", "/"):
         raise CompdesignError(f"{where}: expected {parts.scheme}://HOST:PORT, e.g. tcp://127.0.0.1:8786")
     return parts.scheme, parts.hostname, port
@@ -410,11 +438,14 @@ def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
     try:
         sock = socket.create_connection((host, port), timeout=timeout_s)
     except ConnectionRefusedError:
-        raise CompdesignError(f"{where}: connection refused: nothing listens on {host}:{port} (start one "
-                              f"with: dask scheduler --port {port})") from None
+        raise CompdesignError(
+            f"{where}: connection refused: nothing listens on {host}:{port} (start one "
+            f"with: dask scheduler --port {port})"
+        ) from None
     except TimeoutError:
-        raise CompdesignError(f"{where}: no answer from {host}:{port} within {timeout_s:g} s (firewall or "
-                              f"wrong host?)") from None
+        raise CompdesignError(
+            f"{where}: no answer from {host}:{port} within {timeout_s:g} s (firewall or wrong host?)"
+        ) from None
     except OSError as exc:
         raise CompdesignError(f"{where}: cannot connect: {exc.strerror or exc}") from None
     with sock:
@@ -436,10 +467,10 @@ def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
             if reply.startswith(b"HTTP/"):
                 status = reply.split(b"\r\n", 1)[0].decode("latin-1")
                 hint = " (Dask's dashboard? the scheduler itself listens on 8786 by default)"
-                raise CompdesignError(f"{where}: an HTTP server answered ({status}), not a Dask "
-                                      f"scheduler{hint}")
-            raise CompdesignError(f"{where}: something listens on {host}:{port} but sent no Dask handshake "
-                                  f"within {timeout_s:g} s")
+                raise CompdesignError(f"{where}: an HTTP server answered ({status}), not a Dask scheduler{hint}")
+            raise CompdesignError(
+                f"{where}: something listens on {host}:{port} but sent no Dask handshake within {timeout_s:g} s"
+            )
         first = greeting.splitlines()[0][:60].decode("latin-1") if greeting.strip() else ""
         shown = first if first.isprintable() and first else f"{len(greeting)} bytes"
         raise CompdesignError(f"{where}: not a Dask scheduler: it greeted with {shown!r}")

@@ -35,8 +35,11 @@ def run(problem, spec: DesignSpec):
     stages: dict[str, dict] = {}
     t0 = time.perf_counter()
     scr = screen(problem, spec)
-    stages["screen"] = {"candidates": int(scr.theta.shape[0]), "feasible": int(scr.assessment.feasible.sum()),
-                        "seconds": round(time.perf_counter() - t0, 4)}
+    stages["screen"] = {
+        "candidates": int(scr.theta.shape[0]),
+        "feasible": int(scr.assessment.feasible.sum()),
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
     t0 = time.perf_counter()
     results, stats = casadi_backend.polish_all(problem, spec, scr)
     best = casadi_backend.best_of(results)
@@ -65,8 +68,11 @@ def run(problem, spec: DesignSpec):
         polished = casadi_backend.designer(problem, dspec).polish(theta[None])[0]
         alt = verify(problem, spec, dspec.compensator(polished.theta))
         better = alt["passed"] and (not check["passed"] or alt["band_hz"] > check["band_hz"])
-        stages["discrete_polish"] = {"used": bool(better), "band_hz": alt["band_hz"],
-                                     "seconds": round(time.perf_counter() - t0, 4)}
+        stages["discrete_polish"] = {
+            "used": bool(better),
+            "band_hz": alt["band_hz"],
+            "seconds": round(time.perf_counter() - t0, 4),
+        }
         if better:
             theta = polished.theta
     return np.asarray(theta), {"stages": stages}

@@ -60,11 +60,22 @@ EXTREMUM_DB, TRACK_GM_DB = 1.0, 20.0
 #: so that IPOPT's feasibility tolerance never decides a corridor exit
 NLP_INNER_DB, NLP_INNER_DEG = 1e-4, 1e-3
 #: later rounds restart from the previous round's primal-dual point
-IPOPT_WARM = {"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-8,
-              "ipopt.warm_start_mult_bound_push": 1e-8, "ipopt.mu_init": 1e-5}
-IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 250,
-                 "ipopt.mu_strategy": "adaptive",
-                 "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": 1e-10, "ipopt.acceptable_tol": 1e-8}
+IPOPT_WARM = {
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.warm_start_bound_push": 1e-8,
+    "ipopt.warm_start_mult_bound_push": 1e-8,
+    "ipopt.mu_init": 1e-5,
+}
+IPOPT_OPTIONS = {
+    "ipopt.print_level": 0,
+    "print_time": False,
+    "ipopt.sb": "yes",
+    "ipopt.max_iter": 250,
+    "ipopt.mu_strategy": "adaptive",
+    "ipopt.tol": 1e-10,
+    "ipopt.constr_viol_tol": 1e-10,
+    "ipopt.acceptable_tol": 1e-8,
+}
 
 
 class SymComplex:
@@ -76,7 +87,7 @@ class SymComplex:
         self.re, self.im = re, im
 
     @staticmethod
-    def of(v) -> "SymComplex":
+    def of(v) -> SymComplex:
         """A number, or a real casadi expression, as a SymComplex."""
         if isinstance(v, SymComplex):
             return v
@@ -137,8 +148,10 @@ class SymbolicLoop:
         self.impedance = spec.transparency == "impedance"
         voluntary = FrequencyResponse(loop.voluntary_plant) if self.impedance else None
         if not resp.modal.all() or (voluntary is not None and not voluntary.modal.all()):
-            raise CompdesignError("the plant is nearly defective (repeated modes): the casadi backend needs its "
-                                  "modal form; use --backend scipy")
+            raise CompdesignError(
+                "the plant is nearly defective (repeated modes): the casadi backend needs its "
+                "modal form; use --backend scipy"
+            )
         self.poles, self.residues = resp.poles, resp.residues  # (S, n), (S, 2, m, n)
         self.n, self.m = self.poles.shape[1], self.residues.shape[2]
         self.voluntary = voluntary
@@ -152,8 +165,18 @@ class SymbolicLoop:
         """
         c, s = self.loop.constants, self.poles.shape[0]
         res = self.residues.reshape(s, -1)
-        cols: list = [self.poles.real, self.poles.imag, res.real, res.imag, c.Ze, c.Kp, c.Ki,
-                self.loop.params.delay_s, self.loop.delay_samples, c.Be]
+        cols: list = [
+            self.poles.real,
+            self.poles.imag,
+            res.real,
+            res.imag,
+            c.Ze,
+            c.Kp,
+            c.Ki,
+            self.loop.params.delay_s,
+            self.loop.delay_samples,
+            c.Be,
+        ]
         if self.voluntary is not None:
             hv = self.voluntary
             res_hv = hv.residues.reshape(s, -1)
@@ -171,8 +194,10 @@ class SymbolicLoop:
         lam = [SymComplex(par[base + i], par[base + n_hv + i]) for i in range(n_hv)]
         res = [SymComplex(par[base + 2 * n_hv + j], par[base + 4 * n_hv + j]) for j in range(2 * n_hv)]
         s = SymComplex(0.0, w)  # the voluntary motion is continuous on every loop kind
-        gf, gx = (sum((res[out * n_hv + i] / (s - lam[i]) for i in range(n_hv)),
-                      SymComplex(par[base + 6 * n_hv + out])) for out in (0, 1))
+        gf, gx = (
+            sum((res[out * n_hv + i] / (s - lam[i]) for i in range(n_hv)), SymComplex(par[base + 6 * n_hv + out]))
+            for out in (0, 1)
+        )
         return impedance_factors(self.spec.arch, pf, px, gf, gx, cm, ze)
 
     def factors(self, ca, w, par):
@@ -295,8 +320,9 @@ class CasadiDesigner:
             self.evaluator = design_evaluator(problem, spec)
             loop = self.evaluator.loop
         else:
-            self.evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db,
-                                       transparency=spec.transparency)
+            self.evaluator = Evaluator(
+                loop, problem.f_min_hz, problem.band_db - spec.band_guard_db, transparency=spec.transparency
+            )
         self.sym = SymbolicLoop(loop, spec)
         self.plants = self.sym.parameters()
         self.lw_min = np.log(2 * np.pi * problem.f_min_hz)
@@ -339,8 +365,10 @@ class CasadiDesigner:
         xs, ps = [theta, u, vk], [w_extra]
         for q in range(self.slots):
             par, t_extra = ca.SX.sym(f"plant{q}", sym.n_par), ca.SX.sym(f"t_extra{q}", BAND_SLOTS)
-            vg, vp, ve = (ca.SX.sym(f"{name}{q}", k) for name, k in
-                          (("vg", GAIN_SLOTS), ("vp", PHASE_SLOTS), ("ve", EXTREMA_SLOTS)))
+            vg, vp, ve = (
+                ca.SX.sym(f"{name}{q}", k)
+                for name, k in (("vg", GAIN_SLOTS), ("vp", PHASE_SLOTS), ("ve", EXTREMA_SLOTS))
+            )
             xs += [vg, vp, ve]
             ps += [par, t_extra]
 
@@ -357,8 +385,7 @@ class CasadiDesigner:
                 _, c_re, c_im, _ = comp_fn(theta, w_c)
                 return SymComplex(c_re, c_im) * SymComplex(re0, im0)
 
-            for t in [float(t) for t in np.linspace(0.0, 1.0, BAND_POINTS)] + \
-                    [t_extra[i] for i in range(BAND_SLOTS)]:
+            for t in [float(t) for t in np.linspace(0.0, 1.0, BAND_POINTS)] + [t_extra[i] for i in range(BAND_SLOTS)]:
                 add(("band", q), transparency(self.lw_min + t * (u - self.lw_min)))
             for i in range(EXTREMA_SLOTS):  # stationarity, value, inside the band
                 expr = transparency(ve[i])
@@ -430,17 +457,23 @@ class CasadiDesigner:
                     set_rows(("gain", q, i), [(0.0, 0.0), (-self.cos_pm, np.inf)])
                 for i, (w, side) in enumerate(st.phases[:PHASE_SLOTS]):
                     vp[i], fp[i] = w, True
-                    set_rows(("phase", q, i), [(0.0, 0.0), (-self.g_lin, 0.0) if side > 0
-                                               else (-np.inf, -1.0 / self.g_lin)])
+                    set_rows(
+                        ("phase", q, i), [(0.0, 0.0), (-self.g_lin, 0.0) if side > 0 else (-np.inf, -1.0 / self.g_lin)]
+                    )
                 if st.nyquist:
                     set_rows(("nyquist", q), [(-self.g_lin, np.inf)])
                 if band_on:
                     for i, (w, side) in enumerate(st.extrema[:EXTREMA_SLOTS]):
                         ve[i], fe[i] = w, True
-                        set_rows(("ext", q, i), [(0.0, 0.0), (-np.inf, self.ell) if side > 0 else (-self.ell, np.inf),
-                                                 (-np.inf, 0.0)])
-            for vals, free, lo, hi in ((vg, fg, self.lw_lo, self.lw_hi), (vp, fp, self.lw_lo, self.lw_hi),
-                                       (ve, fe, self.lw_min, self.lw_cap)):
+                        set_rows(
+                            ("ext", q, i),
+                            [(0.0, 0.0), (-np.inf, self.ell) if side > 0 else (-self.ell, np.inf), (-np.inf, 0.0)],
+                        )
+            for vals, free, lo, hi in (
+                (vg, fg, self.lw_lo, self.lw_hi),
+                (vp, fp, self.lw_lo, self.lw_hi),
+                (ve, fe, self.lw_min, self.lw_cap),
+            ):
                 vals = np.clip(vals, lo, hi)
                 lbx.append(np.where(free, lo, vals))
                 ubx.append(np.where(free, hi, vals))
@@ -461,16 +494,23 @@ class CasadiDesigner:
         stats = solver.stats()
         xs = np.array(sol["x"]).ravel()
         duals = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
-        return xs[: self.n_theta], xs[self.n_theta], duals, stats["iter_count"], stats["return_status"], \
-            bool(np.all(np.isfinite(xs)))
+        return (
+            xs[: self.n_theta],
+            xs[self.n_theta],
+            duals,
+            stats["iter_count"],
+            stats["return_status"],
+            bool(np.all(np.isfinite(xs))),
+        )
 
     # ------------------------------------------------------------------ structure
     def structures(self, theta: np.ndarray, band_hz: np.ndarray, assessment) -> list[Structure]:
         """Crossovers and transparency extrema of each row of θ (B, d), assessed on the design loop."""
         gain, zeros, poles = self.spec.unpack(theta)
         omega = self.evaluator.grid.flat()
-        lg = np.log(np.abs(self.evaluator.loop.transparency_response(self.spec.transparency, omega, gain, zeros,
-                                                                      poles)) ** 2)
+        lg = np.log(
+            np.abs(self.evaluator.loop.transparency_response(self.spec.transparency, omega, gain, zeros, poles)) ** 2
+        )
         # on the discrete loop a crossover at Nyquist is pinned there (L(−1) is real)
         nyq_hz = 0.5 / self.problem.T * (1 - 1e-9) if self.nyquist_possible else np.inf
         gm_floor = self.spec.min_gm_db + self.spec.gm_guard_db
@@ -478,13 +518,22 @@ class CasadiDesigner:
         for b in range(theta.shape[0]):
             cross = assessment.evaluation.crossings.for_row(b)
             gains = sorted((c for c in cross if c["type"] == "gain"), key=lambda c: c["pm_deg"])
-            phases = sorted((c for c in cross if c["type"] == "phase" and c["freq_hz"] < nyq_hz
-                             and abs(c["gm_db"]) < gm_floor + TRACK_GM_DB), key=lambda c: abs(c["gm_db"]))
-            out.append(Structure(
-                gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),
-                phases=tuple((np.log(2 * np.pi * c["freq_hz"]), 1 if c["gm_db"] > 0 else -1) for c in phases),
-                nyquist=any(c["type"] == "phase" and c["freq_hz"] >= nyq_hz for c in cross),
-                extrema=self._extrema(omega[min(b, omega.shape[0] - 1)], lg[b], band_hz[b])))
+            phases = sorted(
+                (
+                    c
+                    for c in cross
+                    if c["type"] == "phase" and c["freq_hz"] < nyq_hz and abs(c["gm_db"]) < gm_floor + TRACK_GM_DB
+                ),
+                key=lambda c: abs(c["gm_db"]),
+            )
+            out.append(
+                Structure(
+                    gains=tuple(np.log(2 * np.pi * c["freq_hz"]) for c in gains),
+                    phases=tuple((np.log(2 * np.pi * c["freq_hz"]), 1 if c["gm_db"] > 0 else -1) for c in phases),
+                    nyquist=any(c["type"] == "phase" and c["freq_hz"] >= nyq_hz for c in cross),
+                    extrema=self._extrema(omega[min(b, omega.shape[0] - 1)], lg[b], band_hz[b]),
+                )
+            )
         return out
 
     def peak_point(self, theta: np.ndarray) -> float | None:
@@ -553,8 +602,8 @@ class CasadiDesigner:
             for i in idx:
                 peaks[i] = self.peak_point(theta[i])
                 th, ui, duals[i], its, status, ok = self._solve(
-                    theta[i], u[i], [(0, structure[i], True)], peaks[i], bool(tied[i]),
-                    t_extra[i], w_extra[i], duals[i])
+                    theta[i], u[i], [(0, structure[i], True)], peaks[i], bool(tied[i]), t_extra[i], w_extra[i], duals[i]
+                )
                 iterations[i] += its
                 statuses[i].append(status)
                 rounds[i] += 1
@@ -583,8 +632,7 @@ class CasadiDesigner:
                 before = n_w[i]
                 n_w[i] = self._peak_exchange(theta[i], exact.peak_db[j], w_extra[i], n_w[i])
                 active[i] = changed or n_w[i] != before
-        return [LocalResult(best[i][0], best[i][1], int(iterations[i]), int(rounds[i]), statuses[i])
-                for i in range(k)]
+        return [LocalResult(best[i][0], best[i][1], int(iterations[i]), int(rounds[i]), statuses[i]) for i in range(k)]
 
     def polish_robust(self, theta0: np.ndarray, ignored: int = 0, rounds: int = ROBUST_ROUNDS) -> LocalResult:
         """Maximise the band that every scenario keeps (but the ``ignored`` worst), margins on all.
@@ -607,10 +655,13 @@ class CasadiDesigner:
         iterations, statuses, duals, count = 0, [], None, 0
         for count in range(1, rounds + 1):
             skip = set(ignored_scenarios(a, ignored))
-            structure = self.structures(np.repeat(theta[None], nsc, 0), np.maximum(a.band_hz, np.exp(u) / (2 * np.pi)), a)
+            structure = self.structures(
+                np.repeat(theta[None], nsc, 0), np.maximum(a.band_hz, np.exp(u) / (2 * np.pi)), a
+            )
             slots = [(s, structure[s], s not in skip) for s in active] + [None] * (self.slots - len(active))
-            th, un, duals_new, its, status, ok = self._solve(theta, u, slots, self.peak_point(theta), False,
-                                                             t_extra, w_extra, duals)
+            th, un, duals_new, its, status, ok = self._solve(
+                theta, u, slots, self.peak_point(theta), False, t_extra, w_extra, duals
+            )
             iterations += its
             statuses.append(status)
             if not ok:
@@ -630,8 +681,7 @@ class CasadiDesigner:
                     t_extra[s][n_t[s]] = (np.log(2 * np.pi * a.band_hz[s]) - self.lw_min) / (u - self.lw_min)
                     n_t[s] += 1
                     changed = True
-            newcomers = sorted((s for s in offenders if s not in active),
-                               key=lambda s: (-a.violation[s], a.band_hz[s]))
+            newcomers = sorted((s for s in offenders if s not in active), key=lambda s: (-a.violation[s], a.band_hz[s]))
             for s in newcomers:
                 if len(active) < self.slots:
                     active.append(s)
@@ -674,8 +724,10 @@ def _row(a, i: int):
     """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
     from compdesign.optimize.spec import Assessment
 
-    return Assessment(*(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db",
-                                                           "violation")), evaluation=None)
+    return Assessment(
+        *(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db", "violation")),
+        evaluation=None,
+    )
 
 
 # --------------------------------------------------------------------------- backend
@@ -706,10 +758,13 @@ def polish_all(problem, spec: DesignSpec, scr) -> tuple[list[LocalResult], dict]
     if tied.any():
         best_tied = best_of([r for r, t in zip(results, tied) if t])
         results += d.polish(best_tied.theta[None])
-    stats = {"starts": len(results), "ipopt_iterations": int(sum(r.iterations for r in results)),
-             "refinement_rounds": [r.rounds for r in results],
-             "ipopt_status": [r.statuses[-1] if r.statuses else "not run" for r in results],
-             "nlp_build_s": round(d.build_seconds, 4) if fresh else 0.0}
+    stats = {
+        "starts": len(results),
+        "ipopt_iterations": int(sum(r.iterations for r in results)),
+        "refinement_rounds": [r.rounds for r in results],
+        "ipopt_status": [r.statuses[-1] if r.statuses else "not run" for r in results],
+        "nlp_build_s": round(d.build_seconds, 4) if fresh else 0.0,
+    }
     return results, stats
 
 

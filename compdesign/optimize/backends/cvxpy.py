@@ -66,8 +66,9 @@ class NumeratorProgram:
         k_lo, k_hi = spec.gain_bounds
         cons += [self.c[n] >= k_lo, self.c[n] <= k_hi]
         if spec.max_gain_db is not None:
-            w = np.logspace(np.log10(spec.root_bounds_rad_s[0]) - 2, np.log10(spec.root_bounds_rad_s[1]) + 2,
-                            PEAK_POINTS)
+            w = np.logspace(
+                np.log10(spec.root_bounds_rad_s[0]) - 2, np.log10(spec.root_bounds_rad_s[1]) + 2, PEAK_POINTS
+            )
             p_re, p_im = self._basis(w, w)
             cons.append(cp.square(p_re @ self.c) + cp.square(p_im @ self.c) <= 10 ** (spec.max_gain_db / 10))
         self.program = cp.Problem(cp.Minimize(self.slack), cons)
@@ -151,7 +152,7 @@ def from_screen(problem, spec: DesignSpec, scr, pole_sets: int) -> list[np.ndarr
     """Convex designs for the poles of the best screened candidates (θ each)."""
     out = []
     for theta in scr.starts(pole_sets)[0]:
-        poles = np.exp(theta[1 + spec.sections:])
+        poles = np.exp(theta[1 + spec.sections :])
         prog = NumeratorProgram(problem, spec, poles)
         c = prog.bisect(_numerator(spec, theta))
         if c is not None and np.all(np.isfinite(c)) and c[-1] > 0:
@@ -170,8 +171,10 @@ def run(problem, spec: DesignSpec, pole_sets: int = POLE_SETS):
     from compdesign.optimize.search import screen
 
     if spec.transparency != "thesis":
-        raise ProblemError(f"--backend cvxpy: designs for the thesis transparency only, not --transparency "
-                           f"{spec.transparency} (use auto, casadi or scipy)")
+        raise ProblemError(
+            f"--backend cvxpy: designs for the thesis transparency only, not --transparency "
+            f"{spec.transparency} (use auto, casadi or scipy)"
+        )
     scr = screen(problem, spec)
     cands = from_screen(problem, spec, scr, pole_sets)
     if not cands:

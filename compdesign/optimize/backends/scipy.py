@@ -36,8 +36,14 @@ def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITE
         return float(assess(ev, spec, np.asarray(x)[None]).merit()[0])
 
     options = {"vectorized": True, "updating": "deferred"} if vectorized else {}
-    res = differential_evolution(merit, list(zip(lo, hi)), popsize=popsize, maxiter=maxiter, seed=spec.seed,
-                                 polish=False, tol=0.0, **options)
-    return res.x, {"generations": int(res.nit), "evaluations": int(res.nfev) * (popsize * spec.dim if vectorized
-                                                                                   else 1),
-                   "popsize": popsize, "maxiter": maxiter, "vectorized": vectorized, "message": str(res.message)}
+    res = differential_evolution(
+        merit, list(zip(lo, hi)), popsize=popsize, maxiter=maxiter, seed=spec.seed, polish=False, tol=0.0, **options
+    )
+    return res.x, {
+        "generations": int(res.nit),
+        "evaluations": int(res.nfev) * (popsize * spec.dim if vectorized else 1),
+        "popsize": popsize,
+        "maxiter": maxiter,
+        "vectorized": vectorized,
+        "message": str(res.message),
+    }
