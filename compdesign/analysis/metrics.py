@@ -45,6 +45,9 @@ Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
 #: iterations of the bracketing root refinement (Illinois); converges to ~1e-13
 REFINE_ITERATIONS = 40
 REFINE_RTOL = 1e-13
+#: intervals the band search examines per pass over its pending rows (at least one per row): a
+#: single compensator settles its band in one or two passes instead of one pass per interval
+BAND_SCAN_INTERVALS = 16
 
 
 def refine_roots(
@@ -62,12 +65,23 @@ def refine_roots(
     """
     a, b = np.log(lo), np.log(hi)
     fa, fb = np.array(h_lo, float), np.array(h_hi, float)
+    everything = np.arange(a.size)
     for _ in range(REFINE_ITERATIONS):
-        active = np.flatnonzero((np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0))
+        mask = (np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0)
+        if mask.all():  # no gathering while every bracket is open (a few roots: most of the cost is overhead)
+            if not a.size:
+                break
+            x = np.minimum(np.maximum(b - fb * (b - a) / (fb - fa), np.minimum(a, b)), np.maximum(a, b))
+            fx = h(everything, np.exp(x))
+            flip = fx * fb < 0
+            a, fa = np.where(flip, b, a), np.where(flip, fb, 0.5 * fa)
+            b, fb = x, np.asarray(fx, float)
+            continue
+        active = np.flatnonzero(mask)
         if not active.size:
             break
         aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
-        x = np.clip(bb - ffb * (bb - aa) / (ffb - ffa), np.minimum(aa, bb), np.maximum(aa, bb))
+        x = np.minimum(np.maximum(bb - ffb * (bb - aa) / (ffb - ffa), np.minimum(aa, bb)), np.maximum(aa, bb))
         fx = h(active, np.exp(x))
         flip = fx * ffb < 0
         a[active] = np.where(flip, bb, aa)
@@ -170,20 +184,36 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
     w2 = w * w
     dw = w[:, 1:] - w[:, :-1]
     prod = w[:, 1:] * w[:, :-1]
-    re = np.broadcast_to(gain[:, None], (gain.shape[0], w.shape[1])).astype(float)
-    im = np.zeros_like(re)
-    g2 = (gain**2)[:, None]
-    lo, hi = g2.copy(), g2.copy()
-    var = np.zeros((gain.shape[0], dw.shape[1]))
+    nb, npts = gain.shape[0], w.shape[1]
+    k = gain[:, None]
+    lo, hi = k * k, k * k
+    if zeros.shape[1] == 0:
+        re, im, var = np.broadcast_to(k, (nb, npts)).astype(float), np.zeros((nb, npts)), np.zeros((nb, npts - 1))
+    # in place where the arrays are (B, K+1): the same operations in the same order, fewer temporaries
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
-        inv = 1.0 / (w2 + p * p)
-        nr, ni = (z * p + w2) * inv, w * (p - z) * inv
-        re, im = re * nr - im * ni, re * ni + im * nr
-        m2 = (w2 + z * z) * inv
+        inv = w2 + p * p
+        np.reciprocal(inv, out=inv)
+        nr = z * p + w2
+        nr *= inv
+        ni = w * (p - z)
+        ni *= inv
+        m2 = w2 + z * z
+        m2 *= inv
+        if i == 0:
+            re, im = k * nr, k * ni
+        else:
+            t = re * ni
+            re *= nr
+            re -= im * ni
+            im *= nr
+            im += t
         lo = lo * np.minimum(m2[:, :-1], m2[:, 1:])
         hi = hi * np.maximum(m2[:, :-1], m2[:, 1:])
-        var = var + dw * (z / (z * z + prod) + p / (p * p + prod))
+        rate = z / (z * z + prod)
+        rate += p / (p * p + prod)
+        rate *= dw
+        var = rate if i == 0 else var + rate
     return CoarseBounds(re + 1j * im, np.stack(np.broadcast_arrays(lo, hi), axis=-1), var)
 
 
@@ -269,14 +299,17 @@ def transparency_band(
     pending = np.asarray(candidate.any(axis=1))
     brackets = []  # per pass: rows, side, bracket ends and function values
     while pending.any():
-        # each pending row examines its first interval that the bounds did not clear
-        rows = np.flatnonzero(pending)
-        k = np.argmax(candidate[rows], axis=1)
+        # each pending row examines its first intervals that the bounds did not clear, in order;
+        # the intervals up to its first hit are settled, those after it are never needed
+        rows, k = _first_candidates(candidate, np.flatnonzero(pending))
         omega, g = _gather(factors, rows, k, gain, zeros, poles, "transparency")
         lg = np.log(np.abs(g))
         out = np.abs(lg) > limit
         hit = out.any(axis=1)
-        candidate[rows[~hit], k[~hit]] = False
+        settled = _before_first_hit(rows, hit)
+        clear = settled & ~hit
+        candidate[rows[clear], k[clear]] = False
+        hit &= settled
         r, j, w, lgh = rows[hit], np.argmax(out[hit], axis=1), omega[hit], lg[hit]
         i = np.arange(r.size)
         side = np.sign(lgh[i, j])
@@ -293,6 +326,33 @@ def transparency_band(
         r, side, a, b, ha, hb = (np.concatenate(x) for x in zip(*brackets))
         band[r] = refine_roots(lambda sel, w: side[sel] * np.log(np.abs(exact(r[sel], w))) - limit, a, b, ha, hb)
     return Band(band / (2 * np.pi), capped, 20 * np.log10(np.abs(dc)), exit_db)
+
+
+def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's first max(1, ``BAND_SCAN_INTERVALS`` // R) candidate intervals: (row, interval) pairs.
+
+    ``candidate`` (B, K) bool; ``rows`` (R,) with at least one candidate each. The pairs are
+    ordered by row, then by interval.
+    """
+    scan = max(1, BAND_SCAN_INTERVALS // rows.size)
+    if scan == 1:
+        return rows, np.argmax(candidate[rows], axis=1)
+    if rows.size == 1:
+        k = np.flatnonzero(candidate[rows[0]])[:scan]
+        return np.full(k.size, rows[0]), k
+    sub = candidate[rows]
+    order = np.argsort(~sub, axis=1, kind="stable")[:, :scan]
+    valid = np.take_along_axis(sub, order, axis=1)
+    return np.broadcast_to(rows[:, None], order.shape)[valid], order[valid]
+
+
+def _before_first_hit(rows: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """Pairs (ordered by row) with no hit before them in their row: (N,) bool."""
+    before = np.cumsum(hit) - hit  # hits before each pair, over all rows
+    if rows.size < 2 or rows[0] == rows[-1]:  # one row
+        return before == 0
+    start = np.r_[True, rows[1:] != rows[:-1]]
+    return before == before[start][np.cumsum(start) - 1]
 
 
 # --------------------------------------------------------------------------- margins
@@ -364,7 +424,8 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     s = np.sign(values)
     hit = (s[:, :-1] != 0) & (s[:, :-1] * s[:, 1:] <= 0)
-    return np.nonzero(hit)
+    intervals, points = np.nonzero(hit)
+    return intervals, points
 
 
 def loop_margins(
@@ -380,41 +441,58 @@ def loop_margins(
     l_m2 = _per_row(factors.loop_mag2, nb)
     # gain crossovers: intervals where |L|² may reach 1
     maybe = (bounds.mag2[..., 1] * l_m2[..., 1] >= 1) & (bounds.mag2[..., 0] * l_m2[..., 0] <= 1)
-    rows, k = np.nonzero(maybe)
-    omega, lo = _gather(factors, rows, k, gain, zeros, poles, "loop")
-    lg = np.log(np.abs(lo))
-    q, j = _dense_brackets(lg)
-    rows_g = rows[q]
-    wg = refine_roots(
-        lambda sel, w: np.log(np.abs(exact(rows_g[sel], w))), omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1]
-    )
-    l_gain = exact(rows_g, wg)
-    pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
-    pm = np.where(pm == -180.0, 180.0, pm)
-    dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
-
+    rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may reach ±180°
     l0c = np.concatenate([factors.loop[:, :, 0], factors.loop[:, -1:, -1]], axis=1)
     lc = bounds.c * l0c
     distance = np.pi - np.abs(np.angle(lc[:, :-1]))
     maybe = distance <= bounds.phase_var + _per_row(factors.loop_phase_var, nb)
     rows, k = np.nonzero(maybe)
-    omega, lo = _gather(factors, rows, k, gain, zeros, poles, "loop")
+    # L on the dense points of both kinds of interval at once
+    n_gain = rows_gain.size
+    omega_all, lo_all = _gather(
+        factors, np.concatenate([rows_gain, rows]), np.concatenate([k_gain, k]), gain, zeros, poles, "loop"
+    )
+    omega, lo = omega_all[:n_gain], lo_all[:n_gain]
+    lg = np.log(np.abs(lo))
+    q, j = _dense_brackets(lg)
+    rows_g, gain_brackets = rows_gain[q], (omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1])
+
+    omega, lo = omega_all[n_gain:], lo_all[n_gain:]
     im = lo.imag / np.abs(lo)
     q, j = _dense_brackets(im)
     neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
     q, j = q[neg], j[neg]
     rows_p = rows[q]
 
-    def h_phase(sel, w):
-        v = exact(rows_p[sel], w)
-        return v.imag / np.abs(v)
+    # both kinds refined together, one evaluation of L per iteration: log|L| = 0 and Im L/|L| = 0
+    n_g = rows_g.size
+    rows_gp = np.concatenate([rows_g, rows_p])
+    is_gain = np.arange(rows_gp.size) < n_g
 
-    wp = refine_roots(h_phase, omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
-    l_phase = exact(rows_p, wp)
+    def h_crossing(sel, w):
+        v = exact(rows_gp[sel], w)
+        mag = np.abs(v)
+        return np.where(is_gain[sel], np.log(mag), v.imag / mag)
+
+    w_gp = refine_roots(
+        h_crossing,
+        *(
+            np.concatenate([a, b])
+            for a, b in zip(gain_brackets, (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1]))
+        ),
+    )
+    all_rows = np.arange(nb)
+    if nyquist is not None:  # L(z = −1), evaluated with the crossings
+        l_all = exact(np.concatenate([rows_gp, all_rows]), np.concatenate([w_gp, np.full(nb, nyquist)]))
+        l_nyq = l_all[rows_gp.size :].real
+    else:
+        l_all = exact(rows_gp, w_gp)
+    wg, wp, l_gain, l_phase = w_gp[:n_g], w_gp[n_g:], l_all[:n_g], l_all[n_g : rows_gp.size]
+    pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
+    pm = np.where(pm == -180.0, 180.0, pm)
+    dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
     if nyquist is not None:
-        all_rows = np.arange(nb)
-        l_nyq = exact(all_rows, np.full(nb, nyquist)).real
         at_nyq = l_nyq < 0
         rows_p = np.concatenate([rows_p, all_rows[at_nyq]])
         wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])

@@ -135,8 +135,10 @@ def response(s: np.ndarray, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarr
     -------
     (B, F) complex
     """
-    out = np.broadcast_to(gain[:, None].astype(complex), np.broadcast_shapes(s.shape, gain[:, None].shape)).copy()
-    for i in range(zeros.shape[1]):
+    if zeros.shape[1] == 0:
+        return np.broadcast_to(gain[:, None].astype(complex), np.broadcast_shapes(s.shape, gain[:, None].shape)).copy()
+    out = gain[:, None] * ((s + zeros[:, :1]) / (s + poles[:, :1]))
+    for i in range(1, zeros.shape[1]):
         out *= (s + zeros[:, i : i + 1]) / (s + poles[:, i : i + 1])
     return out
 
