@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 #: eigenvector matrices worse conditioned than this fall back to a linear solve
 #: (near-defective modes: the modal sum then loses ~cond·1e-13 of relative accuracy)
@@ -60,6 +59,7 @@ class FrequencyResponse:
         lam, vec = np.linalg.eig(sys.a)
         cond = np.linalg.cond(vec)
         self.modal = np.isfinite(cond) & (cond < MODAL_COND_LIMIT)
+        self._all_modal = bool(self.modal.all())
         safe_vec = np.where(self.modal[:, None, None], vec, np.eye(sys.order))
         left = np.linalg.solve(safe_vec, sys.b.astype(complex))  # (P, n, m)
         right = sys.c @ safe_vec  # (P, p, n)
@@ -90,7 +90,9 @@ class FrequencyResponse:
         inv = d.conj()
         inv /= d.real * d.real + d.imag * d.imag  # 1/d without numpy's slower complex division
         out = np.einsum("rpmn,rnf->rpmf", res, inv)
-        out = out + self.sys.d[rows][..., None]
+        out += self.sys.d[rows][..., None]
+        if self._all_modal:
+            return out
         bad = ~self.modal[rows]
         if bad.any():
             out[bad] = _solve_response(self.sys, x[bad], rows[bad])
@@ -108,6 +110,56 @@ def _solve_response(sys: StateSpaceBatch, x: np.ndarray, rows: np.ndarray) -> np
     return np.moveaxis(out, 1, -1)
 
 
+#: Padé (13, 13) coefficients b_0 … b_13 of e^x and the 1-norm up to which that approximant
+#: is accurate to double precision (Higham 2005, Table 2.3)
+_PADE13 = (
+    64764752532480000.0,
+    32382376266240000.0,
+    7771770303897600.0,
+    1187353796428800.0,
+    129060195264000.0,
+    10559470521600.0,
+    670442572800.0,
+    33522128640.0,
+    1323241920.0,
+    40840800.0,
+    960960.0,
+    16380.0,
+    182.0,
+    1.0,
+)
+_THETA13 = 5.371920351148152
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a batch (P, n, n) of real matrices, by scaling and squaring.
+
+    Higham's algorithm (N. J. Higham, "The scaling and squaring method for the matrix
+    exponential revisited", SIAM J. Matrix Anal. Appl. 26(4), 2005), the method of
+    scipy.linalg.expm, with the (13, 13) Padé approximant for every matrix: each is scaled
+    by 2^−s so that its 1-norm is at most θ13, then squared s times. Pure numpy, so that
+    the commands need not import scipy.
+    """
+    a = np.asarray(a, float)
+    if a.shape[-1] == 0:
+        return a.copy()
+    norm = np.max(np.sum(np.abs(a), axis=-2), axis=-1)  # 1-norm per matrix
+    with np.errstate(divide="ignore"):
+        s = np.maximum(0, np.ceil(np.log2(norm / _THETA13))).astype(int)
+    x = a * np.ldexp(1.0, -s)[..., None, None]
+    b = _PADE13
+    ident = np.broadcast_to(np.eye(a.shape[-1]), a.shape)
+    x2 = x @ x
+    x4 = x2 @ x2
+    x6 = x4 @ x2
+    u = x @ (x6 @ (b[13] * x6 + b[11] * x4 + b[9] * x2) + b[7] * x6 + b[5] * x4 + b[3] * x2 + b[1] * ident)
+    v = x6 @ (b[12] * x6 + b[10] * x4 + b[8] * x2) + b[6] * x6 + b[4] * x4 + b[2] * x2 + b[0] * ident
+    r = np.linalg.solve(v - u, v + u)
+    for i in range(int(s.max(initial=0))):
+        r = np.where((i < s)[..., None, None], r @ r, r)
+    return r
+
+
 def zoh_discretize(sys: StateSpaceBatch, dt: float) -> StateSpaceBatch:
     """Exact zero-order-hold discretisation with the matrix exponential.
 
@@ -118,7 +170,7 @@ def zoh_discretize(sys: StateSpaceBatch, dt: float) -> StateSpaceBatch:
     block = np.zeros((p, n + m, n + m))
     block[:, :n, :n] = sys.a * dt
     block[:, :n, n:] = sys.b * dt
-    e = scipy.linalg.expm(block)
+    e = expm(block)
     return StateSpaceBatch(e[:, :n, :n], e[:, :n, n:], sys.c, sys.d, dt)
 
 
@@ -142,9 +194,9 @@ def zoh_discretize_delayed(sys: StateSpaceBatch, dt: float, delay: np.ndarray):
     k = np.floor(delay / dt + 1e-9).astype(int)
     alpha = np.clip(delay / dt - k, 0.0, 1.0)
     p, n, _ = sys.b.shape
-    ad = scipy.linalg.expm(sys.a * dt)
+    ad = expm(sys.a * dt)
     gamma0 = _integral_b(sys, (1 - alpha) * dt)
-    gamma1 = scipy.linalg.expm(sys.a * ((1 - alpha) * dt)[:, None, None]) @ _integral_b(sys, alpha * dt)
+    gamma1 = expm(sys.a * ((1 - alpha) * dt)[:, None, None]) @ _integral_b(sys, alpha * dt)
     b = np.concatenate([gamma0, gamma1], axis=2)
     return StateSpaceBatch(ad, b, sys.c, np.zeros(sys.c.shape[:2] + (2,)), dt), k
 
@@ -155,7 +207,7 @@ def _integral_b(sys: StateSpaceBatch, h: np.ndarray) -> np.ndarray:
     block = np.zeros((p, n + m, n + m))
     block[:, :n, :n] = sys.a * h[:, None, None]
     block[:, :n, n:] = sys.b * h[:, None, None]
-    return scipy.linalg.expm(block)[:, :n, n:]
+    return expm(block)[:, :n, n:]
 
 
 def delay_line(sys_d: StateSpaceBatch, k: np.ndarray) -> StateSpaceBatch:

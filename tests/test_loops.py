@@ -6,7 +6,7 @@ import pytest
 
 from compdesign import Compensator, evaluate_batch, to_control
 from compdesign.analysis.loops import HapticLoop, exact_hold, pade_hold, pade_hold_ss
-from compdesign.lti import FrequencyResponse
+from compdesign.lti import FrequencyResponse, expm
 from compdesign.model.plant import PlantParameters, force_input_plant
 
 NEIGHBOURHOOD = dict(Ma=3.25, ba=93.0, ka=4.3, bf=9.8, kf=46.0)
@@ -109,3 +109,16 @@ def test_pade_loop_approximates_the_exact_discrete_gm(phi):
             pade = evaluate_batch(phi, arch, *arrays, loop="pade").gm_db[0]
             disc = evaluate_batch(phi, arch, *arrays, loop="discrete").gm_db[0]
             assert abs(pade - disc) < 0.3
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 3.0])
+def test_expm_agrees_with_scipy_on_batches_of_every_size(scale):
+    """The numpy matrix exponential behind the ZOH discretisation equals scipy.linalg.expm."""
+    import scipy.linalg
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 9):
+        a = rng.normal(size=(20, n, n)) * scale
+        ours, ref = expm(a), scipy.linalg.expm(a)
+        assert np.max(np.abs(ours - ref)) <= 1e-12 * np.max(np.abs(ref), axis=(1, 2)).max()
+    assert np.allclose(expm(np.zeros((3, 4, 4))), np.eye(4), rtol=0.0, atol=1e-15)
