@@ -69,11 +69,14 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     if path.is_symlink():
         path = Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    mode = "wb" if isinstance(data, bytes) else "w"
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, mode, **({} if mode == "wb" else {"encoding": "utf-8"})) as fh:
-            fh.write(data)
+        if isinstance(data, bytes):
+            with os.fdopen(fd, "wb") as fb:
+                fb.write(data)
+        else:
+            with os.fdopen(fd, "w", encoding="utf-8") as ft:
+                ft.write(data)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; results are for everyone to read
@@ -387,9 +390,14 @@ def pyplot() -> Any:
     return plt
 
 
+#: zlib level of every PNG: the pixels are the same at any level; 1 encodes about 1.5× faster
+#: than Pillow's default 6 for files about 10 % larger
+PNG_COMPRESS_LEVEL = 1
+
+
 def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
     """Render ``fig`` to PNG, close it and write it atomically."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     pyplot().close(fig)
     return write_atomic(path, buf.getvalue())
