@@ -1,0 +1,121 @@
+"""``compdesign design`` end to end, the way a user waits for it, and its figure in-process.
+
+    python benchmarks/bench_cli.py [--repeat 5]
+
+Every figure is the best of ``--repeat`` runs (the machine is shared; the best is the
+least disturbed), with the median beside it. Sections:
+
+* ``compdesign design --axis phi --arch closed`` as a subprocess: with the figure
+  (required ≤ 1.2 s, target ≤ 0.8 s), with ``--no-plot``, and the floor every command
+  pays before it does anything (the interpreter, numpy and ``compdesign --version``);
+* the figure alone, in this process: :func:`compdesign.report.plots.plot_design` of the
+  same design with the PNG written at zlib level 6 (Pillow's default, the baseline) and at
+  :data:`compdesign._util.PNG_COMPRESS_LEVEL`, the same pixels, and the time ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REQUIRED_S, TARGET_S = 1.2, 0.8
+DESIGN = ["design", "--axis", "phi", "--arch", "closed"]
+
+
+def best_of(repeat: int, fn) -> tuple[float, float]:
+    """(best, median) wall time of ``repeat`` calls [s]."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), statistics.median(times)
+
+
+def line(label: str, best: float, median: float, note: str = "") -> None:
+    print(f"  {label:48s} {best:7.3f} s  (median {median:6.3f} s)  {note}")
+
+
+def command(args: list[str], cwd: str):
+    def once():
+        done = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd)
+        if done.returncode != 0:
+            raise SystemExit(done.stderr)
+
+    return once
+
+
+def section_cli(repeat: int) -> None:
+    print("\ncompdesign design --axis phi --arch closed, end to end (start-up, design, verification, files)")
+    with tempfile.TemporaryDirectory() as tmp:
+        floor = best_of(repeat, command(["-c", "import numpy"], tmp))
+        line("python -c 'import numpy' (the floor)", *floor)
+        line("compdesign --version", *best_of(repeat, command(["-m", "compdesign", "--version"], tmp)))
+        no_plot = best_of(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp, "--no-plot"], tmp))
+        line("--no-plot", *no_plot)
+        full = best_of(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp], tmp))
+        verdict = (
+            "meets the target"
+            if full[0] <= TARGET_S
+            else ("meets the requirement" if full[0] <= REQUIRED_S else "does NOT meet the requirement")
+        )
+        line("with the figure", *full, f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}")
+        print(f"  the figure adds {full[0] - no_plot[0]:.3f} s (best against best)")
+
+
+def section_figure(repeat: int) -> None:
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from compdesign import _util, load_problem
+    from compdesign.optimize import design
+    from compdesign.report.plots import plot_design
+
+    print("\nthe figure alone, in this process (plot_design of the phi closed design)")
+    result = design(load_problem("phi"), "closed", axis="phi")
+    with tempfile.TemporaryDirectory() as tmp:
+        ours = _util.PNG_COMPRESS_LEVEL
+        levels = (6, ours)
+        times: dict[int, list[float]] = {level: [] for level in levels}
+        plot_design(result, Path(tmp) / "warm.png")  # fonts, mathtext and tick machinery once
+        for _ in range(repeat):  # interleaved, so that both levels see the same load
+            for level in levels:
+                _util.PNG_COMPRESS_LEVEL = level
+                t0 = time.perf_counter()
+                plot_design(result, Path(tmp) / f"level{level}.png")
+                times[level].append(time.perf_counter() - t0)
+        _util.PNG_COMPRESS_LEVEL = ours
+        pixels = {}
+        for level in levels:
+            path = Path(tmp) / f"level{level}.png"
+            pixels[level] = np.asarray(Image.open(io.BytesIO(path.read_bytes())))
+            line(
+                f"PNG zlib level {level}" + (" (baseline)" if level == 6 else ""),
+                min(times[level]),
+                statistics.median(times[level]),
+                f"{path.stat().st_size / 1e3:.0f} kB",
+            )
+    same = pixels[6].shape == pixels[ours].shape and bool(np.array_equal(pixels[6], pixels[ours]))
+    print(f"  level {ours} / level 6: ×{min(times[ours]) / min(times[6]):.3f}; pixels identical: {same}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeat", type=int, default=5, help="runs per figure; the best is reported (default 5)")
+    args = ap.parse_args()
+    print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start")
+    section_cli(args.repeat)
+    section_figure(args.repeat)
+    print(f"load average {os.getloadavg()[0]:.2f} at the end")
+
+
+if __name__ == "__main__":
+    main()
