@@ -240,7 +240,15 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
         "result_file": _file_name(design.source),
     }
     return CoefficientExport(
-        design, method, stages, sos, cmsis32, pi, None if pi32 is None else co.cmsis_df2t(pi32), verification, provenance
+        design,
+        method,
+        stages,
+        sos,
+        cmsis32,
+        pi,
+        None if pi32 is None else co.cmsis_df2t(pi32),
+        verification,
+        provenance,
     )
 
 

@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final, TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 from compdesign._util import content_hash, exclusive_lock
 from compdesign.errors import CompdesignError
