@@ -316,6 +316,7 @@ class HapticLoop:
         at lightly damped plant poles and zeros and, for ``closed``, PI-loop poles.
         """
         f_nyq = 0.5 / self.T
+        extra: tuple[float, ...]
         if self.is_discrete:
             f_hi, extra = f_nyq * (1 - NYQUIST_GAP), ()
         else:
@@ -490,6 +491,7 @@ class HapticLoop:
         """
         if rows is not None:
             gain, zeros, poles = gain[rows], zeros[rows], poles[rows]
+        rows_plant: np.ndarray | None
         if self.batch > 1 and rows is None:
             rows_plant = np.arange(max(omega.shape[0], gain.shape[0]))
             omega = np.broadcast_to(omega, (rows_plant.size, omega.shape[1]))
