@@ -1,6 +1,6 @@
 """Sweep throughput: ``compdesign sweep evaluate`` end to end, in-process, and on Dask.
 
-    python benchmarks/bench_sweep.py [--samples 10000] [--repeat 3] [--only cli,dask,robust]
+    python benchmarks/bench_sweep.py [--samples 10000] [--repeat 3] [--only cli,dask]
 
 The sweep is the issue's: phi, closed, the design in results/phi-closed.json, the
 thesis-neighbourhood range, Sobol with seed 1. Every figure is the best of
@@ -19,9 +19,8 @@ for a new one; each takes the parsed arguments and prints its own table):
     :func:`compdesign.sweep.run.sweep_evaluate` on a ``dask.distributed.LocalCluster``
     with 1 and then 2 worker processes of one thread (cluster start-up and worker
     warm-up excluded), and the ratio (required ≤ 0.6).
-``robust``
-    ``compdesign design --robust thesis-neighbourhood``: ``worst`` over 64 scenarios
-    (target ≤ 10 s) and ``p5`` over 256, end to end, with the fresh-sample figures.
+
+Robust designs and trade-off curves are benchmarked in ``bench_robust.py``.
 """
 
 from __future__ import annotations
@@ -157,63 +156,25 @@ def section_dask(args) -> None:
 
 
 #: every section, in the order they run; add a ``name: function(args)`` entry for a new one
-def section_robust(args) -> None:
-    """``compdesign design --robust thesis-neighbourhood --scenarios 64`` end to end; the fresh-sample figures."""
-    print("\nrobust design, phi, closed, thesis-neighbourhood, 1000 fresh humans (end to end)")
-    with tempfile.TemporaryDirectory() as tmp:
-        for objective, scenarios in (("worst", 64), ("p5", 256)):
-            out = Path(tmp)
-
-            def once():
-                cmd = [
-                    sys.executable,
-                    "-m",
-                    "compdesign",
-                    "design",
-                    "--axis",
-                    "phi",
-                    "--arch",
-                    "closed",
-                    "--robust",
-                    "thesis-neighbourhood",
-                    "--scenarios",
-                    str(scenarios),
-                    "--robust-objective",
-                    objective,
-                    "--out",
-                    str(out),
-                    "--no-plot",
-                ]
-                done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
-                if done.returncode != 0:
-                    raise SystemExit(done.stderr)
-
-            best, median = best_of(args.repeat, once)
-            data = json.loads((out / "phi-closed-robust-thesis-neighbourhood.json").read_text())
-            fresh = data["robust"]["fresh_sample"]
-            line(
-                f"--robust-objective {objective}, {scenarios} scenarios",
-                best,
-                median,
-                f"target ≤ 10 s (64 scenarios); fresh p5 band {fresh['band_p5_hz']:.2f} Hz (required ≥ 5.7), median "
-                f"{fresh['band_median_hz']:.2f} Hz, meeting {fresh['fraction_meeting_constraints']:.1%} (≥ 99 %)",
-            )
+SECTIONS = {"cli": section_cli, "dask": section_dask}
 
 
-SECTIONS = {"cli": section_cli, "dask": section_dask, "robust": section_robust}
+def run_sections(ap: argparse.ArgumentParser, sections: dict) -> None:
+    """Add ``--only``, parse, print the machine's load and run the chosen sections in order."""
+    ap.add_argument("--only", default=",".join(sections), help=f"sections to run (default {','.join(sections)})")
+    args = ap.parse_args()
+    print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start")
+    for name in args.only.split(","):
+        if name not in sections:
+            raise SystemExit(f"--only {name}: unknown section (known: {', '.join(sections)})")
+        sections[name](args)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=10_000, help="rows of every sweep (default 10000)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per figure; the best is reported (default 3)")
-    ap.add_argument("--only", default=",".join(SECTIONS), help=f"sections to run (default {','.join(SECTIONS)})")
-    args = ap.parse_args()
-    print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start")
-    for name in args.only.split(","):
-        if name not in SECTIONS:
-            raise SystemExit(f"--only {name}: unknown section (known: {', '.join(SECTIONS)})")
-        SECTIONS[name](args)
+    run_sections(ap, SECTIONS)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from compdesign.analysis.metrics import (
     LoopFactors,
     coarse_bounds,
     loop_margins,
+    stiffness_error_pct,
     transparency_band,
 )
 from compdesign.errors import ProblemError
@@ -349,6 +350,7 @@ class Evaluation:
                 "dc_db": disc["dc_db"],
                 "capped": disc["capped"],
                 "bands": disc["bands"],
+                "static_stiffness_error_pct": float(stiffness_error_pct(disc["dc_db"])),
             },
             "loops": {kind: {**ev.row(0), "verification": self.verification[kind]} for kind, ev in self.loops.items()},
             "verified": self.verified,

@@ -524,3 +524,11 @@ def _worst(nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key
         out[rows[match]] = values[match]
         freq[rows[match]] = omega[match] / (2 * np.pi)
     return out, freq
+
+
+def stiffness_error_pct(dc_db):
+    """Rendered static stiffness error [%] from the DC transparency [dB]: 100·(10^(dc/20) − 1).
+
+    At DC the interface renders |G_transp(0)|·Ze instead of Ze (eq. 2-13 of the thesis).
+    """
+    return 100.0 * (10.0 ** (np.asarray(dc_db, float) / 20.0) - 1.0)

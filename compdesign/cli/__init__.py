@@ -25,6 +25,7 @@ from compdesign.cli import (
     simulate,
     summarize,
     sweep,
+    tradeoff,
     zwidth,
 )
 from compdesign.cli.common import EPILOG, RAW, Parser
@@ -34,6 +35,7 @@ from compdesign.errors import CompdesignError, Interrupted
 COMMANDS = (
     evaluate,
     design,
+    tradeoff,
     export,
     sweep,
     zwidth,

@@ -80,11 +80,13 @@ def add_parser(sub) -> None:
         "band the hold's half-sample lag moves; see docs/transparency.md). Every design is verified "
         "on the exact discrete loop",
     )
+    add_accuracy_args(p)
     p.add_argument(
         "--robust",
         metavar="RANGE",
         help="robust design over humans drawn from a named range (NAME in problems/human-ranges.toml, "
-        "or FILE:NAME): the band every scenario keeps, margins on all of them; 'calibration' draws "
+        "or FILE:NAME): stable on every scenario, margins on --coverage of the range, the widest band at "
+        "--band-quantile; 'calibration' draws "
         "the scenarios from the problem's fitted confidence region ([calibration.region], written "
         "by calibrate --write or identify --out)",
     )
@@ -96,15 +98,25 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--scenarios",
         type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"),
-        default=64,
-        help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64)",
+        help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64, "
+        "or 256 with --coverage below 1: 64 scenarios allow discarding only 2 at coverage 0.75)",
     )
     p.add_argument(
-        "--robust-objective",
-        choices=("worst", "p5"),
-        default="worst",
-        help="maximise the worst scenario's band (default) or the 5th percentile; p5 leaves out only "
-        "5%% of the scenarios less the design's dimension + 1 (none of 64; use --scenarios 256)",
+        "--coverage",
+        type=float,
+        default=1.0,
+        metavar="C",
+        help="fraction of the range that must meet the margins (default 1: every scenario); the scenario "
+        "approach with discarded constraints (Campi & Garatti 2011) sets how many scenarios may miss "
+        "them, and the result reports the violation level and its confidence",
+    )
+    p.add_argument(
+        "--band-quantile",
+        type=float,
+        default=0.05,
+        metavar="Q",
+        help="band quantile over the scenarios meeting their margins that --robust maximises (default "
+        "0.05; 0 = the worst scenario), with the narrowest band and the nominal's",
     )
     p.add_argument(
         "--verify-samples",
@@ -137,6 +149,22 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def add_accuracy_args(p: argparse.ArgumentParser) -> None:
+    """``--max-dc-error-db`` and ``--corridor-guard-db`` (shared with ``tradeoff``)."""
+    p.add_argument("--max-dc-error-db", type=float, metavar="DB",
+                   help="limit |G_transp(0)| to ± DB, the rendered static stiffness error (default: [design] "
+                        "max_dc_error_db, else only the band corridor); 1 dB is a 12 %% stiffness error")
+    p.add_argument("--corridor-guard-db", type=float, metavar="DB",
+                   help="design inside the ±band_db corridor by this much (default: [design] corridor_guard_db, "
+                        "else 0.02 dB); a wider guard keeps the band when the model is slightly off (see the "
+                        "reported sensitivity)")
+
+
+def accuracy_overrides(args: argparse.Namespace) -> dict:
+    """DesignSpec overrides of :func:`add_accuracy_args`."""
+    return {"max_dc_error_db": args.max_dc_error_db, "band_guard_db": args.corridor_guard_db}
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -161,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
         "min_pm_deg": args.min_pm,
         "seed": args.seed,
         "transparency": args.transparency,
+        **accuracy_overrides(args),
     }
     if args.max_gain_db is not None:  # "none" lifts the limit
         overrides["max_gain_db"] = None if args.max_gain_db == "none" else args.max_gain_db
@@ -184,19 +213,20 @@ def run(args: argparse.Namespace) -> int:
         from compdesign._util import check_memory
         from compdesign.optimize.robust import scenario_request
 
+        scenarios = args.scenarios or (64 if args.coverage >= 1 else 256)
         check_memory(
-            (args.scenarios + args.verify_samples) * BYTES_PER_HUMAN,
-            f"--scenarios {args.scenarios} --verify-samples {args.verify_samples}",
+            (scenarios + args.verify_samples) * BYTES_PER_HUMAN,
+            f"--scenarios {scenarios} --verify-samples {args.verify_samples}",
         )
         if args.robust == "calibration":
             from compdesign.studies.calibrate import robust_request
 
-            robust = robust_request(
-                problem, args.scenarios, args.verify_samples, args.seed, args.robust_objective, args.human_range
-            )
+            robust = robust_request(problem, scenarios, args.verify_samples, args.seed, "worst", args.human_range)
+            robust.pop("objective", None)
+            robust.update(coverage=args.coverage, band_quantile=args.band_quantile)
         else:
             robust = scenario_request(
-                problem, args.robust, args.scenarios, args.verify_samples, args.seed, args.robust_objective
+                problem, args.robust, scenarios, args.verify_samples, args.seed, args.coverage, args.band_quantile
             )
     result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
     data = result.to_dict()

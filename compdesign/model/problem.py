@@ -80,12 +80,17 @@ class Range:
 
 @dataclass(frozen=True)
 class Field:
-    """One key of a problem table: its check, default (``None`` = required) and unit."""
+    """One key of a problem table: its check, default (``None`` = required) and unit.
+
+    An ``optional`` key without a default is left out of the echo when absent (so that
+    adding it changes no existing problem's hash).
+    """
 
     check: Callable[[Any], str | None]
     default: Any = None
     unit: str = ""
     doc: str = ""
+    optional: bool = False
 
 
 def _is_number(v) -> bool:
@@ -164,6 +169,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "gain_bounds": Field(_bounds(Range(1e-8, 1e8)), [0.01, 100.0], "-", "box bounds on K"),
         "root_bounds_rad_s": Field(
             _bounds(Range(1e-6, 1e7, "rad/s")), [0.1, 2000.0], "rad/s", "box bounds on every z_i and p_i"
+        ),
+        "max_dc_error_db": Field(
+            Range(0, 60.0, "dB", low_open=True), None, "dB", "limit on |G_transp(0)|, the static stiffness error",
+            optional=True,
+        ),
+        "corridor_guard_db": Field(
+            Range(0, 60.0, "dB"), None, "dB", "design guard inside the ±band_db corridor", optional=True
         ),
     },
 }
@@ -280,6 +292,8 @@ class DesignSettings:
     max_gain_db: float | None  #: ``None`` disables the peak-gain constraint
     gain_bounds: tuple[float, float]
     root_bounds_rad_s: tuple[float, float]
+    max_dc_error_db: float | None = None  #: limit on |G_transp(0)| [dB]; ``None``: the band corridor only
+    corridor_guard_db: float | None = None  #: design guard inside the corridor [dB]; ``None``: the default
 
 
 @dataclass(frozen=True)
@@ -447,6 +461,8 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
         out = {}
         for key, spec in fields.items():
             if key not in given:
+                if spec.optional:
+                    continue
                 if spec.default is None:
                     raise ProblemError(f"{source}: {table}.{key}: missing ({spec.doc} [{spec.unit}])")
                 out[key] = copy.deepcopy(spec.default)
@@ -511,6 +527,8 @@ def from_dict(raw: dict, source: str = "<dict>", name: str = "problem") -> Probl
             max_gain_db=None if design["max_gain_db"] == "none" else float(design["max_gain_db"]),
             gain_bounds=(float(design["gain_bounds"][0]), float(design["gain_bounds"][1])),
             root_bounds_rad_s=(float(design["root_bounds_rad_s"][0]), float(design["root_bounds_rad_s"][1])),
+            max_dc_error_db=design.get("max_dc_error_db"),
+            corridor_guard_db=design.get("corridor_guard_db"),
         ),
         references=tuple(references),
         calibration=calibration,

@@ -12,6 +12,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from compdesign.errors import ProblemError
 from compdesign.optimize.result import DesignResult, finalize
 from compdesign.optimize.spec import DesignSpec
@@ -34,6 +36,7 @@ def design(
     axis: str | None = None,
     spec: DesignSpec | None = None,
     robust: dict | None = None,
+    starts=None,
     **overrides,
 ) -> DesignResult:
     """Design a lead/lag compensator that maximises the transparency band.
@@ -48,9 +51,14 @@ def design(
         problem's ``[design]`` table and ``overrides`` (``loop``, ``sections``,
         ``min_gm_db``, ``min_pm_deg``, ``max_gain_db``, ``seed``, guards)
     robust : a robust (multi-human) design instead of a nominal one (:mod:`.robust`):
-        ``{"scenarios": {key: (S,)}, "population": {key: (N,)}, "objective": "worst"|"p5",
-        "range": name, ...}`` — scenario 0 the nominal, the population a fresh sample
-        for the verification; other keys are recorded in the result
+        ``{"scenarios": {key: (S,)}, "population": {key: (N,)}, "coverage": c,
+        "band_quantile": q, "nominal_starts": k, "range": name, ...}`` — scenario 0 the
+        nominal, the population a fresh sample for the verification; coverage (default 1),
+        band quantile (default 0.05) and nominal starts (default 0) as in
+        :func:`compdesign.optimize.robust.run`; other keys are recorded in the result
+    starts : extra start points θ = ln[K, z…, p…], (k, 1 + 2n), e.g. the neighbouring design of
+        a trade-off curve: polished by the casadi NLP besides the backend's own search (nominal),
+        or added to the robust search's starts; the best by exact merit is kept
     """
     if backend not in BACKENDS:
         raise ProblemError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
@@ -62,34 +70,71 @@ def design(
     t0 = time.perf_counter()
     if robust is None:
         theta, solver = _backend_run(backend)(problem, spec)
+        if starts is not None and len(starts):
+            theta, solver = _warm(problem, spec, theta, solver, np.atleast_2d(starts))
     else:
         from compdesign.optimize import robust as robust_mod
 
-        if robust.get("objective", "worst") not in robust_mod.OBJECTIVES:
-            raise ProblemError(f"--robust-objective {robust['objective']}: unknown (known: worst, p5)")
-        theta, solver = robust_mod.run(problem, spec, robust["scenarios"], robust.get("objective", "worst"))
+        theta, solver = robust_mod.run(problem, spec, robust["scenarios"], robust.get("coverage", 1.0),
+                                       robust.get("band_quantile", 0.05), robust.get("nominal_starts", 0),
+                                       robust.get("corners"), starts)
         backend = "robust"
     t1 = time.perf_counter()
     result = finalize(problem, axis or problem.name, spec, backend, theta, solver, {})
     changes = {}
     if robust is not None:
-        changes = _robust_report(result, robust)
+        changes = _robust_report(result, robust, solver)
     t2 = time.perf_counter()
     timings = {"design": round(t1 - t0, 4), "verification": round(t2 - t1, 4), "total": round(t2 - t0, 4)}
     return DesignResult(**{**result.__dict__, **changes, "timings": timings})
 
 
-def _robust_report(result: DesignResult, robust: dict) -> dict:
-    """Every design scenario and a fresh population on the exact discrete loop; the verdict."""
+def _warm(problem, spec: DesignSpec, theta, solver: dict, starts) -> tuple:
+    """The backend's θ or the best warm start polished by the casadi NLP, whichever verifies the wider band.
+
+    The exact discrete loop decides (as in ``auto``): a design-loop band can exceed the verified one.
+    """
+    from compdesign.optimize.backends import casadi
+    from compdesign.optimize.result import verify
+
+    def verified_band(th) -> float:
+        v = verify(problem, spec, spec.compensator(th))
+        return v["band_hz"] if v["passed"] else -1.0
+
+    polished = casadi.designer(problem, spec).polish(starts)
+    best = max((r.theta for r in polished), key=verified_band)
+    used = verified_band(best) > verified_band(theta)
+    return (best if used else theta), {**solver, "warm_starts": {"count": len(polished), "used": bool(used)}}
+
+
+def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
+    """Every design scenario and a fresh population on the exact discrete loop; the verdict.
+
+    The design passes if it passes nominally, is stable on every scenario, meets the
+    margins on every scenario the coverage keeps (all but the discarded), and keeps a
+    positive band at the objective's quantile.
+    """
     from compdesign.optimize.robust import population_check
 
     scen = population_check(result.problem, result.spec, result.compensator, robust["scenarios"])
     pop = population_check(result.problem, result.spec, result.compensator, robust["population"])
+    cover = solver["coverage"]
+    required = (cover["scenarios"] - cover["discarded"]) / cover["scenarios"]
     verification = dict(result.verification)
-    checks = {**verification["checks"], "every_scenario": scen["fraction_meeting_constraints"] == 1.0}
+    checks = {**verification["checks"], "every_scenario_stable": scen["fraction_stable"] == 1.0,
+              "scenario_coverage": scen["fraction_meeting_constraints"] >= required - 1e-12,
+              "robust_band": solver["objective_hz"] > 0}
     verification.update(checks=checks, passed=all(checks.values()))
-    meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population")}
-    report = {**meta, "objective": robust.get("objective", "worst"), "design_scenarios": scen, "fresh_sample": pop}
+    meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
+    report = {
+        **meta,
+        "coverage": robust.get("coverage", 1.0),
+        "band_quantile": robust.get("band_quantile", 0.05),
+        "scenario_bound": cover,
+        "required_scenario_fraction": required,
+        "design_scenarios": scen,
+        "fresh_sample": pop,
+    }
     status = result.status if verification["passed"] else "infeasible"
     return {"verification": verification, "status": status, "robust": report}
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compdesign._util import clean_json, content_hash, provenance
+from compdesign.analysis.accuracy import band_sensitivity
 from compdesign.analysis.evaluation import (
     VERIFY_POINTS_PER_DECADE,
     VERIFY_SUBDIVISIONS,
@@ -22,6 +23,7 @@ from compdesign.analysis.evaluation import (
     evaluate,
     evaluator,
 )
+from compdesign.analysis.metrics import stiffness_error_pct
 from compdesign.model.compensator import Compensator, peak_gain
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 
@@ -55,6 +57,8 @@ class DesignResult:
         the same way, for comparison; ``None`` if the problem has none
     robust : for a robust design, its objective, range and the checks on every design
         scenario and on a fresh sample of humans (:mod:`.robust`)
+    sensitivity : the verified band on plants with each model value 1 % off
+        (:func:`~compdesign.analysis.accuracy.band_sensitivity`)
     """
 
     axis: str
@@ -71,6 +75,7 @@ class DesignResult:
     timings: dict = field(default_factory=dict)
     reference: dict | None = None
     robust: dict | None = None
+    sensitivity: dict | None = None
 
     @property
     def verified(self) -> bool:
@@ -95,6 +100,7 @@ class DesignResult:
                     "min_gm_db": self.spec.min_gm_db,
                     "min_pm_deg": self.spec.min_pm_deg,
                     "max_gain_db": self.spec.max_gain_db,
+                    "max_dc_error_db": self.spec.max_dc_error_db,
                     "stable": True,
                 },
                 "active_constraints": self.active,
@@ -104,6 +110,7 @@ class DesignResult:
                 "timings_s": self.timings,
                 "reference": self.reference,
                 "robust": self.robust,
+                "sensitivity": self.sensitivity,
                 "problem": {"name": self.problem.name, "hash": self.problem.hash, "echo": self.problem.to_dict()},
                 "provenance": provenance(),
             }
@@ -134,6 +141,8 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
         "pm": bool(pm >= spec.min_pm_deg - VERIFY_TOL),
         "peak_gain": spec.max_gain_db is None or peak_db <= spec.max_gain_db + VERIFY_TOL,
     }
+    if spec.max_dc_error_db is not None:
+        checks["dc_error"] = bool(abs(dc_db) <= spec.max_dc_error_db + VERIFY_TOL)
     return {
         "loop": "discrete",
         "sample_period_s": problem.T,
@@ -146,6 +155,7 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
         "gm_db": gm if np.isfinite(gm) else None,
         "pm_deg": pm if np.isfinite(pm) else None,
         "peak_gain_db": peak_db,
+        "static_stiffness_error_pct": float(stiffness_error_pct(dc_db)),
         "stable": bool(ev.stable[0]),
         "spectral_radius": float(ev.abscissa[0]),
         "checks": checks,
@@ -254,6 +264,7 @@ def finalize(
         solver=solver,
         timings=timings,
         reference=reference,
+        sensitivity=band_sensitivity(problem, spec.arch, comp, transparency=spec.transparency),
     )
 
 

@@ -1,178 +1,457 @@
-"""Robust (multi-human) design: the widest band that every sampled human keeps.
+"""Robust design for a range of humans: stability on every scenario, margins on a covered fraction.
 
 People differ far more than one nominal model: a band-optimal nominal design can
-leave most humans with a narrow band. A robust design takes S scenarios (sampled
-humans, the nominal always first) and maximises the band that every scenario
-keeps (``worst``) or that all but the narrowest 5 % keep (``p5``), with the
-margin and stability constraints on every scenario and the peak-gain limit
-unchanged.
+leave most humans with a narrow band, and a range of published identifications may
+hold humans no two-section compensator serves within the margins. A robust design
+takes S scenarios (sampled humans, the nominal always first) and
 
-It screens the equal-section family on every scenario and a general sample on a
-space-filling subset of them, then polishes the best with the scenario-exchange NLP of
-:meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust`. The
-result is verified like any design (nominal, exact discrete loop), on every
-design scenario, and on a fresh, independent sample of humans.
+- requires closed-loop stability on every scenario;
+- requires the margins (and the peak-gain and DC limits) on all scenarios but k,
+  the k discarded being those with the largest shortfall (never the nominal). k is
+  the largest number the scenario approach with discarded constraints allows for the
+  requested coverage c: with d decision variables the fraction of the range that
+  misses the margins exceeds ε with probability at most
+  β = C(k+d−1, k) · Σ_{i<k+d} C(S, i) ε^i (1−ε)^{S−i}
+  (Campi & Garatti, J. Optim. Theory Appl. 148:257–280, 2011), and k is the largest
+  with ε ≤ 1 − c at β = ``BETA``;
+- maximises, over the scenarios that keep their margins, the Harrell–Davis estimate
+  of the band's q-quantile (default the 5th percentile), plus ``W_MIN`` × the
+  narrowest band of those scenarios and of the range's corners (a box range's worst
+  humans sit at its corners, which few scenarios reach), plus ``W_NOMINAL`` × the
+  nominal's band (:meth:`ScenarioObjective.value`).
+
+The search screens the equal-section family on every scenario and a general sample
+on a subset, climbs the worst band of the kept scenarios with the scenario-exchange
+NLP of :meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust`
+from the best starts, and takes the best point met by the objective. Nelder–Mead then climbs the objective (a quantile: piecewise
+smooth, with kinks where scenarios change rank) on half of the scenarios, and its
+result is kept only if the objective also improves on the other half and the narrowest
+band of the kept scenarios and corners does not fall: a quantile of a few dozen
+scenarios is easily overfitted (measured: maximised on all 64, the fresh 5th
+percentile fell by up to 0.9 Hz). Nominal designs for humans of the range, and warm
+starts, are added to the starts when given (``nominal_starts``, ``warm``).
+A request that no compensator tried stabilises on every scenario raises
+:class:`~compdesign.errors.InfeasibleError` naming the scenarios that none of them
+stabilises. The result is verified like any design (nominal, exact discrete loop), on
+every design scenario, and on a fresh, independent sample of humans.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.loops import HapticLoop
-from compdesign.optimize.backends.casadi import (
-    CasadiDesigner,
-    robust_band,
-    robust_merit,
-)
+from compdesign.errors import InfeasibleError, ProblemError
 from compdesign.optimize.search import equal_sections, screen
-from compdesign.optimize.spec import DesignSpec, assess
+from compdesign.optimize.spec import Assessment, DesignSpec, assess
 
-OBJECTIVES = ("worst", "p5")
-#: NLP plant slots, screening subset and sample, starts polished on all scenarios (equal-section ones first)
+#: confidence parameter of the scenario bound (the guarantee holds with probability 1 − BETA)
+BETA = 1e-2
+#: NLP plant slots, screening subset and sample, NLP starts (equal-section ones first)
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
 #: the equal-section family is short-listed on this many scenarios, then ranked on all of them
 EQUAL_SCENARIOS, EQUAL_SHORTLIST = 16, 24
+#: whether the best point is polished by Nelder–Mead on the exact objective (0 or 1), and its evaluations
+SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 400
 #: chunk of the population check (bigger chunks get slower: memory traffic)
 CHUNK = 500
+#: the worst humans listed by a population check
+WORST_LISTED = 5
+#: weights of the narrowest band (scenarios and corners) and of the nominal scenario's band in the objective
+W_MIN, W_NOMINAL = 0.5, 0.02
+#: merit offsets: margins short on the kept scenarios, unstable on some scenario
+SHORT, UNSTABLE = 1e3, 1e5
 
 
-def ignored_count(objective: str, scenarios: int, dim: int) -> int:
-    """Scenarios left out of the band objective: none for ``worst``; for ``p5``, 5 % less the design's dimension.
+def band_statistic(band_hz: np.ndarray, q: float) -> float:
+    """The Harrell–Davis estimate of the q-quantile of a band sample [Hz].
 
-    Discarding the k narrowest of S scenarios with d decision variables leaves an
-    out-of-sample shortfall probability of roughly (k + d)/S (the scenario
-    approach with discarding: Campi & Garatti, J. Optim. Theory Appl. 148:257,
-    2011). Discarding a full 5 % of 64 scenarios was measured here to give a fresh
-    5th percentile of 2.35 Hz against 6.34 Hz on the scenarios, so ``p5`` keeps
-    k = ⌊0.05·S⌋ − (d + 1): none for 64 scenarios (it is then ``worst``), 6 for 256.
+    A weighted mean of the order statistics with Beta((n+1)q, (n+1)(1−q)) weights
+    (Harrell & Davis, Biometrika 69:635, 1982): unlike one order statistic it moves
+    smoothly with every band near the quantile, so that a search cannot buy the
+    quantile by sacrificing the scenarios just below it. q = 0 is the minimum.
     """
-    if objective != "p5":
+    b = np.sort(np.asarray(band_hz, float))
+    n = b.size
+    if q <= 0 or n == 1:
+        return float(b[0])
+    from scipy.special import betainc
+
+    weights = np.diff(betainc((n + 1) * q, (n + 1) * (1 - q), np.arange(n + 1) / n))
+    return float(weights @ b)
+
+
+# --------------------------------------------------------------------------- the scenario bound
+def _binomial_cdf(n: int, m: int, eps: float) -> float:
+    """P(X ≤ m) for X ~ Binomial(n, eps), summed in log space (n up to many thousands)."""
+    if m < 0:
+        return 0.0
+    if m >= n or eps <= 0:
+        return 1.0
+    if eps >= 1:
+        return 0.0
+    le, l1 = math.log(eps), math.log1p(-eps)
+    terms = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * le + (n - i) * l1
+             for i in range(m + 1)]
+    top = max(terms)
+    return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
+
+
+def scenario_beta(scenarios: int, discarded: int, dim: int, eps: float) -> float:
+    """β of the scenario approach with ``discarded`` of ``scenarios`` constraints removed (Campi & Garatti 2011).
+
+    P{violation > eps} ≤ C(k+d−1, k) · P(Binomial(S, eps) ≤ k+d−1), at most 1.
+    """
+    return min(1.0, math.comb(discarded + dim - 1, discarded) * _binomial_cdf(scenarios, discarded + dim - 1, eps))
+
+
+def scenario_epsilon(scenarios: int, discarded: int, dim: int, beta: float = BETA) -> float:
+    """The violation level ε guaranteed with confidence 1 − β (bisection on :func:`scenario_beta`)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if scenario_beta(scenarios, discarded, dim, mid) > beta else (lo, mid)
+    return hi
+
+
+def discard_count(scenarios: int, coverage: float, dim: int, beta: float = BETA) -> int:
+    """The most scenarios whose margins may be discarded with ε ≤ 1 − coverage at confidence 1 − β."""
+    if coverage >= 1.0:
         return 0
-    return max(0, int(0.05 * scenarios) - (dim + 1))
+    k = 0
+    while k + 1 < scenarios and scenario_epsilon(scenarios, k + 1, dim, beta) <= 1.0 - coverage:
+        k += 1
+    return k
 
 
-def run(problem, spec: DesignSpec, scenarios: dict, objective: str = "worst"):
-    """Robust design over ``scenarios`` (dotted key → (S,) values, nominal first). Returns θ and statistics."""
+def coverage_report(scenarios: int, discarded: int, dim: int, coverage: float) -> dict:
+    """ε at confidence 1 − BETA, and the confidence that the requested coverage holds."""
+    return {"coverage": coverage, "scenarios": scenarios, "discarded": discarded, "decision_variables": dim,
+            "beta": BETA, "epsilon": scenario_epsilon(scenarios, discarded, dim),
+            "confidence_of_coverage": 1.0 - scenario_beta(scenarios, discarded, dim, 1.0 - coverage)
+            if coverage < 1.0 else None}
+
+
+# --------------------------------------------------------------------------- objective
+@dataclass(frozen=True)
+class ScenarioObjective:
+    """How one compensator is ranked on S scenarios (an :class:`Assessment` with S rows).
+
+    Attributes
+    ----------
+    discard : scenarios whose margins may be missed (the largest shortfalls, never scenario 0)
+    band_quantile : the quantile q of the band maximised (0: the worst scenario)
+    """
+
+    discard: int = 0
+    band_quantile: float = 0.05
+
+    def discarded(self, a: Assessment) -> set[int]:
+        """The ``discard`` stable scenarios with the largest margin shortfall (only those short)."""
+        if self.discard <= 0:
+            return set()
+        short = _margin_shortfall(a)
+        order = [int(s) for s in np.argsort(-short, kind="stable") if s != 0 and short[s] > 0 and a.stable[s]]
+        return set(order[: self.discard])
+
+    def kept(self, a: Assessment) -> np.ndarray:
+        """Scenarios meeting their margins: (S,) bool."""
+        return _margin_shortfall(a) <= 0
+
+    def unbanded(self, a: Assessment) -> set[int]:
+        """Scenarios without a band constraint in the NLP: the discarded ones."""
+        return self.discarded(a)
+
+    def band(self, a: Assessment) -> float:
+        """The worst band of the scenarios not discarded [Hz] (what the NLP climbs)."""
+        keep = np.ones(a.band_hz.size, bool)
+        keep[list(self.discarded(a))] = False
+        return float(a.band_hz[keep].min())
+
+    def value(self, a: Assessment, corners: Assessment | None = None) -> float:
+        """The objective [Hz] over the scenarios meeting their margins (and the range's corners that do).
+
+        The Harrell–Davis estimate of the band's q-quantile, plus W_MIN × the narrowest
+        band of those scenarios and corners, plus W_NOMINAL × the nominal's band.
+        """
+        keep = self.kept(a)
+        if not keep.any():
+            return 0.0
+        bands = a.band_hz[keep]
+        worst = float(bands.min())
+        if corners is not None:
+            ok = corners.violation <= 0
+            if ok.any():
+                worst = min(worst, float(corners.band_hz[ok].min()))
+        return band_statistic(bands, self.band_quantile) + W_MIN * worst + W_NOMINAL * float(a.band_hz[0]) * keep[0]
+
+    def worst_merit(self, a: Assessment, corners: Assessment | None = None) -> float:
+        """As :meth:`merit` with the narrowest band of the kept scenarios and corners as the objective."""
+        m = self.merit(a)
+        if m >= SHORT:
+            return m
+        worst = self.band(a)
+        if corners is not None and (corners.violation <= 0).any():
+            worst = min(worst, float(corners.band_hz[corners.violation <= 0].min()))
+        return -worst
+
+    def merit(self, a: Assessment, corners: Assessment | None = None) -> float:
+        """To minimise: −objective if feasible; SHORT + margin shortfall; UNSTABLE + unstable count."""
+        unstable = int(np.sum(~a.stable))
+        short = _margin_shortfall(a)
+        short[list(self.discarded(a))] = 0.0
+        total = float(np.sum(short))
+        if unstable:
+            return UNSTABLE + 100.0 * unstable + total
+        return -self.value(a, corners) if total <= 0 else SHORT + total
+
+
+def _margin_shortfall(a: Assessment) -> np.ndarray:
+    """Per-scenario shortfall of margins, peak gain and DC (stability left out): (S,)."""
+    return np.maximum(0.0, a.violation - 100.0 * ~a.stable)
+
+
+# --------------------------------------------------------------------------- search
+def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_quantile: float = 0.05,
+        nominal_starts: int = 0, corners: dict | None = None, warm=None):
+    """Robust design over ``scenarios`` (dotted key → (S,) values, nominal first). Returns θ and statistics.
+
+    ``corners`` (key → (2^p,)): the corners of the range, whose narrowest band (among
+    those meeting the margins) enters the objective's minimum; ``warm`` (k, d): extra
+    starts (a neighbouring design of a trade-off curve). Raises InfeasibleError
+    when no compensator tried stabilises every scenario.
+    """
+    if not 0 < coverage <= 1:
+        raise ProblemError(f"--coverage {coverage}: must be in (0, 1]")
+    if not 0 <= band_quantile < 0.5:
+        raise ProblemError(f"--band-quantile {band_quantile}: must be in [0, 0.5)")
     t0 = time.perf_counter()
     nsc = len(next(iter(scenarios.values())))
-    ignored = ignored_count(objective, nsc, spec.dim)
+    dim = spec.dim + 1  # θ and the band level
+    objective = ScenarioObjective(discard_count(nsc, coverage, dim), band_quantile)
     loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
+    from compdesign.optimize.backends.casadi import CasadiDesigner
+
     designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
-    t_build = time.perf_counter() - t0
+    evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db,
+                          transparency=spec.transparency)
+
+    def assess_one(theta: np.ndarray) -> Assessment:
+        return assess(evaluator, spec, np.repeat(np.asarray(theta, float)[None], nsc, 0))
+
+    ncorner = len(next(iter(corners.values()))) if corners else 0
+    corner_ev = Evaluator.for_values(problem, spec.arch, spec.loop, corners, problem.band_db - spec.band_guard_db,
+                                     spec.transparency) if corners else None
+
+    def assess_corners(theta: np.ndarray) -> Assessment | None:
+        if corner_ev is None:
+            return None
+        return assess(corner_ev, spec, np.repeat(np.asarray(theta, float)[None], ncorner, 0))
+
+    def merit_on(ev: Evaluator, obj: ScenarioObjective):
+        def merit(theta: np.ndarray) -> float:
+            theta = np.asarray(theta, float)
+            return obj.merit(assess(ev, spec, np.repeat(theta[None], ev.loop.batch, 0)), assess_corners(theta))
+        return merit
+
+    merit_of = merit_on(evaluator, objective)
+    # the simplex climbs the objective on half of the scenarios (the nominal and the odd ones) and its
+    # result is kept only if the other half agrees: a quantile of a few dozen scenarios is easily overfitted
+    halves = [np.r_[0, np.arange(1, nsc, 2)], np.r_[0, np.arange(2, nsc, 2)]]
+    half_merits = []
+    for idx in halves:
+        ev = Evaluator.for_values(problem, spec.arch, spec.loop, {k: np.asarray(v)[idx] for k, v in scenarios.items()},
+                                  problem.band_db - spec.band_guard_db, spec.transparency)
+        half_merits.append(merit_on(ev, ScenarioObjective(objective.discard * idx.size // nsc, band_quantile)))
 
     # screening: the equal-section family short-listed on a subset and ranked on every scenario (a
     # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
-    t0 = time.perf_counter()
-    per_scenario = [
-        Evaluator.for_values(
-            problem,
-            spec.arch,
-            spec.loop,
-            {k: v[s : s + 1] for k, v in scenarios.items()},
-            problem.band_db - spec.band_guard_db,
-            spec.transparency,
-        )
-        for s in range(nsc)
-    ]
+    per_scenario = [Evaluator.for_values(problem, spec.arch, spec.loop, {k: v[s : s + 1] for k, v in scenarios.items()},
+                                         problem.band_db - spec.band_guard_db, spec.transparency)
+                    for s in range(nsc)]
     equal = equal_sections(spec)
-    shortlist = np.array(_best(equal, per_scenario[:EQUAL_SCENARIOS], spec, 0, EQUAL_SHORTLIST))
+    shortlist, stable_eq = _best(equal, per_scenario[:EQUAL_SCENARIOS], spec, EQUAL_SHORTLIST)
     general = screen(problem, spec, SCREEN_SAMPLES).theta
-    starts = [
-        *_best(shortlist, per_scenario, spec, ignored, EQUAL_STARTS),
-        *_best(general, per_scenario[:SCREEN_SCENARIOS], spec, 0, STARTS - EQUAL_STARTS),
-    ]
+    ranked_eq, stable_sl = _best(np.array(shortlist), per_scenario, spec, EQUAL_STARTS)
+    ranked_gen, stable_gen = _best(general, per_scenario[:SCREEN_SCENARIOS], spec, STARTS - EQUAL_STARTS)
+    starts = [*ranked_eq, *ranked_gen]
+    if nominal_starts:
+        starts += nominal_designs(problem, spec, scenarios, nominal_starts)
+    if warm is not None:
+        starts += [np.asarray(w, float) for w in np.atleast_2d(warm)]
     t_screen = time.perf_counter() - t0
 
+    # the NLP climbs the worst band of the kept scenarios from the best screened starts
     t0 = time.perf_counter()
-    results = [designer.polish_robust(theta, ignored) for theta in starts]
-    best = min(results, key=lambda r: robust_merit(r.assessment, ignored))
-    a = best.assessment
+    nlp = [designer.polish_robust(theta, objective) for theta in starts[: STARTS]]
+    t_nlp = time.perf_counter() - t0
+
+    # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
+    # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans); then
+    # Nelder–Mead on the objective from it, kept only if the objective improves on both halves
+    t0 = time.perf_counter()
+    met = [*(r.theta for r in nlp), *starts[STARTS:]]
+    merits = [merit_of(th) for th in met]
+    theta, merit = met[int(np.argmin(merits))], min(merits)
+    lo, hi = spec.log_bounds()
+    evaluations, accepted = 0, 0
+    if SIMPLEX_STARTS and merit < SHORT:
+        polished, _, evaluations = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
+        merit_p = merit_of(polished)
+        keeps_worst = (objective.worst_merit(assess_one(polished), assess_corners(polished))
+                       <= objective.worst_merit(assess_one(theta), assess_corners(theta)))
+        if merit_p < merit and half_merits[1](polished) < half_merits[1](theta) and keeps_worst:
+            theta, merit, accepted = polished, merit_p, 1
+    t_simplex = time.perf_counter() - t0
+    a = assess_one(theta)
+    objective_hz = -merit if merit < 0 else 0.0
+    if merit >= UNSTABLE:
+        stabilised = np.zeros(nsc, bool)
+        stabilised[:EQUAL_SCENARIOS] |= stable_eq
+        stabilised |= stable_sl
+        stabilised[:SCREEN_SCENARIOS] |= stable_gen
+        for th in met:
+            stabilised |= assess_one(th).stable
+        raise InfeasibleError(_unstabilisable_message(scenarios, stabilised, a.stable))
+    kept = objective.kept(a)
     stats = {
-        "objective": objective,
-        "scenarios": nsc,
-        "ignored_for_band": ignored,
-        "slots": SLOTS,
-        "robust_band_hz": robust_band(a, ignored),
-        "worst_band_hz": float(a.band_hz.min()),
-        "scenarios_meeting_constraints": int(np.sum(a.violation <= 0)),
-        "starts": len(results),
-        "ipopt_iterations": int(sum(r.iterations for r in results)),
-        "exchange_rounds": [r.rounds for r in results],
-        "seconds": {
-            "nlp_build": round(t_build, 4),
-            "screen": round(t_screen, 4),
-            "polish": round(time.perf_counter() - t0, 4),
-        },
+        "coverage": coverage_report(nsc, objective.discard, dim, coverage),
+        "band_quantile": band_quantile, "corners": ncorner,
+        "objective_hz": objective_hz, "scenarios": nsc, "slots": SLOTS,
+        "scenarios_meeting_constraints": int(np.sum(kept & a.stable)),
+        "scenarios_stable": int(np.sum(a.stable)),
+        "worst_kept_band_hz": objective.band(a),
+        "starts": len(starts), "nominal_starts": nominal_starts,
+        "ipopt_iterations": int(sum(r.iterations for r in nlp)), "exchange_rounds": [r.rounds for r in nlp],
+        "simplex_evaluations": evaluations, "simplex_accepted": accepted,
+        "seconds": {"screen": round(t_screen, 4), "nlp": round(t_nlp, 4), "simplex": round(t_simplex, 4)},
     }
-    return best.theta, stats
+    return theta, stats
 
 
-def _best(candidates: np.ndarray, evaluators: list, spec: DesignSpec, ignored: int, count: int) -> list:
-    """The ``count`` best distinct candidates by robust merit over the evaluators' scenarios."""
+def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable: np.ndarray) -> str:
+    """The exit-3 message: the scenarios no candidate stabilises (or, failing that, those the best leaves unstable)."""
+    never = np.flatnonzero(~stabilised)
+    which = never if never.size else np.flatnonzero(~best_stable)
+    humans = "; ".join(f"scenario {s}: " + ", ".join(f"{k}={float(v[s]):.4g}" for k, v in scenarios.items())
+                       for s in which[:WORST_LISTED])
+    more = f" (and {which.size - WORST_LISTED} more)" if which.size > WORST_LISTED else ""
+    if never.size:
+        return (f"--robust: no compensator tried stabilises every scenario; {never.size} scenario human(s) are not "
+                f"stabilised by any of them: {humans}{more} (stability is required on every scenario, whatever "
+                f"the --coverage: narrow the range)")
+    return (f"--robust: every scenario is stabilised by some compensator tried, but none stabilises them all; "
+            f"the best leaves {which.size} unstable: {humans}{more}")
+
+
+def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Nelder–Mead from θ0 inside the box (clipped), at most SIMPLEX_EVALUATIONS evaluations."""
+    from scipy.optimize import minimize
+
+    best_merit, best_theta = merit0, np.asarray(theta0, float)
+
+    def g(theta):
+        nonlocal best_merit, best_theta
+        th = np.clip(theta, lo, hi)
+        m = f(th)
+        if m < best_merit:
+            best_merit, best_theta = m, th.copy()
+        return m
+
+    simplex = np.vstack([theta0, theta0 + 0.05 * np.eye(theta0.size)])
+    r = minimize(g, theta0, method="Nelder-Mead",
+                 options={"maxfev": SIMPLEX_EVALUATIONS, "xatol": 1e-4, "fatol": 1e-4, "initial_simplex": simplex})
+    return best_theta, best_merit, int(r.nfev)
+
+
+def _best(candidates: np.ndarray, evaluators: list, spec: DesignSpec, count: int) -> tuple[list, np.ndarray]:
+    """The ``count`` best distinct candidates over the evaluators' scenarios, and which scenarios any stabilises.
+
+    Rank: stable and meeting the margins on all, by worst band; then by shortfall.
+    """
     bands = np.zeros((candidates.shape[0], len(evaluators)))
     shortfall = np.zeros(candidates.shape[0])
+    stabilised = np.zeros(len(evaluators), bool)
     for s, ev in enumerate(evaluators):
         a = assess(ev, spec, candidates)
         bands[:, s], shortfall = a.band_hz, shortfall + a.violation
-    kept = np.sort(bands, axis=1)[:, min(ignored, bands.shape[1] - 1)]
-    merit = np.where(shortfall > 0, 1e3 + shortfall, -kept)
+        stabilised[s] = bool(a.stable.any())
+    merit = np.where(shortfall > 0, 1e3 + shortfall, -bands.min(axis=1))
     chosen: list[int] = []
     for i in np.argsort(merit, kind="stable"):
         if all(np.linalg.norm(candidates[i] - candidates[j]) > 0.5 for j in chosen):
             chosen.append(int(i))
         if len(chosen) == count:
             break
-    return [candidates[i] for i in chosen]
+    return [candidates[i] for i in chosen], stabilised
 
 
+def nominal_designs(problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
+    """θ of nominal band-optimal designs (``auto``) for the first ``count`` non-nominal scenarios."""
+    from compdesign.optimize.backends import auto
+
+    out = []
+    nsc = len(next(iter(scenarios.values())))
+    for s in range(1, min(nsc, count + 1)):
+        sets = [f"{k}={float(v[s])!r}" for k, v in scenarios.items()]
+        theta, _ = auto.run(problem.with_overrides(sets), spec)
+        out.append(np.asarray(theta, float))
+    return out
+
+
+# --------------------------------------------------------------------------- verification on populations
 def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int = CHUNK) -> dict:
     """A compensator on a population of humans, exact discrete loop, unguarded constraints.
 
-    Returns the band's 5th percentile, median and minimum [Hz], the fraction meeting
-    GM, PM and stability, and the worst human (narrowest band, or a failed
-    constraint first).
+    Returns the band's 5th and 25th percentiles, median and minimum [Hz], the fractions
+    stable and meeting GM, PM, stability (and the DC limit), and the worst humans
+    (failed constraints first, then the narrowest bands).
     """
     n = len(next(iter(values.values())))
-    band, gm, pm, stable = (np.zeros(n) for _ in range(4))
+    band, gm, pm, stable, dc = (np.zeros(n) for _ in range(5))
     for s in range(0, n, chunk):
         part = {k: np.asarray(v)[s : s + chunk] for k, v in values.items()}
         r = Evaluator.for_values(problem, spec.arch, "discrete", part, transparency=spec.transparency).population(comp)
         m = r.band_hz.size
         band[s : s + m], gm[s : s + m], pm[s : s + m], stable[s : s + m] = r.band_hz, r.gm_db, r.pm_deg, r.stable
-    meets = (stable > 0) & (np.abs(gm) >= spec.min_gm_db) & (pm >= spec.min_pm_deg)
-    worst = int(np.argmin(np.where(meets, band, -1.0)))
+        dc[s : s + m] = r.dc_db
+    with np.errstate(invalid="ignore"):
+        within = (np.abs(gm) >= spec.min_gm_db) & (pm >= spec.min_pm_deg)
+    if spec.max_dc_error_db is not None:
+        within &= np.abs(dc) <= spec.max_dc_error_db
+    meets = (stable > 0) & within
+    order = np.lexsort((band, meets))  # failures first, then by band
 
     def finite(x):
         return float(x) if np.isfinite(x) else None
 
+    def human(i: int) -> dict:
+        return {**{k: float(np.asarray(v)[i]) for k, v in values.items()}, "band_hz": float(band[i]),
+                "gm_db": finite(gm[i]), "pm_deg": finite(pm[i]), "stable": bool(stable[i]),
+                "meets_constraints": bool(meets[i])}
+
     return {
-        "samples": n,
-        "band_p5_hz": float(np.percentile(band, 5)),
-        "band_median_hz": float(np.median(band)),
-        "band_min_hz": float(band.min()),
-        "fraction_meeting_constraints": float(meets.mean()),
-        "fraction_stable": float((stable > 0).mean()),
-        "worst": {
-            **{k: float(np.asarray(v)[worst]) for k, v in values.items()},
-            "band_hz": float(band[worst]),
-            "gm_db": finite(gm[worst]),
-            "pm_deg": finite(pm[worst]),
-            "stable": bool(stable[worst]),
-            "meets_constraints": bool(meets[worst]),
-        },
+        "samples": n, "band_p5_hz": float(np.percentile(band, 5)), "band_p25_hz": float(np.percentile(band, 25)),
+        "band_median_hz": float(np.median(band)), "band_min_hz": float(band.min()),
+        "fraction_meeting_constraints": float(meets.mean()), "fraction_stable": float((stable > 0).mean()),
+        "fraction_within_margins": float(((stable > 0) & within).mean()),
+        "worst": human(int(order[0])), "worst_humans": [human(int(i)) for i in order[:WORST_LISTED]],
     }
 
 
+#: ranges of at most this many values add their 2^p corners to the objective's minimum
+MAX_CORNER_PARAMETERS = 6
 #: the fresh verification sample of a robust design uses this seed offset
 FRESH_SEED_OFFSET = 1_000_003
 
 
-def scenario_request(
-    problem, range_spec: str, scenarios: int, verify_samples: int, seed: int, objective: str = "worst"
-) -> dict:
+def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: int, seed: int,
+                     coverage: float = 1.0, band_quantile: float = 0.05) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from a named range.
 
     Scenarios: the nominal first, then ``scenarios − 1`` scrambled Sobol draws of the
@@ -188,20 +467,21 @@ def scenario_request(
         raise CompdesignError(f"--scenarios {scenarios}: need at least 2 (the nominal and one more)")
     if verify_samples < 1000:
         raise CompdesignError(f"--verify-samples {verify_samples}: at least 1000 humans verify a robust design")
+    if not 0 < coverage <= 1:
+        raise CompdesignError(f"--coverage {coverage}: must be in (0, 1]")
+    if not 0 <= band_quantile < 0.5:
+        raise CompdesignError(f"--band-quantile {band_quantile}: must be in [0, 0.5)")
     rng = load_ranges(range_spec, SWEEPABLE, "--robust")
     draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
     nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
     table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
-    population = SampleSpace(
-        rng.name, rng.parameters, "sobol", samples=verify_samples, seed=seed + FRESH_SEED_OFFSET
-    ).table()
-    return {
-        "scenarios": table,
-        "population": population,
-        "objective": objective,
-        "range": rng.name,
-        "range_file": repo_relative(rng.path),
-        "sampler": "sobol",
-        "seed": seed,
-        "fresh_seed": seed + FRESH_SEED_OFFSET,
-    }
+    population = SampleSpace(rng.name, rng.parameters, "sobol", samples=verify_samples,
+                             seed=seed + FRESH_SEED_OFFSET).table()
+    corners = None
+    if len(rng.parameters) <= MAX_CORNER_PARAMETERS:
+        grid = np.array(np.meshgrid(*[(p.low, p.high) for p in rng.parameters], indexing="ij")).reshape(
+            len(rng.parameters), -1)
+        corners = {p.key: grid[i] for i, p in enumerate(rng.parameters)}
+    return {"scenarios": table, "population": population, "corners": corners, "coverage": coverage, "band_quantile": band_quantile,
+            "range": rng.name, "range_file": repo_relative(rng.path), "sampler": "sobol", "seed": seed,
+            "fresh_seed": seed + FRESH_SEED_OFFSET}

@@ -48,9 +48,12 @@ class DesignSpec:
     min_gm_db : every phase crossover needs |GM| ≥ this [dB]
     min_pm_deg : every gain crossover needs PM ≥ this [deg]
     max_gain_db : peak |C(jω)| [dB]; ``None`` disables the constraint
+    max_dc_error_db : |G_transp(0)| within ± this [dB] (the rendered static stiffness);
+        ``None`` leaves DC to the band corridor
     gain_bounds : box on K
     root_bounds_rad_s : box on every z_i and p_i [rad/s]
-    band_guard_db, gm_guard_db, pm_guard_deg : design guards (module docstring)
+    band_guard_db, gm_guard_db, pm_guard_deg : design guards (module docstring); the corridor
+        guard ``band_guard_db`` is also the guard against a knife-edge band
     seed : seed of every random choice
     transparency : the band maximised: ``thesis`` (G_transp, eqs. 2-13, 2-19) or
         ``impedance`` (Z_t/Z_e, docs/transparency.md)
@@ -69,6 +72,7 @@ class DesignSpec:
     pm_guard_deg: float = 0.5
     seed: int = 0
     transparency: str = "thesis"
+    max_dc_error_db: float | None = None
 
     @classmethod
     def from_problem(cls, problem, arch: str, **overrides) -> DesignSpec:
@@ -81,7 +85,10 @@ class DesignSpec:
             max_gain_db=d.max_gain_db,
             gain_bounds=d.gain_bounds,
             root_bounds_rad_s=d.root_bounds_rad_s,
+            max_dc_error_db=d.max_dc_error_db,
         )
+        if d.corridor_guard_db is not None:
+            base = replace(base, band_guard_db=d.corridor_guard_db)
         spec = replace(base, **{k: v for k, v in overrides.items() if v is not None})
         if overrides.get("loop") is None:
             spec = replace(spec, loop=DEFAULT_DESIGN_LOOP.get(spec.transparency, spec.loop))
@@ -97,8 +104,17 @@ class DesignSpec:
             raise ProblemError(
                 f"--transparency {self.transparency}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
             )
-        if self.band_guard_db >= problem.band_db:
-            raise ProblemError(f"band guard {self.band_guard_db} dB must be below analysis.band_db")
+        if not 0 <= self.band_guard_db < problem.band_db:
+            raise ProblemError(
+                f"--corridor-guard-db {self.band_guard_db}: must be non-negative and below "
+                f"analysis.band_db ({problem.band_db:g} dB)"
+            )
+        if self.max_dc_error_db is not None and not 0 < self.max_dc_error_db < np.inf:
+            raise ProblemError(f"--max-dc-error-db {self.max_dc_error_db}: must be a positive number [dB]")
+        if self.max_dc_error_db is not None and self.max_dc_error_db <= self.band_guard_db:
+            raise ProblemError(
+                f"--max-dc-error-db {self.max_dc_error_db}: must exceed the corridor guard ({self.band_guard_db:g} dB)"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -136,7 +152,7 @@ class Assessment:
     """Exact figures of a batch of candidates, arrays of shape (B,).
 
     ``violation`` is 0 for a feasible candidate and otherwise the sum of the
-    shortfalls in dB (GM, peak gain) and degrees (PM), plus 100 if unstable.
+    shortfalls in dB (GM, peak gain, DC error) and degrees (PM), plus 100 if unstable.
     """
 
     band_hz: np.ndarray
@@ -171,7 +187,10 @@ def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: b
         short_gm = np.maximum(0.0, gm_floor - np.abs(ev.gm_db))
         short_pm = np.maximum(0.0, pm_floor - ev.pm_deg)
     short_peak = np.maximum(0.0, peak_db - spec.max_gain_db) if spec.max_gain_db is not None else 0.0
-    violation = np.nan_to_num(short_gm + short_pm + short_peak, nan=1e3) + 100.0 * ~ev.stable
+    short_dc = 0.0
+    if spec.max_dc_error_db is not None:  # the DC limit keeps the corridor's guard
+        short_dc = np.maximum(0.0, np.abs(ev.dc_db) - spec.max_dc_error_db + (spec.band_guard_db if guarded else 0.0))
+    violation = np.nan_to_num(short_gm + short_pm + short_peak + short_dc, nan=1e3) + 100.0 * ~ev.stable
     return Assessment(ev.band_hz, ev.gm_db, ev.pm_deg, ev.stable, peak_db, violation, ev)
 
 

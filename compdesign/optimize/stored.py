@@ -199,7 +199,7 @@ def _read_problem(block, source: str):
 
 
 #: spec keys newer than the first results: their value when a stored result has none
-SPEC_DEFAULTS = {"transparency": "thesis"}
+SPEC_DEFAULTS = {"transparency": "thesis", "max_dc_error_db": None}
 
 
 def _read_spec(raw, arch, problem, source: str):
@@ -232,8 +232,11 @@ def _read_spec(raw, arch, problem, source: str):
     ]
     if not isinstance(raw["transparency"], str):
         bad.append(("transparency", "must be a definition name (thesis or impedance)"))
-    if raw["max_gain_db"] is not None and not number(raw["max_gain_db"]):
-        bad.append(("max_gain_db", "must be a finite number [dB] or null"))
+    bad += [
+        (key, "must be a finite number [dB] or null")
+        for key in ("max_gain_db", "max_dc_error_db")
+        if raw[key] is not None and not number(raw[key])
+    ]
     bad += [
         (key, "must be an integer")
         for key in ("sections", "seed")

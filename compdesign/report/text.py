@@ -71,6 +71,9 @@ def format_evaluation(result: dict) -> str:
         lines.append("  no compensator (C = 1)")
     lines.append("")
     lines.append(loops_table(result["loops"]))
+    t = result["transparency"]
+    lines.append(f"  static stiffness (discrete loop): DC {t['dc_db']:+.2f} dB, the rendered Ze "
+                 f"{t['static_stiffness_error_pct']:+.1f} % off")
     lines.append("")
     for kind, m in result["loops"].items():
         lines.append(f"  crossings, {kind} loop:")
@@ -134,24 +137,19 @@ def format_design(result: dict, paths: Sequence[str] = ()) -> str:
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
         f" s",
     ]
+    lines.append(f"  static stiffness: DC {ver['dc_db']:+.2f} dB, the rendered Ze "
+                 f"{ver['static_stiffness_error_pct']:+.1f} % off" +
+                 ("" if cons.get("max_dc_error_db") is None else f" (limit ±{cons['max_dc_error_db']:g} dB)"))
+    sens = result.get("sensitivity")
+    if sens:
+        lines.append(f"  model error ±{sens['model_error']:.0%}: band {sens['worst_band_hz']:.3f} Hz at worst "
+                     f"({sens['worst_ratio']:.0%} of {sens['band_hz']:.3f} Hz; {sens['worst_parameter']} "
+                     f"{sens['worst_sign']}{sens['model_error']:.0%})")
     if result.get("zwidth"):
         lines.append(zwidth_line(result["zwidth"]))
     rob = result.get("robust")
     if rob:
-        scen, pop = rob["design_scenarios"], rob["fresh_sample"]
-        lines.append(
-            f"  robust ({rob['objective']}) over {scen['samples']} humans of {rob['range']}: band p5 "
-            f"{scen['band_p5_hz']:.2f} Hz, min {scen['band_min_hz']:.2f} Hz, meeting the constraints "
-            f"{scen['fraction_meeting_constraints']:.1%}"
-        )
-        w = pop["worst"]
-        lines.append(
-            f"  fresh sample of {pop['samples']} humans: band p5 {pop['band_p5_hz']:.2f} Hz, median "
-            f"{pop['band_median_hz']:.2f} Hz, min {pop['band_min_hz']:.2f} Hz, meeting the constraints "
-            f"{pop['fraction_meeting_constraints']:.1%}; worst human: "
-            + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
-            + f" (band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints)"
-        )
+        lines += robust_lines(rob)
     ref = result.get("reference")
     if ref:
         rc = Compensator(**ref["compensator"])
@@ -167,6 +165,25 @@ def format_design(result: dict, paths: Sequence[str] = ()) -> str:
         )
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
+
+
+def robust_lines(rob: dict) -> list[str]:
+    """The robust part of a design summary: coverage bound, scenarios, fresh humans, worst humans."""
+    scen, pop, bound = rob["design_scenarios"], rob["fresh_sample"], rob["scenario_bound"]
+    conf = bound["confidence_of_coverage"]
+    lines = [f"  robust over {scen['samples']} scenarios of {rob['range']}: coverage {rob['coverage']:g} — "
+             f"{bound['discarded']} scenario(s) may miss the margins; violation level ε = {bound['epsilon']:.3f} at "
+             f"confidence {1 - bound['beta']:g}" + ("" if conf is None else
+                                                    f", coverage {rob['coverage']:g} holds with confidence {conf:.3f}")]
+    for label, s in (("scenarios", scen), (f"fresh sample of {pop['samples']} humans", pop)):
+        lines.append(f"  {label}: stable {s['fraction_stable']:.1%}, within the margins "
+                     f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
+                     f"{s['band_p25_hz']:.2f} Hz, median {s['band_median_hz']:.2f} Hz, min {s['band_min_hz']:.2f} Hz")
+    lines.append("  worst fresh humans:")
+    for w in pop["worst_humans"]:
+        lines.append("    " + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
+                     + f": band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints")
+    return lines
 
 
 def _stat_line(name: str, s: dict) -> str:

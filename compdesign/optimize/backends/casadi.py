@@ -8,6 +8,7 @@ log-frequency per tracked crossover of L. The NLP is
           ln|C(jω_k)|² ≤ 2·ln(peak)         on a fixed grid, at DC and at ω → ∞
           ln|L(jω_c)|² = 0,  Re L/|L| ≥ −cos(PM_min)        per gain crossover ω_c
           Im L/|L| = 0,  −10^{−GM/20} ≤ Re L ≤ 0             per phase crossover ω_p
+          |ln|G_transp(j0)|²| ≤ 2ℓ_dc                        with a DC limit (max_dc_error_db)
           θ in its box
 
 with ℓ the guarded corridor half-width (in nepers). The band grid moves with ω_b,
@@ -35,11 +36,12 @@ band and the margins (:meth:`CasadiDesigner.polish_robust`).
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from compdesign.analysis.evaluation import Evaluator
+from compdesign.analysis.evaluation import DC_HZ, Evaluator
 from compdesign.analysis.loops import HapticLoop, combine, environment_response, force_controller, impedance_factors
 from compdesign.errors import CompdesignError
 from compdesign.lti import FrequencyResponse
@@ -402,6 +404,8 @@ class CasadiDesigner:
                 add(("phase", q, i), lo.re)
             if self.nyquist_possible:
                 add(("nyquist", q), loop_at(np.log(np.pi / self.problem.T * (1 - 1e-9))).re)
+            if spec.max_dc_error_db is not None:  # |G_transp(0)|: the rendered static stiffness
+                add(("dc", q), transparency(np.log(2 * np.pi * DC_HZ)))
         nlp = {"x": ca.vertcat(*xs), "f": -u, "g": ca.vertcat(*g), "p": ca.vertcat(*ps)}
         self.solver = ca.nlpsol("band_edge", "ipopt", nlp, IPOPT_OPTIONS)
         self._nlp, self._warm = nlp, None
@@ -410,6 +414,8 @@ class CasadiDesigner:
         self.n_theta = 1 + 2 * n
         self.cos_pm = np.cos(np.radians(spec.min_pm_deg + spec.pm_guard_deg + NLP_INNER_DEG))
         self.g_lin = 10 ** (-(spec.min_gm_db + spec.gm_guard_db + NLP_INNER_DB) / 20)
+        if spec.max_dc_error_db is not None:
+            self.ell_dc = 2 * (spec.max_dc_error_db - spec.band_guard_db - NLP_INNER_DB) * np.log(10) / 20
 
     @property
     def warm_solver(self):
@@ -462,6 +468,8 @@ class CasadiDesigner:
                     )
                 if st.nyquist:
                     set_rows(("nyquist", q), [(-self.g_lin, np.inf)])
+                if ("dc", q) in self.rows:
+                    set_rows(("dc", q), [(-self.ell_dc, self.ell_dc)])
                 if band_on:
                     for i, (w, side) in enumerate(st.extrema[:EXTREMA_SLOTS]):
                         ve[i], fe[i] = w, True
@@ -634,9 +642,14 @@ class CasadiDesigner:
                 active[i] = changed or n_w[i] != before
         return [LocalResult(best[i][0], best[i][1], int(iterations[i]), int(rounds[i]), statuses[i]) for i in range(k)]
 
-    def polish_robust(self, theta0: np.ndarray, ignored: int = 0, rounds: int = ROBUST_ROUNDS) -> LocalResult:
-        """Maximise the band that every scenario keeps (but the ``ignored`` worst), margins on all.
+    def polish_robust(self, theta0: np.ndarray, objective, rounds: int = ROBUST_ROUNDS) -> LocalResult:
+        """Climb the band of the scenarios that ``objective`` keeps, with the margins on the scenarios it keeps.
 
+        ``objective`` (a :class:`~compdesign.optimize.robust.ScenarioObjective`) ranks
+        the iterates by the narrowest band of the kept scenarios (``worst_merit``, what
+        the NLP climbs), gives the band level to climb
+        (``band``), the scenarios left out of the band constraint (``unbanded``) and
+        those whose margins are discarded (``discarded``, never brought into a slot).
         Scenario exchange: the NLP carries the nominal plant (scenario 0) and the
         scenarios that currently limit the band or violate a margin, up to the slot
         count; after each solve every scenario is checked exactly in one batch, and
@@ -648,13 +661,13 @@ class CasadiDesigner:
         n_t = dict.fromkeys(range(nsc), 0)
         w_extra, n_w = np.full(PEAK_SLOTS, PEAK_GRID_RAD_S[0]), 0
         a = assess(self.evaluator, spec, np.repeat(theta[None], nsc, 0))
-        merit = robust_merit(a, ignored)
+        merit = objective.worst_merit(a)
         best = (theta.copy(), a, merit)
         active = [0] + [int(s) for s in np.argsort(a.band_hz) if s != 0][: max(0, min(self.slots, 3) - 1)]
-        u = np.log(max(2 * np.pi * robust_band(a, ignored), np.exp(self.lw_min) * 1.01))
+        u = np.log(max(2 * np.pi * objective.band(a), np.exp(self.lw_min) * 1.01))
         iterations, statuses, duals, count = 0, [], None, 0
         for count in range(1, rounds + 1):
-            skip = set(ignored_scenarios(a, ignored))
+            skip = objective.unbanded(a)
             structure = self.structures(
                 np.repeat(theta[None], nsc, 0), np.maximum(a.band_hz, np.exp(u) / (2 * np.pi)), a
             )
@@ -668,13 +681,13 @@ class CasadiDesigner:
                 break
             theta, u = th, un
             a = assess(self.evaluator, spec, np.repeat(theta[None], nsc, 0))
-            merit = robust_merit(a, ignored)
+            merit = objective.worst_merit(a)
             if merit <= best[2]:
                 best = (theta.copy(), a, merit)
-            skip = set(ignored_scenarios(a, ignored))
+            skip, dropped = objective.unbanded(a), objective.discarded(a)
             u_hz = np.exp(u) / (2 * np.pi)
             short = [s for s in range(nsc) if s not in skip and 0 < a.band_hz[s] < u_hz * (1 - 1e-7)]
-            offenders = [s for s in range(nsc) if a.violation[s] > 0 or s in short]
+            offenders = [s for s in range(nsc) if (a.violation[s] > 0 and s not in dropped) or s in short]
             changed = False
             for s in short:
                 if s in active and n_t[s] < BAND_SLOTS:
@@ -699,27 +712,6 @@ class CasadiDesigner:
         return LocalResult(best[0], best[1], iterations, count, statuses)
 
 
-def ignored_scenarios(a, ignored: int) -> list[int]:
-    """The ``ignored`` scenarios with the narrowest band (never the nominal, scenario 0)."""
-    if ignored <= 0:
-        return []
-    order = [int(s) for s in np.argsort(a.band_hz, kind="stable") if s != 0]
-    return order[:ignored]
-
-
-def robust_band(a, ignored: int) -> float:
-    """The band every scenario but the ``ignored`` narrowest ones reaches [Hz]."""
-    keep = np.ones(a.band_hz.size, bool)
-    keep[ignored_scenarios(a, ignored)] = False
-    return float(a.band_hz[keep].min())
-
-
-def robust_merit(a, ignored: int) -> float:
-    """To minimise: −robust band if every scenario meets the margins, else 1e3 + total shortfall."""
-    violation = float(np.sum(a.violation))
-    return -robust_band(a, ignored) if violation <= 0 else 1e3 + violation
-
-
 def _row(a, i: int):
     """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
     from compdesign.optimize.spec import Assessment
@@ -731,17 +723,27 @@ def _row(a, i: int):
 
 
 # --------------------------------------------------------------------------- backend
-_DESIGNERS: dict[tuple, CasadiDesigner] = {}
+#: NLPs kept per process (least recently used dropped first): each holds casadi functions of a few MB
+DESIGNER_CACHE = 8
+_DESIGNERS: OrderedDict[tuple, CasadiDesigner] = OrderedDict()
 #: starts of the multistart (equal-section ones included)
 STARTS = 10
 
 
 def designer(problem, spec: DesignSpec) -> CasadiDesigner:
-    """A :class:`CasadiDesigner` cached per (problem, spec): NLPs are built once per process."""
+    """A :class:`CasadiDesigner` cached per (problem, spec), the ``DESIGNER_CACHE`` most recent ones.
+
+    NLPs are built once per problem and spec; designing for many humans in one
+    process keeps the memory flat.
+    """
     key = (problem.hash, spec)
-    if key not in _DESIGNERS:
-        _DESIGNERS[key] = CasadiDesigner(problem, spec)
-    return _DESIGNERS[key]
+    if key in _DESIGNERS:
+        _DESIGNERS.move_to_end(key)
+        return _DESIGNERS[key]
+    d = _DESIGNERS[key] = CasadiDesigner(problem, spec)
+    while len(_DESIGNERS) > DESIGNER_CACHE:
+        _DESIGNERS.popitem(last=False)
+    return d
 
 
 def polish_all(problem, spec: DesignSpec, scr) -> tuple[list[LocalResult], dict]:

@@ -1,0 +1,200 @@
+"""Robust designs and trade-off curves: speed end to end, and quality against cheap baselines.
+
+    python benchmarks/bench_robust.py [--repeat 2] [--only speed,quality,literature] [--seeds 0,1,2]
+
+Every figure is measured on this machine, which is shared: timings are the best of
+``--repeat`` runs with the median beside it, and each is set against a baseline run
+in the same process.
+
+``speed``
+    ``compdesign design --robust thesis-neighbourhood --scenarios 64`` end to end
+    (required ≤ 10 s) against a nominal ``compdesign design`` end to end; and
+    ``compdesign tradeoff --vary design.max_gain_db=6:30:6`` (6 points, required
+    ≤ 30 s) against 6 independent nominal designs of the same points in one process.
+``quality``
+    phi, closed, 64 scenarios of thesis-neighbourhood for each ``--seeds`` (the
+    scenario seed), every design judged on the same 2000 fresh humans (a Sobol
+    scramble no design saw): the robust design against the baselines the search must
+    not lose to — the previous robust design (the scenario-exchange NLP alone, worst
+    band of every scenario), and the best of nominal designs made for 24 humans drawn
+    from the range widened ×/÷ 1.25 (judged on the scenarios, as a user could) — and
+    the required fresh p5 ≥ 6.2 Hz (target 6.5), min ≥ 2.4 Hz, every human within the
+    margins, nominal band ≥ 50 Hz.
+``literature``
+    ``--coverage 0.75`` over the literature range (256 scenarios) against the thesis's
+    C_h2 on the same 2000 fresh humans: required 100 % stable, ≥ 75 % within the
+    margins, p5 and median each ≥ C_h2's and one of them ≥ 20 % higher.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+from bench_sweep import best_of, run_sections
+
+#: the fresh humans every design of the quality sections is judged on
+FRESH_SAMPLES, FRESH_SEED = 2000, 424242
+NOMINAL_HUMANS, WIDEN = 24, 1.25
+
+
+def cli(*args: str) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        done = subprocess.run([sys.executable, "-m", "compdesign", *args, "--out", tmp, "--no-plot"],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(done.stderr)
+
+
+def section_speed(args) -> None:
+    from compdesign import load_problem
+    from compdesign.optimize import design
+    from compdesign.optimize.tradeoff import tradeoff
+
+    print("\nspeed, end to end (start-up, verification on 1000 fresh humans, files)")
+    nominal = best_of(args.repeat, lambda: cli("design", "--axis", "phi", "--arch", "closed"))
+    robust = best_of(args.repeat, lambda: cli("design", "--axis", "phi", "--arch", "closed", "--robust",
+                                              "thesis-neighbourhood", "--scenarios", "64"))
+    print(f"  nominal design (baseline)                 {nominal[0]:7.2f} s (median {nominal[1]:6.2f} s)")
+    print(f"  robust design, 64 scenarios               {robust[0]:7.2f} s (median {robust[1]:6.2f} s)  "
+          f"{robust[0] / nominal[0]:.1f}× the nominal; required ≤ 10 s: {'met' if robust[0] <= 10 else 'NOT met'}")
+    curve = best_of(args.repeat, lambda: cli("tradeoff", "--axis", "phi", "--arch", "closed", "--vary",
+                                             "design.max_gain_db=6:30:6"))
+    phi = load_problem("phi")
+    values = np.linspace(6, 30, 6)
+    cold = best_of(1, lambda: [design(phi, "closed", max_gain_db=float(v)) for v in values])
+    warm = best_of(1, lambda: tradeoff(phi, "closed", "design.max_gain_db", values))
+    print(f"  tradeoff, 6 points (CLI)                  {curve[0]:7.2f} s (median {curve[1]:6.2f} s)  "
+          f"required ≤ 30 s: {'met' if curve[0] <= 30 else 'NOT met'}")
+    print(f"  in process: 6 cold designs {cold[0]:.2f} s, the warm-started curve {warm[0]:.2f} s "
+          f"({warm[0] / cold[0]:.2f}×)")
+
+
+def fresh_humans(name: str) -> dict:
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+
+    rng = load_ranges(name, SWEEPABLE)
+    return SampleSpace(rng.name, rng.parameters, "sobol", samples=FRESH_SAMPLES, seed=FRESH_SEED).table()
+
+
+def judged(problem, spec, comp, fresh: dict) -> dict:
+    from compdesign.optimize.robust import population_check
+
+    p = population_check(problem, spec, comp, fresh)
+    nominal = population_check(problem, spec, comp, {k: np.array([float(problem.data[k.split(".")[0]][
+        k.split(".")[1]])]) for k in fresh})["band_min_hz"]
+    return {**p, "nominal_band_hz": nominal}
+
+
+def row(label: str, p: dict, seconds: float | None = None) -> str:
+    t = f"{seconds:6.1f} s" if seconds is not None else " " * 8
+    return (f"  {label:34s} {t} stable {p['fraction_stable']:6.1%} margins {p['fraction_meeting_constraints']:6.1%}"
+            f"  p5 {p['band_p5_hz']:5.2f}  p25 {p['band_p25_hz']:5.2f}  median {p['band_median_hz']:5.2f}  min "
+            f"{p['band_min_hz']:5.2f}  nominal {p['nominal_band_hz']:5.1f} Hz")
+
+
+def previous_robust(problem, spec, request):
+    """The previous robust design: the scenario-exchange NLP alone, every scenario's worst band."""
+    from compdesign.optimize import robust
+
+    saved = robust.SIMPLEX_STARTS
+    robust.SIMPLEX_STARTS = 0
+    try:
+        return robust.run(problem, spec, request["scenarios"], band_quantile=0.0)[0]
+    finally:
+        robust.SIMPLEX_STARTS = saved
+
+
+def best_nominal(problem, spec, request, seed: int):
+    """The best, on the scenarios, of nominal designs for humans drawn from the range widened ×/÷ WIDEN."""
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
+    from compdesign.optimize.backends import auto
+    from compdesign.optimize.robust import population_check
+
+    rng = load_ranges(request["range"], SWEEPABLE)
+    gen = np.random.default_rng(seed)
+    best, best_key = None, None
+    for _ in range(NOMINAL_HUMANS):
+        sets = [f"{p.key}={np.exp(gen.uniform(np.log(p.low / WIDEN), np.log(p.high * WIDEN))):.6g}"
+                for p in rng.parameters]
+        theta, _ = auto.run(problem.with_overrides(sets), spec)
+        c = spec.compensator(theta)
+        s = population_check(problem, spec, c, request["scenarios"])
+        key = (s["fraction_meeting_constraints"], s["band_p5_hz"])
+        if best_key is None or key > best_key:
+            best, best_key = c, key
+    return best
+
+
+def section_quality(args) -> None:
+    from compdesign import load_problem
+    from compdesign.optimize import design
+    from compdesign.optimize.robust import scenario_request
+    from compdesign.optimize.spec import DesignSpec
+
+    phi = load_problem("phi")
+    spec = DesignSpec.from_problem(phi, "closed")
+    fresh = fresh_humans("thesis-neighbourhood")
+    print(f"\nquality, phi, closed, thesis-neighbourhood, 64 scenarios; {FRESH_SAMPLES} fresh humans "
+          f"(seed {FRESH_SEED}); required p5 ≥ 6.2 Hz (target 6.5), min ≥ 2.4 Hz, 100 % margins, nominal ≥ 50 Hz")
+    for seed in args.seeds:
+        request = scenario_request(phi, "thesis-neighbourhood", 64, 1000, seed)
+        print(f" scenario seed {seed}")
+        t0 = time.perf_counter()
+        result = design(phi, "closed", robust=request, seed=seed)
+        t_robust = time.perf_counter() - t0
+        print(row("robust design", judged(phi, spec, result.compensator, fresh), t_robust))
+        t0 = time.perf_counter()
+        prev = spec.compensator(previous_robust(phi, spec, request))
+        print(row("previous robust design (NLP alone)", judged(phi, spec, prev, fresh), time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        nom = best_nominal(phi, spec, request, seed)
+        print(row(f"best of {NOMINAL_HUMANS} nominal designs", judged(phi, spec, nom, fresh),
+                  time.perf_counter() - t0))
+
+
+def section_literature(args) -> None:
+    from compdesign import load_problem
+    from compdesign.optimize import design
+    from compdesign.optimize.robust import scenario_request
+    from compdesign.optimize.spec import DesignSpec
+
+    phi = load_problem("phi")
+    spec = DesignSpec.from_problem(phi, "closed")
+    fresh = fresh_humans("literature")
+    print(f"\nliterature, --coverage 0.75, 256 scenarios; {FRESH_SAMPLES} fresh humans (seed {FRESH_SEED})")
+    ch2 = judged(phi, spec, phi.reference("closed"), fresh)
+    print(row("thesis C_h2", ch2))
+    for seed in args.seeds:
+        request = scenario_request(phi, "literature", 256, 1000, seed, coverage=0.75)
+        t0 = time.perf_counter()
+        result = design(phi, "closed", robust=request, seed=seed)
+        p = judged(phi, spec, result.compensator, fresh)
+        print(row(f"robust, scenario seed {seed}", p, time.perf_counter() - t0))
+        ok = (p["fraction_stable"] == 1 and p["fraction_meeting_constraints"] >= 0.75
+              and p["band_p5_hz"] >= ch2["band_p5_hz"] and p["band_median_hz"] >= ch2["band_median_hz"]
+              and max(p["band_p5_hz"] / ch2["band_p5_hz"], p["band_median_hz"] / ch2["band_median_hz"]) >= 1.2)
+        bound = result.robust["scenario_bound"]
+        print(f"    dominates C_h2: {'yes' if ok else 'NO'}; discarded {bound['discarded']} of 256, "
+              f"ε = {bound['epsilon']:.3f} at confidence {1 - bound['beta']:g}")
+
+
+SECTIONS = {"speed": section_speed, "quality": section_quality, "literature": section_literature}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeat", type=int, default=2, help="runs per timing; the best is reported (default 2)")
+    ap.add_argument("--seeds", type=lambda t: [int(v) for v in t.split(",")], default=[0, 1, 2],
+                    help="scenario seeds of the quality sections (default 0,1,2)")
+    run_sections(ap, SECTIONS)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Trade-off curves: the verified optimal band against one constraint, point by point.
+
+Each point of the curve is a complete design (:func:`compdesign.optimize.design`),
+verified on the exact discrete loop (and, for a robust design, on every scenario and
+on fresh humans) with the varied value in its spec. The points are designed in
+order, each warm-started from its neighbour's compensator as an extra start, so that
+a curve is as smooth as the optimum allows and costs less than independent designs.
+What a constraint costs is then read off the curve: the band given up per degree of
+phase margin, per dB of peak gain, per point of coverage.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from compdesign.errors import CompdesignError, ProblemError
+
+#: what a trade-off may vary: the DesignSpec field of each key ("coverage" and "band_quantile" are robust)
+SPEC_KEYS = {"design.min_pm_deg": "min_pm_deg", "design.min_gm_db": "min_gm_db",
+             "design.max_gain_db": "max_gain_db", "design.max_dc_error_db": "max_dc_error_db",
+             "design.corridor_guard_db": "band_guard_db"}
+ROBUST_KEYS = ("coverage", "band_quantile")
+
+
+@dataclass(frozen=True)
+class TradeoffPoint:
+    """One point: the varied value and the verified design's figures.
+
+    ``band_hz`` is the verified nominal band; for a robust design ``fresh`` holds the
+    fresh-sample figures (fractions stable and within the margins, band p5, p25,
+    median, min [Hz]) and ``scenario_bound`` the coverage guarantee.
+    """
+
+    value: float
+    verified: bool
+    band_hz: float
+    gm_db: float | None
+    pm_deg: float | None
+    peak_gain_db: float
+    dc_db: float
+    compensator: dict
+    design_seconds: float
+    warm_start_used: bool
+    fresh: dict | None = None
+    scenario_bound: dict | None = None
+    infeasible: str | None = None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Tradeoff:
+    """A trade-off curve: the varied key, its points in order, and how it was made."""
+
+    key: str
+    axis: str
+    arch: str
+    points: tuple[TradeoffPoint, ...]
+    robust: dict | None
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {"key": self.key, "axis": self.axis, "arch": self.arch, "robust": self.robust,
+                "points": [p.to_dict() for p in self.points], "seconds": self.seconds}
+
+
+def parse_vary(text: str, robust: bool) -> tuple[str, np.ndarray]:
+    """``KEY=LOW:HIGH:N`` → (key, N values evenly spaced from LOW to HIGH)."""
+    key, sep, rest = text.partition("=")
+    parts = rest.split(":")
+    known = [*SPEC_KEYS, *ROBUST_KEYS]
+    if not sep or len(parts) != 3:
+        raise CompdesignError(f"--vary {text}: expected KEY=LOW:HIGH:N (KEY one of {', '.join(known)})")
+    if key not in known:
+        raise CompdesignError(f"--vary {key}: cannot be varied (known: {', '.join(known)})")
+    if key in ROBUST_KEYS and not robust:
+        raise CompdesignError(f"--vary {key}: needs --robust RANGE")
+    try:
+        low, high, count = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise CompdesignError(f"--vary {text}: LOW and HIGH must be numbers and N an integer") from None
+    if count < 2 or not np.isfinite(low) or not np.isfinite(high):
+        raise CompdesignError(f"--vary {text}: need finite LOW, HIGH and N ≥ 2")
+    return key, np.linspace(low, high, count)
+
+
+def tradeoff(problem, arch: str, key: str, values, axis: str | None = None, robust: dict | None = None,
+             progress=None, **overrides) -> Tradeoff:
+    """Design at every value of ``key`` in order, warm-started along the curve.
+
+    ``robust``: a request as for :func:`compdesign.optimize.design` (``coverage`` and
+    ``band_quantile`` may be the varied key); ``overrides``: DesignSpec overrides common
+    to every point. An infeasible point (exit 3 of ``design``) is kept with its reason.
+    """
+    from compdesign.optimize import design
+    from compdesign.optimize.spec import DesignSpec
+
+    t0 = time.perf_counter()
+    base = DesignSpec.from_problem(problem, arch, **overrides)
+    points: list[TradeoffPoint] = []
+    previous = None
+    for i, value in enumerate(np.asarray(values, float)):
+        spec, request = base, robust
+        if key in SPEC_KEYS:
+            spec = replace(base, **{SPEC_KEYS[key]: float(value)})  # type: ignore[arg-type]
+            try:
+                spec.validate(problem)
+            except ProblemError as exc:
+                raise CompdesignError(f"--vary {key}={value:g}: {exc}") from None
+        else:
+            request = {**(robust or {}), key: float(value)}
+        t1 = time.perf_counter()
+        try:
+            result = design(problem, arch, axis=axis, spec=spec, robust=request, starts=previous)
+        except CompdesignError as exc:
+            if getattr(exc, "exit_code", 2) != 3:
+                raise
+            points.append(TradeoffPoint(float(value), False, 0.0, None, None, float("nan"), float("nan"), {},
+                                        round(time.perf_counter() - t1, 4), False, infeasible=str(exc)))
+            continue
+        finally:
+            if progress is not None:
+                progress(i + 1, len(values))
+        ver = result.verification
+        rob = result.robust
+        warm = result.solver.get("warm_starts", {}).get("used", False) if robust is None else False
+        points.append(TradeoffPoint(
+            value=float(value), verified=result.verified and result.status == "optimal", band_hz=result.band_hz,
+            gm_db=ver["gm_db"], pm_deg=ver["pm_deg"], peak_gain_db=ver["peak_gain_db"], dc_db=ver["dc_db"],
+            compensator=result.compensator.to_dict(), design_seconds=round(time.perf_counter() - t1, 4),
+            warm_start_used=bool(warm),
+            fresh=None if rob is None else {k: rob["fresh_sample"][k] for k in (
+                "fraction_stable", "fraction_meeting_constraints", "band_p5_hz", "band_p25_hz", "band_median_hz",
+                "band_min_hz")},
+            scenario_bound=None if rob is None else rob["scenario_bound"]))
+        previous = spec.theta(result.compensator)[None]
+    meta = None if robust is None else {k: v for k, v in robust.items()
+                                        if k not in ("scenarios", "population", "corners")}
+    return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
