@@ -57,7 +57,7 @@ SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
 #: the equal-section family is short-listed on this many scenarios, then ranked on all of them
 EQUAL_SCENARIOS, EQUAL_SHORTLIST = 16, 24
 #: whether the best point is polished by Nelder–Mead on the exact objective (0 or 1), and its evaluations
-SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 400
+SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 200
 #: chunk of the population check (bigger chunks get slower: memory traffic)
 CHUNK = 500
 #: the worst humans listed by a population check
