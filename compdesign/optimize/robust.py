@@ -23,8 +23,10 @@ takes S scenarios (sampled humans, the nominal always first) and
 The search screens the equal-section family on every scenario and a general sample
 on a subset, climbs the worst band of the kept scenarios with the scenario-exchange
 NLP of :meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust`
-from the best starts, and takes the best point met by the objective. Nelder–Mead then climbs the objective (a quantile: piecewise
-smooth, with kinks where scenarios change rank) on half of the scenarios, and its
+from the best starts, and takes the best point met by the objective. If the margins
+are short on kept scenarios, Nelder–Mead first reduces the shortfall on all of them.
+Nelder–Mead then climbs the objective (a quantile: piecewise smooth, with kinks where
+scenarios change rank) on half of the scenarios, and its
 result is kept only if the objective also improves on the other half and the narrowest
 band of the kept scenarios and corners does not fall: a quantile of a few dozen
 scenarios is easily overfitted (measured: maximised on all 64, the fresh 5th
@@ -58,6 +60,8 @@ SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
 EQUAL_SCENARIOS, EQUAL_SHORTLIST = 16, 24
 #: whether the best point is polished by Nelder–Mead on the exact objective (0 or 1), and its evaluations
 SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 200
+#: Nelder–Mead evaluations that reduce a margin shortfall on the kept scenarios before the polish
+REPAIR_EVALUATIONS = 400
 #: chunk of the population check (bigger chunks get slower: memory traffic)
 CHUNK = 500
 #: the worst humans listed by a population check
@@ -300,8 +304,14 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
     theta, merit = met[int(np.argmin(merits))], min(merits)
     lo, hi = spec.log_bounds()
     evaluations, accepted = 0, 0
+    if SIMPLEX_STARTS and SHORT <= merit < UNSTABLE:
+        # margins short on kept scenarios (a wide range, coverage below 1): reduce the shortfall first
+        repaired, merit_r, evaluations = _simplex(merit_of, theta, merit, lo, hi, REPAIR_EVALUATIONS)
+        if merit_r < merit:
+            theta, merit = repaired, merit_r
     if SIMPLEX_STARTS and merit < SHORT:
-        polished, _, evaluations = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
+        polished, _, n_eval = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
+        evaluations += n_eval
         merit_p = merit_of(polished)
         keeps_worst = (objective.worst_merit(assess_one(polished), assess_corners(polished))
                        <= objective.worst_merit(assess_one(theta), assess_corners(theta)))
@@ -349,8 +359,9 @@ def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable
             f"the best leaves {which.size} unstable: {humans}{more}")
 
 
-def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float, int]:
-    """Nelder–Mead from θ0 inside the box (clipped), at most SIMPLEX_EVALUATIONS evaluations."""
+def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray,
+             evaluations: int | None = None) -> tuple[np.ndarray, float, int]:
+    """Nelder–Mead from θ0 inside the box (clipped), at most ``evaluations`` (SIMPLEX_EVALUATIONS)."""
     from scipy.optimize import minimize
 
     best_merit, best_theta = merit0, np.asarray(theta0, float)
@@ -365,7 +376,7 @@ def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarra
 
     simplex = np.vstack([theta0, theta0 + 0.05 * np.eye(theta0.size)])
     r = minimize(g, theta0, method="Nelder-Mead",
-                 options={"maxfev": SIMPLEX_EVALUATIONS, "xatol": 1e-4, "fatol": 1e-4, "initial_simplex": simplex})
+                 options={"maxfev": evaluations or SIMPLEX_EVALUATIONS, "xatol": 1e-4, "fatol": 1e-4, "initial_simplex": simplex})
     return best_theta, best_merit, int(r.nfev)
 
 
