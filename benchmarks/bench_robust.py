@@ -44,8 +44,9 @@ NOMINAL_HUMANS, WIDEN = 24, 1.25
 
 def cli(*args: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        done = subprocess.run([sys.executable, "-m", "compdesign", *args, "--out", tmp, "--no-plot"],
-                              capture_output=True, text=True)
+        done = subprocess.run(
+            [sys.executable, "-m", "compdesign", *args, "--out", tmp, "--no-plot"], capture_output=True, text=True
+        )
         if done.returncode != 0:
             raise SystemExit(done.stderr)
 
@@ -57,21 +58,32 @@ def section_speed(args) -> None:
 
     print("\nspeed, end to end (start-up, verification on 1000 fresh humans, files)")
     nominal = best_of(args.repeat, lambda: cli("design", "--axis", "phi", "--arch", "closed"))
-    robust = best_of(args.repeat, lambda: cli("design", "--axis", "phi", "--arch", "closed", "--robust",
-                                              "thesis-neighbourhood", "--scenarios", "64"))
+    robust = best_of(
+        args.repeat,
+        lambda: cli(
+            "design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "64"
+        ),
+    )
     print(f"  nominal design (baseline)                 {nominal[0]:7.2f} s (median {nominal[1]:6.2f} s)")
-    print(f"  robust design, 64 scenarios               {robust[0]:7.2f} s (median {robust[1]:6.2f} s)  "
-          f"{robust[0] / nominal[0]:.1f}× the nominal; required ≤ 10 s: {'met' if robust[0] <= 10 else 'NOT met'}")
-    curve = best_of(args.repeat, lambda: cli("tradeoff", "--axis", "phi", "--arch", "closed", "--vary",
-                                             "design.max_gain_db=6:30:6"))
+    print(
+        f"  robust design, 64 scenarios               {robust[0]:7.2f} s (median {robust[1]:6.2f} s)  "
+        f"{robust[0] / nominal[0]:.1f}× the nominal; required ≤ 10 s: {'met' if robust[0] <= 10 else 'NOT met'}"
+    )
+    curve = best_of(
+        args.repeat, lambda: cli("tradeoff", "--axis", "phi", "--arch", "closed", "--vary", "design.max_gain_db=6:30:6")
+    )
     phi = load_problem("phi")
     values = np.linspace(6, 30, 6)
     cold = best_of(1, lambda: [design(phi, "closed", max_gain_db=float(v)) for v in values])
     warm = best_of(1, lambda: tradeoff(phi, "closed", "design.max_gain_db", values))
-    print(f"  tradeoff, 6 points (CLI)                  {curve[0]:7.2f} s (median {curve[1]:6.2f} s)  "
-          f"required ≤ 30 s: {'met' if curve[0] <= 30 else 'NOT met'}")
-    print(f"  in process: 6 cold designs {cold[0]:.2f} s, the warm-started curve {warm[0]:.2f} s "
-          f"({warm[0] / cold[0]:.2f}×)")
+    print(
+        f"  tradeoff, 6 points (CLI)                  {curve[0]:7.2f} s (median {curve[1]:6.2f} s)  "
+        f"required ≤ 30 s: {'met' if curve[0] <= 30 else 'NOT met'}"
+    )
+    print(
+        f"  in process: 6 cold designs {cold[0]:.2f} s, the warm-started curve {warm[0]:.2f} s "
+        f"({warm[0] / cold[0]:.2f}×)"
+    )
 
 
 def fresh_humans(name: str) -> dict:
@@ -86,16 +98,19 @@ def judged(problem, spec, comp, fresh: dict) -> dict:
     from compdesign.optimize.robust import population_check
 
     p = population_check(problem, spec, comp, fresh)
-    nominal = population_check(problem, spec, comp, {k: np.array([float(problem.data[k.split(".")[0]][
-        k.split(".")[1]])]) for k in fresh})["band_min_hz"]
+    nominal = population_check(
+        problem, spec, comp, {k: np.array([float(problem.data[k.split(".")[0]][k.split(".")[1]])]) for k in fresh}
+    )["band_min_hz"]
     return {**p, "nominal_band_hz": nominal}
 
 
 def row(label: str, p: dict, seconds: float | None = None) -> str:
     t = f"{seconds:6.1f} s" if seconds is not None else " " * 8
-    return (f"  {label:34s} {t} stable {p['fraction_stable']:6.1%} margins {p['fraction_meeting_constraints']:6.1%}"
-            f"  p5 {p['band_p5_hz']:5.2f}  p25 {p['band_p25_hz']:5.2f}  median {p['band_median_hz']:5.2f}  min "
-            f"{p['band_min_hz']:5.2f}  nominal {p['nominal_band_hz']:5.1f} Hz")
+    return (
+        f"  {label:34s} {t} stable {p['fraction_stable']:6.1%} margins {p['fraction_meeting_constraints']:6.1%}"
+        f"  p5 {p['band_p5_hz']:5.2f}  p25 {p['band_p25_hz']:5.2f}  median {p['band_median_hz']:5.2f}  min "
+        f"{p['band_min_hz']:5.2f}  nominal {p['nominal_band_hz']:5.1f} Hz"
+    )
 
 
 def previous_robust(problem, spec, request):
@@ -121,8 +136,9 @@ def best_nominal(problem, spec, request, seed: int):
     gen = np.random.default_rng(seed)
     best, best_key = None, None
     for _ in range(NOMINAL_HUMANS):
-        sets = [f"{p.key}={np.exp(gen.uniform(np.log(p.low / WIDEN), np.log(p.high * WIDEN))):.6g}"
-                for p in rng.parameters]
+        sets = [
+            f"{p.key}={np.exp(gen.uniform(np.log(p.low / WIDEN), np.log(p.high * WIDEN))):.6g}" for p in rng.parameters
+        ]
         theta, _ = auto.run(problem.with_overrides(sets), spec)
         c = spec.compensator(theta)
         s = population_check(problem, spec, c, request["scenarios"])
@@ -141,8 +157,10 @@ def section_quality(args) -> None:
     phi = load_problem("phi")
     spec = DesignSpec.from_problem(phi, "closed")
     fresh = fresh_humans("thesis-neighbourhood")
-    print(f"\nquality, phi, closed, thesis-neighbourhood, 64 scenarios; {FRESH_SAMPLES} fresh humans "
-          f"(seed {FRESH_SEED}); required p5 ≥ 6.2 Hz (target 6.5), min ≥ 2.4 Hz, 100 % margins, nominal ≥ 50 Hz")
+    print(
+        f"\nquality, phi, closed, thesis-neighbourhood, 64 scenarios; {FRESH_SAMPLES} fresh humans "
+        f"(seed {FRESH_SEED}); required p5 ≥ 6.2 Hz (target 6.5), min ≥ 2.4 Hz, 100 % margins, nominal ≥ 50 Hz"
+    )
     for seed in args.seeds:
         request = scenario_request(phi, "thesis-neighbourhood", 64, 1000, seed)
         print(f" scenario seed {seed}")
@@ -155,8 +173,7 @@ def section_quality(args) -> None:
         print(row("previous robust design (NLP alone)", judged(phi, spec, prev, fresh), time.perf_counter() - t0))
         t0 = time.perf_counter()
         nom = best_nominal(phi, spec, request, seed)
-        print(row(f"best of {NOMINAL_HUMANS} nominal designs", judged(phi, spec, nom, fresh),
-                  time.perf_counter() - t0))
+        print(row(f"best of {NOMINAL_HUMANS} nominal designs", judged(phi, spec, nom, fresh), time.perf_counter() - t0))
 
 
 def section_literature(args) -> None:
@@ -177,12 +194,18 @@ def section_literature(args) -> None:
         result = design(phi, "closed", robust=request, seed=seed)
         p = judged(phi, spec, result.compensator, fresh)
         print(row(f"robust, scenario seed {seed}", p, time.perf_counter() - t0))
-        ok = (p["fraction_stable"] == 1 and p["fraction_meeting_constraints"] >= 0.75
-              and p["band_p5_hz"] >= ch2["band_p5_hz"] and p["band_median_hz"] >= ch2["band_median_hz"]
-              and max(p["band_p5_hz"] / ch2["band_p5_hz"], p["band_median_hz"] / ch2["band_median_hz"]) >= 1.2)
+        ok = (
+            p["fraction_stable"] == 1
+            and p["fraction_meeting_constraints"] >= 0.75
+            and p["band_p5_hz"] >= ch2["band_p5_hz"]
+            and p["band_median_hz"] >= ch2["band_median_hz"]
+            and max(p["band_p5_hz"] / ch2["band_p5_hz"], p["band_median_hz"] / ch2["band_median_hz"]) >= 1.2
+        )
         bound = result.robust["scenario_bound"]
-        print(f"    dominates C_h2: {'yes' if ok else 'NO'}; discarded {bound['discarded']} of 256, "
-              f"ε = {bound['epsilon']:.3f} at confidence {1 - bound['beta']:g}")
+        print(
+            f"    dominates C_h2: {'yes' if ok else 'NO'}; discarded {bound['discarded']} of 256, "
+            f"ε = {bound['epsilon']:.3f} at confidence {1 - bound['beta']:g}"
+        )
 
 
 SECTIONS = {"speed": section_speed, "quality": section_quality, "literature": section_literature}
@@ -191,8 +214,12 @@ SECTIONS = {"speed": section_speed, "quality": section_quality, "literature": se
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=2, help="runs per timing; the best is reported (default 2)")
-    ap.add_argument("--seeds", type=lambda t: [int(v) for v in t.split(",")], default=[0, 1, 2],
-                    help="scenario seeds of the quality sections (default 0,1,2)")
+    ap.add_argument(
+        "--seeds",
+        type=lambda t: [int(v) for v in t.split(",")],
+        default=[0, 1, 2],
+        help="scenario seeds of the quality sections (default 0,1,2)",
+    )
     run_sections(ap, SECTIONS)
 
 

@@ -53,10 +53,13 @@ def test_dc_limit_and_guard_from_the_design_table(tmp_path):
     assert "max_dc_error_db" not in load_problem("phi").to_dict()["design"]  # absent keys leave the echo alone
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--max-dc-error-db", "-1"), "--max-dc-error-db -1.0: must be a positive number"),
-    (("--corridor-guard-db", "5"), "--corridor-guard-db 5.0: must be non-negative and below analysis.band_db"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--max-dc-error-db", "-1"), "--max-dc-error-db -1.0: must be a positive number"),
+        (("--corridor-guard-db", "5"), "--corridor-guard-db 5.0: must be non-negative and below analysis.band_db"),
+    ],
+)
 def test_cli_accuracy_bad_input(tmp_path, args, message):
     out = run("design", "--axis", "phi", "--arch", "open", "--out", str(tmp_path), *args)
     assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
@@ -89,12 +92,15 @@ def test_tradeoff_curve_is_verified_and_monotone(phi):
 
 
 def test_cli_tradeoff_writes_table_json_png(tmp_path):
-    out = run("tradeoff", "--axis", "phi", "--arch", "open", "--vary", "design.max_gain_db=14:20:2",
-              "--out", str(tmp_path))
+    out = run(
+        "tradeoff", "--axis", "phi", "--arch", "open", "--vary", "design.max_gain_db=14:20:2", "--out", str(tmp_path)
+    )
     assert out.returncode == 0, out.stderr
     assert "design.max_gain_db" in out.stdout
     data = json.loads((tmp_path / "phi-open-tradeoff-max_gain_db.json").read_text())
     assert [p["value"] for p in data["points"]] == [14.0, 20.0]
     assert (tmp_path / "phi-open-tradeoff-max_gain_db.png").stat().st_size > 1000
-    bad = run("tradeoff", "--axis", "phi", "--arch", "open", "--vary", "design.min_pm_deg=30:70", "--out", str(tmp_path))
+    bad = run(
+        "tradeoff", "--axis", "phi", "--arch", "open", "--vary", "design.min_pm_deg=30:70", "--out", str(tmp_path)
+    )
     assert bad.returncode == 2 and "expected KEY=LOW:HIGH:N" in bad.stderr

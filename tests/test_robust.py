@@ -62,8 +62,9 @@ def test_scenario_bound_matches_the_classical_one_without_discarding():
     classical = sum(comb(n, i) * eps**i * (1 - eps) ** (n - i) for i in range(d))
     assert scenario_beta(n, 0, d, eps) == pytest.approx(classical, rel=1e-9)
     eps = 0.3
-    assert scenario_beta(n, 3, d, eps) == pytest.approx(comb(8, 3) * sum(
-        comb(n, i) * eps**i * (1 - eps) ** (n - i) for i in range(d + 3)), rel=1e-9)
+    assert scenario_beta(n, 3, d, eps) == pytest.approx(
+        comb(8, 3) * sum(comb(n, i) * eps**i * (1 - eps) ** (n - i) for i in range(d + 3)), rel=1e-9
+    )
     e = [scenario_epsilon(256, k, d) for k in (0, 4, 16, 32)]
     assert e == sorted(e) and e[0] < 0.06 < e[-1]
     assert scenario_beta(256, 0, d, e[0]) == pytest.approx(BETA, rel=1e-6)
@@ -105,16 +106,25 @@ def test_harrell_davis_quantile():
 def test_unstabilisable_scenario_exits_3_naming_it(phi):
     """A PI force gain of 1000 makes the loop unstable for any compensator in the box."""
     kp = np.array([5.0, 5.5, 1000.0, 6.0])
-    req = {"scenarios": {"force_control.Kp": kp}, "population": {"force_control.Kp": np.full(1000, 5.0)},
-           "range": "test"}
+    req = {
+        "scenarios": {"force_control.Kp": kp},
+        "population": {"force_control.Kp": np.full(1000, 5.0)},
+        "range": "test",
+    }
     with pytest.raises(InfeasibleError, match=r"not stabilised by any of them: scenario 2: force_control.Kp=1000"):
         design(phi, "closed", robust=req)
 
 
 def test_band_zero_is_never_a_design(phi):
     """Margins unreachable on the scenarios: written unverified, never a band-0 success."""
-    r = design(phi, "closed", robust=request(phi, 8), gain_bounds=(60.0, 100.0), root_bounds_rad_s=(100.0, 120.0),
-               max_gain_db=None)
+    r = design(
+        phi,
+        "closed",
+        robust=request(phi, 8),
+        gain_bounds=(60.0, 100.0),
+        root_bounds_rad_s=(100.0, 120.0),
+        max_gain_db=None,
+    )
     assert not r.verified and r.status == "infeasible"
 
 
@@ -139,13 +149,16 @@ def test_designer_cache_keeps_memory_flat(phi, monkeypatch):
     assert alive == [4] and built[4]() is again and len(casadi._DESIGNERS) == 2
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--robust", "nowhere"), "no range 'nowhere'"),
-    (("--robust", "thesis-neighbourhood", "--scenarios", "1"), "--scenarios 1: need at least 2"),
-    (("--robust", "thesis-neighbourhood", "--verify-samples", "10"), "at least 1000 humans"),
-    (("--robust", "thesis-neighbourhood", "--coverage", "1.5"), "--coverage 1.5: must be in (0, 1]"),
-    (("--robust", "thesis-neighbourhood", "--band-quantile", "0.7"), "--band-quantile 0.7: must be in [0, 0.5)"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--robust", "nowhere"), "no range 'nowhere'"),
+        (("--robust", "thesis-neighbourhood", "--scenarios", "1"), "--scenarios 1: need at least 2"),
+        (("--robust", "thesis-neighbourhood", "--verify-samples", "10"), "at least 1000 humans"),
+        (("--robust", "thesis-neighbourhood", "--coverage", "1.5"), "--coverage 1.5: must be in (0, 1]"),
+        (("--robust", "thesis-neighbourhood", "--band-quantile", "0.7"), "--band-quantile 0.7: must be in [0, 0.5)"),
+    ],
+)
 def test_cli_robust_bad_input(tmp_path, args, message):
     out = run("design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path), *args)
     assert out.returncode == 2
@@ -154,8 +167,20 @@ def test_cli_robust_bad_input(tmp_path, args, message):
 
 
 def test_cli_robust_writes_its_own_result(tmp_path):
-    out = run("design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "8",
-              "--out", str(tmp_path), "--no-plot")
+    out = run(
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "thesis-neighbourhood",
+        "--scenarios",
+        "8",
+        "--out",
+        str(tmp_path),
+        "--no-plot",
+    )
     assert out.returncode == 0, out.stderr
     assert "fresh sample of 1000 humans" in out.stdout
     data = json.loads((tmp_path / "phi-closed-robust-thesis-neighbourhood.json").read_text())

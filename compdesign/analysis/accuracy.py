@@ -42,8 +42,9 @@ def perturbable(problem, arch: str) -> dict[str, float]:
     return out
 
 
-def band_sensitivity(problem, arch: str, comp: Compensator, rel: float = MODEL_ERROR,
-                     transparency: str = "thesis") -> dict:
+def band_sensitivity(
+    problem, arch: str, comp: Compensator, rel: float = MODEL_ERROR, transparency: str = "thesis"
+) -> dict:
     """The band (of the ``transparency`` definition) on plants with each model value off by ±``rel``.
 
     On the exact discrete loop.
@@ -63,9 +64,13 @@ def band_sensitivity(problem, arch: str, comp: Compensator, rel: float = MODEL_E
     worst = int(np.argmin(band[1:])) + 1
     label = f"{rel:.0%}"
     return {
-        "model_error": rel, "band_hz": float(band[0]), "worst_band_hz": float(band[worst]),
+        "model_error": rel,
+        "band_hz": float(band[0]),
+        "worst_band_hz": float(band[worst]),
         "worst_ratio": float(band[worst] / band[0]) if band[0] > 0 else 0.0,
-        "worst_parameter": keys[(worst - 1) // 2], "worst_sign": "-" if worst % 2 else "+",
-        "bands_hz": {k: {f"-{label}": float(band[1 + 2 * i]), f"+{label}": float(band[2 + 2 * i])}
-                     for i, k in enumerate(keys)},
+        "worst_parameter": keys[(worst - 1) // 2],
+        "worst_sign": "-" if worst % 2 else "+",
+        "bands_hz": {
+            k: {f"-{label}": float(band[1 + 2 * i]), f"+{label}": float(band[2 + 2 * i])} for i, k in enumerate(keys)
+        },
     }

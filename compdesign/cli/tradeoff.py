@@ -10,40 +10,69 @@ from compdesign.cli.common import RAW, add_problem_args, axis_name, load_from_ar
 def add_parser(sub) -> None:
     from compdesign.cli.design import add_accuracy_args
 
-    p = sub.add_parser("tradeoff", help="design along one constraint: what each constraint costs in band",
-                       description="Design a verified compensator at every value of one constraint (or, with "
-                                   "--robust, of the coverage or the band quantile), each point warm-started from "
-                                   "its neighbour, and tabulate and plot the optimal band (robust: the band "
-                                   "quantiles of fresh humans) against it.",
-                       epilog="examples:\n"
-                              "  compdesign tradeoff --axis phi --arch closed --vary design.min_pm_deg=30:70:9\n"
-                              "  compdesign tradeoff --axis phi --arch closed --robust literature "
-                              "--vary coverage=0.5:1.0:6\n"
-                              "writes DIR/<axis>-<arch>-tradeoff-<key>.json and .png; exit 3 if no point is "
-                              "feasible",
-                       formatter_class=RAW)
+    p = sub.add_parser(
+        "tradeoff",
+        help="design along one constraint: what each constraint costs in band",
+        description="Design a verified compensator at every value of one constraint (or, with "
+        "--robust, of the coverage or the band quantile), each point warm-started from "
+        "its neighbour, and tabulate and plot the optimal band (robust: the band "
+        "quantiles of fresh humans) against it.",
+        epilog="examples:\n"
+        "  compdesign tradeoff --axis phi --arch closed --vary design.min_pm_deg=30:70:9\n"
+        "  compdesign tradeoff --axis phi --arch closed --robust literature "
+        "--vary coverage=0.5:1.0:6\n"
+        "writes DIR/<axis>-<arch>-tradeoff-<key>.json and .png; exit 3 if no point is "
+        "feasible",
+        formatter_class=RAW,
+    )
     add_problem_args(p)
-    p.add_argument("--vary", required=True, metavar="KEY=LOW:HIGH:N",
-                   help="the varied value and N evenly spaced points: design.min_pm_deg, design.min_gm_db, "
-                        "design.max_gain_db, design.max_dc_error_db, design.corridor_guard_db, or (with --robust) "
-                        "coverage, band_quantile")
+    p.add_argument(
+        "--vary",
+        required=True,
+        metavar="KEY=LOW:HIGH:N",
+        help="the varied value and N evenly spaced points: design.min_pm_deg, design.min_gm_db, "
+        "design.max_gain_db, design.max_dc_error_db, design.corridor_guard_db, or (with --robust) "
+        "coverage, band_quantile",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of every random choice (default 0)")
     p.add_argument("--sections", type=int, help="number of lead/lag sections n (default: [design].sections)")
     add_accuracy_args(p)
     p.add_argument("--robust", metavar="RANGE", help="robust designs over a range of humans (as design --robust)")
-    p.add_argument("--scenarios", type=int,
-                   help="scenarios of --robust (default 64, or 256 when the coverage is below 1 or varied)")
-    p.add_argument("--coverage", type=float, default=1.0, metavar="C",
-                   help="coverage of --robust when it is not the varied value (default 1)")
-    p.add_argument("--band-quantile", type=float, default=0.05, metavar="Q",
-                   help="band quantile of --robust when it is not the varied value (default 0.05)")
-    p.add_argument("--verify-samples", type=int, default=1000,
-                   help="fresh humans that verify each --robust point (default 1000)")
-    p.add_argument("--out", default="results", metavar="DIR",
-                   help="write DIR/<axis>-<arch>-tradeoff-<key>.json and .png (default results/; '-' writes nothing)")
+    p.add_argument(
+        "--scenarios",
+        type=int,
+        help="scenarios of --robust (default 64, or 256 when the coverage is below 1 or varied)",
+    )
+    p.add_argument(
+        "--coverage",
+        type=float,
+        default=1.0,
+        metavar="C",
+        help="coverage of --robust when it is not the varied value (default 1)",
+    )
+    p.add_argument(
+        "--band-quantile",
+        type=float,
+        default=0.05,
+        metavar="Q",
+        help="band quantile of --robust when it is not the varied value (default 0.05)",
+    )
+    p.add_argument(
+        "--verify-samples", type=int, default=1000, help="fresh humans that verify each --robust point (default 1000)"
+    )
+    p.add_argument(
+        "--out",
+        default="results",
+        metavar="DIR",
+        help="write DIR/<axis>-<arch>-tradeoff-<key>.json and .png (default results/; '-' writes nothing)",
+    )
     p.add_argument("--json", action="store_true", help="print the curve's JSON instead of the table")
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
-                   help="write the figure next to the JSON (default on)")
+    p.add_argument(
+        "--plot",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the figure next to the JSON (default on)",
+    )
     p.set_defaults(func=run)
 
 
@@ -62,8 +91,15 @@ def run(args: argparse.Namespace) -> int:
         from compdesign.optimize.robust import scenario_request
 
         below = args.coverage < 1 or (key == "coverage" and values.min() < 1)
-        robust = scenario_request(problem, args.robust, args.scenarios or (256 if below else 64),
-                                  args.verify_samples, args.seed, args.coverage, args.band_quantile)
+        robust = scenario_request(
+            problem,
+            args.robust,
+            args.scenarios or (256 if below else 64),
+            args.verify_samples,
+            args.seed,
+            args.coverage,
+            args.band_quantile,
+        )
     progress = None
     if not args.json:
         from tqdm import tqdm

@@ -100,8 +100,9 @@ def _binomial_cdf(n: int, m: int, eps: float) -> float:
     if eps >= 1:
         return 0.0
     le, l1 = math.log(eps), math.log1p(-eps)
-    terms = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * le + (n - i) * l1
-             for i in range(m + 1)]
+    terms = [
+        math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * le + (n - i) * l1 for i in range(m + 1)
+    ]
     top = max(terms)
     return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
 
@@ -135,10 +136,17 @@ def discard_count(scenarios: int, coverage: float, dim: int, beta: float = BETA)
 
 def coverage_report(scenarios: int, discarded: int, dim: int, coverage: float) -> dict:
     """ε at confidence 1 − BETA, and the confidence that the requested coverage holds."""
-    return {"coverage": coverage, "scenarios": scenarios, "discarded": discarded, "decision_variables": dim,
-            "beta": BETA, "epsilon": scenario_epsilon(scenarios, discarded, dim),
-            "confidence_of_coverage": 1.0 - scenario_beta(scenarios, discarded, dim, 1.0 - coverage)
-            if coverage < 1.0 else None}
+    return {
+        "coverage": coverage,
+        "scenarios": scenarios,
+        "discarded": discarded,
+        "decision_variables": dim,
+        "beta": BETA,
+        "epsilon": scenario_epsilon(scenarios, discarded, dim),
+        "confidence_of_coverage": 1.0 - scenario_beta(scenarios, discarded, dim, 1.0 - coverage)
+        if coverage < 1.0
+        else None,
+    }
 
 
 # --------------------------------------------------------------------------- objective
@@ -221,8 +229,16 @@ def _margin_shortfall(a: Assessment) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- search
-def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_quantile: float = 0.05,
-        nominal_starts: int = 0, corners: dict | None = None, warm=None):
+def run(
+    problem,
+    spec: DesignSpec,
+    scenarios: dict,
+    coverage: float = 1.0,
+    band_quantile: float = 0.05,
+    nominal_starts: int = 0,
+    corners: dict | None = None,
+    warm=None,
+):
     """Robust design over ``scenarios`` (dotted key → (S,) values, nominal first). Returns θ and statistics.
 
     ``corners`` (key → (2^p,)): the corners of the range, whose narrowest band (among
@@ -242,15 +258,19 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
     from compdesign.optimize.backends.casadi import CasadiDesigner
 
     designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
-    evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db,
-                          transparency=spec.transparency)
+    evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db, transparency=spec.transparency)
 
     def assess_one(theta: np.ndarray) -> Assessment:
         return assess(evaluator, spec, np.repeat(np.asarray(theta, float)[None], nsc, 0))
 
     ncorner = len(next(iter(corners.values()))) if corners else 0
-    corner_ev = Evaluator.for_values(problem, spec.arch, spec.loop, corners, problem.band_db - spec.band_guard_db,
-                                     spec.transparency) if corners else None
+    corner_ev = (
+        Evaluator.for_values(
+            problem, spec.arch, spec.loop, corners, problem.band_db - spec.band_guard_db, spec.transparency
+        )
+        if corners
+        else None
+    )
 
     def assess_corners(theta: np.ndarray) -> Assessment | None:
         if corner_ev is None:
@@ -261,6 +281,7 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
         def merit(theta: np.ndarray) -> float:
             theta = np.asarray(theta, float)
             return obj.merit(assess(ev, spec, np.repeat(theta[None], ev.loop.batch, 0)), assess_corners(theta))
+
         return merit
 
     merit_of = merit_on(evaluator, objective)
@@ -269,15 +290,29 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
     halves = [np.r_[0, np.arange(1, nsc, 2)], np.r_[0, np.arange(2, nsc, 2)]]
     half_merits = []
     for idx in halves:
-        ev = Evaluator.for_values(problem, spec.arch, spec.loop, {k: np.asarray(v)[idx] for k, v in scenarios.items()},
-                                  problem.band_db - spec.band_guard_db, spec.transparency)
+        ev = Evaluator.for_values(
+            problem,
+            spec.arch,
+            spec.loop,
+            {k: np.asarray(v)[idx] for k, v in scenarios.items()},
+            problem.band_db - spec.band_guard_db,
+            spec.transparency,
+        )
         half_merits.append(merit_on(ev, ScenarioObjective(objective.discard * idx.size // nsc, band_quantile)))
 
     # screening: the equal-section family short-listed on a subset and ranked on every scenario (a
     # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
-    per_scenario = [Evaluator.for_values(problem, spec.arch, spec.loop, {k: v[s : s + 1] for k, v in scenarios.items()},
-                                         problem.band_db - spec.band_guard_db, spec.transparency)
-                    for s in range(nsc)]
+    per_scenario = [
+        Evaluator.for_values(
+            problem,
+            spec.arch,
+            spec.loop,
+            {k: v[s : s + 1] for k, v in scenarios.items()},
+            problem.band_db - spec.band_guard_db,
+            spec.transparency,
+        )
+        for s in range(nsc)
+    ]
     equal = equal_sections(spec)
     shortlist, stable_eq = _best(equal, per_scenario[:EQUAL_SCENARIOS], spec, EQUAL_SHORTLIST)
     general = screen(problem, spec, SCREEN_SAMPLES).theta
@@ -292,7 +327,7 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
 
     # the NLP climbs the worst band of the kept scenarios from the best screened starts
     t0 = time.perf_counter()
-    nlp = [designer.polish_robust(theta, objective) for theta in starts[: STARTS]]
+    nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
     t_nlp = time.perf_counter() - t0
 
     # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
@@ -313,8 +348,9 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
         polished, _, n_eval = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
         evaluations += n_eval
         merit_p = merit_of(polished)
-        keeps_worst = (objective.worst_merit(assess_one(polished), assess_corners(polished))
-                       <= objective.worst_merit(assess_one(theta), assess_corners(theta)))
+        keeps_worst = objective.worst_merit(assess_one(polished), assess_corners(polished)) <= objective.worst_merit(
+            assess_one(theta), assess_corners(theta)
+        )
         if merit_p < merit and half_merits[1](polished) < half_merits[1](theta) and keeps_worst:
             theta, merit, accepted = polished, merit_p, 1
     t_simplex = time.perf_counter() - t0
@@ -331,14 +367,20 @@ def run(problem, spec: DesignSpec, scenarios: dict, coverage: float = 1.0, band_
     kept = objective.kept(a)
     stats = {
         "coverage": coverage_report(nsc, objective.discard, dim, coverage),
-        "band_quantile": band_quantile, "corners": ncorner,
-        "objective_hz": objective_hz, "scenarios": nsc, "slots": SLOTS,
+        "band_quantile": band_quantile,
+        "corners": ncorner,
+        "objective_hz": objective_hz,
+        "scenarios": nsc,
+        "slots": SLOTS,
         "scenarios_meeting_constraints": int(np.sum(kept & a.stable)),
         "scenarios_stable": int(np.sum(a.stable)),
         "worst_kept_band_hz": objective.band(a),
-        "starts": len(starts), "nominal_starts": nominal_starts,
-        "ipopt_iterations": int(sum(r.iterations for r in nlp)), "exchange_rounds": [r.rounds for r in nlp],
-        "simplex_evaluations": evaluations, "simplex_accepted": accepted,
+        "starts": len(starts),
+        "nominal_starts": nominal_starts,
+        "ipopt_iterations": int(sum(r.iterations for r in nlp)),
+        "exchange_rounds": [r.rounds for r in nlp],
+        "simplex_evaluations": evaluations,
+        "simplex_accepted": accepted,
         "seconds": {"screen": round(t_screen, 4), "nlp": round(t_nlp, 4), "simplex": round(t_simplex, 4)},
     }
     return theta, stats
@@ -348,19 +390,26 @@ def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable
     """The exit-3 message: the scenarios no candidate stabilises (or, failing that, those the best leaves unstable)."""
     never = np.flatnonzero(~stabilised)
     which = never if never.size else np.flatnonzero(~best_stable)
-    humans = "; ".join(f"scenario {s}: " + ", ".join(f"{k}={float(v[s]):.4g}" for k, v in scenarios.items())
-                       for s in which[:WORST_LISTED])
+    humans = "; ".join(
+        f"scenario {s}: " + ", ".join(f"{k}={float(v[s]):.4g}" for k, v in scenarios.items())
+        for s in which[:WORST_LISTED]
+    )
     more = f" (and {which.size - WORST_LISTED} more)" if which.size > WORST_LISTED else ""
     if never.size:
-        return (f"--robust: no compensator tried stabilises every scenario; {never.size} scenario human(s) are not "
-                f"stabilised by any of them: {humans}{more} (stability is required on every scenario, whatever "
-                f"the --coverage: narrow the range)")
-    return (f"--robust: every scenario is stabilised by some compensator tried, but none stabilises them all; "
-            f"the best leaves {which.size} unstable: {humans}{more}")
+        return (
+            f"--robust: no compensator tried stabilises every scenario; {never.size} scenario human(s) are not "
+            f"stabilised by any of them: {humans}{more} (stability is required on every scenario, whatever "
+            f"the --coverage: narrow the range)"
+        )
+    return (
+        f"--robust: every scenario is stabilised by some compensator tried, but none stabilises them all; "
+        f"the best leaves {which.size} unstable: {humans}{more}"
+    )
 
 
-def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray,
-             evaluations: int | None = None) -> tuple[np.ndarray, float, int]:
+def _simplex(
+    f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray, evaluations: int | None = None
+) -> tuple[np.ndarray, float, int]:
     """Nelder–Mead from θ0 inside the box (clipped), at most ``evaluations`` (SIMPLEX_EVALUATIONS)."""
     from scipy.optimize import minimize
 
@@ -375,8 +424,17 @@ def _simplex(f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarra
         return m
 
     simplex = np.vstack([theta0, theta0 + 0.05 * np.eye(theta0.size)])
-    r = minimize(g, theta0, method="Nelder-Mead",
-                 options={"maxfev": evaluations or SIMPLEX_EVALUATIONS, "xatol": 1e-4, "fatol": 1e-4, "initial_simplex": simplex})
+    r = minimize(
+        g,
+        theta0,
+        method="Nelder-Mead",
+        options={
+            "maxfev": evaluations or SIMPLEX_EVALUATIONS,
+            "xatol": 1e-4,
+            "fatol": 1e-4,
+            "initial_simplex": simplex,
+        },
+    )
     return best_theta, best_merit, int(r.nfev)
 
 
@@ -442,16 +500,26 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
         return float(x) if np.isfinite(x) else None
 
     def human(i: int) -> dict:
-        return {**{k: float(np.asarray(v)[i]) for k, v in values.items()}, "band_hz": float(band[i]),
-                "gm_db": finite(gm[i]), "pm_deg": finite(pm[i]), "stable": bool(stable[i]),
-                "meets_constraints": bool(meets[i])}
+        return {
+            **{k: float(np.asarray(v)[i]) for k, v in values.items()},
+            "band_hz": float(band[i]),
+            "gm_db": finite(gm[i]),
+            "pm_deg": finite(pm[i]),
+            "stable": bool(stable[i]),
+            "meets_constraints": bool(meets[i]),
+        }
 
     return {
-        "samples": n, "band_p5_hz": float(np.percentile(band, 5)), "band_p25_hz": float(np.percentile(band, 25)),
-        "band_median_hz": float(np.median(band)), "band_min_hz": float(band.min()),
-        "fraction_meeting_constraints": float(meets.mean()), "fraction_stable": float((stable > 0).mean()),
+        "samples": n,
+        "band_p5_hz": float(np.percentile(band, 5)),
+        "band_p25_hz": float(np.percentile(band, 25)),
+        "band_median_hz": float(np.median(band)),
+        "band_min_hz": float(band.min()),
+        "fraction_meeting_constraints": float(meets.mean()),
+        "fraction_stable": float((stable > 0).mean()),
         "fraction_within_margins": float(((stable > 0) & within).mean()),
-        "worst": human(int(order[0])), "worst_humans": [human(int(i)) for i in order[:WORST_LISTED]],
+        "worst": human(int(order[0])),
+        "worst_humans": [human(int(i)) for i in order[:WORST_LISTED]],
     }
 
 
@@ -461,8 +529,15 @@ MAX_CORNER_PARAMETERS = 6
 FRESH_SEED_OFFSET = 1_000_003
 
 
-def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: int, seed: int,
-                     coverage: float = 1.0, band_quantile: float = 0.05) -> dict:
+def scenario_request(
+    problem,
+    range_spec: str,
+    scenarios: int,
+    verify_samples: int,
+    seed: int,
+    coverage: float = 1.0,
+    band_quantile: float = 0.05,
+) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from a named range.
 
     Scenarios: the nominal first, then ``scenarios − 1`` scrambled Sobol draws of the
@@ -486,13 +561,24 @@ def scenario_request(problem, range_spec: str, scenarios: int, verify_samples: i
     draws = SampleSpace(rng.name, rng.parameters, "sobol", samples=scenarios - 1, seed=seed).table()
     nominal = {k: float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in draws}
     table = {k: np.concatenate([[nominal[k]], v]) for k, v in draws.items()}
-    population = SampleSpace(rng.name, rng.parameters, "sobol", samples=verify_samples,
-                             seed=seed + FRESH_SEED_OFFSET).table()
+    population = SampleSpace(
+        rng.name, rng.parameters, "sobol", samples=verify_samples, seed=seed + FRESH_SEED_OFFSET
+    ).table()
     corners = None
     if len(rng.parameters) <= MAX_CORNER_PARAMETERS:
         grid = np.array(np.meshgrid(*[(p.low, p.high) for p in rng.parameters], indexing="ij")).reshape(
-            len(rng.parameters), -1)
+            len(rng.parameters), -1
+        )
         corners = {p.key: grid[i] for i, p in enumerate(rng.parameters)}
-    return {"scenarios": table, "population": population, "corners": corners, "coverage": coverage, "band_quantile": band_quantile,
-            "range": rng.name, "range_file": repo_relative(rng.path), "sampler": "sobol", "seed": seed,
-            "fresh_seed": seed + FRESH_SEED_OFFSET}
+    return {
+        "scenarios": table,
+        "population": population,
+        "corners": corners,
+        "coverage": coverage,
+        "band_quantile": band_quantile,
+        "range": rng.name,
+        "range_file": repo_relative(rng.path),
+        "sampler": "sobol",
+        "seed": seed,
+        "fresh_seed": seed + FRESH_SEED_OFFSET,
+    }

@@ -19,9 +19,13 @@ import numpy as np
 from compdesign.errors import CompdesignError, ProblemError
 
 #: what a trade-off may vary: the DesignSpec field of each key ("coverage" and "band_quantile" are robust)
-SPEC_KEYS = {"design.min_pm_deg": "min_pm_deg", "design.min_gm_db": "min_gm_db",
-             "design.max_gain_db": "max_gain_db", "design.max_dc_error_db": "max_dc_error_db",
-             "design.corridor_guard_db": "band_guard_db"}
+SPEC_KEYS = {
+    "design.min_pm_deg": "min_pm_deg",
+    "design.min_gm_db": "min_gm_db",
+    "design.max_gain_db": "max_gain_db",
+    "design.max_dc_error_db": "max_dc_error_db",
+    "design.corridor_guard_db": "band_guard_db",
+}
 ROBUST_KEYS = ("coverage", "band_quantile")
 
 
@@ -64,8 +68,14 @@ class Tradeoff:
     seconds: float
 
     def to_dict(self) -> dict:
-        return {"key": self.key, "axis": self.axis, "arch": self.arch, "robust": self.robust,
-                "points": [p.to_dict() for p in self.points], "seconds": self.seconds}
+        return {
+            "key": self.key,
+            "axis": self.axis,
+            "arch": self.arch,
+            "robust": self.robust,
+            "points": [p.to_dict() for p in self.points],
+            "seconds": self.seconds,
+        }
 
 
 def parse_vary(text: str, robust: bool) -> tuple[str, np.ndarray]:
@@ -88,8 +98,16 @@ def parse_vary(text: str, robust: bool) -> tuple[str, np.ndarray]:
     return key, np.linspace(low, high, count)
 
 
-def tradeoff(problem, arch: str, key: str, values, axis: str | None = None, robust: dict | None = None,
-             progress=None, **overrides) -> Tradeoff:
+def tradeoff(
+    problem,
+    arch: str,
+    key: str,
+    values,
+    axis: str | None = None,
+    robust: dict | None = None,
+    progress=None,
+    **overrides,
+) -> Tradeoff:
     """Design at every value of ``key`` in order, warm-started along the curve.
 
     ``robust``: a request as for :func:`compdesign.optimize.design` (``coverage`` and
@@ -119,8 +137,21 @@ def tradeoff(problem, arch: str, key: str, values, axis: str | None = None, robu
         except CompdesignError as exc:
             if getattr(exc, "exit_code", 2) != 3:
                 raise
-            points.append(TradeoffPoint(float(value), False, 0.0, None, None, float("nan"), float("nan"), {},
-                                        round(time.perf_counter() - t1, 4), False, infeasible=str(exc)))
+            points.append(
+                TradeoffPoint(
+                    float(value),
+                    False,
+                    0.0,
+                    None,
+                    None,
+                    float("nan"),
+                    float("nan"),
+                    {},
+                    round(time.perf_counter() - t1, 4),
+                    False,
+                    infeasible=str(exc),
+                )
+            )
             continue
         finally:
             if progress is not None:
@@ -128,16 +159,36 @@ def tradeoff(problem, arch: str, key: str, values, axis: str | None = None, robu
         ver = result.verification
         rob = result.robust
         warm = result.solver.get("warm_starts", {}).get("used", False) if robust is None else False
-        points.append(TradeoffPoint(
-            value=float(value), verified=result.verified and result.status == "optimal", band_hz=result.band_hz,
-            gm_db=ver["gm_db"], pm_deg=ver["pm_deg"], peak_gain_db=ver["peak_gain_db"], dc_db=ver["dc_db"],
-            compensator=result.compensator.to_dict(), design_seconds=round(time.perf_counter() - t1, 4),
-            warm_start_used=bool(warm),
-            fresh=None if rob is None else {k: rob["fresh_sample"][k] for k in (
-                "fraction_stable", "fraction_meeting_constraints", "band_p5_hz", "band_p25_hz", "band_median_hz",
-                "band_min_hz")},
-            scenario_bound=None if rob is None else rob["scenario_bound"]))
+        points.append(
+            TradeoffPoint(
+                value=float(value),
+                verified=result.verified and result.status == "optimal",
+                band_hz=result.band_hz,
+                gm_db=ver["gm_db"],
+                pm_deg=ver["pm_deg"],
+                peak_gain_db=ver["peak_gain_db"],
+                dc_db=ver["dc_db"],
+                compensator=result.compensator.to_dict(),
+                design_seconds=round(time.perf_counter() - t1, 4),
+                warm_start_used=bool(warm),
+                fresh=None
+                if rob is None
+                else {
+                    k: rob["fresh_sample"][k]
+                    for k in (
+                        "fraction_stable",
+                        "fraction_meeting_constraints",
+                        "band_p5_hz",
+                        "band_p25_hz",
+                        "band_median_hz",
+                        "band_min_hz",
+                    )
+                },
+                scenario_bound=None if rob is None else rob["scenario_bound"],
+            )
+        )
         previous = spec.theta(result.compensator)[None]
-    meta = None if robust is None else {k: v for k, v in robust.items()
-                                        if k not in ("scenarios", "population", "corners")}
+    meta = (
+        None if robust is None else {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
+    )
     return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))

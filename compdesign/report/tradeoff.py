@@ -13,8 +13,11 @@ from compdesign._util import fmt, pyplot, save_figure
 def format_tradeoff(data: dict, paths: Sequence[str] = ()) -> str:
     """One line per point: the varied value, verified band, margins, DC and (robust) the fresh figures."""
     key, robust = data["key"], data["robust"]
-    lines = [f"tradeoff · axis {data['axis']} · arch {data['arch']} · varying {key}"
-             + (f" · robust over {robust['range']}" if robust else "") + f" · {data['seconds']:.1f} s"]
+    lines = [
+        f"tradeoff · axis {data['axis']} · arch {data['arch']} · varying {key}"
+        + (f" · robust over {robust['range']}" if robust else "")
+        + f" · {data['seconds']:.1f} s"
+    ]
     head = f"  {key:>24s} {'verified':>8s} {'band Hz':>9s} {'GM dB':>7s} {'PM deg':>7s} {'peak dB':>7s} {'DC dB':>6s}"
     if robust:
         head += f" {'stable':>7s} {'margins':>7s} {'p5 Hz':>6s} {'p25 Hz':>6s} {'med Hz':>6s} {'min Hz':>6s} {'ε':>6s}"
@@ -23,12 +26,16 @@ def format_tradeoff(data: dict, paths: Sequence[str] = ()) -> str:
         if p["infeasible"]:
             lines.append(f"  {p['value']:24.4g} {'no':>8s}  infeasible: {p['infeasible']}")
             continue
-        row = (f"  {p['value']:24.4g} {'yes' if p['verified'] else 'NO':>8s} {p['band_hz']:9.3f} "
-               f"{fmt(p['gm_db']):>7s} {fmt(p['pm_deg']):>7s} {p['peak_gain_db']:7.2f} {p['dc_db']:+6.2f}")
+        row = (
+            f"  {p['value']:24.4g} {'yes' if p['verified'] else 'NO':>8s} {p['band_hz']:9.3f} "
+            f"{fmt(p['gm_db']):>7s} {fmt(p['pm_deg']):>7s} {p['peak_gain_db']:7.2f} {p['dc_db']:+6.2f}"
+        )
         if robust:
             f, b = p["fresh"], p["scenario_bound"]
-            row += (f" {f['fraction_stable']:7.1%} {f['fraction_meeting_constraints']:7.1%} {f['band_p5_hz']:6.2f} "
-                    f"{f['band_p25_hz']:6.2f} {f['band_median_hz']:6.2f} {f['band_min_hz']:6.2f} {b['epsilon']:6.3f}")
+            row += (
+                f" {f['fraction_stable']:7.1%} {f['fraction_meeting_constraints']:7.1%} {f['band_p5_hz']:6.2f} "
+                f"{f['band_p25_hz']:6.2f} {f['band_median_hz']:6.2f} {f['band_min_hz']:6.2f} {b['epsilon']:6.3f}"
+            )
         lines.append(row)
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
@@ -41,8 +48,11 @@ def plot_tradeoff(data: dict, path: str | Path) -> Path:
     x = np.array([p["value"] for p in pts])
     fig, ax = plt.subplots(figsize=(7, 4.5))
     if data["robust"]:
-        for name, label in (("band_p5_hz", "fresh p5"), ("band_median_hz", "fresh median"),
-                            ("band_min_hz", "fresh min")):
+        for name, label in (
+            ("band_p5_hz", "fresh p5"),
+            ("band_median_hz", "fresh median"),
+            ("band_min_hz", "fresh min"),
+        ):
             ax.plot(x, [p["fresh"][name] for p in pts], "o-", label=label)
         ax.set_ylabel("band of fresh humans [Hz]")
         ax2 = ax.twinx()
