@@ -342,7 +342,7 @@ def run(
     if SIMPLEX_STARTS and SHORT <= merit < UNSTABLE:
         # margins short on kept scenarios (a wide range, coverage below 1): reduce the shortfall first
         repaired, merit_r, evaluations = _simplex(merit_of, theta, merit, lo, hi, REPAIR_EVALUATIONS)
-        if merit_r < merit:
+        if merit_r < merit and objective.band(assess_one(repaired)) > 0:  # never trade the band away for it
             theta, merit = repaired, merit_r
     if SIMPLEX_STARTS and merit < SHORT:
         polished, _, n_eval = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
