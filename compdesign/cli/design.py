@@ -151,13 +151,21 @@ def add_parser(sub) -> None:
 
 def add_accuracy_args(p: argparse.ArgumentParser) -> None:
     """``--max-dc-error-db`` and ``--corridor-guard-db`` (shared with ``tradeoff``)."""
-    p.add_argument("--max-dc-error-db", type=float, metavar="DB",
-                   help="limit |G_transp(0)| to ± DB, the rendered static stiffness error (default: [design] "
-                        "max_dc_error_db, else only the band corridor); 1 dB is a 12 %% stiffness error")
-    p.add_argument("--corridor-guard-db", type=float, metavar="DB",
-                   help="design inside the ±band_db corridor by this much (default: [design] corridor_guard_db, "
-                        "else 0.02 dB); a wider guard keeps the band when the model is slightly off (see the "
-                        "reported sensitivity)")
+    p.add_argument(
+        "--max-dc-error-db",
+        type=float,
+        metavar="DB",
+        help="limit |G_transp(0)| to ± DB, the rendered static stiffness error (default: [design] "
+        "max_dc_error_db, else only the band corridor); 1 dB is a 12 %% stiffness error",
+    )
+    p.add_argument(
+        "--corridor-guard-db",
+        type=float,
+        metavar="DB",
+        help="design inside the ±band_db corridor by this much (default: [design] corridor_guard_db, "
+        "else 0.02 dB); a wider guard keeps the band when the model is slightly off (see the "
+        "reported sensitivity)",
+    )
 
 
 def accuracy_overrides(args: argparse.Namespace) -> dict:

@@ -171,7 +171,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
             _bounds(Range(1e-6, 1e7, "rad/s")), [0.1, 2000.0], "rad/s", "box bounds on every z_i and p_i"
         ),
         "max_dc_error_db": Field(
-            Range(0, 60.0, "dB", low_open=True), None, "dB", "limit on |G_transp(0)|, the static stiffness error",
+            Range(0, 60.0, "dB", low_open=True),
+            None,
+            "dB",
+            "limit on |G_transp(0)|, the static stiffness error",
             optional=True,
         ),
         "corridor_guard_db": Field(

@@ -75,9 +75,16 @@ def design(
     else:
         from compdesign.optimize import robust as robust_mod
 
-        theta, solver = robust_mod.run(problem, spec, robust["scenarios"], robust.get("coverage", 1.0),
-                                       robust.get("band_quantile", 0.05), robust.get("nominal_starts", 0),
-                                       robust.get("corners"), starts)
+        theta, solver = robust_mod.run(
+            problem,
+            spec,
+            robust["scenarios"],
+            robust.get("coverage", 1.0),
+            robust.get("band_quantile", 0.05),
+            robust.get("nominal_starts", 0),
+            robust.get("corners"),
+            starts,
+        )
         backend = "robust"
     t1 = time.perf_counter()
     result = finalize(problem, axis or problem.name, spec, backend, theta, solver, {})
@@ -121,9 +128,12 @@ def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
     cover = solver["coverage"]
     required = (cover["scenarios"] - cover["discarded"]) / cover["scenarios"]
     verification = dict(result.verification)
-    checks = {**verification["checks"], "every_scenario_stable": scen["fraction_stable"] == 1.0,
-              "scenario_coverage": scen["fraction_meeting_constraints"] >= required - 1e-12,
-              "robust_band": solver["objective_hz"] > 0}
+    checks = {
+        **verification["checks"],
+        "every_scenario_stable": scen["fraction_stable"] == 1.0,
+        "scenario_coverage": scen["fraction_meeting_constraints"] >= required - 1e-12,
+        "robust_band": solver["objective_hz"] > 0,
+    }
     verification.update(checks=checks, passed=all(checks.values()))
     meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
     report = {

@@ -25,6 +25,7 @@ from compdesign.analysis.evaluation import (
 )
 from compdesign.analysis.metrics import stiffness_error_pct
 from compdesign.model.compensator import Compensator, peak_gain
+from compdesign.model.problem import Problem
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
 
 #: schema of the result JSON (bumped on incompatible changes)
@@ -62,7 +63,7 @@ class DesignResult:
     """
 
     axis: str
-    problem: object
+    problem: Problem
     spec: DesignSpec
     backend: str
     status: str

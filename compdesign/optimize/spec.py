@@ -161,7 +161,7 @@ class Assessment:
     stable: np.ndarray
     peak_db: np.ndarray
     violation: np.ndarray
-    evaluation: BatchEvaluation = field(repr=False, default=None)
+    evaluation: BatchEvaluation | None = field(repr=False, default=None)
 
     @property
     def feasible(self) -> np.ndarray:

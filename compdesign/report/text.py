@@ -72,8 +72,10 @@ def format_evaluation(result: dict) -> str:
     lines.append("")
     lines.append(loops_table(result["loops"]))
     t = result["transparency"]
-    lines.append(f"  static stiffness (discrete loop): DC {t['dc_db']:+.2f} dB, the rendered Ze "
-                 f"{t['static_stiffness_error_pct']:+.1f} % off")
+    lines.append(
+        f"  static stiffness (discrete loop): DC {t['dc_db']:+.2f} dB, the rendered Ze "
+        f"{t['static_stiffness_error_pct']:+.1f} % off"
+    )
     lines.append("")
     for kind, m in result["loops"].items():
         lines.append(f"  crossings, {kind} loop:")
@@ -137,14 +139,18 @@ def format_design(result: dict, paths: Sequence[str] = ()) -> str:
         f"  time: design {result['timings_s']['design']:.2f} s, verification {result['timings_s']['verification']:.2f}"
         f" s",
     ]
-    lines.append(f"  static stiffness: DC {ver['dc_db']:+.2f} dB, the rendered Ze "
-                 f"{ver['static_stiffness_error_pct']:+.1f} % off" +
-                 ("" if cons.get("max_dc_error_db") is None else f" (limit ±{cons['max_dc_error_db']:g} dB)"))
+    lines.append(
+        f"  static stiffness: DC {ver['dc_db']:+.2f} dB, the rendered Ze "
+        f"{ver['static_stiffness_error_pct']:+.1f} % off"
+        + ("" if cons.get("max_dc_error_db") is None else f" (limit ±{cons['max_dc_error_db']:g} dB)")
+    )
     sens = result.get("sensitivity")
     if sens:
-        lines.append(f"  model error ±{sens['model_error']:.0%}: band {sens['worst_band_hz']:.3f} Hz at worst "
-                     f"({sens['worst_ratio']:.0%} of {sens['band_hz']:.3f} Hz; {sens['worst_parameter']} "
-                     f"{sens['worst_sign']}{sens['model_error']:.0%})")
+        lines.append(
+            f"  model error ±{sens['model_error']:.0%}: band {sens['worst_band_hz']:.3f} Hz at worst "
+            f"({sens['worst_ratio']:.0%} of {sens['band_hz']:.3f} Hz; {sens['worst_parameter']} "
+            f"{sens['worst_sign']}{sens['model_error']:.0%})"
+        )
     if result.get("zwidth"):
         lines.append(zwidth_line(result["zwidth"]))
     rob = result.get("robust")
@@ -171,18 +177,25 @@ def robust_lines(rob: dict) -> list[str]:
     """The robust part of a design summary: coverage bound, scenarios, fresh humans, worst humans."""
     scen, pop, bound = rob["design_scenarios"], rob["fresh_sample"], rob["scenario_bound"]
     conf = bound["confidence_of_coverage"]
-    lines = [f"  robust over {scen['samples']} scenarios of {rob['range']}: coverage {rob['coverage']:g} — "
-             f"{bound['discarded']} scenario(s) may miss the margins; violation level ε = {bound['epsilon']:.3f} at "
-             f"confidence {1 - bound['beta']:g}" + ("" if conf is None else
-                                                    f", coverage {rob['coverage']:g} holds with confidence {conf:.3f}")]
+    lines = [
+        f"  robust over {scen['samples']} scenarios of {rob['range']}: coverage {rob['coverage']:g} — "
+        f"{bound['discarded']} scenario(s) may miss the margins; violation level ε = {bound['epsilon']:.3f} at "
+        f"confidence {1 - bound['beta']:g}"
+        + ("" if conf is None else f", coverage {rob['coverage']:g} holds with confidence {conf:.3f}")
+    ]
     for label, s in (("scenarios", scen), (f"fresh sample of {pop['samples']} humans", pop)):
-        lines.append(f"  {label}: stable {s['fraction_stable']:.1%}, within the margins "
-                     f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
-                     f"{s['band_p25_hz']:.2f} Hz, median {s['band_median_hz']:.2f} Hz, min {s['band_min_hz']:.2f} Hz")
+        lines.append(
+            f"  {label}: stable {s['fraction_stable']:.1%}, within the margins "
+            f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
+            f"{s['band_p25_hz']:.2f} Hz, median {s['band_median_hz']:.2f} Hz, min {s['band_min_hz']:.2f} Hz"
+        )
     lines.append("  worst fresh humans:")
     for w in pop["worst_humans"]:
-        lines.append("    " + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
-                     + f": band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints")
+        lines.append(
+            "    "
+            + ", ".join(f"{k}={v:.4g}" for k, v in w.items() if "." in k)
+            + f": band {w['band_hz']:.2f} Hz, {'meets' if w['meets_constraints'] else 'FAILS'} the constraints"
+        )
     return lines
 
 

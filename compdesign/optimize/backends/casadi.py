@@ -46,7 +46,7 @@ from compdesign.analysis.loops import HapticLoop, combine, environment_response,
 from compdesign.errors import CompdesignError
 from compdesign.lti import FrequencyResponse
 from compdesign.model.compensator import peak_gain
-from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
+from compdesign.optimize.spec import Assessment, DesignSpec, assess, design_evaluator
 
 #: band points of the moving grid, and parameter slots for refinement points
 BAND_POINTS = 32
@@ -299,7 +299,7 @@ class LocalResult:
     """One polished start: the best θ met (exactly assessed on the design loop) and solver statistics."""
 
     theta: np.ndarray
-    assessment: object
+    assessment: Assessment
     iterations: int
     rounds: int
     statuses: list = field(default_factory=list)
@@ -343,7 +343,10 @@ class CasadiDesigner:
         imp_fn = sym.impedance_function(ca) if sym.impedance else None
         theta, u, vk = ca.SX.sym("theta", 1 + 2 * n), ca.SX.sym("u"), ca.SX.sym("vk", 1)
         w_extra = ca.SX.sym("w_extra", PEAK_SLOTS)
-        g, lbg, ubg, rows = [], [], [], {}
+        g: list = []
+        lbg: list = []
+        ubg: list = []
+        rows: dict = {}
 
         def add(key, expr, lo=-np.inf, hi=np.inf):
             rows.setdefault(key, []).append(len(g))
@@ -443,11 +446,11 @@ class CasadiDesigner:
         free_k = peak is not None and "peak_point" in self.rows
         if free_k:
             set_rows("peak_point", [(0.0, 0.0), (-np.inf, self.peak)])
-        k_val = np.clip(peak if free_k else lw_root[1], lw_root[0] - 3.0, lw_root[1] + 3.0)
-        lbx = [lo_t, [self.lw_min], [lw_root[0] - 3.0 if free_k else k_val]]
-        ubx = [hi_t, [self.lw_cap], [lw_root[1] + 3.0 if free_k else k_val]]
-        x0 = [[k_val]]
-        params = [w_extra]
+        k_val = float(np.clip(peak if free_k and peak is not None else lw_root[1], lw_root[0] - 3.0, lw_root[1] + 3.0))
+        lbx: list = [lo_t, [self.lw_min], [lw_root[0] - 3.0 if free_k else k_val]]
+        ubx: list = [hi_t, [self.lw_cap], [lw_root[1] + 3.0 if free_k else k_val]]
+        x0: list = [[k_val]]
+        params: list = [w_extra]
         for q, content in enumerate(slots):
             vg = np.full(GAIN_SLOTS, self.lw_hi)
             vp = np.full(PHASE_SLOTS, self.lw_hi)
@@ -597,7 +600,8 @@ class CasadiDesigner:
         t_extra = [{0: np.ones(BAND_SLOTS)} for _ in range(k)]
         w_extra = np.full((k, PEAK_SLOTS), PEAK_GRID_RAD_S[0])
         n_t, n_w = np.zeros(k, int), np.zeros(k, int)
-        iterations, statuses, rounds = np.zeros(k, int), [[] for _ in range(k)], np.zeros(k, int)
+        iterations, rounds = np.zeros(k, int), np.zeros(k, int)
+        statuses: list[list] = [[] for _ in range(k)]
         structure = self.structures(theta, first.band_hz, first)
         best = [(theta[i].copy(), _row(first, i)) for i in range(k)]
         active = np.ones(k, bool)
@@ -665,8 +669,9 @@ class CasadiDesigner:
         best = (theta.copy(), a, merit)
         active = [0] + [int(s) for s in np.argsort(a.band_hz) if s != 0][: max(0, min(self.slots, 3) - 1)]
         u = np.log(max(2 * np.pi * objective.band(a), np.exp(self.lw_min) * 1.01))
-        iterations, statuses, duals, count = 0, [], None, 0
-        for count in range(1, rounds + 1):
+        iterations, duals, count = 0, None, 0
+        statuses: list = []
+        for count in range(1, rounds + 1):  # noqa: B007  (the rounds made are reported)
             skip = objective.unbanded(a)
             structure = self.structures(
                 np.repeat(theta[None], nsc, 0), np.maximum(a.band_hz, np.exp(u) / (2 * np.pi)), a
@@ -714,11 +719,8 @@ class CasadiDesigner:
 
 def _row(a, i: int):
     """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
-    from compdesign.optimize.spec import Assessment
-
     return Assessment(
-        *(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db", "violation")),
-        evaluation=None,
+        *(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db", "violation"))
     )
 
 
