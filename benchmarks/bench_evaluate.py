@@ -28,7 +28,7 @@ from compdesign.analysis.evaluation import (
     VERIFY_POINTS_PER_DECADE,
     VERIFY_SUBDIVISIONS,
     Evaluator,
-    evaluator,
+    cached_evaluator,
 )
 from compdesign.analysis.loops import PADE4
 from compdesign.model.plant import PlantParameters, force_input_plant
@@ -87,7 +87,7 @@ def main() -> None:
             tf = python_control_loop(problem, arch, comp, loop)
             n_ct = 20
             t_ct = best_time(lambda: [ct.stability_margins(tf) for _ in range(n_ct)], args.repeat) / n_ct
-            evaluator(problem, arch, loop)  # build the cached plant response once, as design does
+            cached_evaluator(problem, arch, loop)  # build the cached plant response once, as design does
             n_one = 20
             t_one = (
                 best_time(

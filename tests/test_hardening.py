@@ -528,14 +528,14 @@ def test_evaluate_exits_1_when_the_grid_verification_fails(workdir, monkeypatch)
     """The refined-grid check is the evaluation's own; a failure of it is exit 1 (the help's 'a check failed')."""
     from compdesign.analysis import evaluation
 
-    original = evaluation.Evaluation.to_dict
+    original = evaluation.EvaluationReport.to_dict
 
     def failing(self, axis):
         data = original(self, axis)
         data["verified"] = False
         return data
 
-    monkeypatch.setattr(evaluation.Evaluation, "to_dict", failing)
+    monkeypatch.setattr(evaluation.EvaluationReport, "to_dict", failing)
     code, out, err = run_inprocess([*E, "--compensator", "reference"])
     assert code == 1 and "FAILED" in out and err == ""
 

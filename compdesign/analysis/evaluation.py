@@ -36,7 +36,7 @@ VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS = 64, 64
 
 
 @dataclass(frozen=True)
-class BatchEvaluation:
+class BatchMetrics:
     """Metrics of B compensators on one loop; every array has shape (B,).
 
     Attributes
@@ -195,13 +195,13 @@ class Evaluator:
             transparency=transparency,
         )
 
-    def population(self, comp: Compensator, both: bool = False) -> BatchEvaluation:
+    def population(self, comp: Compensator, both: bool = False) -> BatchMetrics:
         """One compensator on every plant of the batch: arrays (P,)."""
         n = self.loop.batch
         gain, zeros, poles = comp.arrays()
         return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0), both)
 
-    def __call__(self, gain, zeros, poles, both: bool = False) -> BatchEvaluation:
+    def __call__(self, gain, zeros, poles, both: bool = False) -> BatchMetrics:
         """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s].
 
         ``band_hz`` follows the evaluator's transparency definition; with ``both``
@@ -227,7 +227,7 @@ class Evaluator:
             loop.nyquist if loop.is_discrete else None,
         )
         stable, abscissa = loop.stability(gain, zeros, poles)
-        return BatchEvaluation(
+        return BatchMetrics(
             loop.kind,
             band.band_hz,
             band.capped,
@@ -249,7 +249,7 @@ _CACHE: dict[tuple, Evaluator] = {}
 _CACHE_SIZE = 64
 
 
-def evaluator(
+def cached_evaluator(
     problem,
     arch: str,
     loop: str = "discrete",
@@ -286,7 +286,7 @@ def evaluate_batch(
     points_per_decade: int = POINTS_PER_DECADE,
     transparency: str = "thesis",
     both: bool = False,
-) -> BatchEvaluation:
+) -> BatchMetrics:
     """Band, margins and stability of B compensators on one loop of a problem.
 
     Parameters
@@ -302,25 +302,25 @@ def evaluate_batch(
 
     Returns
     -------
-    BatchEvaluation with arrays of shape (B,)
+    BatchMetrics with arrays of shape (B,)
     """
-    return evaluator(problem, arch, loop, points_per_decade, transparency=transparency)(gain, zeros, poles, both)
+    return cached_evaluator(problem, arch, loop, points_per_decade, transparency=transparency)(gain, zeros, poles, both)
 
 
 # --------------------------------------------------------------------------- full report
 #: a refined figure may differ from the default grid's by at most this much
-VERIFY_TOL = {"band_hz": 1e-6, "gm_db": 1e-6, "pm_deg": 1e-6}
+REFINEMENT_TOL = {"band_hz": 1e-6, "gm_db": 1e-6, "pm_deg": 1e-6}
 
 
 @dataclass(frozen=True)
-class Evaluation:
+class EvaluationReport:
     """One compensator (or none) on every reported loop, with grid verification.
 
     Attributes
     ----------
     arch : ``open`` or ``closed``
     compensator : the compensator, ``None`` for the uncompensated architecture
-    loops : loop kind → :class:`BatchEvaluation` of batch one
+    loops : loop kind → :class:`BatchMetrics` of batch one
     verification : loop kind → largest change of band [rel.] (either definition), GM [dB]
         and PM [deg] between the default grid and a grid of ``VERIFY_POINTS_PER_DECADE``
     transparency : the definition every ``band_hz`` follows (both are in ``bands``)
@@ -328,7 +328,7 @@ class Evaluation:
 
     arch: str
     compensator: Compensator | None
-    loops: dict[str, BatchEvaluation]
+    loops: dict[str, BatchMetrics]
     verification: dict[str, dict]
     transparency: str = "thesis"
 
@@ -364,7 +364,7 @@ def evaluate(
     loops=REPORTED_LOOPS,
     verify: bool = True,
     transparency: str = "thesis",
-) -> Evaluation:
+) -> EvaluationReport:
     """Full report of one compensator (``None``: uncompensated) on each loop.
 
     ``band_hz`` follows ``transparency`` (``thesis`` or ``impedance``); both
@@ -383,10 +383,10 @@ def evaluate(
                 problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency
             )(*arrays, both=True)
             checks[kind] = compare(ev, dense)
-    return Evaluation(arch, compensator, results, checks, transparency)
+    return EvaluationReport(arch, compensator, results, checks, transparency)
 
 
-def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
+def compare(coarse: BatchMetrics, dense: BatchMetrics) -> dict:
     """Largest change between two evaluations of the same batch, and whether it is within tolerance."""
 
     def diff(a, b):
@@ -406,7 +406,12 @@ def compare(coarse: BatchEvaluation, dense: BatchEvaluation) -> dict:
     )
     gm, pm = diff(coarse.gm_db, dense.gm_db), diff(coarse.pm_deg, dense.pm_deg)
     same_stability = bool(np.all(coarse.stable == dense.stable))
-    ok = band <= VERIFY_TOL["band_hz"] and gm <= VERIFY_TOL["gm_db"] and pm <= VERIFY_TOL["pm_deg"] and same_stability
+    ok = (
+        band <= REFINEMENT_TOL["band_hz"]
+        and gm <= REFINEMENT_TOL["gm_db"]
+        and pm <= REFINEMENT_TOL["pm_deg"]
+        and same_stability
+    )
     return {
         "grid_points": dense.grid_points,
         "band_rel_change": band,

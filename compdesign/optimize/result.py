@@ -19,9 +19,9 @@ from compdesign.analysis.accuracy import band_sensitivity
 from compdesign.analysis.evaluation import (
     VERIFY_POINTS_PER_DECADE,
     VERIFY_SUBDIVISIONS,
-    Evaluation,
+    EvaluationReport,
+    cached_evaluator,
     evaluate,
-    evaluator,
 )
 from compdesign.analysis.metrics import stiffness_error_pct
 from compdesign.model.compensator import Compensator, peak_gain
@@ -33,7 +33,7 @@ RESULT_SCHEMA_VERSION = 1
 #: a constraint within this much of its bound is reported as active
 ACTIVE_DB, ACTIVE_DEG, ACTIVE_REL = 0.05, 0.05, 1e-6
 #: tolerance of the verification checks (round-off of the exact figures)
-VERIFY_TOL = 1e-9
+CONSTRAINT_SLACK = 1e-9
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class DesignResult:
     backend: str
     status: str
     compensator: Compensator
-    evaluation: Evaluation
+    evaluation: EvaluationReport
     design_loop: dict
     verification: dict
     active: list
@@ -125,7 +125,7 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     The figures come from the verification grid (``VERIFY_POINTS_PER_DECADE`` ×
     ``VERIFY_SUBDIVISIONS``); the peak gain is exact (Tustin preserves it).
     """
-    ev = evaluator(
+    ev = cached_evaluator(
         problem, spec.arch, "discrete", VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency=spec.transparency
     )(*comp.arrays(), both=True)
     peak_db = float(20 * np.log10(peak_gain(*comp.arrays())[0][0]))
@@ -138,12 +138,12 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
         # and inside it from f_min on.)
         "band": bool(ev.band_hz[0] > 0),
         "stable": bool(ev.stable[0]),
-        "gm": bool(abs(gm) >= spec.min_gm_db - VERIFY_TOL),
-        "pm": bool(pm >= spec.min_pm_deg - VERIFY_TOL),
-        "peak_gain": spec.max_gain_db is None or peak_db <= spec.max_gain_db + VERIFY_TOL,
+        "gm": bool(abs(gm) >= spec.min_gm_db - CONSTRAINT_SLACK),
+        "pm": bool(pm >= spec.min_pm_deg - CONSTRAINT_SLACK),
+        "peak_gain": spec.max_gain_db is None or peak_db <= spec.max_gain_db + CONSTRAINT_SLACK,
     }
     if spec.max_dc_error_db is not None:
-        checks["dc_error"] = bool(abs(dc_db) <= spec.max_dc_error_db + VERIFY_TOL)
+        checks["dc_error"] = bool(abs(dc_db) <= spec.max_dc_error_db + CONSTRAINT_SLACK)
     return {
         "loop": "discrete",
         "sample_period_s": problem.T,

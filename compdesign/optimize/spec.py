@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from compdesign.analysis.evaluation import BatchEvaluation, Evaluator, evaluator
+from compdesign.analysis.evaluation import BatchMetrics, Evaluator, cached_evaluator
 from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator, peak_gain
@@ -161,7 +161,7 @@ class Assessment:
     stable: np.ndarray
     peak_db: np.ndarray
     violation: np.ndarray
-    evaluation: BatchEvaluation | None = field(repr=False, default=None)
+    evaluation: BatchMetrics | None = field(repr=False, default=None)
 
     @property
     def feasible(self) -> np.ndarray:
@@ -196,7 +196,7 @@ def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: b
 
 def design_evaluator(problem, spec: DesignSpec, loop: str | None = None) -> Evaluator:
     """The (cached) evaluator of the design loop, whose band uses the guarded corridor."""
-    return evaluator(
+    return cached_evaluator(
         problem,
         spec.arch,
         loop or spec.loop,

@@ -115,7 +115,7 @@ def with_values(problem, keys, values):
 
 def case_figures(problem, values: dict, case: str, transparency: str = "thesis"):
     """Band and margins of one case on the exact discrete loop, for ``problem`` with
-    ``values`` (dotted key → (N,), empty for the problem itself): a BatchEvaluation (N,).
+    ``values`` (dotted key → (N,), empty for the problem itself): a BatchMetrics (N,).
 
     ``transparency`` is the definition of the band (``thesis`` or ``impedance``).
     """
