@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 3.84555 (s+17.5202)(s+1839.42) / ((s+361.095)(s+361.095))
- *   gain 3.8455470878399196, zeros [17.52017320215623, 1839.4234293069417] rad/s, poles [361.09458437536176, 361.09458436240067] rad/s
+ *   gain 3.8455465889975655, zeros [17.52016349965131, 1839.4236962247546] rad/s, poles [361.0945875204417, 361.0945875168724] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130073 deg, peak 19.999900 dB, stable
- *   float32: band 60.526439 Hz, GM 34.166375 dB, PM 115.130148 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 a8ee941751c1dfed6aa2ac288c5ca9b8b8ec2c74419a97b49e345d291a453d47
- *   result sha256 cdc50850248027afe3b745728c1d69d0b672e7826daa75604e07ee854e0a3251 (phi-closed.json)
+ *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130101 deg, peak 19.999900 dB, stable
+ *   float32: band 60.526439 Hz, GM 34.166377 dB, PM 115.130321 deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
+ *   result sha256 90667e916834720585106c2a6fce26be23ae566ca634a41683b0fa31f1c6d325 (phi-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    5.34337f, -0.22347629f, 0.0f, 0.6941295f, 0.0f,
-    1.0f, -0.982632f, 0.0f, 0.6941295f, 0.0f,
+    5.3433695f, -0.22347589f, 0.0f, 0.6941295f, 0.0f,
+    1.0f, -0.98263204f, 0.0f, 0.6941295f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally

@@ -13,8 +13,8 @@
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 11.192568 Hz, GM 25.191339 dB, PM 88.811586 deg, peak 19.999900 dB, stable
  *   float32: band 11.192571 Hz, GM 25.191336 dB, PM 88.811578 deg, peak 19.999901 dB, stable
- * Provenance: problem sha256 a8ee941751c1dfed6aa2ac288c5ca9b8b8ec2c74419a97b49e345d291a453d47
- *   result sha256 a64c8c0fc4be208cdeeed9a615cc5b211180d23cc6fbe9b50970842d6f60393b (phi-open.json)
+ * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
+ *   result sha256 82f98465815a51da94634d5e8bfcca922aa935d21ff7a5be71ea48b6db44451b (phi-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,6 +22,10 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
     1.7616323f, -1.541293e-08f, 0.0f, 0.9076457f, 0.0f,

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+8.1928)(s+8.1928) / ((s+30.7651)(s+30.7651))
- *   gain 9.999884871704095, zeros [8.192796726748224, 8.192796726748224] rad/s, poles [30.765094474266782, 30.765094474266782] rad/s
+ * Continuous design: C(s) = 9.99988 (s+18.4601)(s+18.4601) / ((s+69.2999)(s+69.2999))
+ *   gain 9.999884871765415, zeros [18.460072291599953, 18.460072291599953] rad/s, poles [69.29990784449927, 69.29990784449927] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 4.617615 Hz, GM 10.499909 dB, PM 63.440640 deg, peak 19.999900 dB, stable
- *   float32: band 4.617611 Hz, GM 10.499953 dB, PM 63.441244 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 ac204de8a69b1cd380c65a68f1dca1a1918598b9f7df5481e337ffc88d612970
- *   result sha256 d780339e38c36768503fc70b9e10199da93328f89bd265da22e0bc9eaa436087 (x-closed.json)
+ * Verified on the exact discrete loop (28033 frequencies):
+ *   float64: band 11.975591 Hz, GM 15.041834 dB, PM 64.868259 deg, peak 19.999900 dB, stable
+ *   float32: band 11.975593 Hz, GM 15.041841 dB, PM 64.868437 deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
+ *   result sha256 25df19d97aae83375428f0a913ce73f1dd47cb39216fc0f3a652892095ed73d0 (x-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    9.778819f, -9.699031f, 0.0f, 0.969701f, 0.0f,
-    1.0f, -0.99184066f, 0.0f, 0.969701f, 0.0f,
+    9.514554f, -9.340522f, 0.0f, 0.93302095f, 0.0f,
+    1.0f, -0.98170877f, 0.0f, 0.93302095f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally

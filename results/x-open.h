@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 1.87723 (s+5.06331)(s+1658.63) / ((s+53.2873)(s+259.153))
- *   gain 1.8772299082350734, zeros [5.063312864012348, 1658.6323761110664] rad/s, poles [53.28730474668914, 259.15262449606723] rad/s
+ * Continuous design: C(s) = 2.90761 (s+29.1421)(s+29.1421) / ((s+49.7336)(s+49.7336))
+ *   gain 2.907606522340499, zeros [29.14209597121174, 29.14209597121174] rad/s, poles [49.733568750006874, 49.733568750006874] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 18.848704 Hz, GM 13.557727 dB, PM 121.735160 deg, peak 19.999900 dB, stable
- *   float32: band 18.848706 Hz, GM 13.557732 dB, PM 121.735483 deg, peak 19.999901 dB, stable
- * Provenance: problem sha256 ac204de8a69b1cd380c65a68f1dca1a1918598b9f7df5481e337ffc88d612970
- *   result sha256 f41775044498c2553c959903c1f90d07b4ceaacf5b22ddbda2b1a152eee1fb63 (x-open.json)
+ * Verified on the exact discrete loop (26881 frequencies):
+ *   float64: band 23.205334 Hz, GM 18.589047 dB, PM 90.869188 deg, peak 9.270713 dB, stable
+ *   float32: band 23.205334 Hz, GM 18.589052 dB, PM 90.869395 deg, peak 9.270713 dB, stable
+ * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
+ *   result sha256 24e37f4724da2a7cdabd5cc1ab2e729e5fa1f0d0b5fc8251b6103ac286d35e13 (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    2.9687185f, -0.27699545f, 0.0f, 0.7705754f, 0.0f,
-    1.0f, -0.9949495f, 0.0f, 0.9480956f, 0.0f,
+    2.8494806f, -2.7676337f, 0.0f, 0.9514732f, 0.0f,
+    1.0f, -0.97127646f, 0.0f, 0.9514732f, 0.0f,
 };
 
 #endif /* COMPDESIGN_COEFFS_H */

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+26.5077)(s+26.5077) / ((s+99.5177)(s+99.5177))
- *   gain 9.999884871780118, zeros [26.507695147866283, 26.507695147866283] rad/s, poles [99.51774443111304, 99.51774443111304] rad/s
+ * Continuous design: C(s) = 9.99988 (s+17.35)(s+17.35) / ((s+561.029)(s+3.80682))
+ *   gain 9.999884709328455, zeros [17.350044740098305, 17.350044740098305] rad/s, poles [561.0287942916768, 3.806820982955758] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 6.925136 Hz, GM 10.500688 dB, PM 103.472468 deg, peak 19.999900 dB, stable
- *   float32: band 6.925128 Hz, GM 10.500738 dB, PM 103.473100 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 55425113a734d2720d610ad08f2a3283c169f3031dc0ff626a849150e6973bae
- *   result sha256 640c10f1835ac5f07b61ae7751d8db000b9d9b19159ed2840cef485a38a2fc39 (y-closed.json)
+ * Verified on the exact discrete loop (25729 frequencies):
+ *   float64: band 9.425540 Hz, GM 14.490565 dB, PM 136.338944 deg, peak 19.999900 dB, stable
+ *   float32: band 9.425539 Hz, GM 14.490572 dB, PM 136.339017 deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
+ *   result sha256 727ae816245a4932b6a1cd1604b0263e0c7c77a9bd8b25db3613f421d8bb1f73 (y-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    9.316491f, -9.072764f, 0.0f, 0.90519947f, 0.0f,
-    1.0f, -0.97383904f, 0.0f, 0.90519947f, 0.0f,
+    7.930256f, -7.7938495f, 0.0f, 0.56187236f, 0.0f,
+    1.0f, -0.98279923f, 0.0f, 0.99620044f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 2.2132 (s+12.0605)(s+2000) / ((s+223.029)(s+223.029))
- *   gain 2.2131960019374857, zeros [12.060511677237162, 1999.999984063171] rad/s, poles [223.02947687372418, 223.02947687372418] rad/s
+ * Continuous design: C(s) = 9.99988 (s+64.8209)(s+64.8209) / ((s+213.809)(s+213.809))
+ *   gain 9.999884868039505, zeros [64.82092497089664, 64.82092497089664] rad/s, poles [213.8090263086735, 213.80902630867408] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 24.800613 Hz, GM 14.011502 dB, PM 114.175171 deg, peak 19.999900 dB, stable
- *   float32: band 24.800616 Hz, GM 14.011505 dB, PM 114.175327 deg, peak 19.999901 dB, stable
- * Provenance: problem sha256 55425113a734d2720d610ad08f2a3283c169f3031dc0ff626a849150e6973bae
- *   result sha256 4c44a043e7eb4183dfc95f9b0d8056fd5916612fdd6510f6bfd98da22e89383c (y-open.json)
+ * Verified on the exact discrete loop (24577 frequencies):
+ *   float64: band 13.728924 Hz, GM 22.469022 dB, PM inf deg, peak 19.999900 dB, stable
+ *   float32: band 13.728920 Hz, GM 22.469034 dB, PM inf deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
+ *   result sha256 5f1394eaaefb3e812520a9efeb77aab119b1da102472e560366c1cffafab0890 (y-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    3.604379f, -1.4360594e-08f, 0.0f, 0.7993464f, 0.0f,
-    1.0f, -0.98801184f, 0.0f, 0.7993464f, 0.0f,
+    8.699203f, -8.153015f, 0.0f, 0.8068406f, 0.0f,
+    1.0f, -0.937214f, 0.0f, 0.8068406f, 0.0f,
 };
 
 #endif /* COMPDESIGN_COEFFS_H */

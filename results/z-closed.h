@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+9.66821)(s+9.66821) / ((s+2.0436)(s+324.421))
- *   gain 9.99988469830464, zeros [9.668212434508817, 9.668212434508817] rad/s, poles [2.0436024255053162, 324.4207723509642] rad/s
+ * Continuous design: C(s) = 9.99988 (s+9.04887)(s+9.04887) / ((s+304.512)(s+3.06974))
+ *   gain 9.999884871585765, zeros [9.0488746195852, 9.048874619585249] rad/s, poles [304.51152386809156, 3.069736786861273] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (24577 frequencies):
- *   float64: band 3.662416 Hz, GM 37.912287 dB, PM 74.269316 deg, peak 19.999900 dB, stable
- *   float32: band 3.662408 Hz, GM 37.912302 dB, PM 74.270383 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 96c81d331f7d21ac4d64c99ea2799ebb7f167ceb9e7e77d0432205fc4e89cc03
- *   result sha256 8de050d6039177dc114e5dfe08cbd523bb05634c69374106d6749cad1f29e1bb (z-closed.json)
+ * Verified on the exact discrete loop (26881 frequencies):
+ *   float64: band 0.528704 Hz, GM 10.502276 dB, PM 45.501054 deg, peak 19.999900 dB, stable
+ *   float32: band 0.528681 Hz, GM 10.502325 dB, PM 45.501429 deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
+ *   result sha256 5cbc90c39433c323ebc08e12ca147567f36b565641cda304fb0f71b0e3487786 (z-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,19 +22,23 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    8.678715f, -8.595212f, 0.0f, 0.7208589f, 0.0f,
-    1.0f, -0.9903783f, 0.0f, 0.99795854f, 0.0f,
+    8.743816f, -8.665052f, 0.0f, 0.73572576f, 0.0f,
+    1.0f, -0.9909919f, 0.0f, 0.996935f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally
  * stable integrator (pole at z = 1); bound its state in the application. */
-#define COMPDESIGN_PI_KP 2.33678f /* [N/N] */
+#define COMPDESIGN_PI_KP 1.30636f /* [N/N] */
 #define COMPDESIGN_PI_KI 50.0f /* [N/(N*s)] */
 #define COMPDESIGN_PI_NUM_STAGES 1
 static const float COMPDESIGN_PI_COEFFS[5*COMPDESIGN_PI_NUM_STAGES] = {
-    2.36178f, -2.31178f, 0.0f, 1.0f, 0.0f,
+    1.33136f, -1.28136f, 0.0f, 1.0f, 0.0f,
 };
 
 #endif /* COMPDESIGN_COEFFS_H */

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+5.35032)(s+5.35032) / ((s+22.1971)(s+22.1971))
- *   gain 9.999884871857132, zeros [5.3503208013306836, 5.3503208013306836] rad/s, poles [22.197079075785695, 22.197079075785695] rad/s
+ * Continuous design: C(s) = 9.99988 (s+3.21684)(s+28.9782) / ((s+6.13826)(s+126.288))
+ *   gain 9.999884871802536, zeros [3.2168393758126843, 28.978195159477522] rad/s, poles [6.138264567548083, 126.28802479830105] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
- * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 7.044553 Hz, GM 22.947238 dB, PM 91.656558 deg, peak 19.999900 dB, stable
- *   float32: band 7.044555 Hz, GM 22.947254 dB, PM 91.657058 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 96c81d331f7d21ac4d64c99ea2799ebb7f167ceb9e7e77d0432205fc4e89cc03
- *   result sha256 28a7dd146db4ca0693c1294b76dd2b7354c0acecb8ee5a38ec0f535bad06a345 (z-open.json)
+ * Verified on the exact discrete loop (25729 frequencies):
+ *   float64: band 7.790684 Hz, GM 21.666655 dB, PM 45.500988 deg, peak 19.999900 dB, stable
+ *   float32: band 7.790680 Hz, GM 21.666700 dB, PM 45.501250 deg, peak 19.999900 dB, stable
+ * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
+ *   result sha256 8f0f0ef44435a4dde5eef0acbb0dfb6cb2349a7410be5b9fc852a91ffa56e94c (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -22,10 +22,14 @@
 #define COMPDESIGN_NUM_STAGES 2
 #define COMPDESIGN_SAMPLE_PERIOD_S 0.001f /* T [s] */
 #define COMPDESIGN_ENVIRONMENT_GAIN 100.0f /* Ze [N/m] */
+#define COMPDESIGN_ENVIRONMENT_DAMPING 0.0f /* Be [N*s/m] */
+/* environment force F_e[n] = B0*x[n] + B1*x[n-1]: Ze + Be*(1 - 1/z)/T, backward difference */
+#define COMPDESIGN_ENVIRONMENT_B0 100.0f /* [N/m] */
+#define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    9.833962f, -9.781488f, 0.0f, 0.9780466f, 0.0f,
-    1.0f, -0.994664f, 0.0f, 0.9780466f, 0.0f,
+    9.528342f, -9.256173f, 0.0f, 0.8812127f, 0.0f,
+    1.0f, -0.9967884f, 0.0f, 0.99388057f, 0.0f,
 };
 
 #endif /* COMPDESIGN_COEFFS_H */

@@ -1,6 +1,7 @@
 """Robust (multi-human) design: constraints on every scenario, verified on fresh humans."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -186,3 +187,28 @@ def test_cli_robust_writes_its_own_result(tmp_path):
     data = json.loads((tmp_path / "phi-closed-robust-thesis-neighbourhood.json").read_text())
     assert data["solver"]["backend"] == "robust" and data["robust"]["coverage"] == 1.0
     assert data["robust"]["scenario_bound"]["epsilon"] > 0 and "worst fresh humans" in out.stdout
+
+
+def _rss_mb() -> float:
+    """Resident memory of this process [MB] (Linux /proc)."""
+    import os
+
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs /proc")
+def test_memory_stays_flat_over_twenty_designs_on_different_humans(phi):
+    """Twenty designs, each for another human: once the designer cache is full, the resident
+    memory stops growing (unbounded, each new NLP kept some 30 MB alive)."""
+    from compdesign.optimize import design
+    from compdesign.optimize.backends import casadi
+
+    rss = []
+    for i in range(20):
+        design(phi.with_overrides([f"human.kf={30 + 3 * i}"]), "closed", axis="phi")
+        rss.append(_rss_mb())
+    full = casadi.DESIGNER_CACHE  # from here on every new designer evicts one
+    assert len(casadi._DESIGNERS) == full
+    assert rss[-1] - rss[full] < 40.0, rss
