@@ -91,6 +91,8 @@ def summary_markdown(
             else "- | - | - | - | -"
         )
         arch = r["arch"] + (f" (robust, {r['robust']['range']})" if r.get("robust") else "")
+        if r.get("spec", {}).get("transparency", "thesis") != "thesis":
+            arch += f" ({r['spec']['transparency']} transparency)"
         lines.append(
             f"| {r['axis']} | {arch} | {v['band_hz']:.2f} | {fmt(v['gm_db'])} | {fmt(v['pm_deg'])} | "
             f"{v['peak_gain_db']:.2f} | {'yes' if r['verified'] else 'NO'} | {own} |"
