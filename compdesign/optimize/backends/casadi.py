@@ -15,7 +15,7 @@ log-frequency per tracked crossover of L. The NLP is
 with ℓ the guarded corridor half-width (in nepers). The band grid moves with ω_b,
 so the band edge is a smooth decision variable that a gradient method can climb.
 CasADi has no complex type: every complex value is a pair of real expressions
-(:class:`SymComplex`). The plant enters through its modal form, evaluated at the
+(:class:`~.casadi_nlp.SymComplex`). The plant enters through its modal form, evaluated at the
 symbolic frequency.
 
 Semi-infinite refinement: after each solve the exact evaluator re-checks the
