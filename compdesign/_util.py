@@ -39,7 +39,7 @@ def clean_json(obj: Any) -> Any:
     return obj
 
 
-def fmt(value, spec: str = ".2f", unit: str = "") -> str:
+def fmt(value: Any, spec: str = ".2f", unit: str = "") -> str:
     """A number for a table; ``None``/inf print as ``inf``, NaN as ``-``."""
     if value is None:
         return "inf"

@@ -174,7 +174,7 @@ def zoh_discretize(sys: StateSpaceBatch, dt: float) -> StateSpaceBatch:
     return StateSpaceBatch(e[:, :n, :n], e[:, :n, n:], sys.c, sys.d, dt)
 
 
-def zoh_discretize_delayed(sys: StateSpaceBatch, dt: float, delay: np.ndarray):
+def zoh_discretize_delayed(sys: StateSpaceBatch, dt: float, delay: np.ndarray) -> tuple[StateSpaceBatch, np.ndarray]:
     """Exact ZOH discretisation of a single-input system whose input is delayed by τ (P,) [s].
 
     With τ = (k + α)·T, 0 ≤ α < 1, the held input u[n] reaches the plant over

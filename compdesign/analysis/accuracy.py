@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from compdesign.analysis.evaluation import Evaluator
@@ -19,13 +21,16 @@ from compdesign.analysis.metrics import stiffness_error_pct
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import SWEEPABLE
 
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
+
 #: relative model error of the sensitivity check
 MODEL_ERROR = 0.01
 
 __all__ = ["MODEL_ERROR", "band_sensitivity", "perturbable", "stiffness_error_pct"]
 
 
-def perturbable(problem, arch: str) -> dict[str, float]:
+def perturbable(problem: Problem, arch: str) -> dict[str, float]:
     """The model values a sensitivity check perturbs: every batch-variable value that is positive and finite.
 
     The PI gains only act under closed force control; a zero delay or an ideal
@@ -43,7 +48,7 @@ def perturbable(problem, arch: str) -> dict[str, float]:
 
 
 def band_sensitivity(
-    problem, arch: str, comp: Compensator, rel: float = MODEL_ERROR, transparency: str = "thesis"
+    problem: Problem, arch: str, comp: Compensator, rel: float = MODEL_ERROR, transparency: str = "thesis"
 ) -> dict:
     """The band (of the ``transparency`` definition) on plants with each model value off by ±``rel``.
 

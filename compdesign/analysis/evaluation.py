@@ -8,14 +8,18 @@ compensator on every reported loop, verified on a refined grid.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from compdesign.analysis.grid import POINTS_PER_DECADE, SUBDIVISIONS
 from compdesign.analysis.loops import REPORTED_LOOPS, TRANSPARENCY_DEFINITIONS, HapticLoop
 from compdesign.analysis.metrics import (
     Band,
+    CoarseBounds,
     Crossings,
     LoopFactors,
     coarse_bounds,
@@ -26,6 +30,9 @@ from compdesign.analysis.metrics import (
 from compdesign.errors import ProblemError
 from compdesign.model import compensator as comp_mod
 from compdesign.model.compensator import Compensator
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: the margins grid starts this factor below the band's f_min
 MARGIN_GRID_LOW = 0.1
@@ -92,7 +99,7 @@ class BatchMetrics:
         }
 
 
-def _finite(x) -> float | None:
+def _finite(x: float) -> float | None:
     x = float(x)
     return x if np.isfinite(x) else None
 
@@ -142,7 +149,14 @@ class Evaluator:
             self._factors[definition] = (factors, dc0[:, 0], None if dc_b is None else dc_b[:, 0])
         return self._factors[definition]
 
-    def band(self, definition: str, gain, zeros, poles, bounds=None) -> Band:
+    def band(
+        self,
+        definition: str,
+        gain: npt.ArrayLike,
+        zeros: npt.ArrayLike,
+        poles: npt.ArrayLike,
+        bounds: CoarseBounds | None = None,
+    ) -> Band:
         """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.analysis.metrics.Band`."""
         factors, dc0, dc_b = self._definition(definition)
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
@@ -164,7 +178,7 @@ class Evaluator:
     @classmethod
     def for_problem(
         cls,
-        problem,
+        problem: Problem,
         arch: str,
         loop: str,
         points_per_decade: int = POINTS_PER_DECADE,
@@ -182,7 +196,13 @@ class Evaluator:
 
     @classmethod
     def for_values(
-        cls, problem, arch: str, loop: str, values: dict, band_db: float | None = None, transparency: str = "thesis"
+        cls,
+        problem: Problem,
+        arch: str,
+        loop: str,
+        values: dict,
+        band_db: float | None = None,
+        transparency: str = "thesis",
     ) -> Evaluator:
         """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
 
@@ -201,7 +221,9 @@ class Evaluator:
         gain, zeros, poles = comp.arrays()
         return self(np.repeat(gain, n), np.repeat(zeros, n, axis=0), np.repeat(poles, n, axis=0), both)
 
-    def __call__(self, gain, zeros, poles, both: bool = False) -> BatchMetrics:
+    def __call__(
+        self, gain: npt.ArrayLike, zeros: npt.ArrayLike, poles: npt.ArrayLike, both: bool = False
+    ) -> BatchMetrics:
         """Evaluate B compensators: gain (B,), zeros and poles (B, n) [rad/s].
 
         ``band_hz`` follows the evaluator's transparency definition; with ``both``
@@ -250,7 +272,7 @@ _CACHE_SIZE = 64
 
 
 def cached_evaluator(
-    problem,
+    problem: Problem,
     arch: str,
     loop: str = "discrete",
     points_per_decade: int = POINTS_PER_DECADE,
@@ -277,11 +299,11 @@ def cached_evaluator(
 
 
 def evaluate_batch(
-    problem,
+    problem: Problem,
     arch: str,
-    gain,
-    zeros,
-    poles,
+    gain: npt.ArrayLike,
+    zeros: npt.ArrayLike,
+    poles: npt.ArrayLike,
     loop: str = "discrete",
     points_per_decade: int = POINTS_PER_DECADE,
     transparency: str = "thesis",
@@ -358,10 +380,10 @@ class EvaluationReport:
 
 
 def evaluate(
-    problem,
+    problem: Problem,
     arch: str,
     compensator: Compensator | None,
-    loops=REPORTED_LOOPS,
+    loops: Iterable[str] = REPORTED_LOOPS,
     verify: bool = True,
     transparency: str = "thesis",
 ) -> EvaluationReport:
@@ -389,7 +411,7 @@ def evaluate(
 def compare(coarse: BatchMetrics, dense: BatchMetrics) -> dict:
     """Largest change between two evaluations of the same batch, and whether it is within tolerance."""
 
-    def diff(a, b):
+    def diff(a: np.ndarray, b: np.ndarray) -> float:
         same_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
         with np.errstate(invalid="ignore"):
             d = np.where(same_inf, 0.0, np.abs(a - b))

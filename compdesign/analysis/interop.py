@@ -6,6 +6,9 @@ transfer-function polynomials (docs/references.md §1).
 
 from __future__ import annotations
 
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
 from compdesign.analysis.loops import pade_delay_ss
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import (
@@ -17,8 +20,12 @@ from compdesign.model.plant import (
     human_manipulator,
 )
 
+if TYPE_CHECKING:
+    from compdesign.lti import StateSpaceBatch
+    from compdesign.model.problem import Problem
 
-def to_control(problem, arch: str, compensator: Compensator | None = None) -> dict:
+
+def to_control(problem: Problem, arch: str, compensator: Compensator | None = None) -> dict:
     """Continuous-time systems of one architecture as python-control objects.
 
     Returns a dict with ``Gm`` (F_h/F_m, eq. 2-5, with the actuator elements of
@@ -62,6 +69,6 @@ def to_control(problem, arch: str, compensator: Compensator | None = None) -> di
     return out
 
 
-def _first(ct, sys):
+def _first(ct: ModuleType, sys: StateSpaceBatch) -> Any:
     """The first system of a :class:`~compdesign.lti.StateSpaceBatch` as ``control.StateSpace``."""
     return ct.ss(sys.a[0], sys.b[0], sys.c[0], sys.d[0])

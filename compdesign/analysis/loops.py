@@ -40,8 +40,9 @@ interconnected state space (for ``zoh`` and ``pade``, with the Padé hold).
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields, replace
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -67,6 +68,9 @@ from compdesign.model.plant import (
     human_zeros,
 )
 from compdesign.model.problem import check_swept
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 Arch = Literal["open", "closed"]
 LoopKind = Literal["continuous", "zoh", "pade", "discrete"]
@@ -150,7 +154,7 @@ def pade_hold_ss(T: float) -> StateSpaceBatch:
     return StateSpaceBatch(a[None] / T, b[None] / T, c[None], d[None])
 
 
-def combine(arch: str, pf, px, cm, ze):
+def combine(arch: str, pf: Any, px: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
     """G_transp/C and L/C from P_f = F_h/F_m, P_x = X_m/F_m and C_m.
 
     ``open``: G_m and Z_e·G_m·Y_h (eqs. 2-13, 2-14); ``closed``: G_m' and
@@ -163,7 +167,7 @@ def combine(arch: str, pf, px, cm, ze):
     return cm * pf * sens, ze * cm * px * sens
 
 
-def impedance_factors(arch: str, pf, px, gf, gx, cm, ze):
+def impedance_factors(arch: str, pf: Any, px: Any, gf: Any, gx: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
     """The impedance transparency Z_t/Z_e = a·C + b: returns (a, b), compensator-independent.
 
     Z_t = −F_h/X_m with the voluntary motion X_hv as the excitation (docs/transparency.md).
@@ -186,7 +190,7 @@ def impedance_factors(arch: str, pf, px, gf, gx, cm, ze):
     return cm * delta / den, -gf / (ze * den)
 
 
-def environment_response(ze, be, x, T: float, discrete: bool):
+def environment_response(ze: Any, be: Any, x: Any, T: float, discrete: bool) -> Any:
     """The virtual environment Z_e = Ze + Be·s at s = x, or Ze + Be·(1 − z⁻¹)/T at z = x [N/m].
 
     The spring of eq. 2-14 with a virtual damper; sampled, the damper acts on the
@@ -196,7 +200,7 @@ def environment_response(ze, be, x, T: float, discrete: bool):
     return ze + be * (x - 1.0) / (x * T) if discrete else ze + be * x
 
 
-def force_controller(kp, ki, x, T: float, discrete: bool):
+def force_controller(kp: Any, ki: Any, x: Any, T: float, discrete: bool) -> Any:
     """C_m = Kp + Ki/s (eq. 2-15) at s = x, or its Tustin form Kp + Ki·(T/2)(z + 1)/(z − 1) at z = x."""
     return kp + ki * (T / 2) * (x + 1.0) / (x - 1.0) if discrete else kp + ki / x
 
@@ -210,7 +214,7 @@ class LoopConstants:
     Ki: np.ndarray  #: PI integral gain [N/(N·s)]
     Be: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: environment damping [N·s/m]; empty is 0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         be = np.asarray(self.Be, float)
         object.__setattr__(self, "Be", np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be)
 
@@ -246,11 +250,11 @@ class HapticLoop:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_problem(cls, problem, arch: str, kind: str) -> HapticLoop:
+    def from_problem(cls, problem: Problem, arch: str, kind: str) -> HapticLoop:
         return cls.from_problems([problem], arch, kind)
 
     @classmethod
-    def from_problems(cls, problems, arch: str, kind: str) -> HapticLoop:
+    def from_problems(cls, problems: Iterable[Problem], arch: str, kind: str) -> HapticLoop:
         """One loop over several problems that share the sampling period."""
         problems = list(problems)
         first = problems[0]
@@ -262,7 +266,7 @@ class HapticLoop:
         return cls(PlantParameters.from_problems(problems), constants, first.T, arch, kind)
 
     @classmethod
-    def from_values(cls, problem, arch: str, kind: str, values: dict) -> HapticLoop:
+    def from_values(cls, problem: Problem, arch: str, kind: str, values: dict) -> HapticLoop:
         """A batch of N plants: ``problem`` with some values replaced by arrays.
 
         ``values`` maps dotted keys (``human.kf``, ``manipulator.Mm``,
@@ -272,7 +276,7 @@ class HapticLoop:
         n = len(next(iter(values.values()))) if values else 1
         base = PlantParameters.from_problems([problem])
         cols = {f.name: np.full(n, getattr(base, f.name)[0]) for f in fields(PlantParameters)}
-        consts = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki, "Be": problem.Be}
+        consts: dict[str, Any] = {"Ze": problem.Ze, "Kp": problem.Kp, "Ki": problem.Ki, "Be": problem.Be}
         consts = {k: np.full(n, float(v)) for k, v in consts.items()}
         for dotted, arr in values.items():
             arr = np.asarray(arr, float)
@@ -380,7 +384,9 @@ class HapticLoop:
         """
         return (2.0 / self.T) * np.tan(omega * self.T / 2) if self.is_discrete else omega
 
-    def compensator_response(self, omega: np.ndarray, gain, zeros, poles) -> np.ndarray:
+    def compensator_response(
+        self, omega: np.ndarray, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+    ) -> np.ndarray:
         """C(jω), or the Tustin-discretised C(e^{jωT}): (R, F)."""
         return comp_mod.response(1j * self.compensator_frequency(omega), gain, zeros, poles)
 
@@ -419,7 +425,9 @@ class HapticLoop:
         h = self._voluntary(1j * omega, self._plant_rows(omega.shape[0], rows))[:, :, 0, :]
         return h[:, FORCE], h[:, POSITION]
 
-    def transparency_factors(self, definition: str, omega: np.ndarray, rows: np.ndarray | None = None):
+    def transparency_factors(
+        self, definition: str, omega: np.ndarray, rows: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Compensator-independent parts of either transparency definition and of L.
 
         Returns (a, L/C, b), each (R, F): the transparency is a·C + b, with
@@ -451,7 +459,13 @@ class HapticLoop:
         return environment_response(c.Ze[r][:, None], c.Be[r][:, None], x, self.T, self.is_discrete)
 
     def transparency_response(
-        self, definition: str, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None
+        self,
+        definition: str,
+        omega: np.ndarray,
+        gain: np.ndarray,
+        zeros: np.ndarray,
+        poles: np.ndarray,
+        rows: np.ndarray | None = None,
     ) -> np.ndarray:
         """The transparency of either definition at ``omega``: (max(R, B), F) complex.
 
@@ -461,7 +475,9 @@ class HapticLoop:
         """
         return self.responses(omega, gain, zeros, poles, rows, definition)[0]
 
-    def force_position_ratio(self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None) -> np.ndarray:
+    def force_position_ratio(
+        self, omega: np.ndarray, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, rows: np.ndarray | None = None
+    ) -> np.ndarray:
         """F_h/X_m [N/m] under voluntary motion, (max(R, B), F): what S_xF/S_xx of the logs estimates.
 
         It is −Z_t: F_h is the handle's force on the finger (eq. 2-1), so a spring
@@ -471,8 +487,14 @@ class HapticLoop:
         return -self.environment_response(np.broadcast_to(omega, t.shape), rows) * t
 
     def responses(
-        self, omega: np.ndarray, gain, zeros, poles, rows: np.ndarray | None = None, transparency: str = "thesis"
-    ):
+        self,
+        omega: np.ndarray,
+        gain: np.ndarray,
+        zeros: np.ndarray,
+        poles: np.ndarray,
+        rows: np.ndarray | None = None,
+        transparency: str = "thesis",
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Transparency G_transp and loop L at ``omega``.
 
         Parameters
@@ -501,7 +523,9 @@ class HapticLoop:
         c = self.compensator_response(omega, gain, zeros, poles)
         return (c * t0 if offset is None else c * t0 + offset), c * l0
 
-    def exact(self, gain, zeros, poles, which: int, transparency: str = "thesis"):
+    def exact(
+        self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, which: int, transparency: str = "thesis"
+    ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """An evaluator ``(rows (M,), omega (M,)) -> (M,)`` of the transparency (0) or L (1)."""
 
         def evaluate(rows: np.ndarray, omega: np.ndarray) -> np.ndarray:
@@ -512,7 +536,7 @@ class HapticLoop:
         return evaluate
 
     # ------------------------------------------------------------------ stability
-    def stability(self, gain, zeros, poles) -> tuple[np.ndarray, np.ndarray]:
+    def stability(self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop stability from the eigenvalues of the interconnection.
 
         Returns ``stable`` (B,) and the spectral abscissa max Re λ [1/s] (continuous)
@@ -567,13 +591,19 @@ def environment_plant(plant: StateSpaceBatch, c: LoopConstants) -> StateSpaceBat
     return StateSpaceBatch(a, b, out_c, d, plant.dt)
 
 
-def _no_sections(batch: int):
+def _no_sections(batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     empty = np.zeros((batch, 0))
     return empty, empty, empty
 
 
 def _controller(
-    n_plant: int, arch: str, sections, gain: np.ndarray, c: LoopConstants, dt: float | None, pi_only: bool = False
+    n_plant: int,
+    arch: str,
+    sections: tuple[np.ndarray, np.ndarray, np.ndarray],
+    gain: np.ndarray,
+    c: LoopConstants,
+    dt: float | None,
+    pi_only: bool = False,
 ) -> StateSpaceBatch:
     """The digital side as one state space from y = [F_h, X_m] to u = F_m.
 

@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from compdesign.model import compensator as comp_mod
 
@@ -120,7 +121,14 @@ class LoopFactors:
     offset_mag2: np.ndarray | None = None
 
     @classmethod
-    def build(cls, omega, comp_omega, transparency, loop, offset=None) -> LoopFactors:
+    def build(
+        cls,
+        omega: np.ndarray,
+        comp_omega: np.ndarray,
+        transparency: np.ndarray,
+        loop: np.ndarray,
+        offset: np.ndarray | None = None,
+    ) -> LoopFactors:
         t2, l2 = np.abs(transparency) ** 2, np.abs(loop) ** 2
         flat = np.concatenate([loop[:, :, :-1].reshape(loop.shape[0], -1), loop[:, -1:, -1]], axis=1)
         phase = np.unwrap(np.angle(flat), axis=1)
@@ -150,7 +158,7 @@ def _extremes(x: np.ndarray) -> np.ndarray:
     return np.stack([_reduce_last(np.minimum, x), _reduce_last(np.maximum, x)], axis=-1)
 
 
-def _reduce_last(ufunc, x: np.ndarray) -> np.ndarray:
+def _reduce_last(ufunc: np.ufunc, x: np.ndarray) -> np.ndarray:
     """``ufunc`` over a short last axis, slice by slice (4× faster than ``axis=-1`` here)."""
     out = x[..., 0].copy()
     for j in range(1, x.shape[-1]):
@@ -217,7 +225,15 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
     return CoarseBounds(re + 1j * im, np.stack(np.broadcast_arrays(lo, hi), axis=-1), var)
 
 
-def _gather(factors: LoopFactors, rows: np.ndarray, k: np.ndarray, gain, zeros, poles, which: str):
+def _gather(
+    factors: LoopFactors,
+    rows: np.ndarray,
+    k: np.ndarray,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    which: str,
+) -> tuple[np.ndarray, np.ndarray]:
     """Dense points (R, m+1) [rad/s] and the response there for intervals (rows, k)."""
     g = rows if factors.omega.shape[0] > 1 else np.zeros_like(rows)
     c = comp_mod.response(1j * factors.comp_omega[g, k], gain[rows], zeros[rows], poles[rows])
@@ -271,9 +287,9 @@ class Band:
 def transparency_band(
     factors: LoopFactors,
     bounds: CoarseBounds,
-    gain,
-    zeros,
-    poles,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
     exact: Exact,
     omega_min: float,
     omega_cap: float,
@@ -429,7 +445,13 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def loop_margins(
-    factors: LoopFactors, bounds: CoarseBounds, gain, zeros, poles, exact: Exact, nyquist: float | None = None
+    factors: LoopFactors,
+    bounds: CoarseBounds,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    exact: Exact,
+    nyquist: float | None = None,
 ) -> Margins:
     """All gain and phase crossovers of L with refined frequencies, and the worst margins.
 
@@ -470,7 +492,7 @@ def loop_margins(
     rows_gp = np.concatenate([rows_g, rows_p])
     is_gain = np.arange(rows_gp.size) < n_g
 
-    def h_crossing(sel, w):
+    def h_crossing(sel: np.ndarray, w: np.ndarray) -> np.ndarray:
         v = exact(rows_gp[sel], w)
         mag = np.abs(v)
         return np.where(is_gain[sel], np.log(mag), v.imag / mag)
@@ -513,7 +535,9 @@ def loop_margins(
     return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
 
 
-def _worst(nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key: np.ndarray):
+def _worst(
+    nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per row, the value (and its frequency [Hz]) with the smallest ``key``."""
     best_key = np.full(nb, np.inf)
     np.minimum.at(best_key, rows, key)
@@ -526,7 +550,7 @@ def _worst(nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key
     return out, freq
 
 
-def stiffness_error_pct(dc_db):
+def stiffness_error_pct(dc_db: npt.ArrayLike) -> np.ndarray:
     """Rendered static stiffness error [%] from the DC transparency [dB]: 100·(10^(dc/20) − 1).
 
     At DC the interface renders |G_transp(0)|·Ze instead of Ze (eq. 2-13 of the thesis).

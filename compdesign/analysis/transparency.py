@@ -9,14 +9,26 @@ sampled-data responses at z = e^{jωT}.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from compdesign.model.problem import Problem
+
 
 def transparency_response(
-    problem, arch: str, loop: str, definition: str, freq_hz, compensator: Compensator | None = None
+    problem: Problem,
+    arch: str,
+    loop: str,
+    definition: str,
+    freq_hz: npt.ArrayLike,
+    compensator: Compensator | None = None,
 ) -> np.ndarray:
     """The transparency of ``definition`` at ``freq_hz`` (F,) [Hz]: (F,) complex [-].
 
@@ -28,7 +40,9 @@ def transparency_response(
     return HapticLoop.from_problem(problem, arch, loop).transparency_response(definition, omega, *comp.arrays())[0]
 
 
-def force_position_ratio(problem, arch: str, loop: str, freq_hz, compensator: Compensator | None = None) -> np.ndarray:
+def force_position_ratio(
+    problem: Problem, arch: str, loop: str, freq_hz: npt.ArrayLike, compensator: Compensator | None = None
+) -> np.ndarray:
     """F_h/X_m [N/m] under voluntary motion at ``freq_hz`` (F,) [Hz]: (F,) complex.
 
     What H1 = S_xF/S_xx of logged handle position and contact force converges to;

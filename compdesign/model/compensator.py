@@ -9,9 +9,11 @@ broadcast against a Laplace variable ``s`` of shape (B, F) or (1, F).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from compdesign.errors import ProblemError
 
@@ -45,7 +47,9 @@ class Compensator:
         object.__setattr__(self, "poles", tuple(float(v) for v in self.poles))
 
     @classmethod
-    def from_values(cls, gain, zeros, poles, where: str = "compensator") -> Compensator:
+    def from_values(
+        cls, gain: float, zeros: Iterable[float], poles: Iterable[float], where: str = "compensator"
+    ) -> Compensator:
         """Validate raw values and build a compensator; errors name ``where``."""
         try:
             gain_f = float(gain)
@@ -105,7 +109,9 @@ class Compensator:
         return f"{self.gain:.6g} {num} / ({den})"
 
 
-def as_batch(gain, zeros, poles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def as_batch(
+    gain: npt.ArrayLike, zeros: npt.ArrayLike, poles: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Coerce compensator parameters to ``gain`` (B,), ``zeros`` (B, n), ``poles`` (B, n)."""
     gain = np.atleast_1d(np.asarray(gain, dtype=float))
     zeros = np.asarray(zeros, dtype=float)
@@ -161,7 +167,7 @@ def peak_gain(gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> tuple[n
     nb = gain.shape[0]
     z2, p2 = zeros**2, poles**2
 
-    def mag2(x):
+    def mag2(x: np.ndarray) -> np.ndarray:
         return gain[:, None] ** 2 * np.prod((x[..., None] + z2[:, None, :]) / (x[..., None] + p2[:, None, :]), axis=-1)
 
     cand = [np.zeros((nb, 1)), np.full((nb, 1), np.inf)]
@@ -213,7 +219,7 @@ def _polymul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- discretisation
-def discretize(zeros: np.ndarray, poles: np.ndarray, T: float):
+def discretize(zeros: np.ndarray, poles: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tustin sections (b0·z + b1)/(z + a1), one per (s + z_i)/(s + p_i).
 
     s = (2/T)(z − 1)/(z + 1), so with c = 2/T: b0 = (c + z_i)/(c + p_i),
@@ -236,12 +242,12 @@ def discrete_response(z: np.ndarray, gain: np.ndarray, b0: np.ndarray, b1: np.nd
     return out
 
 
-def continuous_sections(zeros: np.ndarray, poles: np.ndarray):
+def continuous_sections(zeros: np.ndarray, poles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(α, β, δ) of each section as x' = αx + u, y = βx + δu: (s+z)/(s+p) = 1 + (z−p)/(s+p)."""
     return -poles, zeros - poles, np.ones_like(zeros)
 
 
-def discrete_sections(zeros: np.ndarray, poles: np.ndarray, T: float):
+def discrete_sections(zeros: np.ndarray, poles: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(α, β, δ) of each Tustin section: x⁺ = −a1·x + u, y = (b1 − b0·a1)·x + b0·u."""
     b0, b1, a1 = discretize(zeros, poles, T)
     return -a1, b1 - b0 * a1, b0

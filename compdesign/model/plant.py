@@ -19,12 +19,17 @@ outputs [F_h [N], X_m [m]]. All functions are batched over P parameter sets.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from compdesign.errors import ProblemError
 from compdesign.lti import StateSpaceBatch
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: output rows of the plant
 FORCE, POSITION = 0, 1
@@ -46,14 +51,14 @@ class PlantParameters:
     delay_s: np.ndarray = None  # type: ignore[assignment]  #: transport delay of the force command [s]
     force_gain: np.ndarray = None  # type: ignore[assignment]  #: static gain from commanded to applied force [-]
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         shape = np.shape(self.Ma)
         for name, default in (("actuator_bandwidth_hz", np.inf), ("delay_s", 0.0), ("force_gain", 1.0)):
             value = getattr(self, name)
             object.__setattr__(self, name, np.broadcast_to(default if value is None else value, shape).astype(float))
 
     @classmethod
-    def from_problems(cls, problems) -> PlantParameters:
+    def from_problems(cls, problems: Iterable[Problem]) -> PlantParameters:
         """Stack the plants of a sequence of :class:`~compdesign.model.problem.Problem`."""
         cols: dict[str, list[float]] = {f.name: [] for f in fields(cls)}
         for prob in problems:
@@ -170,6 +175,6 @@ def human_zeros(p: PlantParameters) -> np.ndarray:
     return np.stack(roots, axis=1)
 
 
-def _quadratic_roots(a2, a1, a0):
+def _quadratic_roots(a2: np.ndarray, a1: np.ndarray, a0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     disc = np.sqrt((a1**2 - 4 * a2 * a0).astype(complex))
     return (-a1 + disc) / (2 * a2), (-a1 - disc) / (2 * a2)

@@ -93,14 +93,14 @@ class Field:
     optional: bool = False
 
 
-def _is_number(v) -> bool:
+def _is_number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _bounds(limits: Range) -> Callable[[Any], str | None]:
     """Check of a ``[low, high]`` box whose ends lie in ``limits``."""
 
-    def check(v):
+    def check(v: Any) -> str | None:
         ok = isinstance(v, list) and len(v) == 2 and all(limits(x) is None for x in v) and v[0] < v[1]
         return None if ok else f"must be [low, high] with low < high, each {limits.describe().removeprefix('must be ')}"
 
@@ -555,7 +555,7 @@ def _check_together(data: dict, source: str) -> None:
         )
 
 
-def _calibration(raw, data: dict, source: str) -> CalibrationSettings:
+def _calibration(raw: Any, data: dict, source: str) -> CalibrationSettings:
     """Validate ``[calibration]``: starts, free-parameter bounds and the thesis's targets."""
     where = f"{source}: calibration"
     _check_table(raw, where, ("starts", "bounds", "targets", "transparency", "region"))
@@ -611,7 +611,7 @@ def _calibration(raw, data: dict, source: str) -> CalibrationSettings:
     return CalibrationSettings(int(starts), bounds, targets, transparency, region)
 
 
-def _check_table(raw, where: str, known: tuple[str, ...]) -> None:
+def _check_table(raw: Any, where: str, known: tuple[str, ...]) -> None:
     """``raw`` must be a table holding only ``known`` keys."""
     if not isinstance(raw, dict):
         raise ProblemError(f"{where}: must be a table")
@@ -620,7 +620,7 @@ def _check_table(raw, where: str, known: tuple[str, ...]) -> None:
             raise ProblemError(f"{where}.{key}: unknown key (known: {', '.join(known)})")
 
 
-def _region(raw, where: str) -> dict:
+def _region(raw: Any, where: str) -> dict:
     """Validate ``[calibration.region]``: keys, log flags, bounds and a symmetric covariance of matching size."""
     fields = ("keys", "log", "low", "high", "covariance")
     _check_table(raw, where, fields)

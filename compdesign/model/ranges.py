@@ -27,10 +27,16 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from compdesign.errors import CompdesignError
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
 
 DISTRIBUTIONS = ("log-uniform", "uniform")
 SAMPLERS = ("sobol", "lhs")
@@ -60,7 +66,7 @@ class ParameterRange:
     distribution: str = "log-uniform"
     source: str = ""
 
-    def from_unit(self, u):
+    def from_unit(self, u: npt.ArrayLike) -> np.ndarray:
         """Unit-interval points u (N,) → values (N,) distributed as the range."""
         import numpy as np
 
@@ -70,7 +76,7 @@ class ParameterRange:
             return np.exp(lo + u * (hi - lo))
         return self.low + u * (self.high - self.low)
 
-    def grid(self, points: int):
+    def grid(self, points: int) -> np.ndarray:
         """``points`` values from low to high (ends exact): geometric or even spacing, (points,)."""
         import numpy as np
 
@@ -87,7 +93,9 @@ class ParameterRange:
         }
 
 
-def check_parameter(where: str, key: str, low, high, distribution: str, source: str, allowed) -> ParameterRange:
+def check_parameter(
+    where: str, key: str, low: Any, high: Any, distribution: str, source: str, allowed: Collection[str]
+) -> ParameterRange:
     """Validate one range; errors read ``<where>: <reason>``.
 
     ``allowed`` is the set of keys the sweep can vary; values are also checked
@@ -139,7 +147,7 @@ def default_ranges_path() -> Path:
     raise CompdesignError(f"{RANGES_FILE}: not found in {', '.join(str(d) for d in problems_dirs())}")
 
 
-def load_ranges(spec: str, allowed, flag: str = "--ranges") -> NamedRange:
+def load_ranges(spec: str, allowed: Collection[str], flag: str = "--ranges") -> NamedRange:
     """Load ``NAME`` (from ``problems/human-ranges.toml``) or ``FILE:NAME``.
 
     Every parameter is validated (:func:`check_parameter`); an error names the
@@ -184,7 +192,7 @@ def load_ranges(spec: str, allowed, flag: str = "--ranges") -> NamedRange:
     return NamedRange(name, str(path), description, tuple(parameters))
 
 
-def _parameter_tables(table: dict, path: Path, name: str, prefix: str = ""):
+def _parameter_tables(table: dict, path: Path, name: str, prefix: str = "") -> Iterator[tuple[str, dict]]:
     """(dotted key, parameter table) in file order; ``"human.kf"`` and ``[r.human.kf]`` both work."""
     for key, value in table.items():
         if not prefix and key == "description":
@@ -199,7 +207,7 @@ def _parameter_tables(table: dict, path: Path, name: str, prefix: str = ""):
 
 
 # --------------------------------------------------------------------------- grids
-def parse_grid(text: str, allowed) -> tuple[ParameterRange, int]:
+def parse_grid(text: str, allowed: Collection[str]) -> tuple[ParameterRange, int]:
     """``KEY=LOW:HIGH:N[:log|lin]`` → (range, N).
 
     The spacing defaults to ``log`` (geometric) when LOW > 0 and ``lin`` otherwise.
@@ -259,7 +267,7 @@ class SampleSpace:
     seed: int = 0
     points: tuple[int, ...] = ()
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         keys = self.keys
         for key in keys:
             if keys.count(key) > 1:
@@ -298,7 +306,7 @@ class SampleSpace:
         unit = self.unit_points()
         return {p.key: p.from_unit(unit[:, i]) for i, p in enumerate(self.parameters)}
 
-    def unit_points(self):
+    def unit_points(self) -> np.ndarray:
         """The space-filling points in the unit cube, (samples, d).
 
         Sobol: the first ``samples`` points of the 2^m ≥ samples sequence (a prefix,
