@@ -15,7 +15,7 @@ def _cases(text: str) -> list[str]:
     return cases
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
         help="fit a device axis's model to the thesis's measured margins and bands (cases A-D)",

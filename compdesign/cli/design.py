@@ -21,7 +21,7 @@ from compdesign.errors import CompdesignError
 BYTES_PER_HUMAN = 64 * 1024
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from compdesign.cli.export import format_list
 
     p = sub.add_parser(

@@ -15,7 +15,7 @@ from compdesign.cli.common import (
 )
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
         help="band, margins and stability of one compensator on every loop",

@@ -17,7 +17,7 @@ def format_list(text: str) -> list[str]:
     return list(dict.fromkeys(formats))
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``compdesign export`` on the CLI's subparsers."""
     p = sub.add_parser(
         "export",

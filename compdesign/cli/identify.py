@@ -8,7 +8,7 @@ from compdesign.cli.common import RAW, add_problem_args, key_list, load_from_arg
 from compdesign.errors import CompdesignError
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "identify",
         help="fit problem values to the frequency responses measured in log folders",

@@ -53,7 +53,7 @@ def _spectral_args(p: argparse.ArgumentParser) -> None:
     add_compensator_args(p, design=True)
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "measure",
         help="estimate transparency, loop response and margins from logs (thesis chapter III)",

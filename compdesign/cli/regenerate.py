@@ -92,7 +92,7 @@ STEPS: tuple[tuple[str, ...], ...] = (
 )
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "regenerate",
         help="rebuild every file of results/ with the commands that make it",

@@ -18,6 +18,7 @@ from compdesign.cli.common import (
 
 if TYPE_CHECKING:
     from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
 
 
 def add_sensor_args(p: argparse.ArgumentParser) -> None:
@@ -60,7 +61,7 @@ def sensors_from_args(args: argparse.Namespace):
     return replace(sensors, **changes) if changes else sensors
 
 
-def controller_from_args(args: argparse.Namespace, problem):
+def controller_from_args(args: argparse.Namespace, problem: Problem):
     """The digital part: the exported realisation of ``--design``, else the compensator flags."""
     from compdesign.measure.simulate import controller_for
 
@@ -81,7 +82,7 @@ def controller_from_args(args: argparse.Namespace, problem):
     return controller_for(problem, args.arch, comp, design, precision), comp, design
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="time-domain virtual experiment of the sampled-data loop; one Parquet log per trial",

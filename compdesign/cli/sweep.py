@@ -157,7 +157,7 @@ def _run_args(p: argparse.ArgumentParser, chunk_rows: int, default_out: str) -> 
     quiet.add_argument("--quiet", action="store_true", help="print nothing, no progress bar")
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``compdesign sweep evaluate|design`` on the CLI's subparsers."""
     from compdesign.model.ranges import SAMPLERS
     from compdesign.sweep.run import DEFAULT_SAMPLES, DESIGN_CHUNK_ROWS, EVALUATE_CHUNK_ROWS

@@ -7,7 +7,7 @@ import argparse
 from compdesign.cli.common import RAW, add_problem_args, axis_name, load_from_args
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from compdesign.cli.design import add_accuracy_args
 
     p = sub.add_parser(

@@ -6,6 +6,7 @@ import argparse
 import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from compdesign.cli.common import (
     RAW,
@@ -18,6 +19,9 @@ from compdesign.cli.common import (
 )
 from compdesign.errors import CompdesignError
 
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
+
 DEFAULT_DAMPING = "-5:50:56"
 #: humans of ``--human RANGE``: the nominal and this many less one Sobol draws
 DEFAULT_SAMPLES = 64
@@ -25,7 +29,7 @@ DEFAULT_SAMPLES = 64
 MIN_POPULATION = 1000
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from compdesign.studies.zwidth import CRITERIA, K_CEILING_N_PER_M, K_FLOOR_N_PER_M
 
     p = sub.add_parser(
@@ -187,7 +191,7 @@ def _k_range(text: str) -> tuple[float, float]:
     return floor, ceiling
 
 
-def _compensator(item: str, problem, arch: str, flag: str = "--compare"):
+def _compensator(item: str, problem: Problem, arch: str, flag: str = "--compare"):
     """(compensator, label, design spec or None) of ``none``, ``reference`` or a design result file."""
     if item == "none":
         return None, "no compensator", None
@@ -199,7 +203,7 @@ def _compensator(item: str, problem, arch: str, flag: str = "--compare"):
     return design.compensator, Path(item).stem, design.spec
 
 
-def _humans(args: argparse.Namespace, problem):
+def _humans(args: argparse.Namespace, problem: Problem):
     """The ``humans`` argument of :func:`~compdesign.studies.zwidth.zwidth` and its name."""
     if args.human in ("nominal", "none"):
         return (None if args.human == "nominal" else args.human), args.human

@@ -69,6 +69,7 @@ from compdesign.errors import CompdesignError, InfeasibleError
 if TYPE_CHECKING:  # the heavy modules load inside the functions: `compdesign --help` imports this one
     import numpy as np
 
+    from compdesign.optimize.spec import DesignSpec
     from compdesign.optimize.stored import StoredDesign
 
 #: format → file suffix
@@ -252,7 +253,7 @@ def realise(design: StoredDesign, method: str = "tustin", stages: str = "first-o
     )
 
 
-def _failures(figures: dict, spec) -> str:
+def _failures(figures: dict, spec: DesignSpec) -> str:
     """The failed checks of a :func:`verify` dict, with their figures."""
     from compdesign._util import fmt
 

@@ -37,12 +37,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compdesign.errors import CompdesignError
 from compdesign.measure.logs import LogError, LogSet
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from compdesign.model.problem import Problem
 
 #: default minimum coherence γ² of a usable bin
 MIN_COHERENCE = 0.9
@@ -585,7 +590,7 @@ class MarginMeasurement:
 
 
 def measure_margins(
-    problem,
+    problem: Problem,
     arch: str,
     controller,
     sensors,
@@ -699,7 +704,7 @@ def measure_margins(
     return MarginMeasurement(gm_db, gm_hz, pm_deg, pm_hz, len(history), n_gm, n_pm, tuple(history), settings)
 
 
-def _crossings(freq_hz, mag_db: np.ndarray, phase_deg: np.ndarray) -> tuple[list, list]:
+def _crossings(freq_hz: npt.ArrayLike, mag_db: np.ndarray, phase_deg: np.ndarray) -> tuple[list, list]:
     """Gain and phase crossovers between sampled points of L, interpolated linearly in log f.
 
     ``phase_deg`` is unwrapped along the points. Returns ``pm`` candidates (PM [deg], i, f [Hz])

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -43,6 +44,9 @@ from compdesign.errors import CompdesignError, InfeasibleError
 from compdesign.lti import StateSpaceBatch, zoh_discretize, zoh_discretize_delayed
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import FORCE, POSITION, PlantParameters, force_input_plant, human_manipulator
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: the excitations; ``sine`` and ``human-sine`` take a frequency (``sine:F_HZ``)
 EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square")
@@ -238,7 +242,7 @@ class DigitalController:
 
 
 def controller_from_compensator(
-    problem, arch: str, comp: Compensator | None, precision: str = "float32", source: str = "compensator"
+    problem: Problem, arch: str, comp: Compensator | None, precision: str = "float32", source: str = "compensator"
 ) -> DigitalController:
     """Tustin first-order stages of C and the PI stage, with the coefficient code of the export.
 
@@ -330,7 +334,7 @@ def _generator(exc: Excitation, T: float):
     return a, b[:, 0] * (rms_target / rms), c[0], np.zeros(a.shape[0])
 
 
-def sampled_plant(problem, exc: Excitation) -> SampledPlant:
+def sampled_plant(problem: Problem, exc: Excitation) -> SampledPlant:
     """Augment the plant (:func:`~compdesign.model.plant.force_input_plant`) with the x_hv generator and
     discretise it exactly: ZOH and the (fractional) transport delay on the command, the generator's held
     noise on its own input."""
@@ -391,7 +395,7 @@ class Simulation:
 
 
 def simulate(
-    problem,
+    problem: Problem,
     arch: str,
     controller: DigitalController,
     excitation: Excitation,
@@ -502,7 +506,7 @@ def simulate(
         "x_hv_m": x_hv,
         "inject": inject,
     }
-    meta = {
+    meta: dict[str, Any] = {
         "start": "steady" if steady is not None else "rest",
         "sample_period_s": T,
         "samples": n_steps,
@@ -519,7 +523,9 @@ def simulate(
     return Simulation(t, signals, meta)
 
 
-def _injection(exc: Excitation, t: np.ndarray, streams, T: float, freq_hz) -> np.ndarray:
+def _injection(
+    exc: Excitation, t: np.ndarray, streams: list[np.random.Generator], T: float, freq_hz: np.ndarray | None
+) -> np.ndarray:
     """The signal at B [m] (``loop-noise``, ``sine``) or the force reference [N] (``force-square``): (B, N)."""
     b = len(streams)
     if exc.kind == "sine":
@@ -543,7 +549,7 @@ def _injection(exc: Excitation, t: np.ndarray, streams, T: float, freq_hz) -> np
     return np.zeros((b, t.size))
 
 
-def _position_limit(exc: Excitation, problem) -> float:
+def _position_limit(exc: Excitation, problem: Problem) -> float:
     """|x_m| beyond which a run counts as diverged [m]."""
     scale = exc.amplitude / problem.Ze if exc.kind == "force-square" else exc.amplitude
     return DIVERGENCE_FACTOR * max(scale, 1e-6)
@@ -809,7 +815,7 @@ def _run(
 
 # --------------------------------------------------------------------------- experiments
 def controller_for(
-    problem, arch: str, compensator: Compensator | None, design=None, precision: str = "float32"
+    problem: Problem, arch: str, compensator: Compensator | None, design=None, precision: str = "float32"
 ) -> DigitalController:
     """The digital part a simulation runs.
 
@@ -831,7 +837,9 @@ def controller_for(
     return controller_from_export(realise(design), precision)
 
 
-def experiment_meta(problem, arch: str, axis: str, compensator: Compensator | None, design, sim: Simulation) -> dict:
+def experiment_meta(
+    problem: Problem, arch: str, axis: str, compensator: Compensator | None, design, sim: Simulation
+) -> dict:
     """The ``simulation.json`` object: the problem echo and hash, the design, excitation, sensors, seed
     and provenance."""
     from compdesign._util import provenance

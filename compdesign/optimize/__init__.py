@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compdesign.errors import ProblemError
 from compdesign.optimize.result import DesignResult, finalize
 from compdesign.optimize.spec import DesignSpec
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 BACKENDS = ("auto", "casadi", "scipy", "cvxpy")
 
@@ -30,14 +34,14 @@ def _backend_run(name: str) -> Callable:
 
 
 def design(
-    problem,
+    problem: Problem,
     arch: str,
     backend: str = "auto",
     axis: str | None = None,
     spec: DesignSpec | None = None,
     robust: dict | None = None,
-    starts=None,
-    **overrides,
+    starts: np.ndarray | None = None,
+    **overrides: Any,
 ) -> DesignResult:
     """Design a lead/lag compensator that maximises the transparency band.
 
@@ -96,7 +100,7 @@ def design(
     return DesignResult(**{**result.__dict__, **changes, "timings": timings})
 
 
-def _warm(problem, spec: DesignSpec, theta, solver: dict, starts) -> tuple:
+def _warm(problem: Problem, spec: DesignSpec, theta: np.ndarray, solver: dict, starts: np.ndarray) -> tuple:
     """The backend's θ or the best warm start polished by the casadi NLP, whichever verifies the wider band.
 
     The exact discrete loop decides (as in ``auto``): a design-loop band can exceed the verified one.
@@ -104,7 +108,7 @@ def _warm(problem, spec: DesignSpec, theta, solver: dict, starts) -> tuple:
     from compdesign.optimize.backends import casadi
     from compdesign.optimize.result import verify
 
-    def verified_band(th) -> float:
+    def verified_band(th: np.ndarray) -> float:
         v = verify(problem, spec, spec.compensator(th))
         return v["band_hz"] if v["passed"] else -1.0
 

@@ -119,7 +119,7 @@ class DesignResult:
         return seal(out)
 
 
-def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
+def verify(problem: Problem, spec: DesignSpec, comp: Compensator) -> dict:
     """Check a compensator against the unguarded constraints on the exact discrete loop.
 
     The figures come from the verification grid (``VERIFY_POINTS_PER_DECADE`` ×
@@ -164,7 +164,7 @@ def verify(problem, spec: DesignSpec, comp: Compensator) -> dict:
     }
 
 
-def active_constraints(problem, spec: DesignSpec, theta: np.ndarray, design: dict) -> list[str]:
+def active_constraints(problem: Problem, spec: DesignSpec, theta: np.ndarray, design: dict) -> list[str]:
     """Names of the constraints and bounds that bind at θ (on the design loop, guards included)."""
     out = []
     gm_floor, pm_floor = spec.min_gm_db + spec.gm_guard_db, spec.min_pm_deg + spec.pm_guard_deg
@@ -184,7 +184,7 @@ def active_constraints(problem, spec: DesignSpec, theta: np.ndarray, design: dic
     return out
 
 
-def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
+def design_loop_figures(problem: Problem, spec: DesignSpec, theta: np.ndarray) -> dict:
     """Figures on the design loop as the optimiser saw them (guarded corridor and floors)."""
     ev_obj = design_evaluator(problem, spec)
     a = assess(ev_obj, spec, theta[None])
@@ -221,7 +221,7 @@ def design_loop_figures(problem, spec: DesignSpec, theta: np.ndarray) -> dict:
 DESIGN_TABLE_KEYS = ("sections", "min_gm_db", "min_pm_deg", "max_gain_db", "gain_bounds", "root_bounds_rad_s")
 
 
-def with_design_table(problem, spec: DesignSpec):
+def with_design_table(problem: Problem, spec: DesignSpec) -> Problem:
     """``problem`` with its ``[design]`` table set to the spec's constraints and bounds (validated like the
     file), so that a result's hashed problem echo carries the constraints it was designed and verified under."""
     assignments = []
@@ -234,7 +234,7 @@ def with_design_table(problem, spec: DesignSpec):
 
 
 def finalize(
-    problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict, timings: dict
+    problem: Problem, axis: str, spec: DesignSpec, backend: str, theta: np.ndarray, solver: dict, timings: dict
 ) -> DesignResult:
     """Build the :class:`DesignResult` of θ: exact figures, verification, active set.
 

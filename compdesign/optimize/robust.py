@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -51,6 +53,10 @@ from compdesign.analysis.loops import HapticLoop
 from compdesign.errors import InfeasibleError, ProblemError
 from compdesign.optimize.search import equal_sections, screen
 from compdesign.optimize.spec import Assessment, DesignSpec, assess
+
+if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
 
 #: confidence parameter of the scenario bound (the guarantee holds with probability 1 − BETA)
 BETA = 1e-2
@@ -230,15 +236,15 @@ def _margin_shortfall(a: Assessment) -> np.ndarray:
 
 # --------------------------------------------------------------------------- search
 def run(
-    problem,
+    problem: Problem,
     spec: DesignSpec,
     scenarios: dict,
     coverage: float = 1.0,
     band_quantile: float = 0.05,
     nominal_starts: int = 0,
     corners: dict | None = None,
-    warm=None,
-):
+    warm: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
     """Robust design over ``scenarios`` (dotted key → (S,) values, nominal first). Returns θ and statistics.
 
     ``corners`` (key → (2^p,)): the corners of the range, whose narrowest band (among
@@ -277,7 +283,7 @@ def run(
             return None
         return assess(corner_ev, spec, np.repeat(np.asarray(theta, float)[None], ncorner, 0))
 
-    def merit_on(ev: Evaluator, obj: ScenarioObjective):
+    def merit_on(ev: Evaluator, obj: ScenarioObjective) -> Callable[[np.ndarray], float]:
         def merit(theta: np.ndarray) -> float:
             theta = np.asarray(theta, float)
             return obj.merit(assess(ev, spec, np.repeat(theta[None], ev.loop.batch, 0)), assess_corners(theta))
@@ -408,14 +414,19 @@ def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable
 
 
 def _simplex(
-    f, theta0: np.ndarray, merit0: float, lo: np.ndarray, hi: np.ndarray, evaluations: int | None = None
+    f: Callable[[np.ndarray], float],
+    theta0: np.ndarray,
+    merit0: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    evaluations: int | None = None,
 ) -> tuple[np.ndarray, float, int]:
     """Nelder–Mead from θ0 inside the box (clipped), at most ``evaluations`` (SIMPLEX_EVALUATIONS)."""
     from scipy.optimize import minimize
 
     best_merit, best_theta = merit0, np.asarray(theta0, float)
 
-    def g(theta):
+    def g(theta: np.ndarray) -> float:
         nonlocal best_merit, best_theta
         th = np.clip(theta, lo, hi)
         m = f(th)
@@ -460,7 +471,7 @@ def _best(candidates: np.ndarray, evaluators: list, spec: DesignSpec, count: int
     return [candidates[i] for i in chosen], stabilised
 
 
-def nominal_designs(problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
+def nominal_designs(problem: Problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
     """θ of nominal band-optimal designs (``auto``) for the first ``count`` non-nominal scenarios."""
     from compdesign.optimize.backends import auto
 
@@ -474,7 +485,7 @@ def nominal_designs(problem, spec: DesignSpec, scenarios: dict, count: int) -> l
 
 
 # --------------------------------------------------------------------------- verification on populations
-def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int = CHUNK) -> dict:
+def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, values: dict, chunk: int = CHUNK) -> dict:
     """A compensator on a population of humans, exact discrete loop, unguarded constraints.
 
     Returns the band's 5th and 25th percentiles, median and minimum [Hz], the fractions
@@ -496,7 +507,7 @@ def population_check(problem, spec: DesignSpec, comp, values: dict, chunk: int =
     meets = (stable > 0) & within
     order = np.lexsort((band, meets))  # failures first, then by band
 
-    def finite(x):
+    def finite(x: float) -> float | None:
         return float(x) if np.isfinite(x) else None
 
     def human(i: int) -> dict:
@@ -530,7 +541,7 @@ FRESH_SEED_OFFSET = 1_000_003
 
 
 def scenario_request(
-    problem,
+    problem: Problem,
     range_spec: str,
     scenarios: int,
     verify_samples: int,

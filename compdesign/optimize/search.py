@@ -11,12 +11,16 @@ local searches.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from compdesign.model.compensator import peak_gain
 from compdesign.model.sampling import halton
 from compdesign.optimize.spec import Assessment, DesignSpec, assess, design_evaluator
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: default screening sample
 SCREEN_SAMPLES = 1024
@@ -77,7 +81,7 @@ def canonical(theta: np.ndarray) -> np.ndarray:
     return np.concatenate([theta[:1], theta[1 : 1 + n][order], theta[1 + n :][order]])
 
 
-def screen(problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
+def screen(problem: Problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
     """Assess a seeded Halton sample of the box (plus the reference designs) on the design loop."""
     lo, hi = spec.log_bounds()
     theta = lo + halton(samples, spec.dim, spec.seed) * (hi - lo)

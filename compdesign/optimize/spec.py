@@ -17,6 +17,7 @@ and margins on the discrete loop.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from compdesign.analysis.evaluation import BatchMetrics, Evaluator, cached_evalu
 from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator, peak_gain
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: loops a design can be computed on
 DESIGN_LOOPS = ("zoh", "discrete", "continuous")
@@ -75,7 +79,7 @@ class DesignSpec:
     max_dc_error_db: float | None = None
 
     @classmethod
-    def from_problem(cls, problem, arch: str, **overrides) -> DesignSpec:
+    def from_problem(cls, problem: Problem, arch: str, **overrides: Any) -> DesignSpec:
         d = problem.design
         base = cls(
             arch=arch,
@@ -95,7 +99,7 @@ class DesignSpec:
         spec.validate(problem)
         return spec
 
-    def validate(self, problem) -> None:
+    def validate(self, problem: Problem) -> None:
         if self.loop not in DESIGN_LOOPS:
             raise ProblemError(f"--loop {self.loop}: unknown design loop (known: {', '.join(DESIGN_LOOPS)})")
         if self.sections < 1:
@@ -131,7 +135,7 @@ class DesignSpec:
         hi = np.log([self.gain_bounds[1]] + [self.root_bounds_rad_s[1]] * 2 * n)
         return lo, hi
 
-    def unpack(self, theta: np.ndarray):
+    def unpack(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """θ (B, 1 + 2n) → gain (B,), zeros (B, n), poles (B, n)."""
         theta = np.atleast_2d(theta)
         n = self.sections
@@ -194,7 +198,7 @@ def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: b
     return Assessment(ev.band_hz, ev.gm_db, ev.pm_deg, ev.stable, peak_db, violation, ev)
 
 
-def design_evaluator(problem, spec: DesignSpec, loop: str | None = None) -> Evaluator:
+def design_evaluator(problem: Problem, spec: DesignSpec, loop: str | None = None) -> Evaluator:
     """The (cached) evaluator of the design loop, whose band uses the guarded corridor."""
     return cached_evaluator(
         problem,

@@ -11,6 +11,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from compdesign._util import content_hash
 from compdesign.errors import CompdesignError
@@ -76,7 +77,7 @@ def design_compensator(path: str | Path, arch: str) -> Compensator:
     return read_design_file(path, arch).compensator
 
 
-def read_design(data, source: str, name: str | None = None) -> StoredDesign:
+def read_design(data: Any, source: str, name: str | None = None) -> StoredDesign:
     """Validate a result JSON: keys, schema version, problem hash, spec, constraints, compensator."""
 
     if not isinstance(data, dict):
@@ -116,7 +117,7 @@ def read_design(data, source: str, name: str | None = None) -> StoredDesign:
     return StoredDesign(name or f"{data['axis']}-{data['arch']}", source, data, problem, spec, compensator)
 
 
-def _check_integrity(data: dict, problem, spec, source: str) -> None:
+def _check_integrity(data: dict, problem: Problem, spec: DesignSpec, source: str) -> None:
     """The result's own hash, if it has one, and the constraints against the hashed problem echo.
 
     ``result_hash`` covers everything but provenance and timings, so an edited compensator,
@@ -173,13 +174,13 @@ def check_claims(design: StoredDesign) -> dict:
     return figures
 
 
-def _table(value, key: str, source: str) -> dict:
+def _table(value: Any, key: str, source: str) -> dict:
     if not isinstance(value, dict):
         raise CompdesignError(f"{source}: {key}: must be an object, got {value!r}")
     return value
 
 
-def _read_problem(block, source: str):
+def _read_problem(block: Any, source: str) -> Problem:
     """The problem from its echo; the echo must hash to the stored hash."""
     from compdesign.model.problem import from_dict
 
@@ -202,7 +203,7 @@ def _read_problem(block, source: str):
 SPEC_DEFAULTS = {"transparency": "thesis", "max_dc_error_db": None}
 
 
-def _read_spec(raw, arch, problem, source: str):
+def _read_spec(raw: Any, arch: str, problem: Problem, source: str) -> DesignSpec:
     """The :class:`~compdesign.optimize.spec.DesignSpec` stored in ``spec``, checked field by field."""
     import math
     from dataclasses import fields
@@ -219,7 +220,7 @@ def _read_spec(raw, arch, problem, source: str):
         if key not in raw:
             raise CompdesignError(f"{source}: spec.{key}: missing")
 
-    def number(v) -> bool:
+    def number(v: Any) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
     bad = []

@@ -12,11 +12,16 @@ phase margin, per dB of peak gain, per point of coverage.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compdesign.errors import CompdesignError, ProblemError
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: what a trade-off may vary: the DesignSpec field of each key ("coverage" and "band_quantile" are robust)
 SPEC_KEYS = {
@@ -99,14 +104,14 @@ def parse_vary(text: str, robust: bool) -> tuple[str, np.ndarray]:
 
 
 def tradeoff(
-    problem,
+    problem: Problem,
     arch: str,
     key: str,
-    values,
+    values: Sequence[float] | np.ndarray,
     axis: str | None = None,
     robust: dict | None = None,
-    progress=None,
-    **overrides,
+    progress: Callable[[int, int], None] | None = None,
+    **overrides: Any,
 ) -> Tradeoff:
     """Design at every value of ``key`` in order, warm-started along the curve.
 

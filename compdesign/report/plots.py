@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -10,12 +11,20 @@ from compdesign._util import pyplot, save_figure
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
+
 #: frequency axis of every Bode plot [Hz]
 PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
 
 
 def responses(
-    problem, arch: str, comp: Compensator | None, kind: str = "discrete", freq_hz=PLOT_HZ, transparency: str = "thesis"
+    problem: Problem,
+    arch: str,
+    comp: Compensator | None,
+    kind: str = "discrete",
+    freq_hz=PLOT_HZ,
+    transparency: str = "thesis",
 ):
     """The transparency (``thesis`` or ``impedance``) and L of one compensator on ``freq_hz`` (F,) [Hz]:
     two (F,) complex arrays."""
@@ -31,7 +40,7 @@ DEFINITION_LABEL = {"thesis": "thesis G_transp", "impedance": "impedance Z_t/Z_e
 
 
 def plot_transparencies(
-    problem, arch: str, comp: Compensator | None, evaluation: dict, path: str | Path, axis: str
+    problem: Problem, arch: str, comp: Compensator | None, evaluation: dict, path: str | Path, axis: str
 ) -> Path:
     """Both transparency definitions of one compensator (and of none) on the continuous loop, magnitude and phase.
 
@@ -65,7 +74,7 @@ def plot_transparencies(
     return save_figure(fig, path)
 
 
-def plot_thesis_cases(problem, rows: list[dict], path: str | Path) -> Path:
+def plot_thesis_cases(problem: Problem, rows: list[dict], path: str | Path) -> Path:
     """The thesis's Figure 2-25/2-26 redrawn: transparency of cases A–D with the ±3 dB corridor."""
     plt = pyplot()
     fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)

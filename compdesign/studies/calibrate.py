@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from compdesign.studies.uncertainty import (
     jacobian,
     with_bootstrap,
 )
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: architecture and whether the thesis's compensator is used, per case
 CASES = {"A": ("open", False), "B": ("open", True), "C": ("closed", False), "D": ("closed", True)}
@@ -70,7 +74,9 @@ BOOTSTRAP_SAMPLES = 32
 HUMAN_RANGE = "literature"
 
 
-def free_parameters(problem, keys=None, bounds: dict | None = None, human_range: str = HUMAN_RANGE) -> ParameterSpace:
+def free_parameters(
+    problem: Problem, keys=None, bounds: dict | None = None, human_range: str = HUMAN_RANGE
+) -> ParameterSpace:
     """The free parameters of a calibration and their bounds.
 
     ``keys`` default to those of ``[calibration.bounds]``. A key's bounds come from
@@ -104,7 +110,7 @@ def free_parameters(problem, keys=None, bounds: dict | None = None, human_range:
     return space
 
 
-def with_values(problem, keys, values):
+def with_values(problem: Problem, keys, values):
     """The problem with ``keys`` set to ``values``, validated like the file."""
     data = copy.deepcopy(problem.data)
     for key, value in zip(keys, values):
@@ -113,7 +119,7 @@ def with_values(problem, keys, values):
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problem, values: dict, case: str, transparency: str = "thesis"):
+def case_figures(problem: Problem, values: dict, case: str, transparency: str = "thesis"):
     """Band and margins of one case on the exact discrete loop, for ``problem`` with
     ``values`` (dotted key → (N,), empty for the problem itself): a BatchMetrics (N,).
 
@@ -163,9 +169,9 @@ class Fit:
     residual (0, or ``UNSTABLE_PENALTY`` if a fitted case is unstable).
     """
 
-    def __init__(self, problem, space: ParameterSpace, cases, transparency: str = "thesis"):
+    def __init__(self, problem: Problem, space: ParameterSpace, cases, transparency: str = "thesis"):
         self.problem, self.space, self.cases, self.transparency = problem, space, tuple(cases), transparency
-        self.targets = {c: problem.calibration.targets[c] for c in self.cases}
+        self.targets = {c: problem.calibration.targets[c] for c in self.cases}  # type: ignore[union-attr]
         sizes = [len(self.targets[c]) for c in self.cases]
         edges = np.cumsum([0, *sizes])
         #: case → slice of its residuals
@@ -313,7 +319,7 @@ class CalibrationResult:
 
 
 def calibrate(
-    problem,
+    problem: Problem,
     cases=None,
     keys=None,
     bounds: dict | None = None,
@@ -420,11 +426,11 @@ def leave_one_out(
     return out
 
 
-def report_cases(problem, fitted, cases=None) -> dict:
+def report_cases(problem: Problem, fitted, cases=None) -> dict:
     """Target vs model for ``cases`` (default every case with targets); ``fitted`` marks the fitted ones."""
     out = {}
-    targets = problem.calibration.targets
-    transparency = problem.calibration.transparency
+    targets = problem.calibration.targets  # type: ignore[union-attr]
+    transparency = problem.calibration.transparency  # type: ignore[union-attr]
     for case in cases or [c for c in CALIBRATION_CASES if c in targets]:
         target = targets[case]
         model = figures_row(case_figures(problem, {}, case, transparency), 0)
@@ -462,7 +468,7 @@ PAIRS = (("A", "B", "open"), ("C", "D", "closed"))
 FLAT_PHASE_DEG = 5.0
 
 
-def measurement_consistency(problem) -> list[dict]:
+def measurement_consistency(problem: Problem) -> list[dict]:
     """Model-free checks between cases that differ only by the thesis's compensator C.
 
     For cases U (uncompensated) and K = C·U (the same loop with C), a measured phase
@@ -475,7 +481,7 @@ def measurement_consistency(problem) -> list[dict]:
     from compdesign.model import compensator as comp_mod
 
     out = []
-    targets = problem.calibration.targets
+    targets = problem.calibration.targets  # type: ignore[union-attr]
     for unc, comp, arch in PAIRS:
         if unc not in targets or comp not in targets:
             continue
@@ -508,7 +514,7 @@ def measurement_consistency(problem) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- scenarios
-def region_scenarios(problem, samples: int, seed: int) -> dict:
+def region_scenarios(problem: Problem, samples: int, seed: int) -> dict:
     """Draws from the problem's stored confidence region (``[calibration.region]``).
 
     Coordinates (ln θ or θ) are drawn from N(θ̂, Σ), kept inside the 95 % ellipsoid
@@ -563,7 +569,12 @@ def region_scenarios(problem, samples: int, seed: int) -> dict:
 
 
 def robust_request(
-    problem, scenarios: int, verify_samples: int, seed: int, objective: str = "worst", human_range: str | None = None
+    problem: Problem,
+    scenarios: int,
+    verify_samples: int,
+    seed: int,
+    objective: str = "worst",
+    human_range: str | None = None,
 ) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from the confidence region.
 

@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,9 @@ from compdesign.errors import CompdesignError, ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.studies.calibrate import distinct_best, free_parameters, update_problem_text, with_values
 from compdesign.studies.uncertainty import Estimate, ParameterSpace, current_values, estimate, jacobian
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: what each excitation measures
 EXCITATIONS = {"human-noise": "transparency", "loop-noise": "loop"}
@@ -148,7 +152,7 @@ def read_experiment(
 
 
 def model_response(
-    problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
+    problem: Problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
 ) -> np.ndarray:
     """The exact discrete-loop response of ``exp``'s kind for B parameter sets ``values`` (B, d): (B, F)."""
     f = exp.freq_hz[exp.used] if freq_hz is None else freq_hz
@@ -163,7 +167,7 @@ def model_response(
 class FrfFit:
     """Weighted log-magnitude and phase residuals of every experiment for batches of unit-box points."""
 
-    def __init__(self, problem, space: ParameterSpace, experiments: list[Experiment]):
+    def __init__(self, problem: Problem, space: ParameterSpace, experiments: list[Experiment]):
         self.problem, self.space, self.experiments = problem, space, experiments
 
     def residuals(self, unit: np.ndarray) -> np.ndarray:
@@ -234,7 +238,7 @@ class IdentificationResult:
 
 
 def identify(
-    problem,
+    problem: Problem,
     folders,
     keys,
     bounds: dict | None = None,
@@ -270,7 +274,7 @@ def identify(
 
 
 def fit_experiments(
-    problem,
+    problem: Problem,
     space: ParameterSpace,
     experiments: list[Experiment],
     starts: int = STARTS,

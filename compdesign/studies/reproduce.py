@@ -9,8 +9,12 @@ of each case) and the GM of the discrete loop (Table 2-3 and the text).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from compdesign.analysis.evaluation import evaluate
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: tolerances of the reproduction: band relative, PM [deg], GM [dB]
 BAND_REL_TOL, PM_TOL_DEG, GM_TOL_DB = 0.10, 2.0, 1.5
@@ -37,7 +41,7 @@ THESIS_CASES = (
 )
 
 
-def reproduce(problem, transparency: str = "thesis") -> list[dict]:
+def reproduce(problem: Problem, transparency: str = "thesis") -> list[dict]:
     """Our figures for each case of the thesis, with deviations and pass flags.
 
     ``ours.band_hz`` follows ``transparency``; ``ours.bands`` holds both definitions

@@ -26,11 +26,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from compdesign.errors import ProblemError
 from compdesign.model.problem import SCHEMA, SWEEPABLE
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: two-sided 95 % quantile of the standard normal
 Z95 = 1.959963984540054
@@ -121,7 +125,7 @@ class ParameterSpace:
         return {key: values[:, j] for j, key in enumerate(self.keys)}
 
 
-def current_values(problem, keys) -> np.ndarray:
+def current_values(problem: Problem, keys) -> np.ndarray:
     """The problem's values of dotted ``keys``, (d,)."""
     return np.array([float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in keys])
 

@@ -33,6 +33,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,6 +43,9 @@ from compdesign.analysis.metrics import LoopFactors
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import PlantParameters
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 CRITERIA = ("stable", "margins", "passive")
 #: the stiffness search range [N/m]: floor (must pass, else no stiffness works) and ceiling
@@ -144,7 +148,7 @@ def damping_grid(text: str) -> np.ndarray:
 
 
 def zwidth(
-    problem,
+    problem: Problem,
     arch: str,
     compensator: Compensator | None,
     damping_n_s_per_m,
@@ -227,12 +231,12 @@ def zwidth(
     )
 
 
-def stable_stiffness_limit(problem, arch: str, compensator: Compensator | None) -> float:
+def stable_stiffness_limit(problem: Problem, arch: str, compensator: Compensator | None) -> float:
     """The largest stable stiffness at B = 0 with the problem's human [N/m]; NaN if none."""
     return zwidth(problem, arch, compensator, np.array([0.0])).k_max_at_zero_damping
 
 
-def report_summary(problem, arch: str, compensator: Compensator | None) -> dict:
+def report_summary(problem: Problem, arch: str, compensator: Compensator | None) -> dict:
     """The ``zwidth`` entry of the ``design`` and ``evaluate`` JSON: :func:`stable_stiffness_limit`."""
     k = stable_stiffness_limit(problem, arch, compensator)
     return {
@@ -278,7 +282,7 @@ def boundary(check: Check, damping: np.ndarray, floor: float, ceiling: float):
 
 
 # --------------------------------------------------------------------------- criteria
-def _loop(problem, arch: str, humans, copies: int) -> HapticLoop:
+def _loop(problem: Problem, arch: str, humans, copies: int) -> HapticLoop:
     """The exact discrete loop of the humans repeated ``copies`` times (rows damping-first, human last)."""
     if isinstance(humans, str):
         if humans != NO_HUMAN:

@@ -53,6 +53,7 @@ from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run
 
 if TYPE_CHECKING:
     from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
 
 #: rows per chunk of ``sweep evaluate`` (measured fastest per row at 150-300 rows: bigger batches build bigger
 #: temporaries and get slower, smaller ones repeat the per-batch set-up)
@@ -76,7 +77,7 @@ class ProblemData:
     name: str
 
     @classmethod
-    def of(cls, problem) -> ProblemData:
+    def of(cls, problem: Problem) -> ProblemData:
         return cls(problem.to_dict(), problem.source, problem.name)
 
     def load(self):
@@ -342,7 +343,7 @@ SECONDS_PER_ROW = {"evaluate": 1e-3, "design": 3.0}
 SLOW_SWEEP_S = 600.0
 
 
-def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, execution: Execution) -> None:
+def check_size(kind: str, problem: Problem, space: SampleSpace, chunk_rows: int, execution: Execution) -> None:
     """Before any work: refuse a sweep that cannot fit in memory (exit 2), warn about one that will be slow.
 
     The table needs ``rows × (swept + RESULT_COLUMNS) × BYTES_PER_CELL``; each worker's
@@ -371,7 +372,7 @@ def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, executio
         )
 
 
-def check_extremes(problem, space: SampleSpace) -> None:
+def check_extremes(problem: Problem, space: SampleSpace) -> None:
     """Each swept value at its low and high end, validated with the rest of the problem (cross-field
     rules such as the delay limit in sampling periods), before any work."""
     for p in space.parameters:
@@ -472,7 +473,7 @@ def _finish(run: SweepRun, summary: dict, draw) -> dict:
     return summary
 
 
-def _base_definition(kind: str, problem, arch: str, axis: str, space: SampleSpace) -> dict:
+def _base_definition(kind: str, problem: Problem, arch: str, axis: str, space: SampleSpace) -> dict:
     """What every sweep's rows depend on; an unknown arch or a missing PI loop fails here, before any file."""
     from compdesign import __version__
     from compdesign.analysis.loops import HapticLoop
@@ -499,7 +500,7 @@ def _check_definition(transparency: str) -> None:
 
 
 def sweep_evaluate(
-    problem,
+    problem: Problem,
     arch: str,
     compensator: Compensator | None,
     space: SampleSpace,
@@ -585,7 +586,7 @@ def sweep_evaluate(
 
 
 def sweep_design(
-    problem,
+    problem: Problem,
     arch: str,
     space: SampleSpace,
     out: str | Path,

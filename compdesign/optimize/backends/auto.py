@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,13 +25,16 @@ from compdesign.optimize.result import verify
 from compdesign.optimize.search import screen
 from compdesign.optimize.spec import DesignSpec
 
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
+
 #: a verified band below this fraction of the design-loop band triggers the discrete polish
 DISCRETE_SHORTFALL = 0.999
 #: generations of the last-resort differential evolution
 FALLBACK_GENERATIONS = 60
 
 
-def run(problem, spec: DesignSpec):
+def run(problem: Problem, spec: DesignSpec) -> tuple[np.ndarray, dict]:
     """The ``auto`` backend. Returns θ and statistics of every stage."""
     stages: dict[str, dict] = {}
     t0 = time.perf_counter()

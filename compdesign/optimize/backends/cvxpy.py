@@ -22,12 +22,17 @@ the program is compiled once per pole set (DPP).
 from __future__ import annotations
 
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from compdesign.analysis.loops import HapticLoop
 from compdesign.errors import ProblemError
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
+    from compdesign.optimize.search import Screen
 
 #: band points of the moving grid, loop and peak-gain grid sizes
 BAND_POINTS, LOOP_POINTS, PEAK_POINTS = 40, 80, 40
@@ -40,7 +45,7 @@ POLE_SETS, SEED_POLE_SETS = 6, 3
 class NumeratorProgram:
     """The convex program for one pole set (compiled once, re-solved with new data)."""
 
-    def __init__(self, problem, spec: DesignSpec, poles: np.ndarray):
+    def __init__(self, problem: Problem, spec: DesignSpec, poles: np.ndarray):
         import cvxpy as cp
 
         self.problem, self.spec, self.poles = problem, spec, np.asarray(poles, float)
@@ -77,7 +82,9 @@ class NumeratorProgram:
         t0, l0 = self.loop.factors(w_loop[None])
         self.loop_basis = self._basis(w_loop, self.loop.compensator_frequency(w_loop), l0[0])
 
-    def _basis(self, omega, comp_omega, factor=None):
+    def _basis(
+        self, omega: np.ndarray, comp_omega: np.ndarray, factor: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Re and Im of (jΩ)^k·factor/D(jΩ): (F, n + 1) each, so that response = basis @ c."""
         s = 1j * comp_omega
         d = np.prod(s[:, None] + self.poles[None, :], axis=1)
@@ -86,7 +93,7 @@ class NumeratorProgram:
             rows = rows * factor[:, None]
         return rows.real, rows.imag
 
-    def _band_basis(self, band_rad_s: float):
+    def _band_basis(self, band_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
         w = np.exp(np.linspace(np.log(2 * np.pi * self.problem.f_min_hz), np.log(band_rad_s), BAND_POINTS))
         t0, _ = self.loop.factors(w[None])
         return self._basis(w, self.loop.compensator_frequency(w), t0[0])
@@ -148,7 +155,7 @@ def _numerator(spec: DesignSpec, theta: np.ndarray) -> np.ndarray:
     return (g[0] * np.poly(-z[0]))[::-1]  # ascending powers
 
 
-def from_screen(problem, spec: DesignSpec, scr, pole_sets: int) -> list[np.ndarray]:
+def from_screen(problem: Problem, spec: DesignSpec, scr: Screen, pole_sets: int) -> list[np.ndarray]:
     """Convex designs for the poles of the best screened candidates (θ each)."""
     out = []
     for theta in scr.starts(pole_sets)[0]:
@@ -160,13 +167,13 @@ def from_screen(problem, spec: DesignSpec, scr, pole_sets: int) -> list[np.ndarr
     return out
 
 
-def initial_points(problem, spec: DesignSpec, scr) -> np.ndarray:
+def initial_points(problem: Problem, spec: DesignSpec, scr: Screen) -> np.ndarray:
     """Seeds for the casadi backend when the screening found nothing feasible."""
     pts = from_screen(problem, spec, scr, SEED_POLE_SETS)
     return np.array(pts) if pts else np.zeros((0, spec.dim))
 
 
-def run(problem, spec: DesignSpec, pole_sets: int = POLE_SETS):
+def run(problem: Problem, spec: DesignSpec, pole_sets: int = POLE_SETS) -> tuple[np.ndarray, dict]:
     """The cvxpy backend on its own: best exact design over the screened pole sets."""
     from compdesign.optimize.search import screen
 

@@ -10,15 +10,22 @@ batch per generation (``vectorized``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from compdesign.optimize.spec import DesignSpec, assess, design_evaluator
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: the baseline the design targets are quoted against: population 30, 300 generations
 POPSIZE, MAXITER = 30, 300
 
 
-def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITER, vectorized: bool = True):
+def run(
+    problem: Problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITER, vectorized: bool = True
+) -> tuple[np.ndarray, dict]:
     """Differential evolution over the log box. Returns θ (1 + 2n,) and statistics.
 
     ``vectorized`` scores each generation as one batch (``updating="deferred"``);
@@ -30,7 +37,7 @@ def run(problem, spec: DesignSpec, popsize: int = POPSIZE, maxiter: int = MAXITE
     ev = design_evaluator(problem, spec)
     lo, hi = spec.log_bounds()
 
-    def merit(x):
+    def merit(x: np.ndarray) -> np.ndarray | float:
         if vectorized:  # x (d, S): the whole population
             return assess(ev, spec, np.asarray(x).T).merit()
         return float(assess(ev, spec, np.asarray(x)[None]).merit()[0])
