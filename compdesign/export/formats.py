@@ -60,6 +60,7 @@ provenance : compdesign version, problem hash, result hash (``result_hash``), re
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -352,7 +353,7 @@ def render_header(export: CoefficientExport, prefix: str = DEFAULT_PREFIX) -> st
     return "\n".join(lines)
 
 
-def _fmt(value, digits: int = 6) -> str:
+def _fmt(value: float | None, digits: int = 6) -> str:
     """A margin [dB or deg]; ``None`` is an infinite margin."""
     return "inf" if value is None else f"{value:.{digits}f}"
 
@@ -375,7 +376,7 @@ def render(fmt: str, export: CoefficientExport, prefix: str) -> str:
 
 
 # --------------------------------------------------------------------------- orchestration
-def check_formats(formats) -> list[str]:
+def check_formats(formats: Sequence[str]) -> list[str]:
     """Validated formats, duplicates removed, in order."""
     unknown = [f for f in formats if f not in FORMATS]
     if unknown or not formats:
@@ -393,7 +394,12 @@ def check_prefix(prefix: str) -> str:
 
 
 def export_result(
-    result, formats, out_dir=None, prefix: str = DEFAULT_PREFIX, method: str = "tustin", stages: str = "first-order"
+    result: str | Path | dict,
+    formats: Sequence[str],
+    out_dir: str | Path | None = None,
+    prefix: str = DEFAULT_PREFIX,
+    method: str = "tustin",
+    stages: str = "first-order",
 ) -> list[Path]:
     """Validate a result, re-verify its realisation and write the coefficient files.
 
@@ -414,7 +420,14 @@ def export_result(
     return realise_and_write(result, formats, out_dir, prefix, method, stages)[1]
 
 
-def realise_and_write(result, formats, out_dir, prefix, method, stages) -> tuple[CoefficientExport, list[Path]]:
+def realise_and_write(
+    result: str | Path | dict,
+    formats: Sequence[str],
+    out_dir: str | Path | None,
+    prefix: str,
+    method: str,
+    stages: str,
+) -> tuple[CoefficientExport, list[Path]]:
     """:func:`export_result`, also returning the verified realisation. Every file is written, or none."""
     from compdesign._util import check_output, write_all_atomic
     from compdesign.optimize.stored import load_result, read_design

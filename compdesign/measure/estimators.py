@@ -35,6 +35,7 @@ converges to).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,6 +48,7 @@ from compdesign.measure.logs import LogError, LogSet
 if TYPE_CHECKING:
     import numpy.typing as npt
 
+    from compdesign.measure.simulate import DigitalController, Sensors
     from compdesign.model.problem import Problem
 
 #: default minimum coherence γ² of a usable bin
@@ -196,7 +198,7 @@ def _bin_variance_factor(w: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return var
 
 
-def bounds_db_deg(h: np.ndarray, err: np.ndarray):
+def bounds_db_deg(h: np.ndarray, err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """95 % bounds: magnitude low/high [dB] and phase low/high [deg] of an estimate with error ε."""
     mag = np.abs(h)
     with np.errstate(divide="ignore"):
@@ -592,8 +594,8 @@ class MarginMeasurement:
 def measure_margins(
     problem: Problem,
     arch: str,
-    controller,
-    sensors,
+    controller: DigitalController,
+    sensors: Sensors,
     seed: int = 0,
     amplitude: float = 0.005,
     f_lo_hz: float = 0.3,
@@ -603,7 +605,7 @@ def measure_margins(
     tol_db: float = 0.01,
     tol_deg: float = 0.02,
     motion_m: float = 0.0,
-    progress=None,
+    progress: Callable[[int], None] | None = None,
 ) -> MarginMeasurement:
     """GM and PM from sine experiments at B on the simulated loop (:func:`~compdesign.measure.simulate.simulate`).
 
@@ -836,7 +838,7 @@ class _Illinois:
             self.fa *= 0.5
         self.b, self.fb = x, h
 
-    def best(self, f_sweep, l_sweep) -> tuple[float, complex]:
+    def best(self, f_sweep: list[float], l_sweep: np.ndarray) -> tuple[float, complex]:
         """The refined experiment nearest the crossing, or the nearest sweep point when none was run."""
         if self.points:
             _, f, val = min(self.points)

@@ -26,10 +26,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from compdesign.errors import CompdesignError
+
+if TYPE_CHECKING:
+    from compdesign.measure.simulate import Simulation
 
 #: every log column, in order, with its unit
 SCHEMA = {
@@ -92,7 +96,7 @@ class LogSet:
         return [t.columns[name] for t in self.trials]
 
 
-def write_logs(sim, folder: str | Path, meta: dict) -> list[Path]:
+def write_logs(sim: Simulation, folder: str | Path, meta: dict) -> list[Path]:
     """Write each trial of a :class:`~compdesign.measure.simulate.Simulation` as Parquet and the
     ``simulation.json`` beside them, atomically; returns the paths."""
     import io

@@ -3,20 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from compdesign._util import pyplot, save_figure
 
 
-def _panels(title: str):
+def _panels(title: str) -> tuple[Any, Any]:
     plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1.4]})
     fig.suptitle(title, fontsize=11)
     return fig, axes
 
 
-def _estimate(axes, d: dict, usable: np.ndarray, label: str) -> None:
+def _estimate(axes: Any, d: dict, usable: np.ndarray, label: str) -> None:
     f = np.asarray(d["freq_hz"])
     mag, ph = np.asarray(d["mag_db"], float), np.asarray(d["phase_deg"], float)
     lo = np.asarray([np.nan if v is None else v for v in d["mag_low_db"]], float)

@@ -34,6 +34,7 @@ first, time last.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -46,7 +47,10 @@ from compdesign.model.compensator import Compensator
 from compdesign.model.plant import FORCE, POSITION, PlantParameters, force_input_plant, human_manipulator
 
 if TYPE_CHECKING:
+    from compdesign.export.formats import CoefficientExport
+    from compdesign.measure.estimators import ModelContext
     from compdesign.model.problem import Problem
+    from compdesign.optimize.stored import StoredDesign
 
 #: the excitations; ``sine`` and ``human-sine`` take a frequency (``sine:F_HZ``)
 EXCITATIONS = ("human-noise", "human-sine", "loop-noise", "sine", "force-square")
@@ -184,7 +188,7 @@ class Sensors:
             return cls(position_bits=0, force_noise_n=0.0, delay_samples=0)
         raise CompdesignError(f"--noise {name}: unknown sensor preset (known: default, off)")
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not (isinstance(self.position_bits, int) and 0 <= self.position_bits <= 52):
             raise CompdesignError(f"--position-bits {self.position_bits}: must be an integer in 0..52")
         if not (math.isfinite(self.position_range_m) and self.position_range_m > 0):
@@ -265,7 +269,7 @@ def controller_from_compensator(
     return DigitalController(precision, sos, taps, pi, source)
 
 
-def controller_from_export(export, precision: str = "float32") -> DigitalController:
+def controller_from_export(export: CoefficientExport, precision: str = "float32") -> DigitalController:
     """The stages of a verified :class:`~compdesign.export.formats.CoefficientExport` (``compdesign export``).
 
     ``float32`` runs its ``cmsis_df2t_f32`` stages and PI stage, the C header's numbers;
@@ -277,7 +281,7 @@ def controller_from_export(export, precision: str = "float32") -> DigitalControl
     taps = np.asarray(export.environment_taps, float)
     if precision == "float32":
         sos = co.from_cmsis_df2t(export.cmsis_f32)
-        pi = co.from_cmsis_df2t(export.pi_cmsis_f32) if closed else None
+        pi = co.from_cmsis_df2t(export.pi_cmsis_f32) if closed else None  # type: ignore[arg-type]
         taps = taps.astype(np.float32).astype(float)
     else:
         sos, pi = np.asarray(export.sos, float), export.pi_sos
@@ -308,7 +312,7 @@ class SampledPlant:
     generator_x0: np.ndarray
 
 
-def _generator(exc: Excitation, T: float):
+def _generator(exc: Excitation, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Continuous generator of x_hv: (A_g, b_g, c_g, x0); empty when x_hv = 0.
 
     Random motion (``human-noise``, or ``motion_m`` at B): Butterworth low-pass driven by held unit
@@ -404,7 +408,7 @@ def simulate(
     trials: int = 1,
     seed: int = 0,
     freq_hz: np.ndarray | None = None,
-    progress=None,
+    progress: Callable[[float], None] | None = None,
     start: str = "steady",
 ) -> Simulation:
     """Run ``trials`` independent trials of ``duration_s`` at the loop's period T, vectorised over trials.
@@ -664,12 +668,12 @@ def _run(
     inject: np.ndarray,
     w: np.ndarray | None,
     force_noise: np.ndarray,
-    dtype,
+    dtype: type[np.floating],
     limit: float,
     T: float,
-    progress,
+    progress: Callable[[float], None] | None,
     start: SteadyStart | None = None,
-):
+) -> tuple[np.ndarray, np.ndarray]:
     """The per-sample loop, from rest or from the steady state ``start``.
 
     Returns the true outputs x_m, F_h (what the sensors read), x_h and x_hv, (4, B, k_s + N), the first
@@ -815,7 +819,11 @@ def _run(
 
 # --------------------------------------------------------------------------- experiments
 def controller_for(
-    problem: Problem, arch: str, compensator: Compensator | None, design=None, precision: str = "float32"
+    problem: Problem,
+    arch: str,
+    compensator: Compensator | None,
+    design: StoredDesign | None = None,
+    precision: str = "float32",
 ) -> DigitalController:
     """The digital part a simulation runs.
 
@@ -838,7 +846,12 @@ def controller_for(
 
 
 def experiment_meta(
-    problem: Problem, arch: str, axis: str, compensator: Compensator | None, design, sim: Simulation
+    problem: Problem,
+    arch: str,
+    axis: str,
+    compensator: Compensator | None,
+    design: StoredDesign | None,
+    sim: Simulation,
 ) -> dict:
     """The ``simulation.json`` object: the problem echo and hash, the design, excitation, sensors, seed
     and provenance."""
@@ -867,7 +880,7 @@ def experiment_meta(
     }
 
 
-def model_context_from_meta(meta: dict, source: str):
+def model_context_from_meta(meta: dict, source: str) -> ModelContext:
     """Problem, architecture and compensator of a ``simulation.json``: a
     :class:`~compdesign.measure.estimators.ModelContext`. The problem echo must match its hash."""
     from compdesign.measure.estimators import ModelContext

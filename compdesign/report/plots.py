@@ -13,6 +13,7 @@ from compdesign.model.compensator import Compensator
 
 if TYPE_CHECKING:
     from compdesign.model.problem import Problem
+    from compdesign.optimize.result import DesignResult
 
 #: frequency axis of every Bode plot [Hz]
 PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
@@ -23,9 +24,9 @@ def responses(
     arch: str,
     comp: Compensator | None,
     kind: str = "discrete",
-    freq_hz=PLOT_HZ,
+    freq_hz: np.ndarray = PLOT_HZ,
     transparency: str = "thesis",
-):
+) -> tuple[np.ndarray, np.ndarray]:
     """The transparency (``thesis`` or ``impedance``) and L of one compensator on ``freq_hz`` (F,) [Hz]:
     two (F,) complex arrays."""
     comp = comp or Compensator(1.0)
@@ -97,7 +98,7 @@ def plot_thesis_cases(problem: Problem, rows: list[dict], path: str | Path) -> P
     return save_figure(fig, path)
 
 
-def plot_design(result, path: str | Path) -> Path:
+def plot_design(result: DesignResult, path: str | Path) -> Path:
     """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist.
 
     Everything on the exact discrete loop, the uncompensated loop for comparison.
