@@ -8,11 +8,16 @@ figure, so that a 10,000-sample sweep pays for one layout and one render.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compdesign._util import pyplot, save_figure
+
+if TYPE_CHECKING:
+    from compdesign.model.ranges import ParameterRange
 
 #: marker size of one sample in the band-vs-parameter panels [points]
 MARKER_SIZE = 2
@@ -20,7 +25,7 @@ MARKER_SIZE = 2
 COLUMNS = 3
 
 
-def _log(ax, axis: str = "x") -> None:
+def _log(ax: Any, axis: str = "x") -> None:
     """A log axis with plain tick labels (2, 5, 20 rather than 2×10⁰)."""
     from matplotlib.ticker import LogFormatter
 
@@ -30,7 +35,7 @@ def _log(ax, axis: str = "x") -> None:
     target.set_minor_formatter(LogFormatter(labelOnlyBase=False))
 
 
-def _log_axis(ax, parameter, axis: str = "x") -> None:
+def _log_axis(ax: Any, parameter: ParameterRange, axis: str = "x") -> None:
     """A log axis for a log-uniform parameter."""
     if parameter.distribution == "log-uniform":
         _log(ax, axis)
@@ -44,7 +49,7 @@ def _bins(values: np.ndarray, count: int = 50) -> np.ndarray:
     return np.linspace(lo, hi if hi > lo else lo + 1.0, count + 1)
 
 
-def _histogram(ax, values: np.ndarray, label: str, floor: float | None) -> None:
+def _histogram(ax: Any, values: np.ndarray, label: str, floor: float | None) -> None:
     """One histogram; infinite values (no crossover) are left out and counted in the legend."""
     finite = values[np.isfinite(values)]
     if finite.size:
@@ -63,7 +68,13 @@ def _histogram(ax, values: np.ndarray, label: str, floor: float | None) -> None:
 
 
 def _band_against(
-    ax, x: np.ndarray, band: np.ndarray, ok: np.ndarray, parameter, ok_label: str, ms: float = MARKER_SIZE
+    ax: Any,
+    x: np.ndarray,
+    band: np.ndarray,
+    ok: np.ndarray,
+    parameter: ParameterRange,
+    ok_label: str,
+    ms: float = MARKER_SIZE,
 ) -> None:
     """Band [Hz] against one swept value; rows failing ``ok`` in red; markers of ``ms`` points."""
     ax.plot(x[ok], band[ok], ".", ms=ms, color="C0", alpha=0.6, label=ok_label)
@@ -76,7 +87,7 @@ def _band_against(
     ax.legend(fontsize=7, markerscale=4)
 
 
-def _panels(plt, count: int, title: str):
+def _panels(plt: Any, count: int, title: str) -> tuple[Any, list[Any]]:
     """A figure of ``count`` panels, COLUMNS per row; the spare ones hidden."""
     ncol = min(count, COLUMNS)
     nrow = -(-count // ncol)
@@ -87,7 +98,9 @@ def _panels(plt, count: int, title: str):
     return fig, list(axes.flat[:count])
 
 
-def plot_evaluate_sweep(columns: dict, parameters, constraints: dict, path: str | Path, title: str) -> Path:
+def plot_evaluate_sweep(
+    columns: dict, parameters: Sequence[ParameterRange], constraints: dict, path: str | Path, title: str
+) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
     plt = pyplot()
@@ -104,7 +117,9 @@ def plot_evaluate_sweep(columns: dict, parameters, constraints: dict, path: str 
     return save_figure(fig, path)
 
 
-def plot_design_sweep(columns: dict, parameters, points: tuple[int, ...], path: str | Path, title: str) -> Path:
+def plot_design_sweep(
+    columns: dict, parameters: Sequence[ParameterRange], points: tuple[int, ...], path: str | Path, title: str
+) -> Path:
     """``sweep design``: the verified band of the optimal design over the grid.
 
     Two parameters: a heat map (first parameter on x), cells annotated with the
@@ -152,7 +167,7 @@ def plot_design_sweep(columns: dict, parameters, points: tuple[int, ...], path: 
     return save_figure(fig, path)
 
 
-def _edges(centres: np.ndarray, parameter) -> np.ndarray:
+def _edges(centres: np.ndarray, parameter: ParameterRange) -> np.ndarray:
     """Cell edges around grid centres (n,) → (n + 1,), midpoints in the parameter's spacing."""
     log = parameter.distribution == "log-uniform"
     c = np.log(centres) if log else centres

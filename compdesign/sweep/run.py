@@ -42,9 +42,10 @@ Nothing heavy is imported at module level: ``compdesign --help`` loads this modu
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Any, Final
 
 from compdesign._util import content_hash, exclusive_lock
 from compdesign.errors import CompdesignError
@@ -52,6 +53,8 @@ from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
+
     from compdesign.model.compensator import Compensator
     from compdesign.model.problem import Problem
 
@@ -80,7 +83,7 @@ class ProblemData:
     def of(cls, problem: Problem) -> ProblemData:
         return cls(problem.to_dict(), problem.source, problem.name)
 
-    def load(self):
+    def load(self) -> Problem:
         from compdesign.model.problem import from_dict
 
         return from_dict(self.data, self.source, self.name)
@@ -228,7 +231,7 @@ def design_chunk(task: DesignTask) -> dict:
     return {"sample": np.arange(task.start, task.start + len(out)), **task.values, **columns}
 
 
-def _inf(value) -> float:
+def _inf(value: float | None) -> float:
     return float("inf") if value is None else float(value)
 
 
@@ -297,8 +300,8 @@ class SweepRun:
 def _execute(
     definition: dict,
     space: SampleSpace,
-    make_task,
-    fn,
+    make_task: Callable[[int, dict], EvaluateTask | DesignTask],
+    fn: Callable[[Any], dict],
     paths: SweepPaths,
     execution: Execution,
     resume: bool,
@@ -383,7 +386,7 @@ def check_extremes(problem: Problem, space: SampleSpace) -> None:
                 raise CompdesignError(f"{p.key} from {p.low:g} to {p.high:g}: {exc}") from None
 
 
-def percentiles(values) -> dict:
+def percentiles(values: npt.ArrayLike) -> dict:
     """min, 5th percentile, median, max and mean of (N,) values (module docstring)."""
     import numpy as np
 
@@ -401,7 +404,7 @@ def percentiles(values) -> dict:
 def _sample(columns: dict, keys: list[str], row: int, fields: tuple[str, ...]) -> dict:
     """One row of the table: its sample index, swept values and ``fields``."""
 
-    def plain(v):
+    def plain(v: Any) -> Any:
         return v.item() if hasattr(v, "item") else v
 
     return {
@@ -445,7 +448,7 @@ def design_summary(columns: dict, space: SampleSpace) -> dict:
     }
 
 
-def _finish(run: SweepRun, summary: dict, draw) -> dict:
+def _finish(run: SweepRun, summary: dict, draw: Callable[[SweepRun], Path] | None) -> dict:
     """Write the figure (``draw(run)`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
 
     Returns the summary.
@@ -552,7 +555,7 @@ def sweep_evaluate(
     }
     data, comp = ProblemData.of(problem), compensator or Compensator(1.0)
 
-    def make_task(start, values):
+    def make_task(start: int, values: dict) -> EvaluateTask:
         return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values, transparency)
 
     what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
@@ -626,7 +629,7 @@ def sweep_design(
     }
     data = ProblemData.of(problem)
 
-    def make_task(start, values):
+    def make_task(start: int, values: dict) -> DesignTask:
         return DesignTask(data, arch, axis, backend, seed, start, values, transparency, sections)
 
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"

@@ -31,13 +31,18 @@ import os
 import shutil
 import socket
 import sys
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 from compdesign._util import write_atomic
 from compdesign.errors import CompdesignError
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 #: the manifest file of a chunk folder
 MANIFEST = "sweep.json"
@@ -66,7 +71,7 @@ class Execution:
     scheduler: str | None = None
     progress: bool = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.workers is not None and self.workers < 1:
             raise CompdesignError(f"--workers {self.workers}: need at least one worker")
         if self.scheduler is not None:
@@ -149,7 +154,7 @@ class ChunkStore:
         )
         write_atomic(self.path(index), parquet_bytes(table))
 
-    def table(self, metadata: dict, rows: dict | None = None):
+    def table(self, metadata: dict, rows: dict | None = None) -> Any:
         """Every chunk, in order, as one ``pyarrow.Table`` with ``metadata`` (JSON-ready) attached.
 
         Each chunk must carry this sweep's definition hash and its own index (and, with
@@ -188,7 +193,7 @@ class ChunkStore:
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def parquet_bytes(table) -> bytes:
+def parquet_bytes(table: Any) -> bytes:
     """A ``pyarrow.Table`` serialised as a Parquet file."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -198,7 +203,9 @@ def parquet_bytes(table) -> bytes:
     return sink.getvalue().to_pybytes()
 
 
-def run_chunks(fn, tasks: dict, store: ChunkStore, execution: Execution, rows: dict, label: str) -> int:
+def run_chunks(
+    fn: Callable[[Any], dict], tasks: dict, store: ChunkStore, execution: Execution, rows: dict, label: str
+) -> int:
     """Run ``fn(tasks[i])`` for every chunk not yet in ``store`` and write each result as it finishes.
 
     Parameters
@@ -235,7 +242,7 @@ def run_chunks(fn, tasks: dict, store: ChunkStore, execution: Execution, rows: d
     return len(done)
 
 
-def _results(fn, pending: dict, execution: Execution, digest: str):
+def _results(fn: Callable[[Any], dict], pending: dict, execution: Execution, digest: str) -> Iterator[tuple[int, dict]]:
     """An iterator of (index, columns) for every pending chunk, in completion order.
 
     A Dask scheduler is connected to right away, so that a bad address fails before any output.
@@ -250,7 +257,7 @@ def _results(fn, pending: dict, execution: Execution, digest: str):
     return _pool(fn, pending, workers)
 
 
-def _pool(fn, pending: dict, workers: int):
+def _pool(fn: Callable[[Any], dict], pending: dict, workers: int) -> Iterator[tuple[int, dict]]:
     """The local process pool: every chunk submitted at once, results as they complete.
 
     Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
@@ -290,7 +297,7 @@ def _worker_init() -> None:
 
 
 @contextmanager
-def _sigint_blocked():
+def _sigint_blocked() -> Iterator[None]:
     """SIGINT blocked in this thread inside the block (delivered after it); children inherit the mask."""
     import signal
 
@@ -301,7 +308,7 @@ def _sigint_blocked():
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _terminate(pool) -> None:
+def _terminate(pool: ProcessPoolExecutor) -> None:
     """End a pool's workers now: SIGTERM, then SIGKILL after the grace period; signals ignored meanwhile."""
     import signal
     import threading
@@ -329,7 +336,7 @@ def _terminate(pool) -> None:
 
 
 @contextmanager
-def _environ(values: dict):
+def _environ(values: dict) -> Iterator[None]:
     """``os.environ`` updated with ``values`` inside the block, restored after it."""
     saved = {k: os.environ.get(k) for k in values}
     os.environ.update(values)
@@ -343,7 +350,7 @@ def _environ(values: dict):
                 os.environ[key] = value
 
 
-def _connect(address: str):
+def _connect(address: str) -> Any:
     """A ``dask.distributed.Client`` on ``address``, once :func:`probe` found a scheduler there."""
     try:
         from dask.distributed import Client
@@ -360,7 +367,7 @@ def _connect(address: str):
         raise CompdesignError(f"--scheduler {address}: cannot connect ({exc})") from None
 
 
-def _dask(fn, pending: dict, client, digest: str):
+def _dask(fn: Callable[[Any], dict], pending: dict, client: Any, digest: str) -> Iterator[tuple[int, dict]]:
     """The same chunks on a Dask cluster; task keys name the sweep and the chunk.
 
     A scheduler that goes away mid-sweep (its futures cancelled, the connection closed)
