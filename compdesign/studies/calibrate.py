@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import copy
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compdesign.analysis.evaluation import Evaluator
+from compdesign.analysis.evaluation import BatchMetrics, Evaluator
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import CALIBRATION_CASES, from_dict
@@ -50,6 +50,8 @@ from compdesign.studies.uncertainty import (
 )
 
 if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
+
     from compdesign.model.problem import Problem
 
 #: architecture and whether the thesis's compensator is used, per case
@@ -75,7 +77,7 @@ HUMAN_RANGE = "literature"
 
 
 def free_parameters(
-    problem: Problem, keys=None, bounds: dict | None = None, human_range: str = HUMAN_RANGE
+    problem: Problem, keys: Iterable[str] | None = None, bounds: dict | None = None, human_range: str = HUMAN_RANGE
 ) -> ParameterSpace:
     """The free parameters of a calibration and their bounds.
 
@@ -110,7 +112,7 @@ def free_parameters(
     return space
 
 
-def with_values(problem: Problem, keys, values):
+def with_values(problem: Problem, keys: Iterable[str], values: Iterable[float]) -> Problem:
     """The problem with ``keys`` set to ``values``, validated like the file."""
     data = copy.deepcopy(problem.data)
     for key, value in zip(keys, values):
@@ -119,7 +121,7 @@ def with_values(problem: Problem, keys, values):
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problem: Problem, values: dict, case: str, transparency: str = "thesis"):
+def case_figures(problem: Problem, values: dict, case: str, transparency: str = "thesis") -> BatchMetrics:
     """Band and margins of one case on the exact discrete loop, for ``problem`` with
     ``values`` (dotted key → (N,), empty for the problem itself): a BatchMetrics (N,).
 
@@ -130,10 +132,10 @@ def case_figures(problem: Problem, values: dict, case: str, transparency: str = 
     return ev.population(problem.reference(arch) if compensated else Compensator(1.0))
 
 
-def figures_row(ev, b: int) -> dict:
+def figures_row(ev: BatchMetrics, b: int) -> dict:
     """The figures of row b that the thesis measured (None where a margin does not exist)."""
 
-    def finite(x):
+    def finite(x: float) -> float | None:
         return float(x) if np.isfinite(x) else None
 
     return {
@@ -169,7 +171,9 @@ class Fit:
     residual (0, or ``UNSTABLE_PENALTY`` if a fitted case is unstable).
     """
 
-    def __init__(self, problem: Problem, space: ParameterSpace, cases, transparency: str = "thesis"):
+    def __init__(
+        self, problem: Problem, space: ParameterSpace, cases: Iterable[str], transparency: str = "thesis"
+    ) -> None:
         self.problem, self.space, self.cases, self.transparency = problem, space, tuple(cases), transparency
         self.targets = {c: problem.calibration.targets[c] for c in self.cases}  # type: ignore[union-attr]
         sizes = [len(self.targets[c]) for c in self.cases]
@@ -197,10 +201,10 @@ class Fit:
         r = self.residuals(np.vstack([u, u + np.diag(step * sign)]))
         return ((r[1:] - r[0]) / (step * sign[:, None])).T
 
-    def restrict(self, cases) -> Fit:
+    def restrict(self, cases: Iterable[str]) -> Fit:
         return Fit(self.problem, self.space, cases, self.transparency)
 
-    def columns(self, cases) -> np.ndarray:
+    def columns(self, cases: Iterable[str]) -> np.ndarray:
         """Indices of the residuals of ``cases`` and of the stability residual: (r',)."""
         idx = [np.arange(self.slices[c].start, self.slices[c].stop) for c in cases]
         return np.concatenate([*idx, [sum(len(t) for t in self.targets.values())]])
@@ -230,12 +234,14 @@ def distinct_best(unit: np.ndarray, cost: np.ndarray, count: int) -> list[np.nda
     return [unit[i] for i in chosen]
 
 
-def local_fits(fit: Fit, starts: list[np.ndarray], progress: Callable | None = None, keep: int = FINALISTS):
+def local_fits(
+    fit: Fit, starts: list[np.ndarray], progress: Callable | None = None, keep: int = FINALISTS
+) -> OptimizeResult:
     """Bounded trust-region least squares: ``PROBE_NFEV`` steps from every start, then the ``keep``
     best continued to convergence; the best result (scipy OptimizeResult)."""
     from scipy.optimize import least_squares
 
-    def solve(u0, nfev):
+    def solve(u0: np.ndarray, nfev: int) -> OptimizeResult:
         return least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", max_nfev=nfev)
 
     probes = []
@@ -320,8 +326,8 @@ class CalibrationResult:
 
 def calibrate(
     problem: Problem,
-    cases=None,
-    keys=None,
+    cases: Iterable[str] | None = None,
+    keys: Iterable[str] | None = None,
     bounds: dict | None = None,
     starts: int | None = None,
     seed: int = 0,
@@ -359,7 +365,7 @@ def calibrate(
     fit = Fit(problem, space, cases, problem.calibration.transparency)
     n_starts = starts or problem.calibration.starts
 
-    def stage(name):
+    def stage(name: str) -> Callable[[int, int], None] | None:
         return (lambda i, n: progress(name, i, n)) if progress else None
 
     unit, screened = screen(fit, screen_samples, seed, stage("screen"))
@@ -426,7 +432,7 @@ def leave_one_out(
     return out
 
 
-def report_cases(problem: Problem, fitted, cases=None) -> dict:
+def report_cases(problem: Problem, fitted: Collection[str], cases: Iterable[str] | None = None) -> dict:
     """Target vs model for ``cases`` (default every case with targets); ``fitted`` marks the fitted ones."""
     out = {}
     targets = problem.calibration.targets  # type: ignore[union-attr]
@@ -458,7 +464,7 @@ def case_ok(case: dict) -> bool:
     return bool(ok)
 
 
-def meets_requirement(cases: dict, fitted) -> bool:
+def meets_requirement(cases: dict, fitted: Iterable[str]) -> bool:
     return all(case_ok(cases[c]) for c in fitted)
 
 
@@ -620,7 +626,7 @@ UNITS = {"pm_deg": "°", "gm_db": " dB", "pm_hz": " Hz", "gm_hz": " Hz", "band_h
 NAMES = {"pm_deg": "PM", "gm_db": "GM", "pm_hz": "PM crossover", "gm_hz": "GM crossover", "band_hz": "band"}
 
 
-def _case_lines(cases: dict, fitted_label) -> list[str]:
+def _case_lines(cases: dict, fitted_label: Callable[[str, dict], str]) -> list[str]:
     lines = []
     for case, c in cases.items():
         for key, want in c["target"].items():
@@ -816,7 +822,7 @@ def region_text(est: Estimate, bounds: dict, note: str) -> str:
     keep = [j for j, b in enumerate(est.bound) if not b]
     cov = est.covariance[np.ix_(keep, keep)]
 
-    def num(x):
+    def num(x: float) -> str:
         return "inf" if not np.isfinite(x) else f"{x:.6g}"
 
     rows = ",\n    ".join("[" + ", ".join(num(x) for x in row) + "]" for row in cov)
