@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -167,7 +167,7 @@ def model_response(
 class FrfFit:
     """Weighted log-magnitude and phase residuals of every experiment for batches of unit-box points."""
 
-    def __init__(self, problem: Problem, space: ParameterSpace, experiments: list[Experiment]):
+    def __init__(self, problem: Problem, space: ParameterSpace, experiments: list[Experiment]) -> None:
         self.problem, self.space, self.experiments = problem, space, experiments
 
     def residuals(self, unit: np.ndarray) -> np.ndarray:
@@ -239,8 +239,8 @@ class IdentificationResult:
 
 def identify(
     problem: Problem,
-    folders,
-    keys,
+    folders: Iterable[str | Path],
+    keys: Iterable[str],
     bounds: dict | None = None,
     min_coherence: float = MIN_COHERENCE,
     starts: int = STARTS,
@@ -334,7 +334,7 @@ def _with_comment(note: str, m: re.Match) -> str:
     return f"{m.group(1)}   # {note}"
 
 
-def problem_text(start_text: str, result: IdentificationResult, folders) -> str:
+def problem_text(start_text: str, result: IdentificationResult, folders: Iterable[str | Path]) -> str:
     """The start problem file with the identified values, their provenance as line comments, and the
     confidence region (``[calibration.region]``) of the fit."""
     from compdesign.studies.calibrate import format_value, region_text, replace_region
@@ -364,7 +364,7 @@ def problem_text(start_text: str, result: IdentificationResult, folders) -> str:
     return replace_region(text, region_text(est, bounds, f"written by `compdesign identify` from {where}"))
 
 
-def markdown(result: IdentificationResult, folders) -> str:
+def markdown(result: IdentificationResult, folders: Iterable[str | Path]) -> str:
     """The identification report: estimates with 95 % intervals, experiments and residuals."""
     est = result.estimate
     lines = [
@@ -410,7 +410,7 @@ def markdown(result: IdentificationResult, folders) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: IdentificationResult, start, path: str | Path) -> Path:
+def plot(result: IdentificationResult, start: Problem, path: str | Path) -> Path:
     """Measured against identified (and start) responses per experiment, with the residuals against frequency."""
     from compdesign._util import pyplot, save_figure
 

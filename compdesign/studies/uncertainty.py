@@ -24,7 +24,7 @@ would give.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -125,7 +125,7 @@ class ParameterSpace:
         return {key: values[:, j] for j, key in enumerate(self.keys)}
 
 
-def current_values(problem: Problem, keys) -> np.ndarray:
+def current_values(problem: Problem, keys: Iterable[str]) -> np.ndarray:
     """The problem's values of dotted ``keys``, (d,)."""
     return np.array([float(problem.data[k.split(".")[0]][k.split(".")[1]]) for k in keys])
 
@@ -180,7 +180,7 @@ class Estimate:
         return [k for k, b in zip(self.keys, self.near) if b]
 
     def to_dict(self) -> dict:
-        def num(x):
+        def num(x: float) -> float | None:
             return float(x) if np.isfinite(x) else None
 
         return {

@@ -45,6 +45,8 @@ from compdesign.model.compensator import Compensator
 from compdesign.model.plant import PlantParameters
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
+
     from compdesign.model.problem import Problem
 
 CRITERIA = ("stable", "margins", "passive")
@@ -111,7 +113,7 @@ class ZWidth:
     def to_dict(self) -> dict:
         """The JSON object of ``compdesign zwidth`` (``k_max`` null where nothing works)."""
 
-        def num(x) -> float | None:
+        def num(x: float) -> float | None:
             return float(x) if np.isfinite(x) else None
 
         return {
@@ -151,7 +153,7 @@ def zwidth(
     problem: Problem,
     arch: str,
     compensator: Compensator | None,
-    damping_n_s_per_m,
+    damping_n_s_per_m: npt.ArrayLike,
     criterion: str = "stable",
     humans: dict | str | None = None,
     human: str = "nominal",
@@ -248,7 +250,9 @@ def report_summary(problem: Problem, arch: str, compensator: Compensator | None)
 
 
 # --------------------------------------------------------------------------- search
-def boundary(check: Check, damping: np.ndarray, floor: float, ceiling: float):
+def boundary(
+    check: Check, damping: np.ndarray, floor: float, ceiling: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """K_max for every damping: a geometric scan brackets the first failure, bisection closes it.
 
     ``check(k (D,), b (D,)) -> (D,) bool``. Returns K_max (D,) [N/m] (NaN if ``floor``
@@ -282,7 +286,7 @@ def boundary(check: Check, damping: np.ndarray, floor: float, ceiling: float):
 
 
 # --------------------------------------------------------------------------- criteria
-def _loop(problem: Problem, arch: str, humans, copies: int) -> HapticLoop:
+def _loop(problem: Problem, arch: str, humans: dict | str | None, copies: int) -> HapticLoop:
     """The exact discrete loop of the humans repeated ``copies`` times (rows damping-first, human last)."""
     if isinstance(humans, str):
         if humans != NO_HUMAN:
@@ -298,7 +302,7 @@ def _loop(problem: Problem, arch: str, humans, copies: int) -> HapticLoop:
     return HapticLoop.from_values(problem, arch, "discrete", values)
 
 
-def _repeat(comp: Compensator, rows: int):
+def _repeat(comp: Compensator, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     g, z, p = comp.arrays()
     return np.repeat(g, rows), np.repeat(z, rows, axis=0), np.repeat(p, rows, axis=0)
 
@@ -379,7 +383,7 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
     g, zeros, poles = comp.arrays()
     T = loop.T
 
-    def coefficients(omega: np.ndarray):
+    def coefficients(omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """a (P, F) [s] and c (P, F) [-] at ω (P, F) [rad/s]."""
         z = np.exp(1j * omega * T)
         z_minus_1 = 2j * np.sin(omega * T / 2) * np.exp(0.5j * omega * T)  # e^{jωT} − 1 without cancellation
