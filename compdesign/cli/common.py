@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import re
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from compdesign.errors import CompdesignError
 
@@ -23,12 +24,12 @@ RAW = argparse.RawDescriptionHelpFormatter
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors; a value such as ``-14,94`` or ``-1e3`` is a value, not a flag."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         # argparse takes "-14,94" for an unknown option ("expected one argument"): numbers, lists of numbers
         self._negative_number_matcher = re.compile(r"^-\.?\d[\d.,eE+-]*$")
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
@@ -47,7 +48,7 @@ def seed(text: str) -> int:
     return value
 
 
-def count(flag: str, low: int = 1, high: int | None = None, why: str = ""):
+def count(flag: str, low: int = 1, high: int | None = None, why: str = "") -> Callable[[str], int]:
     """argparse type: an integer count of at least ``low`` (and at most ``high``) for ``flag``.
 
     ``why`` replaces the message's "must be at least LOW" (e.g. "need at least one sample").
@@ -66,7 +67,7 @@ def count(flag: str, low: int = 1, high: int | None = None, why: str = ""):
     return parse
 
 
-def check_flag(flag: str, dotted: str, value):
+def check_flag(flag: str, dotted: str, value: Any) -> Any:
     """``value`` of ``flag``, validated like the problem file's ``dotted`` (e.g. ``design.min_gm_db``).
 
     ``None`` (flag not given) passes through. The message names the flag and the documented range.
@@ -82,7 +83,7 @@ def check_flag(flag: str, dotted: str, value):
     return value
 
 
-def float_list(flag: str):
+def float_list(flag: str) -> Callable[[str], list[float]]:
     """argparse type: comma-separated numbers for ``flag``."""
 
     def parse(text: str) -> list[float]:
@@ -208,7 +209,7 @@ def compensator_from_args(args: argparse.Namespace, problem: Problem) -> tuple[C
     return None, "none"
 
 
-def key_list(flag: str):
+def key_list(flag: str) -> Callable[[str], list[str]]:
     """argparse type: comma-separated dotted problem keys (``human.kf,manipulator.Mm``)."""
 
     def parse(text: str) -> list[str]:
@@ -239,7 +240,7 @@ def parse_bounds(texts: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def progress_bars(enabled: bool):
+def progress_bars(enabled: bool) -> Callable[[str, int, int], None] | None:
     """A ``progress(stage, i, n)`` callback drawing one tqdm bar per stage on stderr (None if disabled)."""
     if not enabled:
         return None

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from compdesign.cli.common import (
     RAW,
@@ -15,6 +17,10 @@ from compdesign.cli.common import (
     load_from_args,
 )
 from compdesign.cli.simulate import add_sensor_args, controller_from_args, sensors_from_args
+
+if TYPE_CHECKING:
+    from compdesign.measure.estimators import ModelContext
+    from compdesign.measure.logs import LogSet
 
 
 def _spectral_args(p: argparse.ArgumentParser) -> None:
@@ -142,7 +148,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- helpers
-def _model(args: argparse.Namespace, logs):
+def _model(args: argparse.Namespace, logs: LogSet) -> ModelContext:
     """The model context: the flags when a problem is named, else the logs' simulation.json, else none."""
     from compdesign.errors import CompdesignError
     from compdesign.measure.estimators import ModelContext
@@ -162,7 +168,7 @@ def _model(args: argparse.Namespace, logs):
     )
 
 
-def _write(args: argparse.Namespace, name: str, data: dict, plot) -> list[Path]:
+def _write(args: argparse.Namespace, name: str, data: dict, plot: Callable[[dict, str | Path], Path]) -> list[Path]:
     from compdesign._util import to_json, write_atomic
 
     out = Path(args.out) if args.out else Path(args.dir) / f"measure-{name}.json"
@@ -172,7 +178,7 @@ def _write(args: argparse.Namespace, name: str, data: dict, plot) -> list[Path]:
     return paths
 
 
-def _fmt(v, spec: str) -> str:
+def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 

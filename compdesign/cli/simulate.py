@@ -17,8 +17,10 @@ from compdesign.cli.common import (
 )
 
 if TYPE_CHECKING:
+    from compdesign.measure.simulate import DigitalController, Sensors
     from compdesign.model.compensator import Compensator
     from compdesign.model.problem import Problem
+    from compdesign.optimize.stored import StoredDesign
 
 
 def add_sensor_args(p: argparse.ArgumentParser) -> None:
@@ -42,7 +44,7 @@ def add_sensor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=seed, default=0, help="seed of every noise stream, 0 to 2**32-1 (default 0)")
 
 
-def sensors_from_args(args: argparse.Namespace):
+def sensors_from_args(args: argparse.Namespace) -> Sensors:
     from dataclasses import replace
 
     from compdesign.measure.simulate import Sensors
@@ -61,7 +63,9 @@ def sensors_from_args(args: argparse.Namespace):
     return replace(sensors, **changes) if changes else sensors
 
 
-def controller_from_args(args: argparse.Namespace, problem: Problem):
+def controller_from_args(
+    args: argparse.Namespace, problem: Problem
+) -> tuple[DigitalController, Compensator | None, StoredDesign | None]:
     """The digital part: the exported realisation of ``--design``, else the compensator flags."""
     from compdesign.measure.simulate import controller_for
 

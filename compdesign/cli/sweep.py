@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Collection
 from typing import TYPE_CHECKING
 
 from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, count, load_from_args, seed
@@ -19,7 +20,7 @@ def _execution(args: argparse.Namespace) -> Execution:
     return Execution(workers=args.workers, scheduler=args.scheduler, progress=not (args.quiet or args.json))
 
 
-def _grid(args: argparse.Namespace, allowed) -> SampleSpace:
+def _grid(args: argparse.Namespace, allowed: Collection[str]) -> SampleSpace:
     from compdesign.model.ranges import SampleSpace, parse_grid
 
     return SampleSpace.grid([parse_grid(text, allowed) for text in args.grid])

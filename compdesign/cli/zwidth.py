@@ -20,7 +20,9 @@ from compdesign.cli.common import (
 from compdesign.errors import CompdesignError
 
 if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
     from compdesign.model.problem import Problem
+    from compdesign.optimize.spec import DesignSpec
 
 DEFAULT_DAMPING = "-5:50:56"
 #: humans of ``--human RANGE``: the nominal and this many less one Sobol draws
@@ -191,7 +193,9 @@ def _k_range(text: str) -> tuple[float, float]:
     return floor, ceiling
 
 
-def _compensator(item: str, problem: Problem, arch: str, flag: str = "--compare"):
+def _compensator(
+    item: str, problem: Problem, arch: str, flag: str = "--compare"
+) -> tuple[Compensator | None, str, DesignSpec | None]:
     """(compensator, label, design spec or None) of ``none``, ``reference`` or a design result file."""
     if item == "none":
         return None, "no compensator", None
@@ -203,7 +207,7 @@ def _compensator(item: str, problem: Problem, arch: str, flag: str = "--compare"
     return design.compensator, Path(item).stem, design.spec
 
 
-def _humans(args: argparse.Namespace, problem: Problem):
+def _humans(args: argparse.Namespace, problem: Problem) -> tuple[dict | str | None, str]:
     """The ``humans`` argument of :func:`~compdesign.studies.zwidth.zwidth` and its name."""
     if args.human in ("nominal", "none"):
         return (None if args.human == "nominal" else args.human), args.human
