@@ -17,7 +17,10 @@ from compdesign.cli.common import (
 )
 
 if TYPE_CHECKING:
+    from compdesign.measure.simulate import DigitalController, Sensors
     from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
+    from compdesign.optimize.stored import StoredDesign
 
 
 def add_sensor_args(p: argparse.ArgumentParser) -> None:
@@ -41,7 +44,7 @@ def add_sensor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=seed, default=0, help="seed of every noise stream, 0 to 2**32-1 (default 0)")
 
 
-def sensors_from_args(args: argparse.Namespace):
+def sensors_from_args(args: argparse.Namespace) -> Sensors:
     from dataclasses import replace
 
     from compdesign.measure.simulate import Sensors
@@ -60,7 +63,9 @@ def sensors_from_args(args: argparse.Namespace):
     return replace(sensors, **changes) if changes else sensors
 
 
-def controller_from_args(args: argparse.Namespace, problem):
+def controller_from_args(
+    args: argparse.Namespace, problem: Problem
+) -> tuple[DigitalController, Compensator | None, StoredDesign | None]:
     """The digital part: the exported realisation of ``--design``, else the compensator flags."""
     from compdesign.measure.simulate import controller_for
 
@@ -81,7 +86,7 @@ def controller_from_args(args: argparse.Namespace, problem):
     return controller_for(problem, args.arch, comp, design, precision), comp, design
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="time-domain virtual experiment of the sampled-data loop; one Parquet log per trial",

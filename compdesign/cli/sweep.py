@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Collection
 from typing import TYPE_CHECKING
 
 from compdesign.cli.common import RAW, add_problem_args, add_transparency_arg, axis_name, count, load_from_args, seed
@@ -19,7 +20,7 @@ def _execution(args: argparse.Namespace) -> Execution:
     return Execution(workers=args.workers, scheduler=args.scheduler, progress=not (args.quiet or args.json))
 
 
-def _grid(args: argparse.Namespace, allowed) -> SampleSpace:
+def _grid(args: argparse.Namespace, allowed: Collection[str]) -> SampleSpace:
     from compdesign.model.ranges import SampleSpace, parse_grid
 
     return SampleSpace.grid([parse_grid(text, allowed) for text in args.grid])
@@ -157,7 +158,7 @@ def _run_args(p: argparse.ArgumentParser, chunk_rows: int, default_out: str) -> 
     quiet.add_argument("--quiet", action="store_true", help="print nothing, no progress bar")
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``compdesign sweep evaluate|design`` on the CLI's subparsers."""
     from compdesign.model.ranges import SAMPLERS
     from compdesign.sweep.run import DEFAULT_SAMPLES, DESIGN_CHUNK_ROWS, EVALUATE_CHUNK_ROWS

@@ -27,14 +27,15 @@ from __future__ import annotations
 
 import copy
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compdesign.analysis.evaluation import Evaluator
+from compdesign.analysis.evaluation import BatchMetrics, Evaluator
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.problem import CALIBRATION_CASES, from_dict
@@ -47,6 +48,11 @@ from compdesign.studies.uncertainty import (
     jacobian,
     with_bootstrap,
 )
+
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
+
+    from compdesign.model.problem import Problem
 
 #: architecture and whether the thesis's compensator is used, per case
 CASES = {"A": ("open", False), "B": ("open", True), "C": ("closed", False), "D": ("closed", True)}
@@ -70,7 +76,9 @@ BOOTSTRAP_SAMPLES = 32
 HUMAN_RANGE = "literature"
 
 
-def free_parameters(problem, keys=None, bounds: dict | None = None, human_range: str = HUMAN_RANGE) -> ParameterSpace:
+def free_parameters(
+    problem: Problem, keys: Iterable[str] | None = None, bounds: dict | None = None, human_range: str = HUMAN_RANGE
+) -> ParameterSpace:
     """The free parameters of a calibration and their bounds.
 
     ``keys`` default to those of ``[calibration.bounds]``. A key's bounds come from
@@ -104,7 +112,7 @@ def free_parameters(problem, keys=None, bounds: dict | None = None, human_range:
     return space
 
 
-def with_values(problem, keys, values):
+def with_values(problem: Problem, keys: Iterable[str], values: Iterable[float]) -> Problem:
     """The problem with ``keys`` set to ``values``, validated like the file."""
     data = copy.deepcopy(problem.data)
     for key, value in zip(keys, values):
@@ -113,7 +121,7 @@ def with_values(problem, keys, values):
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problem, values: dict, case: str, transparency: str = "thesis"):
+def case_figures(problem: Problem, values: dict, case: str, transparency: str = "thesis") -> BatchMetrics:
     """Band and margins of one case on the exact discrete loop, for ``problem`` with
     ``values`` (dotted key → (N,), empty for the problem itself): a BatchMetrics (N,).
 
@@ -124,10 +132,10 @@ def case_figures(problem, values: dict, case: str, transparency: str = "thesis")
     return ev.population(problem.reference(arch) if compensated else Compensator(1.0))
 
 
-def figures_row(ev, b: int) -> dict:
+def figures_row(ev: BatchMetrics, b: int) -> dict:
     """The figures of row b that the thesis measured (None where a margin does not exist)."""
 
-    def finite(x):
+    def finite(x: float) -> float | None:
         return float(x) if np.isfinite(x) else None
 
     return {
@@ -163,9 +171,11 @@ class Fit:
     residual (0, or ``UNSTABLE_PENALTY`` if a fitted case is unstable).
     """
 
-    def __init__(self, problem, space: ParameterSpace, cases, transparency: str = "thesis"):
+    def __init__(
+        self, problem: Problem, space: ParameterSpace, cases: Iterable[str], transparency: str = "thesis"
+    ) -> None:
         self.problem, self.space, self.cases, self.transparency = problem, space, tuple(cases), transparency
-        self.targets = {c: problem.calibration.targets[c] for c in self.cases}
+        self.targets = {c: problem.calibration.targets[c] for c in self.cases}  # type: ignore[union-attr]
         sizes = [len(self.targets[c]) for c in self.cases]
         edges = np.cumsum([0, *sizes])
         #: case → slice of its residuals
@@ -191,10 +201,10 @@ class Fit:
         r = self.residuals(np.vstack([u, u + np.diag(step * sign)]))
         return ((r[1:] - r[0]) / (step * sign[:, None])).T
 
-    def restrict(self, cases) -> Fit:
+    def restrict(self, cases: Iterable[str]) -> Fit:
         return Fit(self.problem, self.space, cases, self.transparency)
 
-    def columns(self, cases) -> np.ndarray:
+    def columns(self, cases: Iterable[str]) -> np.ndarray:
         """Indices of the residuals of ``cases`` and of the stability residual: (r',)."""
         idx = [np.arange(self.slices[c].start, self.slices[c].stop) for c in cases]
         return np.concatenate([*idx, [sum(len(t) for t in self.targets.values())]])
@@ -224,12 +234,14 @@ def distinct_best(unit: np.ndarray, cost: np.ndarray, count: int) -> list[np.nda
     return [unit[i] for i in chosen]
 
 
-def local_fits(fit: Fit, starts: list[np.ndarray], progress: Callable | None = None, keep: int = FINALISTS):
+def local_fits(
+    fit: Fit, starts: list[np.ndarray], progress: Callable | None = None, keep: int = FINALISTS
+) -> OptimizeResult:
     """Bounded trust-region least squares: ``PROBE_NFEV`` steps from every start, then the ``keep``
     best continued to convergence; the best result (scipy OptimizeResult)."""
     from scipy.optimize import least_squares
 
-    def solve(u0, nfev):
+    def solve(u0: np.ndarray, nfev: int) -> OptimizeResult:
         return least_squares(fit.fun, u0, jac=fit.jac, bounds=(0.0, 1.0), method="trf", max_nfev=nfev)
 
     probes = []
@@ -313,9 +325,9 @@ class CalibrationResult:
 
 
 def calibrate(
-    problem,
-    cases=None,
-    keys=None,
+    problem: Problem,
+    cases: Iterable[str] | None = None,
+    keys: Iterable[str] | None = None,
     bounds: dict | None = None,
     starts: int | None = None,
     seed: int = 0,
@@ -353,7 +365,7 @@ def calibrate(
     fit = Fit(problem, space, cases, problem.calibration.transparency)
     n_starts = starts or problem.calibration.starts
 
-    def stage(name):
+    def stage(name: str) -> Callable[[int, int], None] | None:
         return (lambda i, n: progress(name, i, n)) if progress else None
 
     unit, screened = screen(fit, screen_samples, seed, stage("screen"))
@@ -420,11 +432,11 @@ def leave_one_out(
     return out
 
 
-def report_cases(problem, fitted, cases=None) -> dict:
+def report_cases(problem: Problem, fitted: Collection[str], cases: Iterable[str] | None = None) -> dict:
     """Target vs model for ``cases`` (default every case with targets); ``fitted`` marks the fitted ones."""
     out = {}
-    targets = problem.calibration.targets
-    transparency = problem.calibration.transparency
+    targets = problem.calibration.targets  # type: ignore[union-attr]
+    transparency = problem.calibration.transparency  # type: ignore[union-attr]
     for case in cases or [c for c in CALIBRATION_CASES if c in targets]:
         target = targets[case]
         model = figures_row(case_figures(problem, {}, case, transparency), 0)
@@ -452,7 +464,7 @@ def case_ok(case: dict) -> bool:
     return bool(ok)
 
 
-def meets_requirement(cases: dict, fitted) -> bool:
+def meets_requirement(cases: dict, fitted: Iterable[str]) -> bool:
     return all(case_ok(cases[c]) for c in fitted)
 
 
@@ -462,7 +474,7 @@ PAIRS = (("A", "B", "open"), ("C", "D", "closed"))
 FLAT_PHASE_DEG = 5.0
 
 
-def measurement_consistency(problem) -> list[dict]:
+def measurement_consistency(problem: Problem) -> list[dict]:
     """Model-free checks between cases that differ only by the thesis's compensator C.
 
     For cases U (uncompensated) and K = C·U (the same loop with C), a measured phase
@@ -475,7 +487,7 @@ def measurement_consistency(problem) -> list[dict]:
     from compdesign.model import compensator as comp_mod
 
     out = []
-    targets = problem.calibration.targets
+    targets = problem.calibration.targets  # type: ignore[union-attr]
     for unc, comp, arch in PAIRS:
         if unc not in targets or comp not in targets:
             continue
@@ -508,7 +520,7 @@ def measurement_consistency(problem) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- scenarios
-def region_scenarios(problem, samples: int, seed: int) -> dict:
+def region_scenarios(problem: Problem, samples: int, seed: int) -> dict:
     """Draws from the problem's stored confidence region (``[calibration.region]``).
 
     Coordinates (ln θ or θ) are drawn from N(θ̂, Σ), kept inside the 95 % ellipsoid
@@ -563,7 +575,12 @@ def region_scenarios(problem, samples: int, seed: int) -> dict:
 
 
 def robust_request(
-    problem, scenarios: int, verify_samples: int, seed: int, objective: str = "worst", human_range: str | None = None
+    problem: Problem,
+    scenarios: int,
+    verify_samples: int,
+    seed: int,
+    objective: str = "worst",
+    human_range: str | None = None,
 ) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from the confidence region.
 
@@ -609,7 +626,7 @@ UNITS = {"pm_deg": "°", "gm_db": " dB", "pm_hz": " Hz", "gm_hz": " Hz", "band_h
 NAMES = {"pm_deg": "PM", "gm_db": "GM", "pm_hz": "PM crossover", "gm_hz": "GM crossover", "band_hz": "band"}
 
 
-def _case_lines(cases: dict, fitted_label) -> list[str]:
+def _case_lines(cases: dict, fitted_label: Callable[[str, dict], str]) -> list[str]:
     lines = []
     for case, c in cases.items():
         for key, want in c["target"].items():
@@ -805,7 +822,7 @@ def region_text(est: Estimate, bounds: dict, note: str) -> str:
     keep = [j for j, b in enumerate(est.bound) if not b]
     cov = est.covariance[np.ix_(keep, keep)]
 
-    def num(x):
+    def num(x: float) -> str:
         return "inf" if not np.isfinite(x) else f"{x:.6g}"
 
     rows = ",\n    ".join("[" + ", ".join(num(x) for x in row) + "]" for row in cov)

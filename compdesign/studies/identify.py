@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,9 @@ from compdesign.errors import CompdesignError, ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.studies.calibrate import distinct_best, free_parameters, update_problem_text, with_values
 from compdesign.studies.uncertainty import Estimate, ParameterSpace, current_values, estimate, jacobian
+
+if TYPE_CHECKING:
+    from compdesign.model.problem import Problem
 
 #: what each excitation measures
 EXCITATIONS = {"human-noise": "transparency", "loop-noise": "loop"}
@@ -148,7 +152,7 @@ def read_experiment(
 
 
 def model_response(
-    problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
+    problem: Problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
 ) -> np.ndarray:
     """The exact discrete-loop response of ``exp``'s kind for B parameter sets ``values`` (B, d): (B, F)."""
     f = exp.freq_hz[exp.used] if freq_hz is None else freq_hz
@@ -163,7 +167,7 @@ def model_response(
 class FrfFit:
     """Weighted log-magnitude and phase residuals of every experiment for batches of unit-box points."""
 
-    def __init__(self, problem, space: ParameterSpace, experiments: list[Experiment]):
+    def __init__(self, problem: Problem, space: ParameterSpace, experiments: list[Experiment]) -> None:
         self.problem, self.space, self.experiments = problem, space, experiments
 
     def residuals(self, unit: np.ndarray) -> np.ndarray:
@@ -234,9 +238,9 @@ class IdentificationResult:
 
 
 def identify(
-    problem,
-    folders,
-    keys,
+    problem: Problem,
+    folders: Iterable[str | Path],
+    keys: Iterable[str],
     bounds: dict | None = None,
     min_coherence: float = MIN_COHERENCE,
     starts: int = STARTS,
@@ -270,7 +274,7 @@ def identify(
 
 
 def fit_experiments(
-    problem,
+    problem: Problem,
     space: ParameterSpace,
     experiments: list[Experiment],
     starts: int = STARTS,
@@ -330,7 +334,7 @@ def _with_comment(note: str, m: re.Match) -> str:
     return f"{m.group(1)}   # {note}"
 
 
-def problem_text(start_text: str, result: IdentificationResult, folders) -> str:
+def problem_text(start_text: str, result: IdentificationResult, folders: Iterable[str | Path]) -> str:
     """The start problem file with the identified values, their provenance as line comments, and the
     confidence region (``[calibration.region]``) of the fit."""
     from compdesign.studies.calibrate import format_value, region_text, replace_region
@@ -360,7 +364,7 @@ def problem_text(start_text: str, result: IdentificationResult, folders) -> str:
     return replace_region(text, region_text(est, bounds, f"written by `compdesign identify` from {where}"))
 
 
-def markdown(result: IdentificationResult, folders) -> str:
+def markdown(result: IdentificationResult, folders: Iterable[str | Path]) -> str:
     """The identification report: estimates with 95 % intervals, experiments and residuals."""
     est = result.estimate
     lines = [
@@ -406,7 +410,7 @@ def markdown(result: IdentificationResult, folders) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: IdentificationResult, start, path: str | Path) -> Path:
+def plot(result: IdentificationResult, start: Problem, path: str | Path) -> Path:
     """Measured against identified (and start) responses per experiment, with the residuals against frequency."""
     from compdesign._util import pyplot, save_figure
 

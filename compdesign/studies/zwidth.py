@@ -33,6 +33,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,6 +43,11 @@ from compdesign.analysis.metrics import LoopFactors
 from compdesign.errors import ProblemError
 from compdesign.model.compensator import Compensator
 from compdesign.model.plant import PlantParameters
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from compdesign.model.problem import Problem
 
 CRITERIA = ("stable", "margins", "passive")
 #: the stiffness search range [N/m]: floor (must pass, else no stiffness works) and ceiling
@@ -107,7 +113,7 @@ class ZWidth:
     def to_dict(self) -> dict:
         """The JSON object of ``compdesign zwidth`` (``k_max`` null where nothing works)."""
 
-        def num(x) -> float | None:
+        def num(x: float) -> float | None:
             return float(x) if np.isfinite(x) else None
 
         return {
@@ -144,10 +150,10 @@ def damping_grid(text: str) -> np.ndarray:
 
 
 def zwidth(
-    problem,
+    problem: Problem,
     arch: str,
     compensator: Compensator | None,
-    damping_n_s_per_m,
+    damping_n_s_per_m: npt.ArrayLike,
     criterion: str = "stable",
     humans: dict | str | None = None,
     human: str = "nominal",
@@ -227,12 +233,12 @@ def zwidth(
     )
 
 
-def stable_stiffness_limit(problem, arch: str, compensator: Compensator | None) -> float:
+def stable_stiffness_limit(problem: Problem, arch: str, compensator: Compensator | None) -> float:
     """The largest stable stiffness at B = 0 with the problem's human [N/m]; NaN if none."""
     return zwidth(problem, arch, compensator, np.array([0.0])).k_max_at_zero_damping
 
 
-def report_summary(problem, arch: str, compensator: Compensator | None) -> dict:
+def report_summary(problem: Problem, arch: str, compensator: Compensator | None) -> dict:
     """The ``zwidth`` entry of the ``design`` and ``evaluate`` JSON: :func:`stable_stiffness_limit`."""
     k = stable_stiffness_limit(problem, arch, compensator)
     return {
@@ -244,7 +250,9 @@ def report_summary(problem, arch: str, compensator: Compensator | None) -> dict:
 
 
 # --------------------------------------------------------------------------- search
-def boundary(check: Check, damping: np.ndarray, floor: float, ceiling: float):
+def boundary(
+    check: Check, damping: np.ndarray, floor: float, ceiling: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """K_max for every damping: a geometric scan brackets the first failure, bisection closes it.
 
     ``check(k (D,), b (D,)) -> (D,) bool``. Returns K_max (D,) [N/m] (NaN if ``floor``
@@ -278,7 +286,7 @@ def boundary(check: Check, damping: np.ndarray, floor: float, ceiling: float):
 
 
 # --------------------------------------------------------------------------- criteria
-def _loop(problem, arch: str, humans, copies: int) -> HapticLoop:
+def _loop(problem: Problem, arch: str, humans: dict | str | None, copies: int) -> HapticLoop:
     """The exact discrete loop of the humans repeated ``copies`` times (rows damping-first, human last)."""
     if isinstance(humans, str):
         if humans != NO_HUMAN:
@@ -294,7 +302,7 @@ def _loop(problem, arch: str, humans, copies: int) -> HapticLoop:
     return HapticLoop.from_values(problem, arch, "discrete", values)
 
 
-def _repeat(comp: Compensator, rows: int):
+def _repeat(comp: Compensator, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     g, z, p = comp.arrays()
     return np.repeat(g, rows), np.repeat(z, rows, axis=0), np.repeat(p, rows, axis=0)
 
@@ -375,7 +383,7 @@ def passive_check(loop: HapticLoop, comp: Compensator) -> Check:
     g, zeros, poles = comp.arrays()
     T = loop.T
 
-    def coefficients(omega: np.ndarray):
+    def coefficients(omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """a (P, F) [s] and c (P, F) [-] at ω (P, F) [rad/s]."""
         z = np.exp(1j * omega * T)
         z_minus_1 = 2j * np.sin(omega * T / 2) * np.exp(0.5j * omega * T)  # e^{jωT} − 1 without cancellation

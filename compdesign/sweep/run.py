@@ -42,9 +42,10 @@ Nothing heavy is imported at module level: ``compdesign --help`` loads this modu
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Any, Final
 
 from compdesign._util import content_hash, exclusive_lock
 from compdesign.errors import CompdesignError
@@ -52,7 +53,10 @@ from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
+
     from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
 
 #: rows per chunk of ``sweep evaluate`` (measured fastest per row at 150-300 rows: bigger batches build bigger
 #: temporaries and get slower, smaller ones repeat the per-batch set-up)
@@ -76,10 +80,10 @@ class ProblemData:
     name: str
 
     @classmethod
-    def of(cls, problem) -> ProblemData:
+    def of(cls, problem: Problem) -> ProblemData:
         return cls(problem.to_dict(), problem.source, problem.name)
 
-    def load(self):
+    def load(self) -> Problem:
         from compdesign.model.problem import from_dict
 
         return from_dict(self.data, self.source, self.name)
@@ -227,7 +231,7 @@ def design_chunk(task: DesignTask) -> dict:
     return {"sample": np.arange(task.start, task.start + len(out)), **task.values, **columns}
 
 
-def _inf(value) -> float:
+def _inf(value: float | None) -> float:
     return float("inf") if value is None else float(value)
 
 
@@ -296,8 +300,8 @@ class SweepRun:
 def _execute(
     definition: dict,
     space: SampleSpace,
-    make_task,
-    fn,
+    make_task: Callable[[int, dict], EvaluateTask | DesignTask],
+    fn: Callable[[Any], dict],
     paths: SweepPaths,
     execution: Execution,
     resume: bool,
@@ -342,7 +346,7 @@ SECONDS_PER_ROW = {"evaluate": 1e-3, "design": 3.0}
 SLOW_SWEEP_S = 600.0
 
 
-def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, execution: Execution) -> None:
+def check_size(kind: str, problem: Problem, space: SampleSpace, chunk_rows: int, execution: Execution) -> None:
     """Before any work: refuse a sweep that cannot fit in memory (exit 2), warn about one that will be slow.
 
     The table needs ``rows × (swept + RESULT_COLUMNS) × BYTES_PER_CELL``; each worker's
@@ -371,7 +375,7 @@ def check_size(kind: str, problem, space: SampleSpace, chunk_rows: int, executio
         )
 
 
-def check_extremes(problem, space: SampleSpace) -> None:
+def check_extremes(problem: Problem, space: SampleSpace) -> None:
     """Each swept value at its low and high end, validated with the rest of the problem (cross-field
     rules such as the delay limit in sampling periods), before any work."""
     for p in space.parameters:
@@ -382,7 +386,7 @@ def check_extremes(problem, space: SampleSpace) -> None:
                 raise CompdesignError(f"{p.key} from {p.low:g} to {p.high:g}: {exc}") from None
 
 
-def percentiles(values) -> dict:
+def percentiles(values: npt.ArrayLike) -> dict:
     """min, 5th percentile, median, max and mean of (N,) values (module docstring)."""
     import numpy as np
 
@@ -400,7 +404,7 @@ def percentiles(values) -> dict:
 def _sample(columns: dict, keys: list[str], row: int, fields: tuple[str, ...]) -> dict:
     """One row of the table: its sample index, swept values and ``fields``."""
 
-    def plain(v):
+    def plain(v: Any) -> Any:
         return v.item() if hasattr(v, "item") else v
 
     return {
@@ -444,7 +448,7 @@ def design_summary(columns: dict, space: SampleSpace) -> dict:
     }
 
 
-def _finish(run: SweepRun, summary: dict, draw) -> dict:
+def _finish(run: SweepRun, summary: dict, draw: Callable[[SweepRun], Path] | None) -> dict:
     """Write the figure (``draw(run)`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
 
     Returns the summary.
@@ -472,7 +476,7 @@ def _finish(run: SweepRun, summary: dict, draw) -> dict:
     return summary
 
 
-def _base_definition(kind: str, problem, arch: str, axis: str, space: SampleSpace) -> dict:
+def _base_definition(kind: str, problem: Problem, arch: str, axis: str, space: SampleSpace) -> dict:
     """What every sweep's rows depend on; an unknown arch or a missing PI loop fails here, before any file."""
     from compdesign import __version__
     from compdesign.analysis.loops import HapticLoop
@@ -499,7 +503,7 @@ def _check_definition(transparency: str) -> None:
 
 
 def sweep_evaluate(
-    problem,
+    problem: Problem,
     arch: str,
     compensator: Compensator | None,
     space: SampleSpace,
@@ -551,7 +555,7 @@ def sweep_evaluate(
     }
     data, comp = ProblemData.of(problem), compensator or Compensator(1.0)
 
-    def make_task(start, values):
+    def make_task(start: int, values: dict) -> EvaluateTask:
         return EvaluateTask(data, arch, comp, min_gm_db, min_pm_deg, start, values, transparency)
 
     what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
@@ -585,7 +589,7 @@ def sweep_evaluate(
 
 
 def sweep_design(
-    problem,
+    problem: Problem,
     arch: str,
     space: SampleSpace,
     out: str | Path,
@@ -625,7 +629,7 @@ def sweep_design(
     }
     data = ProblemData.of(problem)
 
-    def make_task(start, values):
+    def make_task(start: int, values: dict) -> DesignTask:
         return DesignTask(data, arch, axis, backend, seed, start, values, transparency, sections)
 
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
