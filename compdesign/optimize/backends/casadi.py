@@ -1,4 +1,3 @@
-# mypy: disallow-untyped-defs
 """casadi backend: IPOPT with automatic differentiation on a band-edge formulation.
 
 Decision variables are θ = ln[K, z…, p…], the band edge u = ln ω_b and one

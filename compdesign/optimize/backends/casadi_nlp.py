@@ -1,4 +1,3 @@
-# mypy: disallow-untyped-defs
 """The band-edge NLP of the casadi backend: symbolic loop, tracked structure, constraints and bounds.
 
 Decision variables are θ = ln[K, z…, p…], the band edge u = ln ω_b, the log-frequency

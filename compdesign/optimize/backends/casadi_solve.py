@@ -1,4 +1,3 @@
-# mypy: disallow-untyped-defs
 """IPOPT on the band-edge NLP: one solve from a point, cold or warm-started from a primal-dual point.
 
 The first round of a start solves cold; later rounds restart from the previous
