@@ -14,7 +14,7 @@
  *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130101 deg, peak 19.999900 dB, stable
  *   float32: band 60.526439 Hz, GM 34.166377 dB, PM 115.130321 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 90667e916834720585106c2a6fce26be23ae566ca634a41683b0fa31f1c6d325 (phi-closed.json)
+ *   result sha256 8deb54bedc0f5c1d55839ca901688bcd62d63030f11f97abd8900c5fba967968 (phi-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 11.192568 Hz, GM 25.191339 dB, PM 88.811586 deg, peak 19.999900 dB, stable
  *   float32: band 11.192571 Hz, GM 25.191336 dB, PM 88.811578 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 82f98465815a51da94634d5e8bfcca922aa935d21ff7a5be71ea48b6db44451b (phi-open.json)
+ *   result sha256 f51a8943e077fc59a0b28d5e7f6768f29b6937c583e5d5dc7a7c13bfc743ef15 (phi-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 11.975591 Hz, GM 15.041834 dB, PM 64.868259 deg, peak 19.999900 dB, stable
  *   float32: band 11.975593 Hz, GM 15.041841 dB, PM 64.868437 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
- *   result sha256 25df19d97aae83375428f0a913ce73f1dd47cb39216fc0f3a652892095ed73d0 (x-closed.json)
+ *   result sha256 761ff9ba35b59178690d8db7b21c0261a37f8e3bd87f8612fdcc1ed5b98d2152 (x-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 23.205334 Hz, GM 18.589047 dB, PM 90.869188 deg, peak 9.270713 dB, stable
  *   float32: band 23.205334 Hz, GM 18.589052 dB, PM 90.869395 deg, peak 9.270713 dB, stable
  * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
- *   result sha256 24e37f4724da2a7cdabd5cc1ab2e729e5fa1f0d0b5fc8251b6103ac286d35e13 (x-open.json)
+ *   result sha256 1db22d7229326ad52b60fe95cced763392f08e2dea8d72627456af4c522f8c10 (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 9.425540 Hz, GM 14.490565 dB, PM 136.338944 deg, peak 19.999900 dB, stable
  *   float32: band 9.425539 Hz, GM 14.490572 dB, PM 136.339017 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
- *   result sha256 727ae816245a4932b6a1cd1604b0263e0c7c77a9bd8b25db3613f421d8bb1f73 (y-closed.json)
+ *   result sha256 37f7d25e6bd25e3c143bc0c9b18b09b5528cec84d04bc0f0e7eb202d4e65ce72 (y-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 13.728924 Hz, GM 22.469022 dB, PM inf deg, peak 19.999900 dB, stable
  *   float32: band 13.728920 Hz, GM 22.469034 dB, PM inf deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
- *   result sha256 5f1394eaaefb3e812520a9efeb77aab119b1da102472e560366c1cffafab0890 (y-open.json)
+ *   result sha256 51ee93b7656f503a3fa78b8b49755085aeed1868719d954090905850832f5498 (y-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 0.528704 Hz, GM 10.502276 dB, PM 45.501054 deg, peak 19.999900 dB, stable
  *   float32: band 0.528681 Hz, GM 10.502325 dB, PM 45.501429 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
- *   result sha256 5cbc90c39433c323ebc08e12ca147567f36b565641cda304fb0f71b0e3487786 (z-closed.json)
+ *   result sha256 1e28b03cce82c4e79ccf54e0383c27f37b73439c899066d6dc74dbc6053e2dea (z-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 7.790684 Hz, GM 21.666655 dB, PM 45.500988 deg, peak 19.999900 dB, stable
  *   float32: band 7.790680 Hz, GM 21.666700 dB, PM 45.501250 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
- *   result sha256 8f0f0ef44435a4dde5eef0acbb0dfb6cb2349a7410be5b9fc852a91ffa56e94c (z-open.json)
+ *   result sha256 bca9934144b721f29bbb6c2821b5fb1b04dea7b86f3c4e3749488e92128b6e90 (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
