@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -17,6 +18,10 @@ DESIGNS = {
         3.907002144294552, (17.38959416128779, 1806.7115238256022), (360.57782580180316, 360.57782576663027)
     ),
 }
+
+
+#: an absolute path of some machine: home, root or temporary folders, a work tree, a drive letter
+MACHINE_PATH = re.compile(r"/(?:home|root|tmp|work)/|[A-Z]:\\\\")
 
 
 def run(*args: str, cwd=None) -> subprocess.CompletedProcess:

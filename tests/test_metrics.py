@@ -15,6 +15,16 @@ from compdesign.analysis.metrics import (
 NO_SECTIONS = np.zeros((1, 0))
 
 
+def unit_gain_band(fun, fac):
+    """The ±3 dB band of ``fun`` with C = 1 over 1 mHz–1 kHz, from its factors ``fac``."""
+    gain = np.array([1.0])
+    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
+    exact = exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS)
+    return transparency_band(
+        fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact, 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1)
+    )
+
+
 def test_refine_roots_converges_to_machine_precision():
     targets = np.array([1.7, 33.0, 410.0])
     roots = refine_roots(
@@ -47,20 +57,7 @@ def exact_of(fun, gain, zeros, poles):
 def test_band_of_first_order_lag_is_exact(wc):
     fun = lambda w: 1.0 / (1.0 + 1j * w / wc)  # noqa: E731
     fac = factors_for(fun)
-    gain = np.array([1.0])
-    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
-    band = transparency_band(
-        fac,
-        bounds,
-        gain,
-        NO_SECTIONS,
-        NO_SECTIONS,
-        exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS),
-        2 * np.pi * 1e-3,
-        2 * np.pi * 1e3,
-        3.0,
-        np.ones(1),
-    )
+    band = unit_gain_band(fun, fac)
     assert band.band_hz[0] == pytest.approx(wc * np.sqrt(10**0.3 - 1) / (2 * np.pi), rel=1e-12)
     assert band.exit_db[0] == -3.0 and not band.capped[0]
 
@@ -70,20 +67,7 @@ def test_band_sees_a_narrow_bump_between_coarse_points():
     w0, zeta = 2 * np.pi * 7.3, 0.02
     fun = lambda w: (1 + 2 * 0.05 * 1j * w / w0 - (w / w0) ** 2) / (1 + 2 * zeta * 1j * w / w0 - (w / w0) ** 2)  # noqa
     fac = factors_for(fun, ppd=4, m=400)
-    gain = np.array([1.0])
-    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
-    band = transparency_band(
-        fac,
-        bounds,
-        gain,
-        NO_SECTIONS,
-        NO_SECTIONS,
-        exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS),
-        2 * np.pi * 1e-3,
-        2 * np.pi * 1e3,
-        3.0,
-        np.ones(1),
-    )
+    band = unit_gain_band(fun, fac)
     w = np.linspace(0.5 * w0, w0, 200001)
     first = w[np.argmax(20 * np.log10(np.abs(fun(w))) > 3)] / (2 * np.pi)
     assert band.band_hz[0] == pytest.approx(first, rel=1e-5)

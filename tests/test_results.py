@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+from helpers import MACHINE_PATH
 
 from compdesign.optimize.result import verify
 from compdesign.optimize.stored import read_design
@@ -54,8 +55,7 @@ def test_every_committed_design_verifies_to_its_stored_figures(path):
 def test_committed_results_name_no_machine_and_no_modified_code(path):
     text = path.read_text(encoding="utf-8")
     assert "-dirty" not in text
-    for marker in ("/home/", "/root/", "/tmp/", "/work/", "C:\\\\"):
-        assert marker not in text, marker
+    assert not MACHINE_PATH.search(text), MACHINE_PATH.search(text)
     assert json.loads(text)["provenance"].get("code_modified") is False
 
 

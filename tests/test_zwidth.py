@@ -7,7 +7,7 @@ from pathlib import Path
 import control as ct
 import numpy as np
 import pytest
-from helpers import run
+from helpers import MACHINE_PATH, run
 
 from compdesign import Compensator
 from compdesign.analysis.loops import HapticLoop, LoopConstants
@@ -235,7 +235,7 @@ def test_committed_zwidth_results_are_what_the_code_computes(phi, path):
 
     data = json.loads(path.read_text(encoding="utf-8"))
     assert data["provenance"]["code_modified"] is False
-    assert not any(marker in path.read_text(encoding="utf-8") for marker in ("/home/", "/root/", "/tmp/", "/work/"))
+    assert not MACHINE_PATH.search(path.read_text(encoding="utf-8"))
     damping = np.array([p["damping"] for p in data["boundary"]])
     for run_ in [data, *data["compare"]]:
         comp = run_["compensator"]
