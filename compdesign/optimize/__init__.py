@@ -76,6 +76,13 @@ def design(
         theta, solver = _backend_run(backend)(problem, spec)
         if starts is not None and len(starts):
             theta, solver = _warm(problem, spec, theta, solver, np.atleast_2d(starts))
+    elif robust.get("coverage", 1.0) < 1 or robust.get("search") == "coverage":
+        from compdesign.optimize import coverage
+
+        theta, solver = coverage.run(
+            problem, spec, robust["scenarios"], robust.get("coverage", 1.0), robust.get("band_quantile", 0.05), starts
+        )
+        backend = "robust"
     else:
         from compdesign.optimize import robust as robust_mod
 
@@ -123,9 +130,12 @@ def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
 
     The design passes if it passes nominally, is stable on every scenario, meets the
     margins on every scenario the coverage keeps (all but the discarded), and keeps a
-    positive band at the objective's quantile.
+    positive band at the objective's quantile; a coverage-constrained design
+    (:mod:`.coverage`) also needs the coverage on the fresh humans. The fresh sample
+    reports its Clopper–Pearson lower bound of the coverage at confidence 1 − BETA.
     """
-    from compdesign.optimize.robust import population_check
+    from compdesign.optimize.coverage import fresh_bound
+    from compdesign.optimize.robust import BETA, population_check
 
     scen = population_check(result.problem, result.spec, result.compensator, robust["scenarios"])
     pop = population_check(result.problem, result.spec, result.compensator, robust["population"])
@@ -138,6 +148,10 @@ def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
         "scenario_coverage": scen["fraction_meeting_constraints"] >= required - 1e-12,
         "robust_band": solver["objective_hz"] > 0,
     }
+    meeting = round(pop["fraction_meeting_constraints"] * pop["samples"])
+    pop = {**pop, "coverage_lower_bound": fresh_bound(meeting, pop["samples"]), "coverage_confidence": 1 - BETA}
+    if solver.get("search") == "coverage":  # the coverage asked for, seen on the fresh humans
+        checks["fresh_coverage"] = pop["fraction_meeting_constraints"] >= robust.get("coverage", 1.0)
     verification.update(checks=checks, passed=all(checks.values()))
     meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
     report = {

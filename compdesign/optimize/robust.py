@@ -420,8 +420,12 @@ def _simplex(
     lo: np.ndarray,
     hi: np.ndarray,
     evaluations: int | None = None,
+    step: float = 0.05,
 ) -> tuple[np.ndarray, float, int]:
-    """Nelder–Mead from θ0 inside the box (clipped), at most ``evaluations`` (SIMPLEX_EVALUATIONS)."""
+    """Nelder–Mead from θ0 inside the box (clipped), at most ``evaluations`` (SIMPLEX_EVALUATIONS).
+
+    The initial simplex has edges of ``step`` [ln units]; returns the best point met, its merit, the evaluations.
+    """
     from scipy.optimize import minimize
 
     best_merit, best_theta = merit0, np.asarray(theta0, float)
@@ -434,7 +438,7 @@ def _simplex(
             best_merit, best_theta = m, th.copy()
         return m
 
-    simplex = np.vstack([theta0, theta0 + 0.05 * np.eye(theta0.size)])
+    simplex = np.vstack([theta0, theta0 + step * np.eye(theta0.size)])
     r = minimize(
         g,
         theta0,

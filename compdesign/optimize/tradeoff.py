@@ -40,7 +40,9 @@ class TradeoffPoint:
 
     ``band_hz`` is the verified nominal band; for a robust design ``fresh`` holds the
     fresh-sample figures (fractions stable and within the margins, band p5, p25,
-    median, min [Hz]) and ``scenario_bound`` the coverage guarantee.
+    median, min [Hz]) and ``scenario_bound`` the coverage guarantee. ``infeasible``: why
+    no design was made (exit 3 of ``design``); ``unmet``: what the best design found
+    misses when it is not verified (e.g. a coverage the range does not allow).
     """
 
     value: float
@@ -56,6 +58,7 @@ class TradeoffPoint:
     fresh: dict | None = None
     scenario_bound: dict | None = None
     infeasible: str | None = None
+    unmet: str | None = None
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -134,8 +137,8 @@ def tradeoff(
                 spec.validate(problem)
             except ProblemError as exc:
                 raise CompdesignError(f"--vary {key}={value:g}: {exc}") from None
-        else:
-            request = {**(robust or {}), key: float(value)}
+        else:  # a coverage curve uses the coverage-constrained search at every point, coverage 1 included
+            request = {**(robust or {}), key: float(value), **({"search": "coverage"} if key == "coverage" else {})}
         t1 = time.perf_counter()
         try:
             result = design(problem, arch, axis=axis, spec=spec, robust=request, starts=previous)
@@ -190,6 +193,7 @@ def tradeoff(
                     )
                 },
                 scenario_bound=None if rob is None else rob["scenario_bound"],
+                unmet=None if result.verified else _unmet(result.verification, rob),
             )
         )
         previous = spec.theta(result.compensator)[None]
@@ -197,3 +201,16 @@ def tradeoff(
         None if robust is None else {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
     )
     return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
+
+
+def _unmet(verification: dict, robust: dict | None) -> str:
+    """What an unverified point misses: the failed checks, and for a robust design its coverage figures."""
+    failed = ", ".join(k for k, ok in verification["checks"].items() if not ok)
+    if robust is None:
+        return f"failed: {failed}"
+    scen, fresh = robust["design_scenarios"], robust["fresh_sample"]
+    return (
+        f"failed: {failed} (the best design found keeps the margins on {scen['fraction_meeting_constraints']:.1%} "
+        f"of the scenarios, {robust['required_scenario_fraction']:.1%} required, and on "
+        f"{fresh['fraction_meeting_constraints']:.1%} of the fresh humans)"
+    )

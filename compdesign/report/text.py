@@ -189,6 +189,11 @@ def robust_lines(rob: dict) -> list[str]:
             f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
             f"{s['band_p25_hz']:.2f} Hz, median {s['band_median_hz']:.2f} Hz, min {s['band_min_hz']:.2f} Hz"
         )
+    if "coverage_lower_bound" in pop:
+        lines.append(
+            f"  fresh humans within the margins: at least {pop['coverage_lower_bound']:.1%} of the range at "
+            f"confidence {pop['coverage_confidence']:g} (Clopper–Pearson; the humans are independent of the design)"
+        )
     lines.append("  worst fresh humans:")
     for w in pop["worst_humans"]:
         lines.append(

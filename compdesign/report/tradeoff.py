@@ -37,6 +37,8 @@ def format_tradeoff(data: dict, paths: Sequence[str] = ()) -> str:
                 f"{f['band_p25_hz']:6.2f} {f['band_median_hz']:6.2f} {f['band_min_hz']:6.2f} {b['epsilon']:6.3f}"
             )
         lines.append(row)
+        if p.get("unmet"):
+            lines.append(f"  {'':24s} not verified: {p['unmet']}")
     lines += [f"  wrote {p}" for p in paths]
     return "\n".join(lines)
 
