@@ -1,6 +1,6 @@
 """Robust designs and trade-off curves: speed end to end, and quality against cheap baselines.
 
-    python benchmarks/bench_robust.py [--repeat 2] [--only speed,quality,literature] [--seeds 0,1,2]
+    python benchmarks/bench_robust.py [--repeat 2] [--only speed,quality,literature,coverage] [--seeds 0,1,2]
 
 Every figure is measured on this machine, which is shared: timings are the best of
 ``--repeat`` runs with the median beside it, and each is set against a baseline run
@@ -24,6 +24,10 @@ in the same process.
     ``--coverage 0.75`` over the literature range (256 scenarios) against the thesis's
     C_h2 on the same 2000 fresh humans: required 100 % stable, ≥ 75 % within the
     margins, p5 and median each ≥ C_h2's and one of them ≥ 20 % higher.
+``coverage``
+    ``compdesign tradeoff --robust literature --vary coverage=0.5:1.0:6`` end to end
+    (required ≤ 30 s) against one ``compdesign design --robust literature --coverage
+    0.75`` end to end: wall and CPU time, with the load average (the machine is shared).
 """
 
 from __future__ import annotations
@@ -201,14 +205,47 @@ def section_literature(args) -> None:
             and p["band_median_hz"] >= ch2["band_median_hz"]
             and max(p["band_p5_hz"] / ch2["band_p5_hz"], p["band_median_hz"] / ch2["band_median_hz"]) >= 1.2
         )
-        bound = result.robust["scenario_bound"]
+        bound, own = result.robust["scenario_bound"], result.robust["fresh_sample"]
         print(
-            f"    dominates C_h2: {'yes' if ok else 'NO'}; discarded {bound['discarded']} of 256, "
-            f"ε = {bound['epsilon']:.3f} at confidence {1 - bound['beta']:g}"
+            f"    dominates C_h2: {'yes' if ok else 'NO'} (p5 {p['band_p5_hz'] / ch2['band_p5_hz'] - 1:+.1%}, median "
+            f"{p['band_median_hz'] / ch2['band_median_hz'] - 1:+.1%}); {256 - bound['discarded']} of 256 scenarios "
+            f"keep the margins, scenario bound ε = {bound['epsilon']:.3f} at confidence {1 - bound['beta']:g}; its own "
+            f"fresh sample: coverage ≥ {own['coverage_lower_bound']:.1%} at confidence {own['coverage_confidence']:g}"
         )
 
 
-SECTIONS = {"speed": section_speed, "quality": section_quality, "literature": section_literature}
+def cpu_wall(run) -> tuple[float, float]:
+    """Wall and child-process CPU time [s] of one ``run()``."""
+    import resource
+
+    c0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
+    run()
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.perf_counter() - t0, (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
+
+
+def section_coverage(args) -> None:
+    import os
+
+    base = ("--axis", "phi", "--arch", "closed", "--robust", "literature")
+    print("\ncoverage curve, literature, 256 scenarios, end to end (start-up, 1000 fresh humans per point, files)")
+    for _ in range(args.repeat):
+        load = os.getloadavg()[0]
+        one = cpu_wall(lambda: cli("design", *base, "--coverage", "0.75"))
+        curve = cpu_wall(lambda: cli("tradeoff", *base, "--vary", "coverage=0.5:1.0:6"))
+        print(
+            f"  load {load:4.1f}: one design {one[0]:6.1f} s wall ({one[1]:5.1f} s CPU); 6-point curve "
+            f"{curve[0]:6.1f} s wall ({curve[1]:5.1f} s CPU, {curve[1] / one[1]:.1f}× the design); required ≤ 30 s: "
+            f"{'met' if curve[0] <= 30 else 'NOT met'}"
+        )
+
+
+SECTIONS = {
+    "speed": section_speed,
+    "quality": section_quality,
+    "literature": section_literature,
+    "coverage": section_coverage,
+}
 
 
 def main() -> None:

@@ -99,24 +99,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--scenarios",
         type=count("--scenarios", 2, why="need at least 2 (the nominal and one more)"),
         help="scenarios of --robust: space-filling (Sobol) draws, the nominal always included (default 64, "
-        "or 256 with --coverage below 1: 64 scenarios allow discarding only 2 at coverage 0.75)",
+        "or 256 with --coverage below 1: the required share of scenarios then sits closer to the coverage)",
     )
     p.add_argument(
         "--coverage",
         type=float,
         default=1.0,
         metavar="C",
-        help="fraction of the range that must meet the margins (default 1: every scenario); the scenario "
-        "approach with discarded constraints (Campi & Garatti 2011) sets how many scenarios may miss "
-        "them, and the result reports the violation level and its confidence",
+        help="fraction of the range that must meet the margins (default 1: every scenario). Below 1 the "
+        "margins are required on the fewest scenarios a range covered only C would reach with probability "
+        "≤ 0.1, stability on all, and the fresh humans must reach C; the result reports the scenario bound "
+        "(Campi & Garatti 2011) and the fresh humans' Clopper–Pearson bound",
     )
     p.add_argument(
         "--band-quantile",
         type=float,
         default=0.05,
         metavar="Q",
-        help="band quantile over the scenarios meeting their margins that --robust maximises (default "
-        "0.05; 0 = the worst scenario), with the narrowest band and the nominal's",
+        help="band quantile that --robust maximises (default 0.05; 0 = the worst scenario): over the scenarios "
+        "meeting their margins, with the narrowest band and the nominal's, at coverage 1; over every scenario, "
+        "with the median, below",
     )
     p.add_argument(
         "--verify-samples",
