@@ -25,7 +25,7 @@ from compdesign.studies.calibrate import (
     robust_request,
     update_problem_text,
 )
-from compdesign.studies.uncertainty import ParameterSpace, estimate, jacobian
+from compdesign.studies.uncertainty import ParameterSpace, current_values, estimate, jacobian, region_draws
 
 AXES = ("x", "y", "z")
 
@@ -190,6 +190,7 @@ def _raw(axis="y"):
         (lambda d: d["calibration"]["region"].update({"covariance": [[1.0]]}), "region.covariance"),
         (lambda d: d["calibration"]["region"].update({"log": [1]}), "region.log"),
         (lambda d: d["calibration"]["region"].pop("low"), "region: missing low"),
+        (lambda d: d["calibration"]["region"].update({"cases": ["E"]}), "region.cases: must be a list of cases"),
     ],
 )
 def test_bad_calibration_entries(mutate, message):
@@ -248,6 +249,43 @@ def test_region_round_trips_and_scenarios_stay_inside_it(tmp_path):
     assert on_top["range"] == "calibration+literature" and "human.kf" in on_top["population"]
 
 
+def test_likelihood_region_of_a_linear_fit_is_its_truncated_gaussian():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(12, 3)) * 20.0
+    centre = np.array([0.4, 0.5, 0.6])
+
+    def fun(u):  # linear residuals, optimum at `centre`, cov = (AᵀA)⁻¹
+        return (u - centre) @ a.T
+
+    draws, info = region_draws(fun, centre, 1.0, 2000, seed=1)
+    excess = np.sum(fun(draws) ** 2, axis=1)
+    assert excess.max() <= info["threshold"] == pytest.approx(7.8147, rel=1e-4)  # χ²₃ 95 %
+    cov = np.linalg.inv(a.T @ a)
+    z = np.linalg.solve(np.linalg.cholesky(cov), (draws - centre).T)
+    ratio = np.var(z, axis=1)
+    assert np.all((0.6 < ratio) & (ratio < 1.0))  # a normal cut at its 95 % ellipsoid: 0.84 each
+    assert 0.1 < info["acceptance"] < 0.9
+
+
+@pytest.mark.slow
+def test_calibration_scenarios_are_consistent_with_the_fitted_cases():
+    y = load_problem("y")
+    region = y.calibration.region
+    draws = region_scenarios(y, 64, seed=0)
+    space = free_parameters(y, region["keys"])
+    from compdesign.studies.calibrate import Fit
+
+    fit = Fit(y, space, region["cases"], y.calibration.transparency)
+    unit = np.array([space.unit(v) for v in np.column_stack([draws[k] for k in space.keys])])
+    base = fit.fun(space.unit(current_values(y, space.keys)))
+    s2 = base @ base / (base.size - space.dim)
+    excess = np.sum(fit.residuals(unit) ** 2, axis=1) - base @ base
+    assert excess.max() <= s2 * 18.307  # χ²₁₀ 95 %: every scenario explains the measurements
+    lo, span = space.scale()
+    spread = np.ptp(space.coordinates(np.column_stack([draws[k] for k in space.keys])), axis=0) / span
+    assert spread.min() > 0.01  # not collapsed onto the optimum
+
+
 def test_region_scenarios_need_a_region():
     with pytest.raises(ProblemError, match="no \\[calibration.region\\]"):
         region_scenarios(_without_region(), 4, 0)
@@ -288,6 +326,7 @@ def test_cli_calibrate_writes_reports_and_the_region(tmp_path):
     assert "| A | yes | PM |" in (tmp_path / "calibration-y.md").read_text()
     p = load_problem(prob)  # still a valid problem after --write
     assert set(p.calibration.region["keys"]) <= {"manipulator.Mm", "actuator.force_gain"}
+    assert p.calibration.region["cases"] == ["A", "C"]  # designs sample this fit's likelihood region
     assert tomllib.loads(prob.read_text())["manipulator"]["Mm"] == pytest.approx(
         data["parameters"]["manipulator.Mm"], rel=1e-5
     )

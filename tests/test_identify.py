@@ -218,3 +218,38 @@ def test_robust_design_on_the_identified_model_holds_on_the_truth(tmp_path):
     assert (
         check.stable[0] and abs(check.gm_db[0]) >= robust.spec.min_gm_db and check.pm_deg[0] >= robust.spec.min_pm_deg
     )
+
+
+@pytest.mark.slow
+def test_identify_intervals_cover_the_truth_over_noise_realisations(tmp_path):
+    """Monte Carlo over sensor-noise and excitation seeds: simulate → measure → identify. The 95 %
+    intervals must contain the truth in about 95 % of the runs, with no systematic bias: before the
+    model was averaged over each smoothed point's bins like the estimate, Mm came out 2.3 standard
+    errors low on average (0.4 % of its value) and its interval held the truth in 30 % of 20 runs."""
+    from compdesign.studies.identify import identify
+
+    y = load_problem("y")
+    truth = {**TRUTH, "human.kf": y.human.kf}
+    z, covered = [], []
+    for seed in range(6):
+        folders = []
+        for excitation in ("human-noise", "loop-noise"):
+            folder = tmp_path / f"{seed}-{excitation}"
+            sets = [f"--set={k}={v}" for k, v in TRUTH.items()]
+            out = run(
+                "simulate", "--axis", "y", "--arch", "open", "--excitation", excitation, "--duration", "60",
+                "--trials", "4", "--seed", str(100 + seed), "--out", str(folder), "--quiet", *sets,
+            )  # fmt: skip
+            assert out.returncode == 0, out.stderr
+            folders.append(folder)
+        est = identify(y, folders, (*DEVICE, "human.kf")).estimate
+        assert all(est.determined)
+        t = np.array([truth[k] for k in est.keys])
+        assert np.all(np.abs(est.values / t - 1) < 0.10)
+        coord = np.where(est.logarithmic, np.log(est.values) - np.log(t), est.values - t)
+        z.append(coord / np.sqrt(np.diag(est.covariance)))
+        covered.append((est.low <= t) & (t <= est.high))
+    z, covered = np.array(z), np.array(covered)
+    assert covered.mean() >= 0.85  # pooled over 6 runs × 6 parameters
+    assert np.all(covered.sum(axis=0) >= 4)  # every parameter: ≥ 4 of 6 (P < 0.3 % at 95 % coverage)
+    assert np.all(np.abs(z.mean(axis=0)) < 1.0)  # no bias of a standard error or more

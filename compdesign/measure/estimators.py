@@ -82,6 +82,10 @@ class FrequencyResponseEstimate:
     bins : (F,) Welch bins merged into each point (log-frequency smoothing)
     effective_averages : (F,) n_d of each point, merged bins included
     resolution_hz : the Welch bin spacing fs/nperseg [Hz]; the first point is its second bin
+    nodes_hz : (F, 2) the S_xx-weighted mean ± standard deviation of the merged bins' frequencies
+        [Hz]: a merged point estimates Σ H(f_k)·S_xx(f_k) / Σ S_xx(f_k), not H at its mean
+        frequency, and the average of H over these two nodes matches that to third order
+        (``None``: the estimate's own frequencies)
     """
 
     freq_hz: np.ndarray
@@ -94,6 +98,7 @@ class FrequencyResponseEstimate:
     bins: np.ndarray
     effective_averages: np.ndarray
     resolution_hz: float = 0.0
+    nodes_hz: np.ndarray | None = None
 
 
 def segment_length(seconds: float, T: float) -> int:
@@ -148,6 +153,13 @@ def h1(
     groups = _log_groups(f, points_per_decade)
     counts = np.diff(groups)
     f_out = np.add.reduceat(f, groups[:-1]) / counts
+    weight = np.add.reduceat(sxx, groups[:-1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_hz = np.add.reduceat(sxx * f, groups[:-1]) / weight
+        var_hz2 = np.maximum(np.add.reduceat(sxx * f**2, groups[:-1]) / weight - mean_hz**2, 0.0)
+    mean_hz = np.where(np.isfinite(mean_hz), mean_hz, f_out)
+    spread = np.where(np.isfinite(var_hz2), np.sqrt(var_hz2), 0.0)
+    nodes = np.stack([mean_hz - spread, mean_hz + spread], axis=1)
     sxx, syy, sxy = (np.add.reduceat(v, groups[:-1]) / counts for v in (sxx, syy, sxy))
     n_eff = averages * counts / _bin_variance_factor(w, counts)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -157,7 +169,7 @@ def h1(
         err = np.sqrt(1 - coh) / (np.sqrt(coh) * np.sqrt(2 * n_eff))
     err = np.where(np.isfinite(err), err, np.inf)
     return FrequencyResponseEstimate(
-        f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg
+        f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg, nodes
     )
 
 

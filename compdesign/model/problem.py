@@ -267,7 +267,8 @@ class CalibrationSettings:
     targets: dict  #: case → {pm_deg, pm_hz, gm_db, gm_hz, band_hz} (any subset)
     #: the transparency definition the measured bands used (``thesis`` or ``impedance``)
     transparency: str = "thesis"
-    #: the fit's confidence region: {"keys", "log", "low", "high", "covariance"} (written by a fit), or None
+    #: the fit's confidence region: {"keys", "log", "low", "high", "covariance"} and, from a calibration,
+    #: "cases" (the cases fitted: the region is that fit's likelihood region), or None
     region: dict | None = None
 
     def to_dict(self) -> dict:
@@ -607,7 +608,7 @@ def _calibration(raw: Any, data: dict, source: str) -> CalibrationSettings:
         if not table:
             raise ProblemError(f"{where}.targets.{case}: empty (give at least one of {', '.join(TARGET_KEYS)})")
         targets[case] = {k: float(v) for k, v in table.items()}
-    region = _region(raw["region"], f"{where}.region") if "region" in raw else None
+    region = _region(raw["region"], f"{where}.region", targets) if "region" in raw else None
     return CalibrationSettings(int(starts), bounds, targets, transparency, region)
 
 
@@ -620,10 +621,11 @@ def _check_table(raw: Any, where: str, known: tuple[str, ...]) -> None:
             raise ProblemError(f"{where}.{key}: unknown key (known: {', '.join(known)})")
 
 
-def _region(raw: Any, where: str) -> dict:
-    """Validate ``[calibration.region]``: keys, log flags, bounds and a symmetric covariance of matching size."""
+def _region(raw: Any, where: str, targets: dict) -> dict:
+    """Validate ``[calibration.region]``: keys, log flags, bounds, a symmetric covariance of matching size
+    and, optionally, the calibration cases whose fit it is."""
     fields = ("keys", "log", "low", "high", "covariance")
-    _check_table(raw, where, fields)
+    _check_table(raw, where, (*fields, "cases"))
     missing = [k for k in fields if k not in raw]
     if missing:
         raise ProblemError(f"{where}: missing {missing[0]}")
@@ -652,10 +654,19 @@ def _region(raw: Any, where: str) -> dict:
         sym = np.all((m == m.T) | (np.abs(m - m.T) <= 1e-9 * np.maximum(np.abs(m), 1e-300)))
     if not sym or np.any(np.diag(m) < 0):
         raise ProblemError(f"{where}.covariance: must be symmetric with a non-negative diagonal")
-    return {
+    out = {
         "keys": list(keys),
         "log": list(log),
         "low": [float(v) for v in low],
         "high": [float(v) for v in high],
         "covariance": [[float(v) for v in r] for r in cov],
     }
+    if "cases" in raw:
+        cases = raw["cases"]
+        if not (isinstance(cases, list) and cases and all(c in CALIBRATION_CASES for c in cases)):
+            raise ProblemError(f"{where}.cases: must be a list of cases ({', '.join(CALIBRATION_CASES)})")
+        if any(c not in targets for c in cases):
+            missing = next(c for c in cases if c not in targets)
+            raise ProblemError(f"{where}.cases: {missing} has no calibration.targets.{missing}")
+        out["cases"] = list(cases)
+    return out

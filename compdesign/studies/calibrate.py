@@ -121,15 +121,23 @@ def with_values(problem: Problem, keys: Iterable[str], values: Iterable[float]) 
     return from_dict(data, problem.source, problem.name)
 
 
-def case_figures(problem: Problem, values: dict, case: str, transparency: str = "thesis") -> BatchMetrics:
-    """Band and margins of one case on the exact discrete loop, for ``problem`` with
-    ``values`` (dotted key → (N,), empty for the problem itself): a BatchMetrics (N,).
+def case_figures(
+    problem: Problem, values: dict, cases: Iterable[str], transparency: str = "thesis"
+) -> dict[str, BatchMetrics]:
+    """Band and margins of ``cases`` on the exact discrete loop, for ``problem`` with
+    ``values`` (dotted key → (N,), empty for the problem itself): case → BatchMetrics (N,).
 
-    ``transparency`` is the definition of the band (``thesis`` or ``impedance``).
+    Cases of one architecture share its evaluator (the plant's response is computed
+    once); ``transparency`` is the definition of the band (``thesis`` or ``impedance``).
     """
-    arch, compensated = CASES[case]
-    ev = Evaluator.for_values(problem, arch, "discrete", values, transparency=transparency)
-    return ev.population(problem.reference(arch) if compensated else Compensator(1.0))
+    evaluators: dict[str, Evaluator] = {}
+    out = {}
+    for case in cases:
+        arch, compensated = CASES[case]
+        if arch not in evaluators:
+            evaluators[arch] = Evaluator.for_values(problem, arch, "discrete", values, transparency=transparency)
+        out[case] = evaluators[arch].population(problem.reference(arch) if compensated else Compensator(1.0))
+    return out
 
 
 def figures_row(ev: BatchMetrics, b: int) -> dict:
@@ -184,7 +192,7 @@ class Fit:
     def residuals(self, unit: np.ndarray) -> np.ndarray:
         """(B, d) → (B, r)."""
         cols = self.space.columns(self.space.values(unit))
-        figs = {c: case_figures(self.problem, cols, c, self.transparency) for c in self.cases}
+        figs = case_figures(self.problem, cols, self.cases, self.transparency)
         rows = []
         for b in range(unit.shape[0]):
             r = [residuals(figures_row(figs[c], b), self.targets[c]) for c in self.cases]
@@ -439,7 +447,7 @@ def report_cases(problem: Problem, fitted: Collection[str], cases: Iterable[str]
     transparency = problem.calibration.transparency  # type: ignore[union-attr]
     for case in cases or [c for c in CALIBRATION_CASES if c in targets]:
         target = targets[case]
-        model = figures_row(case_figures(problem, {}, case, transparency), 0)
+        model = figures_row(case_figures(problem, {}, (case,), transparency)[case], 0)
         res = residuals(model, target)
         diff = {k: (None if model[k] is None else model[k] - v) for k, v in target.items()}
         out[case] = {
@@ -521,16 +529,17 @@ def measurement_consistency(problem: Problem) -> list[dict]:
 
 # --------------------------------------------------------------------------- scenarios
 def region_scenarios(problem: Problem, samples: int, seed: int) -> dict:
-    """Draws from the problem's stored confidence region (``[calibration.region]``).
+    """Draws from the problem's stored confidence region (``[calibration.region]``): key → (samples,).
 
-    Coordinates (ln θ or θ) are drawn from N(θ̂, Σ), kept inside the 95 % ellipsoid
-    (χ²_p quantile) and the bounds, by rejection. A parameter the data do not confine —
-    infinite variance, or a standard deviation above half its bounds' width — is drawn
-    uniformly within its bounds instead, independently (its correlations are dropped:
-    the region only gets wider). Returns key → (samples,).
+    A region written by ``compdesign calibrate`` names the cases it was fitted on
+    (``cases``): it is then the likelihood region of that fit — the values whose
+    residuals on those cases exceed the optimum's by at most s²·χ²_p(0.95) — sampled
+    without linearising (:func:`~compdesign.studies.uncertainty.region_draws`, the stored
+    covariance only spreads the chains' start). The thesis's few margins leave that
+    region curved and, in some directions, open up to the bounds, where the Gaussian of
+    the Jacobian misses it entirely. A region without ``cases`` (written by ``identify``,
+    whose residuals need the logs) is drawn from its Gaussian: :func:`gaussian_region_draws`.
     """
-    from scipy.stats import chi2
-
     region = problem.calibration.region if problem.calibration else None
     if not region:
         raise ProblemError(
@@ -539,6 +548,36 @@ def region_scenarios(problem: Problem, samples: int, seed: int) -> dict:
         )
     keys = tuple(region["keys"])
     space = ParameterSpace(keys, np.array(region["low"], float), np.array(region["high"], float))
+    if not region.get("cases"):
+        values = gaussian_region_draws(problem, region, space, samples, seed)
+    else:
+        from compdesign.studies.uncertainty import region_draws
+
+        if list(space.logarithmic) != list(region["log"]):
+            raise ProblemError(f"{problem.source}: calibration.region.log: does not match the bounds low..high")
+        fit = Fit(problem, space, region["cases"], problem.calibration.transparency)  # type: ignore[union-attr]
+        unit = space.unit(current_values(problem, keys))
+        base = fit.fun(unit)
+        s2 = max(1.0, float(base @ base) / (base.size - len(keys))) if base.size > len(keys) else 1.0
+        _, span = space.scale()
+        cov = np.array(region["covariance"], float) / np.outer(span, span)
+        draws, _ = region_draws(fit.residuals, unit, s2, samples, seed, covariance=cov)
+        values = space.values(draws)
+    return {k: values[:, j] for j, k in enumerate(keys)}
+
+
+def gaussian_region_draws(problem: Problem, region: dict, space: ParameterSpace, samples: int, seed: int) -> np.ndarray:
+    """Draws (samples, d) of the linearised region N(θ̂, Σ) of the stored covariance.
+
+    Coordinates (ln θ or θ) are drawn from N(θ̂, Σ), kept inside the 95 % ellipsoid
+    (χ²_p quantile) and the bounds, by rejection. A parameter the data do not confine —
+    infinite variance, or a standard deviation above half its bounds' width — is drawn
+    uniformly within its bounds instead, independently (its correlations are dropped:
+    the region only gets wider).
+    """
+    from scipy.stats import chi2
+
+    keys = space.keys
     log = np.array(region["log"], bool)
     centre = np.where(log, np.log(np.maximum(current_values(problem, keys), 1e-300)), current_values(problem, keys))
     cov = np.array(region["covariance"], float)
@@ -570,8 +609,7 @@ def region_scenarios(problem: Problem, samples: int, seed: int) -> dict:
             break
     if out.shape[0] < samples:
         raise ProblemError(f"{problem.source}: calibration.region: fewer than {samples} draws inside the bounds")
-    values = np.where(log, np.exp(out[:samples]), out[:samples])
-    return {k: values[:, j] for j, k in enumerate(keys)}
+    return np.where(log, np.exp(out[:samples]), out[:samples])
 
 
 def robust_request(
@@ -817,8 +855,9 @@ def format_value(value: float) -> str:
     return formatted
 
 
-def region_text(est: Estimate, bounds: dict, note: str) -> str:
-    """A ``[calibration.region]`` table: the confidence region of the fit, ``note`` its provenance comment."""
+def region_text(est: Estimate, bounds: dict, note: str, cases: Iterable[str] = ()) -> str:
+    """A ``[calibration.region]`` table: the confidence region of the fit, ``note`` its provenance comment,
+    ``cases`` the calibration cases fitted (then designs sample the fit's likelihood region)."""
     keep = [j for j, b in enumerate(est.bound) if not b]
     cov = est.covariance[np.ix_(keep, keep)]
 
@@ -830,12 +869,19 @@ def region_text(est: Estimate, bounds: dict, note: str) -> str:
     log = ", ".join("true" if est.logarithmic[j] else "false" for j in keep)
     low = ", ".join(format_value(bounds[est.keys[j]][0]) for j in keep)
     high = ", ".join(format_value(bounds[est.keys[j]][1]) for j in keep)
+    names = ", ".join(f'"{c}"' for c in cases)
     return (
         f"\n[calibration.region]   # {note}\n"
         "# the 95 % confidence region of the fitted values: covariance of their coordinates\n"
         "# (ln of the value where log = true), from the Jacobian at the optimum (inf: undetermined),\n"
         "# within the fit's bounds low..high; values held on a bound are left out\n"
-        f"keys = [{keys}]\nlog = [{log}]\nlow = [{low}]\nhigh = [{high}]\ncovariance = [\n    {rows},\n]\n"
+        + (
+            "# cases: the region is this fit's likelihood region on them (`design --robust calibration`)\n"
+            f"cases = [{names}]\n"
+            if cases
+            else ""
+        )
+        + f"keys = [{keys}]\nlog = [{log}]\nlow = [{low}]\nhigh = [{high}]\ncovariance = [\n    {rows},\n]\n"
     )
 
 
@@ -858,6 +904,6 @@ def write_problem(path: str | Path, result: CalibrationResult) -> Path:
     path = Path(path)
     text = update_problem_text(path.read_text(encoding="utf-8"), dict(zip(result.keys, result.values)))
     note = f"written by `compdesign calibrate` (cases {','.join(result.fitted)}, {result.transparency} transparency)"
-    text = replace_region(text, region_text(result.estimate, result.bounds, note))
+    text = replace_region(text, region_text(result.estimate, result.bounds, note, result.fitted))
     from_dict(tomllib.loads(text), str(path), path.stem)  # never write a file that would not load
     return write_atomic(path, text)

@@ -65,6 +65,8 @@ class Experiment:
     error : (F,) ε, the standard deviation of ln|Ĥ| and of ∠Ĥ [rad]
     coherence : (F,) γ² [-]
     used : (F,) bool, the points fitted (γ² ≥ minimum, finite error)
+    nodes_hz : (F, 2) frequencies [Hz] over which the model is averaged to match a point of the
+        smoothed estimate (``FrequencyResponseEstimate.nodes_hz``), or ``None``: ``freq_hz`` itself
     """
 
     folder: str
@@ -76,6 +78,7 @@ class Experiment:
     error: np.ndarray
     coherence: np.ndarray
     used: np.ndarray
+    nodes_hz: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -147,21 +150,44 @@ def read_experiment(
     if not used.any():
         raise CompdesignError(f"{folder}: no point reaches coherence {min_coherence}: nothing to identify from")
     return Experiment(
-        str(folder), EXCITATIONS[excitation], arch, compensator, est.freq_hz, response, est.error, est.coherence, used
+        str(folder),
+        EXCITATIONS[excitation],
+        arch,
+        compensator,
+        est.freq_hz,
+        response,
+        est.error,
+        est.coherence,
+        used,
+        est.nodes_hz,
     )
 
 
 def model_response(
     problem: Problem, space: ParameterSpace, values: np.ndarray, exp: Experiment, freq_hz: np.ndarray | None = None
 ) -> np.ndarray:
-    """The exact discrete-loop response of ``exp``'s kind for B parameter sets ``values`` (B, d): (B, F)."""
-    f = exp.freq_hz[exp.used] if freq_hz is None else freq_hz
+    """The exact discrete-loop response of ``exp``'s kind for B parameter sets ``values`` (B, d): (B, F).
+
+    At ``exp``'s fitted points (``freq_hz`` None) it is the model as the smoothed estimate sees
+    it: the mean of the response at each point's two nodes (``Experiment.nodes_hz``), so that a
+    point merging bins over a steep input spectrum is not compared with the response at its
+    centre. At given ``freq_hz`` (F,) it is the response there.
+    """
+    nodes = freq_hz is None and exp.nodes_hz is not None
+    if freq_hz is not None:
+        f = freq_hz
+    elif exp.nodes_hz is not None:
+        f = exp.nodes_hz[exp.used].ravel()
+    else:
+        f = exp.freq_hz[exp.used]
     loop = HapticLoop.from_values(problem, exp.arch, "discrete", space.columns(values))
     omega = np.broadcast_to(2 * np.pi * f, (values.shape[0], f.size))
     gain, zeros, poles = exp.compensator.arrays()
     if exp.kind == "transparency":
-        return loop.transparency_response("impedance", omega, gain, zeros, poles)
-    return loop.responses(omega, gain, zeros, poles)[1]
+        h = loop.transparency_response("impedance", omega, gain, zeros, poles)
+    else:
+        h = loop.responses(omega, gain, zeros, poles)[1]
+    return h.reshape(h.shape[0], -1, 2).mean(axis=2) if nodes else h
 
 
 class FrfFit:

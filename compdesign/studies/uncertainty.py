@@ -330,3 +330,135 @@ def with_bootstrap(est: Estimate, boot: dict) -> Estimate:
             else "undetermined"
         )
     return dataclasses.replace(est, status=tuple(status))
+
+
+#: walkers of the region sampler, its stretch-move scale, burn-in steps and thinning (steps between draws kept)
+REGION_WALKERS, STRETCH_SCALE, REGION_BURN_IN, REGION_THIN = 64, 2.0, 150, 10
+#: scales c of the sampler's starting draws N(û, c²Σ), widest first
+START_SCALES = (1.0, 0.3, 0.1, 0.03, 0.01, 0.003)
+
+
+def _region_start(
+    logp: Callable[[np.ndarray], np.ndarray],
+    unit: np.ndarray,
+    covariance: np.ndarray | None,
+    walkers: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Starting walkers (walkers, d) inside the region and their log densities (walkers,):
+    :func:`region_draws`. Undetermined (infinite-variance) coordinates are spread
+    uniformly over ±c of the unit box; the rest from N(0, c²Σ) through its eigen-square-root."""
+    d = unit.size
+    cov = np.eye(d) * 1e-6 if covariance is None else np.array(covariance, float)
+    inf = ~np.isfinite(np.diag(cov))
+    sub = np.where(np.outer(~inf, ~inf), np.nan_to_num(cov, posinf=0.0, neginf=0.0), 0.0)
+    lam, vec = np.linalg.eigh(0.5 * (sub + sub.T))
+    root = vec * np.sqrt(np.clip(lam, 0.0, None))
+    x_all, lp_all = [], []
+    for c in START_SCALES:
+        step = c * (rng.standard_normal((walkers, d)) @ root.T)
+        step[:, inf] = c * (2 * rng.random((walkers, int(inf.sum()))) - 1)
+        y = unit + step
+        lp = logp(y)
+        x_all.append(y[np.isfinite(lp)])
+        lp_all.append(lp[np.isfinite(lp)])
+        if sum(len(v) for v in lp_all) >= walkers:
+            break
+    x, lp = np.vstack([*x_all, unit[None]]), np.concatenate([*lp_all, np.zeros(1)])
+    pick = np.arange(walkers) % len(lp)  # the widest scale's walkers first; the optimum repeats if none landed
+    return x[pick].copy(), lp[pick].copy()
+
+
+def region_draws(
+    fun_batch: Callable[[np.ndarray], np.ndarray],
+    unit: np.ndarray,
+    s2: float,
+    samples: int,
+    seed: int,
+    covariance: np.ndarray | None = None,
+    confidence: float = 0.95,
+    walkers: int = REGION_WALKERS,
+    burn_in: int = REGION_BURN_IN,
+    thin: int = REGION_THIN,
+) -> tuple[np.ndarray, dict]:
+    """Draws from the likelihood confidence region of a least-squares fit, in the unit box.
+
+    The region is {u : Σr(u)² − Σr(û)² ≤ s²·χ²_p(confidence)} inside the box — the
+    Gauss–Newton ellipsoid of :func:`estimate` without the linearisation (in the linear
+    limit the two coincide). Draws follow the density ∝ exp(−(Σr² − Σr̂²)/(2s²)) (a flat
+    prior on the fit's coordinates) cut to the region, as the Gaussian draws of the
+    linearised region are N(θ̂, Σ) cut to the ellipsoid. Sampler: an ensemble of
+    ``walkers`` chains alternating the affine-invariant stretch move (Goodman & Weare
+    2010) and the differential-evolution move (ter Braak 2006), which both adapt to a
+    long, correlated region; every step evaluates ``fun_batch`` ((B, d) → (B, n)
+    scaled residuals) on half the walkers at a time. The chains start inside the
+    region, spread along it: draws of N(û, c²·``covariance``) (the linearised region in
+    unit coordinates, (d, d), ``inf`` where undetermined) at the widest of the scales
+    ``START_SCALES`` that lands inside; without it, a small ball at the optimum. Then
+    ``burn_in`` steps are discarded and every ``thin``-th ensemble kept.
+
+    Returns the draws (samples, d) and diagnostics: the threshold, acceptance rate and
+    the quantiles of Σr² − Σr̂² over the draws.
+    """
+    from scipy.stats import chi2
+
+    d = unit.size
+    walkers = max(walkers + walkers % 2, 2 * d + 2)
+    base = fun_batch(unit[None])[0]
+    ss0 = float(base @ base)
+    limit = s2 * float(chi2.ppf(confidence, d))
+    rng = np.random.default_rng(seed)
+
+    def logp(u: np.ndarray) -> np.ndarray:
+        out = np.full(u.shape[0], -np.inf)
+        inside = np.all((u >= 0.0) & (u <= 1.0), axis=1)
+        if inside.any():
+            r = fun_batch(u[inside])
+            excess = np.sum(r**2, axis=1) - ss0
+            out[inside] = np.where(excess <= limit, -0.5 * excess / s2, -np.inf)
+        return out
+
+    x, lp = _region_start(logp, unit, covariance, walkers, rng)
+    half = walkers // 2
+    kept: list[np.ndarray] = []
+    kept_lp: list[np.ndarray] = []
+    accepted = proposed = 0
+    step = 0
+    while sum(k.shape[0] for k in kept) < samples:
+        for first in (True, False):
+            move = slice(0, half) if first else slice(half, walkers)
+            other = x[half:] if first else x[:half]
+            if step % 2 == 0:  # stretch move
+                z = ((STRETCH_SCALE - 1.0) * rng.random(half) + 1.0) ** 2 / STRETCH_SCALE
+                partner = other[rng.integers(0, other.shape[0], half)]
+                y = partner + z[:, None] * (x[move] - partner)
+                log_z = (d - 1) * np.log(z)
+            else:  # differential-evolution move: a scaled difference of two other walkers
+                a = rng.integers(0, other.shape[0], half)
+                b = (a + rng.integers(1, other.shape[0], half)) % other.shape[0]
+                gamma = 1.0 if step % 10 == 1 else 2.38 / np.sqrt(2 * d)
+                y = x[move] + gamma * (1 + 1e-2 * rng.standard_normal((half, 1))) * (other[a] - other[b])
+                log_z = np.zeros(half)
+            lp_y = logp(y)
+            with np.errstate(invalid="ignore"):
+                ok = np.log(rng.random(half)) < log_z + lp_y - lp[move]
+            x[move] = np.where(ok[:, None], y, x[move])
+            lp[move] = np.where(ok, lp_y, lp[move])
+            if step >= burn_in:
+                accepted, proposed = accepted + int(ok.sum()), proposed + half
+        step += 1
+        if step > burn_in and (step - burn_in) % thin == 0:
+            kept.append(x.copy())
+            kept_lp.append(lp.copy())
+    draws = np.vstack(kept)[:samples]
+    excess = -2.0 * s2 * np.concatenate(kept_lp)[:samples]
+    info = {
+        "threshold": limit,
+        "variance_factor": s2,
+        "walkers": walkers,
+        "burn_in": burn_in,
+        "thin": thin,
+        "acceptance": accepted / max(proposed, 1),
+        "excess_quantiles": [float(q) for q in np.percentile(excess, [5, 50, 95, 100])],
+    }
+    return draws, info
