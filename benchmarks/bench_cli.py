@@ -3,20 +3,26 @@
     python benchmarks/bench_cli.py [--repeat 5]
 
 Every figure is the best of ``--repeat`` runs (the machine is shared; the best is the
-least disturbed), with the median beside it. Sections:
+least disturbed), with the median beside it, and the CPU time (user + system, of the
+command and every process it starts: the figure's worker included), which load inflates
+less than wall time. Sections:
 
 * ``compdesign design --axis phi --arch closed`` as a subprocess: with the figure
   (required ≤ 1.2 s, target ≤ 0.8 s), with ``--no-plot``, and the floor every command
   pays before it does anything (the interpreter, numpy and ``compdesign --version``);
 * the figure alone, in this process: :func:`compdesign.report.plots.plot_design` of the
-  same design with the PNG written at zlib level 6 (Pillow's default, the baseline) and at
-  :data:`compdesign._util.PNG_COMPRESS_LEVEL`, the same pixels, and the time ratio.
+  same design in one go (the baseline: what a command without a worker pays after the
+  design), the share left after the design when a worker has drawn the canvas
+  (:func:`~compdesign.report.plots.draw_design` on a warm
+  :func:`~compdesign.report.plots.design_canvas`), and the PNG at zlib level 6 (Pillow's
+  default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -38,8 +44,28 @@ def best_of(repeat: int, fn) -> tuple[float, float]:
     return min(times), statistics.median(times)
 
 
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def best_of_command(repeat: int, fn) -> tuple[float, float, float]:
+    """(best, median) wall time and median CPU time of ``repeat`` subprocess runs [s]."""
+    times, cpu = [], []
+    for _ in range(repeat):
+        c0, t0 = _children_cpu(), time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+        cpu.append(_children_cpu() - c0)
+    return min(times), statistics.median(times), statistics.median(cpu)
+
+
 def line(label: str, best: float, median: float, note: str = "") -> None:
     print(f"  {label:48s} {best:7.3f} s  (median {median:6.3f} s)  {note}")
+
+
+def command_line(label: str, best: float, median: float, cpu: float, note: str = "") -> None:
+    line(label, best, median, f"CPU {cpu:6.3f} s  {note}")
 
 
 def command(args: list[str], cwd: str):
@@ -54,39 +80,54 @@ def command(args: list[str], cwd: str):
 def section_cli(repeat: int) -> None:
     print("\ncompdesign design --axis phi --arch closed, end to end (start-up, design, verification, files)")
     with tempfile.TemporaryDirectory() as tmp:
-        floor = best_of(repeat, command(["-c", "import numpy"], tmp))
-        line("python -c 'import numpy' (the floor)", *floor)
-        line("compdesign --version", *best_of(repeat, command(["-m", "compdesign", "--version"], tmp)))
-        no_plot = best_of(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp, "--no-plot"], tmp))
-        line("--no-plot", *no_plot)
-        full = best_of(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp], tmp))
+        command_line(
+            "python -c 'import numpy' (the floor)", *best_of_command(repeat, command(["-c", "import numpy"], tmp))
+        )
+        command_line("compdesign --version", *best_of_command(repeat, command(["-m", "compdesign", "--version"], tmp)))
+        no_plot = best_of_command(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp, "--no-plot"], tmp))
+        command_line("--no-plot", *no_plot)
+        full = best_of_command(repeat, command(["-m", "compdesign", *DESIGN, "--out", tmp], tmp))
         verdict = (
             "meets the target"
             if full[0] <= TARGET_S
             else ("meets the requirement" if full[0] <= REQUIRED_S else "does NOT meet the requirement")
         )
-        line("with the figure", *full, f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}")
-        print(f"  the figure adds {full[0] - no_plot[0]:.3f} s (best against best)")
+        command_line("with the figure", *full, f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}")
+        print(
+            f"  the figure adds {full[0] - no_plot[0]:.3f} s (best against best), {full[2] - no_plot[2]:.3f} s of CPU"
+        )
 
 
 def section_figure(repeat: int) -> None:
-    import io
-
     import numpy as np
-    from PIL import Image
 
     from compdesign import _util, load_problem
     from compdesign.optimize import design
-    from compdesign.report.plots import plot_design
+    from compdesign.report.plots import DesignFigure, design_canvas, draw_design, plot_design
 
-    print("\nthe figure alone, in this process (plot_design of the phi closed design)")
+    print("\nthe figure alone, in this process (the phi closed design)")
     result = design(load_problem("phi"), "closed", axis="phi")
+    data = DesignFigure.of(result)
     with tempfile.TemporaryDirectory() as tmp:
+        plot_design(result, Path(tmp) / "warm.png")  # fonts and text caches once
+        one_go, after = [], []
+        for _ in range(repeat):  # interleaved, so that both see the same load
+            t0 = time.perf_counter()
+            plot_design(result, Path(tmp) / "one-go.png")
+            one_go.append(time.perf_counter() - t0)
+            canvas = design_canvas()  # a worker draws this during the design
+            t0 = time.perf_counter()
+            draw_design(canvas, data, Path(tmp) / "after.png")
+            after.append(time.perf_counter() - t0)
+        line("plot_design in one go (baseline)", min(one_go), statistics.median(one_go))
+        line("after the design, on a worker's warm canvas", min(after), statistics.median(after))
+        same_figure = bool(np.array_equal(_png(Path(tmp) / "one-go.png"), _png(Path(tmp) / "after.png")))
+        print(f"  after / one go: ×{min(after) / min(one_go):.3f}; pixels identical: {same_figure}")
+
         ours = _util.PNG_COMPRESS_LEVEL
         levels = (6, ours)
         times: dict[int, list[float]] = {level: [] for level in levels}
-        plot_design(result, Path(tmp) / "warm.png")  # fonts, mathtext and tick machinery once
-        for _ in range(repeat):  # interleaved, so that both levels see the same load
+        for _ in range(repeat):
             for level in levels:
                 _util.PNG_COMPRESS_LEVEL = level
                 t0 = time.perf_counter()
@@ -96,7 +137,7 @@ def section_figure(repeat: int) -> None:
         pixels = {}
         for level in levels:
             path = Path(tmp) / f"level{level}.png"
-            pixels[level] = np.asarray(Image.open(io.BytesIO(path.read_bytes())))
+            pixels[level] = _png(path)
             line(
                 f"PNG zlib level {level}" + (" (baseline)" if level == 6 else ""),
                 min(times[level]),
@@ -105,6 +146,15 @@ def section_figure(repeat: int) -> None:
             )
     same = pixels[6].shape == pixels[ours].shape and bool(np.array_equal(pixels[6], pixels[ours]))
     print(f"  level {ours} / level 6: ×{min(times[ours]) / min(times[6]):.3f}; pixels identical: {same}")
+
+
+def _png(path: Path):
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(path.read_bytes())))
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ import stat
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -390,14 +390,181 @@ def pyplot() -> Any:
     return plt
 
 
+def agg_figure(figsize: tuple[float, float], dpi: int = 120) -> Any:
+    """A matplotlib ``Figure`` of ``figsize`` [in] on an Agg canvas, without pyplot (nothing to close).
+
+    ``dpi`` [pixels per inch] is the one :func:`save_figure` writes at, so that saving does not lay
+    every text out again at another resolution.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def warm_matplotlib() -> None:
+    """Import matplotlib's figure and Agg canvas and draw a small figure once (fonts, text and tick
+    layout), the preparation of a :class:`FigureWorker` whose figure depends on all its data."""
+    fig = agg_figure((2, 2))
+    ax = fig.add_subplot()
+    ax.set_xscale("log")
+    ax.plot([1.0, 10.0], [0.0, 1.0], ".", label="x")
+    ax.set_title("warm-up")
+    ax.legend()
+    fig.canvas.draw()
+
+
+#: superscript digits and minus of decade tick labels
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def decade_ticks(axis: Any, low: float, high: float) -> None:
+    """Log-axis ticks fixed from ``low`` to ``high`` (positive, in data units): labelled decades 10ⁿ
+    in plain text (no mathtext to lay out) and unlabelled 2…9 minor ticks."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
+    first, last = math.floor(math.log10(low)), math.ceil(math.log10(high))
+    decades = [10.0**n for n in range(first, last + 1)]
+    axis.set_major_locator(FixedLocator([d for d in decades if low <= d <= high]))
+    axis.set_minor_locator(FixedLocator([m * d for d in decades for m in range(2, 10) if low <= m * d <= high]))
+    axis.set_major_formatter(FuncFormatter(lambda x, _: "10" + str(round(math.log10(x))).translate(_SUPERSCRIPT)))
+    axis.set_minor_formatter(NullFormatter())
+
+
+class FigureWorker:
+    """A forked process that draws a figure, so that matplotlib's import and the figure's fixed layout
+    run on another core while this process computes what the figure shows.
+
+    On entry the worker is forked and runs ``prepare()`` at once (imports, axes, a first draw); being
+    a fork, ``prepare`` may use anything this process holds, unpickled. :meth:`submit` sends
+    ``fn`` and ``args`` (pickled; ``fn`` a module-level function); the worker runs
+    ``fn(prepare(), *args)``; :meth:`result` waits for it and returns what ``fn`` returned, or
+    raises a one-line :class:`CompdesignError` if it raised or the worker died. On exit a worker
+    still running (nothing submitted, or an error here) is killed and reaped, so none outlives
+    the block. The worker ends at SIGINT/SIGTERM (default handlers): the process group's Ctrl-C
+    is this process's to report. Without ``os.fork`` everything runs here, in :meth:`result`.
+    """
+
+    def __init__(self, prepare: Callable[[], Any], what: str = "figure") -> None:
+        self.prepare, self.what = prepare, what
+        self.pid: int | None = None
+        self._job: tuple[Callable[..., Any], tuple] | None = None
+        self._jobs = self._results = -1
+
+    def __enter__(self) -> FigureWorker:
+        if not hasattr(os, "fork"):
+            return self
+        jobs_r, self._jobs = os.pipe()
+        self._results, results_w = os.pipe()
+        sys.stdout.flush()  # nothing buffered here is written twice
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the worker: never returns into the caller's code
+            try:
+                os.close(self._jobs)
+                os.close(self._results)
+                self._serve(jobs_r, results_w)
+            finally:
+                os._exit(0)
+        os.close(jobs_r)
+        os.close(results_w)
+        self.pid = pid
+        return self
+
+    def _serve(self, jobs_r: int, results_w: int) -> None:
+        import pickle
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        try:
+            prepared = self.prepare()
+            with os.fdopen(jobs_r, "rb") as fh:
+                job = fh.read()
+            if not job:  # nothing submitted
+                return
+            fn, args = pickle.loads(job)
+            reply = (True, fn(prepared, *args))
+        except Exception as exc:  # reported by the parent, one line
+            reply = (False, str(exc) if isinstance(exc, CompdesignError) else f"{type(exc).__name__}: {exc}")
+        with os.fdopen(results_w, "wb") as fh:
+            fh.write(pickle.dumps(reply))
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Start ``fn(prepare(), *args)`` in the worker (once)."""
+        import pickle
+
+        if self.pid is None:
+            self._job = (fn, args)
+            return
+        payload = pickle.dumps((fn, args))
+        try:
+            with os.fdopen(self._jobs, "wb") as fh:
+                fh.write(payload)
+        except OSError:  # the worker died: result() reports it
+            pass
+        self._jobs = -1
+
+    def result(self) -> Any:
+        """What the submitted ``fn`` returned; :class:`CompdesignError` naming ``what`` if it failed."""
+        import pickle
+
+        if self.pid is None:
+            if self._job is None:
+                raise CompdesignError(f"{self.what}: nothing was submitted")
+            fn, args = self._job
+            return fn(self.prepare(), *args)
+        with os.fdopen(self._results, "rb") as fh:
+            reply = fh.read()
+        self._results = -1
+        _, status = os.waitpid(self.pid, 0)
+        self.pid = None
+        if not reply:
+            how = (
+                f"signal {os.WTERMSIG(status)}"
+                if os.WIFSIGNALED(status)
+                else f"exit {os.waitstatus_to_exitcode(status)}"
+            )
+            raise CompdesignError(f"{self.what}: the drawing process ended without drawing it ({how})")
+        ok, value = pickle.loads(reply)
+        if not ok:
+            raise CompdesignError(f"{self.what}: cannot draw it: {value}")
+        return value
+
+    def __exit__(self, *exc: object) -> None:
+        for fd in (self._jobs, self._results):
+            if fd >= 0:
+                os.close(fd)
+        self._jobs = self._results = -1
+        if self.pid is not None:
+            import signal
+
+            os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+            self.pid = None
+
+
 #: zlib level of every PNG: the pixels are the same at any level; 1 encodes about 1.5× faster
 #: than Pillow's default 6 for files about 10 % larger
 PNG_COMPRESS_LEVEL = 1
 
 
-def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
-    """Render ``fig`` to PNG, close it and write it atomically."""
+def save_figure(fig: Any, path: str | Path, dpi: int = 120, tight: bool = True) -> Path:
+    """Render ``fig`` to PNG, close it and write it atomically.
+
+    ``tight``: crop to the drawn content (``bbox_inches="tight"``, which costs a second
+    draw); a figure whose axes are placed at fixed positions passes ``False``.
+    """
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
-    pyplot().close(fig)
+    fig.savefig(
+        buf,
+        format="png",
+        dpi=dpi,
+        bbox_inches="tight" if tight else None,
+        pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL},
+    )
+    if fig.canvas.manager is not None:  # a pyplot figure
+        pyplot().close(fig)
     return write_atomic(path, buf.getvalue())

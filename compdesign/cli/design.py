@@ -174,6 +174,7 @@ def accuracy_overrides(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from contextlib import nullcontext
     from pathlib import Path
 
     from compdesign._util import check_output, fmt, to_json, write_atomic
@@ -236,17 +237,24 @@ def run(args: argparse.Namespace) -> int:
             robust = scenario_request(
                 problem, args.robust, scenarios, args.verify_samples, args.seed, args.coverage, args.band_quantile
             )
-    result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
-    data = result.to_dict()
-    data["zwidth"] = report_summary(problem, args.arch, result.compensator)
-    data = seal(data)  # the result's own hash covers the Z-width summary too
-    paths = []
-    if args.out != "-":
-        paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
-        if args.plot:
-            from compdesign.report.plots import plot_design
+    figure = None
+    if args.plot and args.out != "-":  # matplotlib and the figure's layout in a worker, during the design
+        from compdesign._util import FigureWorker
+        from compdesign.report.plots import DesignFigure, design_canvas, draw_design
 
-            paths.append(str(plot_design(result, out / f"{stem}.png")))
+        figure = FigureWorker(design_canvas, f"--out {out / f'{stem}.png'}")
+    with figure or nullcontext():
+        result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
+        if figure:
+            figure.submit(draw_design, DesignFigure.of(result), out / f"{stem}.png")
+        data = result.to_dict()
+        data["zwidth"] = report_summary(problem, args.arch, result.compensator)
+        data = seal(data)  # the result's own hash covers the Z-width summary too
+        paths = []
+        if args.out != "-":
+            paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
+        if figure:
+            paths.append(str(figure.result()))
     print(to_json(data) if args.json else format_design(data, paths))
     if not result.verified or result.status != "optimal":
         failed = [k for k, v in data["verification"]["checks"].items() if not v]

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compdesign._util import pyplot, save_figure
+from compdesign._util import agg_figure, decade_ticks, pyplot, save_figure
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
@@ -98,77 +99,167 @@ def plot_thesis_cases(problem: Problem, rows: list[dict], path: str | Path) -> P
     return save_figure(fig, path)
 
 
-def plot_design(result: DesignResult, path: str | Path) -> Path:
-    """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist.
+@dataclass(frozen=True)
+class DesignFigure:
+    """What :func:`draw_design` draws: plain values and arrays, computed without matplotlib, so that a
+    worker process (:class:`compdesign._util.FigureWorker`) can draw them.
 
-    Everything on the exact discrete loop, the uncompensated loop for comparison.
+    Attributes
+    ----------
+    title : the figure's title (axis, arch, C(s))
+    chosen, other : the transparency definition designed for, and the other one
+    band_db : the ±band corridor [dB]
+    f_min_hz, band_hz : the band's start and verified end [Hz]
+    other_band_hz : the other definition's verified band [Hz], ``None`` if not reported
+    transparency : (3, F) complex: uncompensated, compensated, compensated in the other definition
+    loop : (2, F) complex L: uncompensated, compensated
+    crossings : the compensated discrete loop's crossovers (``type``, ``freq_hz``, ``gm_db``, ``pm_deg``)
     """
-    plt = pyplot()
-    problem, arch, comp = result.problem, result.spec.arch, result.compensator
-    ver = result.verification
-    chosen = result.spec.transparency
-    other = "impedance" if chosen == "thesis" else "thesis"
-    gt_c, lo_c = responses(problem, arch, comp, transparency=chosen)
-    gt_u, lo_u = responses(problem, arch, None, transparency=chosen)
-    gt_o, _ = responses(problem, arch, comp, transparency=other)
-    fig = plt.figure(figsize=(12, 8))
-    ax_t = fig.add_subplot(2, 2, 1)
-    ax_lm = fig.add_subplot(2, 2, 2)
-    ax_lp = fig.add_subplot(2, 2, 4, sharex=ax_lm)
-    ax_n = fig.add_subplot(2, 2, 3)
-    band = ver["band_hz"]
-    ax_t.axhspan(-problem.band_db, problem.band_db, color="0.9", zorder=0, label=f"±{problem.band_db:g} dB")
-    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
-    ax_t.semilogx(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
-    other_band = ver.get("bands_hz", {}).get(other)
-    ax_t.semilogx(
+
+    title: str
+    chosen: str
+    other: str
+    band_db: float
+    f_min_hz: float
+    band_hz: float
+    other_band_hz: float | None
+    transparency: np.ndarray
+    loop: np.ndarray
+    crossings: tuple[dict, ...]
+
+    @classmethod
+    def of(cls, result: DesignResult) -> DesignFigure:
+        """The figure of one design, everything on the exact discrete loop, the uncompensated loop beside it."""
+        problem, arch, comp = result.problem, result.spec.arch, result.compensator
+        chosen = result.spec.transparency
+        other = "impedance" if chosen == "thesis" else "thesis"
+        gt_c, lo_c = responses(problem, arch, comp, transparency=chosen)
+        gt_u, lo_u = responses(problem, arch, None, transparency=chosen)
+        gt_o, _ = responses(problem, arch, comp, transparency=other)
+        ver = result.verification
+        return cls(
+            title=f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}",
+            chosen=chosen,
+            other=other,
+            band_db=problem.band_db,
+            f_min_hz=problem.f_min_hz,
+            band_hz=ver["band_hz"],
+            other_band_hz=ver.get("bands_hz", {}).get(other),
+            transparency=np.stack([gt_u, gt_c, gt_o]),
+            loop=np.stack([lo_u, lo_c]),
+            crossings=tuple(result.evaluation.loops["discrete"].crossings.for_row(0)),
+        )
+
+
+#: axes of the design figure [left, bottom, width, height] in figure fractions: fixed, so that the
+#: figure is laid out and drawn once (tight layout would draw every tick label several times)
+DESIGN_AXES = {
+    "transparency": (0.055, 0.56, 0.40, 0.36),
+    "loop_gain": (0.56, 0.56, 0.40, 0.36),
+    "nyquist": (0.055, 0.065, 0.40, 0.385),
+    "loop_phase": (0.56, 0.065, 0.40, 0.385),
+}
+#: frequency limits of the design figure's Bode axes [Hz]: PLOT_HZ with 5 % of its log span either side
+BODE_LIMITS_HZ = (
+    float(PLOT_HZ[0] * (PLOT_HZ[0] / PLOT_HZ[-1]) ** 0.05),
+    float(PLOT_HZ[-1] * (PLOT_HZ[-1] / PLOT_HZ[0]) ** 0.05),
+)
+
+
+def plot_design(result: DesignResult, path: str | Path) -> Path:
+    """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist (:class:`DesignFigure`)."""
+    return draw_design(design_canvas(warm=False), DesignFigure.of(result), path)
+
+
+def design_canvas(warm: bool = True) -> dict:
+    """The design figure's fixed part: the figure and its four axes (``figure``, then the keys of
+    :data:`DESIGN_AXES`), frequency axes, ticks, grids and labels; ``warm``: drawn once, so that a
+    worker process lays them out and loads the fonts before the data arrive (:class:`FigureWorker`).
+    """
+    fig = agg_figure((12, 8))
+    ax_t = fig.add_axes(DESIGN_AXES["transparency"])
+    ax_lm = fig.add_axes(DESIGN_AXES["loop_gain"])
+    ax_lp = fig.add_axes(DESIGN_AXES["loop_phase"], sharex=ax_lm)
+    ax_n = fig.add_axes(DESIGN_AXES["nyquist"])
+    for ax in (ax_t, ax_lm, ax_lp):
+        ax.set_xscale("log")
+    for ax in (ax_t, ax_lm):  # ax_lp shares ax_lm's x axis
+        ax.set_xlim(*BODE_LIMITS_HZ)
+        decade_ticks(ax.xaxis, *BODE_LIMITS_HZ)
+    ax_t.set_ylim(-20, 10)
+    ax_t.set_xlabel("frequency [Hz]")
+    ax_lm.set_ylabel("|L| [dB]")
+    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
+    ax_lp.set_ylabel("∠L [deg]")
+    ax_lp.set_xlabel("frequency [Hz]")
+    ax_n.set_xlim(-2.5, 1.5)
+    ax_n.set_ylim(-2, 2)
+    ax_n.set_aspect("equal")
+    ax_n.set_title("Nyquist near −1")
+    for ax in (ax_t, ax_lm, ax_lp, ax_n):
+        ax.grid(True, which="both", alpha=0.3)
+    if warm:
+        fig.canvas.draw()
+    return {"figure": fig, "transparency": ax_t, "loop_gain": ax_lm, "loop_phase": ax_lp, "nyquist": ax_n}
+
+
+def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
+    """Draw :class:`DesignFigure` ``data`` on a :func:`design_canvas` and write it to ``path`` (PNG)."""
+    fig, ax_t, ax_lm = canvas["figure"], canvas["transparency"], canvas["loop_gain"]
+    ax_lp, ax_n = canvas["loop_phase"], canvas["nyquist"]
+    gt_u, gt_c, gt_o = data.transparency
+    lo_u, lo_c = data.loop
+    band = data.band_hz
+    ax_t.axhspan(-data.band_db, data.band_db, color="0.9", zorder=0, label=f"±{data.band_db:g} dB")
+    ax_t.plot(PLOT_HZ, 20 * np.log10(np.abs(gt_u)), color="0.5", label="uncompensated")
+    ax_t.plot(PLOT_HZ, 20 * np.log10(np.abs(gt_c)), color="C0", label="compensated")
+    ax_t.plot(
         PLOT_HZ,
         20 * np.log10(np.abs(gt_o)),
         color="C3",
         ls="--",
         lw=1,
-        label=f"compensated, {DEFINITION_LABEL[other]}"
-        + (f" (band {other_band:.2f} Hz)" if other_band is not None else ""),
+        label=f"compensated, {DEFINITION_LABEL[data.other]}"
+        + (f" (band {data.other_band_hz:.2f} Hz)" if data.other_band_hz is not None else ""),
     )
-    ax_t.axvspan(problem.f_min_hz, band, color="C0", alpha=0.08)
+    ax_t.axvspan(data.f_min_hz, band, color="C0", alpha=0.08)
     ax_t.axvline(band, color="C0", ls="--", lw=1)
-    ax_t.annotate(f"band {band:.2f} Hz", (band, problem.band_db), xytext=(5, 8), textcoords="offset points", color="C0")
-    ax_t.set_ylim(-20, 10)
-    ax_t.set_ylabel(f"|{DEFINITION_LABEL[chosen].split()[-1]}| [dB]")
-    ax_t.set_xlabel("frequency [Hz]")
-    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[chosen]} (exact discrete loop)")
+    ax_t.annotate(f"band {band:.2f} Hz", (band, data.band_db), xytext=(5, 8), textcoords="offset points", color="C0")
+    ax_t.set_ylabel(f"|{DEFINITION_LABEL[data.chosen].split()[-1]}| [dB]")
+    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[data.chosen]} (exact discrete loop)")
     ax_t.legend(fontsize=8, loc="lower left")
 
     for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
-        ax_lm.semilogx(PLOT_HZ, 20 * np.log10(np.abs(lo)), color=color, label=label)
-        ax_lp.semilogx(PLOT_HZ, np.degrees(np.unwrap(np.angle(lo))), color=color)
+        ax_lm.plot(PLOT_HZ, 20 * np.log10(np.abs(lo)), color=color, label=label)
+        ax_lp.plot(PLOT_HZ, np.degrees(np.unwrap(np.angle(lo))), color=color)
     ax_lm.axhline(0, color="k", lw=0.6)
     ax_lp.axhline(-180, color="k", lw=0.6)
-    disc = result.evaluation.loops["discrete"]
-    for c in disc.crossings.for_row(0):
+    low, high = np.log10(BODE_LIMITS_HZ)
+    for c in data.crossings:
+        # a label near the right edge goes to the left of its marker, inside the axes
+        left = (np.log10(c["freq_hz"]) - low) / (high - low) > 0.85
+        offset, ha = (-5 if left else 5), ("right" if left else "left")
         if c["type"] == "gain":
             ax_lp.plot(c["freq_hz"], c["pm_deg"] - 180, "v", color="C1")
             ax_lp.annotate(
                 f"PM {c['pm_deg']:.1f}°",
                 (c["freq_hz"], c["pm_deg"] - 180),
-                xytext=(5, 5),
+                xytext=(offset, 5),
                 textcoords="offset points",
                 fontsize=8,
+                ha=ha,
             )
         else:
             ax_lm.plot(c["freq_hz"], -c["gm_db"], "^", color="C1")
             ax_lm.annotate(
                 f"GM {c['gm_db']:.1f} dB",
                 (c["freq_hz"], -c["gm_db"]),
-                xytext=(5, -12),
+                xytext=(offset, -12),
                 textcoords="offset points",
                 fontsize=8,
+                ha=ha,
             )
-    ax_lm.set_ylabel("|L| [dB]")
-    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
     ax_lm.legend(fontsize=8)
-    ax_lp.set_ylabel("∠L [deg]")
-    ax_lp.set_xlabel("frequency [Hz]")
 
     theta = np.linspace(0, 2 * np.pi, 200)
     ax_n.plot(np.cos(theta), np.sin(theta), color="0.7", lw=0.8)
@@ -176,16 +267,9 @@ def plot_design(result: DesignResult, path: str | Path) -> Path:
         ax_n.plot(lo.real, lo.imag, color=color, label=label)
         ax_n.plot(lo.real, -lo.imag, color=color, ls=":", lw=0.8)
     ax_n.plot(-1, 0, "r+", ms=12)
-    ax_n.set_xlim(-2.5, 1.5)
-    ax_n.set_ylim(-2, 2)
-    ax_n.set_aspect("equal")
-    ax_n.set_title("Nyquist near −1")
     ax_n.legend(fontsize=8, loc="lower right")
-    for ax in (ax_t, ax_lm, ax_lp, ax_n):
-        ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}", fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
+    fig.suptitle(data.title, fontsize=10)
+    return save_figure(fig, path, tight=False)
 
 
 def plot_zwidth(results: list, path: str | Path, title: str = "") -> Path:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from compdesign._util import pyplot, save_figure
+from compdesign._util import agg_figure, save_figure
 
 if TYPE_CHECKING:
     from compdesign.model.ranges import ParameterRange
@@ -87,11 +87,12 @@ def _band_against(
     ax.legend(fontsize=7, markerscale=4)
 
 
-def _panels(plt: Any, count: int, title: str) -> tuple[Any, list[Any]]:
+def _panels(count: int, title: str) -> tuple[Any, list[Any]]:
     """A figure of ``count`` panels, COLUMNS per row; the spare ones hidden."""
     ncol = min(count, COLUMNS)
     nrow = -(-count // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow), squeeze=False)
+    fig = agg_figure((4.3 * ncol, 3.3 * nrow))
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     for ax in axes.flat[count:]:
         ax.set_visible(False)
     fig.suptitle(title, fontsize=10)
@@ -103,8 +104,7 @@ def plot_evaluate_sweep(
 ) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
-    plt = pyplot()
-    fig, axes = _panels(plt, COLUMNS * (1 + -(-len(parameters) // COLUMNS)), title)
+    fig, axes = _panels(COLUMNS * (1 + -(-len(parameters) // COLUMNS)), title)
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
     _histogram(axes[2], np.asarray(columns["pm_deg"], float), "PM [deg]", constraints["min_pm_deg"])
@@ -113,8 +113,17 @@ def plot_evaluate_sweep(
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
     for ax in axes[COLUMNS + len(parameters) :]:
         ax.set_visible(False)
-    fig.subplots_adjust(wspace=0.3, hspace=0.35, top=0.94)  # fixed: tight_layout would measure every tick label
-    return save_figure(fig, path)
+    # fixed: tight_layout, or cropping when saved, would lay every tick label out again
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
+    return save_figure(fig, path, tight=False)
+
+
+def draw_evaluate_sweep(
+    warm: None, columns: dict, parameters: Sequence[ParameterRange], constraints: dict, path: str | Path, title: str
+) -> Path:
+    """:func:`plot_evaluate_sweep` as the job of a :class:`~compdesign._util.FigureWorker` prepared by
+    :func:`~compdesign._util.warm_matplotlib`."""
+    return plot_evaluate_sweep(columns, parameters, constraints, path, title)
 
 
 def plot_design_sweep(
@@ -126,18 +135,18 @@ def plot_design_sweep(
     band, unverified designs starred. Otherwise: band against each parameter,
     unverified designs in red.
     """
-    plt = pyplot()
     band = np.asarray(columns["band_hz"], float)
     verified = np.asarray(columns["verified"], bool)
     if len(parameters) != 2:
-        fig, axes = _panels(plt, len(parameters), title)
+        fig, axes = _panels(len(parameters), title)
         for ax, parameter in zip(axes, parameters):
             _band_against(
                 ax, np.asarray(columns[parameter.key], float), band, verified, parameter, "verified", ms=3 * MARKER_SIZE
             )
         fig.tight_layout()
         return save_figure(fig, path)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig = agg_figure((7, 5))
+    ax = fig.subplots()
     px, py = parameters
     grid = band.reshape(points)  # (n_x, n_y): the first parameter varies slowest
     xs = np.asarray(columns[px.key], float).reshape(points)[:, 0]

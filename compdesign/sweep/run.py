@@ -43,11 +43,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from compdesign._util import content_hash, exclusive_lock
+from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown, warm_matplotlib
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -245,7 +246,7 @@ class SweepPaths:
     @classmethod
     def of(cls, out: str | Path) -> SweepPaths:
         """The files of ``--out X.parquet``, each checked writable before any work (nothing is created)."""
-        from compdesign._util import check_output, shown
+        from compdesign._util import check_output
 
         path = Path(out)
         if path.suffix != ".parquet":
@@ -448,14 +449,14 @@ def design_summary(columns: dict, space: SampleSpace) -> dict:
     }
 
 
-def _finish(run: SweepRun, summary: dict, draw: Callable[[SweepRun], Path] | None) -> dict:
-    """Write the figure (``draw(run)`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
+def _finish(run: SweepRun, summary: dict, draw: Callable[[], Path] | None) -> dict:
+    """Write the figure (``draw()`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
 
     Returns the summary.
     """
     from compdesign._util import to_json, write_atomic
 
-    written = [draw(run)] if draw else []
+    written = [draw()] if draw else []
     summary = {
         "schema_version": SUMMARY_SCHEMA_VERSION,
         "command": run.definition["command"],
@@ -561,14 +562,11 @@ def sweep_evaluate(
     what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
     title = f"{axis} · {arch} · {what} · {space.rows} samples ({space.name}, {space.method})"
 
-    def draw(run: SweepRun) -> Path:
-        from compdesign.sweep.plots import plot_evaluate_sweep
-
-        return plot_evaluate_sweep(run.columns, space.parameters, definition["constraints"], paths.figure, title)
-
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
-    with exclusive_lock(paths.table, "--out"):
+    # matplotlib is imported and warmed up in a worker while the rows are evaluated
+    figure = FigureWorker(warm_matplotlib, f"--out {shown(paths.figure)}") if plot else None
+    with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
             space,
@@ -581,11 +579,17 @@ def sweep_evaluate(
             f"sweep {axis}/{arch}",
             started,
         )
+        if figure:
+            from compdesign.sweep.plots import draw_evaluate_sweep
+
+            figure.submit(
+                draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure, title
+            )
         summary = {
             "compensator_source": label or ("none" if compensator is None else "given"),
             **evaluate_summary(run.columns, space),
         }
-        return _finish(run, summary, draw if plot else None)
+        return _finish(run, summary, figure.result if figure else None)
 
 
 def sweep_design(
@@ -634,11 +638,6 @@ def sweep_design(
 
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
 
-    def draw(run: SweepRun) -> Path:
-        from compdesign.sweep.plots import plot_design_sweep
-
-        return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
-
     with exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
@@ -652,4 +651,10 @@ def sweep_design(
             f"design {axis}/{arch}",
             started,
         )
+
+        def draw() -> Path:
+            from compdesign.sweep.plots import plot_design_sweep
+
+            return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
+
         return _finish(run, design_summary(run.columns, space), draw if plot else None)

@@ -1,0 +1,137 @@
+"""Figures drawn in a forked worker: the same pixels as in process, clean failures, no process left."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from compdesign import _util, load_problem
+from compdesign._util import FigureWorker
+from compdesign.errors import CompdesignError
+from compdesign.report import plots
+from compdesign.report.plots import DesignFigure, design_canvas, draw_design, plot_design
+
+
+def _pid() -> int:
+    return os.getpid()
+
+
+def _report(prepared: int, extra: str) -> tuple[int, int, str]:
+    return prepared, os.getpid(), extra
+
+
+def _raise(prepared: object) -> None:
+    raise ValueError("no ink")
+
+
+def _die() -> None:
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _gone(pid: int) -> bool:
+    """``pid`` is no longer a child of this process (ended and reaped)."""
+    try:
+        os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return False
+
+
+def test_worker_runs_prepare_and_job_in_another_process():
+    with FigureWorker(_pid) as worker:
+        pid = worker.pid
+        worker.submit(_report, "x")
+        prepared, ran, extra = worker.result()
+    assert pid is not None and prepared == ran == pid != os.getpid() and extra == "x"
+    assert _gone(pid)
+
+
+def test_worker_failure_is_one_line_naming_the_figure():
+    with FigureWorker(_pid, "--out a/b.png") as worker:
+        worker.submit(_raise)
+        with pytest.raises(CompdesignError, match=r"^--out a/b.png: cannot draw it: ValueError: no ink$"):
+            worker.result()
+
+
+def test_a_dead_worker_is_reported_and_nothing_outlives_the_block():
+    with FigureWorker(_die, "--out c.png") as worker:
+        pid = worker.pid
+        worker.submit(_report, "y")
+        with pytest.raises(
+            CompdesignError, match=r"^--out c.png: the drawing process ended without drawing it \(signal 9\)$"
+        ):
+            worker.result()
+    assert pid is not None and _gone(pid)
+    with FigureWorker(_pid) as worker:  # never submitted: killed and reaped on exit
+        pid = worker.pid
+    assert pid is not None and _gone(pid)
+
+
+@pytest.fixture(scope="module")
+def phi_closed():
+    from compdesign.optimize import design
+
+    return design(load_problem("phi"), "closed", axis="phi")
+
+
+def _pixels(path) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(path.read_bytes())))
+
+
+def test_design_figure_in_a_worker_has_the_same_pixels(phi_closed, tmp_path):
+    """The warm canvas in a worker, then the data: the same image as drawn in one go in process."""
+    here = plot_design(phi_closed, tmp_path / "here.png")
+    with FigureWorker(design_canvas) as worker:
+        worker.submit(draw_design, DesignFigure.of(phi_closed), tmp_path / "there.png")
+        there = worker.result()
+    assert there == tmp_path / "there.png"
+    assert np.array_equal(_pixels(here), _pixels(there))
+    pixels = _pixels(here)
+    assert pixels.shape[:2] == (960, 1440) and pixels.std() > 10  # 12 × 8 in at 120 dpi, not blank
+
+
+def test_design_figure_content(phi_closed):
+    """Four panels, the curves of both loops, and one annotation per crossover with its margin."""
+    data = DesignFigure.of(phi_closed)
+    canvas = design_canvas(warm=False)
+    draw_design(canvas, data, os.devnull)
+    fig = canvas["figure"]
+    assert len(fig.axes) == 4
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    ver = phi_closed.verification
+    assert f"band {ver['band_hz']:.2f} Hz" in texts
+    for c in data.crossings:
+        assert (f"PM {c['pm_deg']:.1f}°" if c["type"] == "gain" else f"GM {c['gm_db']:.1f} dB") in texts
+    assert len(canvas["transparency"].lines) >= 3 and len(canvas["nyquist"].lines) >= 5
+    assert [t.get_text() for t in canvas["loop_gain"].get_xticklabels()] == ["10⁻²", "10⁻¹", "10⁰", "10¹", "10²"]
+
+
+def _full_disk(*args, **kwargs):
+    raise OSError(28, "No space left on device")
+
+
+def test_design_cli_reports_a_failed_figure_in_one_line(tmp_path, monkeypatch):
+    from test_hardening import run_inprocess
+
+    monkeypatch.setattr(plots, "save_figure", _full_disk)  # the forked worker inherits it
+    code, _, err = run_inprocess(["design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path)])
+    assert code == 2
+    assert err.strip().splitlines() == [
+        f"compdesign: --out {tmp_path / 'phi-closed.png'}: cannot draw it: OSError: [Errno 28] No space left on device"
+    ]
+    assert (tmp_path / "phi-closed.json").is_file() and not (tmp_path / "phi-closed.png").exists()
+
+
+def test_decade_labels_are_plain_text():
+    fig = _util.agg_figure((2, 2))
+    ax = fig.add_subplot()
+    ax.set_xscale("log")
+    _util.decade_ticks(ax.xaxis, 0.005, 2000.0)
+    labels = [t.get_text() for t in ax.get_xticklabels()]
+    assert labels == ["10⁻²", "10⁻¹", "10⁰", "10¹", "10²", "10³"]
+    assert not any("$" in s for s in labels)
