@@ -404,18 +404,6 @@ def agg_figure(figsize: tuple[float, float], dpi: int = 120) -> Any:
     return fig
 
 
-def warm_matplotlib() -> None:
-    """Import matplotlib's figure and Agg canvas and draw a small figure once (fonts, text and tick
-    layout), the preparation of a :class:`FigureWorker` whose figure depends on all its data."""
-    fig = agg_figure((2, 2))
-    ax = fig.add_subplot()
-    ax.set_xscale("log")
-    ax.plot([1.0, 10.0], [0.0, 1.0], ".", label="x")
-    ax.set_title("warm-up")
-    ax.legend()
-    fig.canvas.draw()
-
-
 #: superscript digits and minus of decade tick labels
 _SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
 

@@ -135,3 +135,26 @@ def test_decade_labels_are_plain_text():
     labels = [t.get_text() for t in ax.get_xticklabels()]
     assert labels == ["10⁻²", "10⁻¹", "10⁰", "10¹", "10²", "10³"]
     assert not any("$" in s for s in labels)
+
+
+def test_sweep_figure_in_a_worker_has_the_same_pixels(tmp_path):
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
+    from compdesign.sweep.plots import draw_evaluate_sweep, evaluate_canvas, plot_evaluate_sweep
+
+    parameters = load_ranges("thesis-neighbourhood", SWEEPABLE).parameters
+    rng = np.random.default_rng(0)
+    rows = 500
+    columns = {p.key: rng.uniform(p.low, p.high, rows) for p in parameters}
+    columns.update(
+        band_hz=rng.lognormal(2.0, 1.0, rows),
+        gm_db=np.where(rng.random(rows) < 0.05, np.inf, -rng.uniform(5.0, 40.0, rows)),
+        pm_deg=rng.uniform(30.0, 150.0, rows),
+        meets_constraints=rng.random(rows) < 0.9,
+    )
+    limits = {"min_gm_db": 6.0, "min_pm_deg": 45.0}
+    here = plot_evaluate_sweep(columns, parameters, limits, tmp_path / "here.png", "a sweep")
+    with FigureWorker(lambda: evaluate_canvas(len(parameters), "a sweep")) as worker:
+        worker.submit(draw_evaluate_sweep, columns, parameters, limits, tmp_path / "there.png")
+        there = worker.result()
+    assert np.array_equal(_pixels(here), _pixels(there))

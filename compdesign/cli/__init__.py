@@ -49,7 +49,9 @@ COMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of every command or, when ``argv`` starts with a command's name, of that command
+    only: setting up a command's flags imports what they need, which the others need not pay."""
     from compdesign import __version__
 
     parser = Parser(
@@ -62,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"compdesign {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    for command in COMMANDS:
+    named = [c for c in COMMANDS if argv and c.__name__.rpartition(".")[2] == argv[0]]
+    for command in named or COMMANDS:
         command.add_parser(sub)
     return parser
 
@@ -70,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run one command; every failure is one line on stderr and an exit code (module docstring)."""
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(sys.argv[1:] if argv is None else argv).parse_args(argv)
         return args.func(args)
     except CompdesignError as exc:
         print(f"compdesign: {exc}", file=sys.stderr)

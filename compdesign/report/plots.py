@@ -159,6 +159,9 @@ DESIGN_AXES = {
     "nyquist": (0.055, 0.065, 0.40, 0.385),
     "loop_phase": (0.56, 0.065, 0.40, 0.385),
 }
+#: height of the design figure's axes titles [axes fractions]: fixed (nothing is drawn above the axes), so
+#: that drawing does not measure every tick label to place them
+TITLE_Y = 1.0
 #: frequency limits of the design figure's Bode axes [Hz]: PLOT_HZ with 5 % of its log span either side
 BODE_LIMITS_HZ = (
     float(PLOT_HZ[0] * (PLOT_HZ[0] / PLOT_HZ[-1]) ** 0.05),
@@ -189,13 +192,13 @@ def design_canvas(warm: bool = True) -> dict:
     ax_t.set_ylim(-20, 10)
     ax_t.set_xlabel("frequency [Hz]")
     ax_lm.set_ylabel("|L| [dB]")
-    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)")
+    ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)", y=TITLE_Y)
     ax_lp.set_ylabel("∠L [deg]")
     ax_lp.set_xlabel("frequency [Hz]")
     ax_n.set_xlim(-2.5, 1.5)
     ax_n.set_ylim(-2, 2)
     ax_n.set_aspect("equal")
-    ax_n.set_title("Nyquist near −1")
+    ax_n.set_title("Nyquist near −1", y=TITLE_Y)
     for ax in (ax_t, ax_lm, ax_lp, ax_n):
         ax.grid(True, which="both", alpha=0.3)
     if warm:
@@ -226,7 +229,7 @@ def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
     ax_t.axvline(band, color="C0", ls="--", lw=1)
     ax_t.annotate(f"band {band:.2f} Hz", (band, data.band_db), xytext=(5, 8), textcoords="offset points", color="C0")
     ax_t.set_ylabel(f"|{DEFINITION_LABEL[data.chosen].split()[-1]}| [dB]")
-    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[data.chosen]} (exact discrete loop)")
+    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[data.chosen]} (exact discrete loop)", y=TITLE_Y)
     ax_t.legend(fontsize=8, loc="lower left")
 
     for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):

@@ -54,7 +54,8 @@ def _histogram(ax: Any, values: np.ndarray, label: str, floor: float | None) -> 
     finite = values[np.isfinite(values)]
     if finite.size:
         bins = _bins(finite)
-        ax.hist(finite, bins=bins, color="C0", alpha=0.8, label=f"{finite.size} samples")
+        # one filled outline rather than a rectangle per bin: the same area, one artist to draw
+        ax.hist(finite, bins=bins, histtype="stepfilled", color="C0", alpha=0.8, label=f"{finite.size} samples")
         if bins[0] > 0 and bins[-1] / bins[0] > 10:
             _log(ax)
     if finite.size < values.size:
@@ -104,26 +105,41 @@ def plot_evaluate_sweep(
 ) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
-    fig, axes = _panels(COLUMNS * (1 + -(-len(parameters) // COLUMNS)), title)
+    return draw_evaluate_sweep(
+        evaluate_canvas(len(parameters), title, warm=False), columns, parameters, constraints, path
+    )
+
+
+def evaluate_canvas(parameters: int, title: str, warm: bool = True) -> tuple[Any, list[Any]]:
+    """The figure of :func:`plot_evaluate_sweep` before its data: the panels of ``parameters`` swept
+    values, the title, fixed spacing; ``warm``: drawn once, so that a worker process lays it out and
+    loads the fonts while the rows are evaluated (:class:`~compdesign._util.FigureWorker`)."""
+    fig, axes = _panels(COLUMNS * (1 + -(-parameters // COLUMNS)), title)
+    for ax in axes[COLUMNS + parameters :]:
+        ax.set_visible(False)
+    # fixed: tight_layout, or cropping when saved, would lay every tick label out again
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
+    if warm:
+        fig.canvas.draw()
+    return fig, axes
+
+
+def draw_evaluate_sweep(
+    canvas: tuple[Any, list[Any]],
+    columns: dict,
+    parameters: Sequence[ParameterRange],
+    constraints: dict,
+    path: str | Path,
+) -> Path:
+    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG)."""
+    fig, axes = canvas
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
     _histogram(axes[2], np.asarray(columns["pm_deg"], float), "PM [deg]", constraints["min_pm_deg"])
     band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
     for ax, parameter in zip(axes[COLUMNS:], parameters):
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
-    for ax in axes[COLUMNS + len(parameters) :]:
-        ax.set_visible(False)
-    # fixed: tight_layout, or cropping when saved, would lay every tick label out again
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
     return save_figure(fig, path, tight=False)
-
-
-def draw_evaluate_sweep(
-    warm: None, columns: dict, parameters: Sequence[ParameterRange], constraints: dict, path: str | Path, title: str
-) -> Path:
-    """:func:`plot_evaluate_sweep` as the job of a :class:`~compdesign._util.FigureWorker` prepared by
-    :func:`~compdesign._util.warm_matplotlib`."""
-    return plot_evaluate_sweep(columns, parameters, constraints, path, title)
 
 
 def plot_design_sweep(

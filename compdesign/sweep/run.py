@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown, warm_matplotlib
+from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -309,8 +309,10 @@ def _execute(
     chunk_rows: int,
     label: str,
     started: float,
+    imports: tuple[str, ...] = (),
 ) -> SweepRun:
-    """Run every chunk (skipping finished ones) and write the table.
+    """Run every chunk (skipping finished ones) and write the table; a pool's workers import
+    ``imports`` while the sample table is drawn.
 
     The chunk store is left in place: :func:`_finish` removes it once summary and
     figures are written, so a failure before then can still be resumed.
@@ -322,13 +324,16 @@ def _execute(
     starts = list(range(0, space.rows, chunk_rows))
     store = ChunkStore(paths.chunks, digest, definition, len(starts))
     store.check(resume)
-    table = space.table()
-    tasks, rows = {}, {}
-    for i, start in enumerate(starts):
-        stop = min(start + chunk_rows, space.rows)
-        tasks[i] = make_task(start, {k: v[start:stop] for k, v in table.items()})
-        rows[i] = stop - start
-    reused = run_chunks(fn, tasks, store, execution, rows, label)
+    rows = {i: min(start + chunk_rows, space.rows) - start for i, start in enumerate(starts)}
+
+    def tasks() -> dict:
+        table = space.table()
+        return {
+            i: make_task(start, {k: v[start : start + rows[i]] for k, v in table.items()})
+            for i, start in enumerate(starts)
+        }
+
+    reused = run_chunks(fn, tasks, store, execution, rows, label, imports)
     origin = provenance()
     arrow = store.table({**definition, "hash": digest, "provenance": origin}, rows)
     write_atomic(paths.table, parquet_bytes(arrow))
@@ -564,8 +569,12 @@ def sweep_evaluate(
 
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
-    # matplotlib is imported and warmed up in a worker while the rows are evaluated
-    figure = FigureWorker(warm_matplotlib, f"--out {shown(paths.figure)}") if plot else None
+    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated
+    figure = None
+    if plot:
+        from compdesign.sweep.plots import evaluate_canvas
+
+        figure = FigureWorker(lambda: evaluate_canvas(len(space.parameters), title), f"--out {shown(paths.figure)}")
     with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
@@ -578,13 +587,12 @@ def sweep_evaluate(
             chunk_rows,
             f"sweep {axis}/{arch}",
             started,
+            ("compdesign.analysis.evaluation", "compdesign.optimize.result"),
         )
         if figure:
             from compdesign.sweep.plots import draw_evaluate_sweep
 
-            figure.submit(
-                draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure, title
-            )
+            figure.submit(draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure)
         summary = {
             "compensator_source": label or ("none" if compensator is None else "given"),
             **evaluate_summary(run.columns, space),
@@ -650,6 +658,7 @@ def sweep_design(
             chunk_rows,
             f"design {axis}/{arch}",
             started,
+            ("compdesign.optimize",),
         )
 
         def draw() -> Path:

@@ -204,18 +204,26 @@ def parquet_bytes(table: Any) -> bytes:
 
 
 def run_chunks(
-    fn: Callable[[Any], dict], tasks: dict, store: ChunkStore, execution: Execution, rows: dict, label: str
+    fn: Callable[[Any], dict],
+    tasks: Callable[[], dict],
+    store: ChunkStore,
+    execution: Execution,
+    rows: dict,
+    label: str,
+    imports: tuple[str, ...] = (),
 ) -> int:
-    """Run ``fn(tasks[i])`` for every chunk not yet in ``store`` and write each result as it finishes.
+    """Run ``fn(task)`` for every chunk not yet in ``store`` and write each result as it finishes.
 
     Parameters
     ----------
     fn : module-level function, task → columns
-    tasks : chunk index → picklable task, for every chunk of the sweep
+    tasks : called once, when the workers are starting: chunk index → picklable task, for every chunk
+        of the sweep (building them, e.g. the sample table, overlaps the pool's start-up)
     store : the chunk store, checked; chunks it holds are skipped
     execution : where to run
-    rows : chunk index → rows of the chunk (for the progress bar)
+    rows : chunk index → rows of the chunk, for every chunk (the progress bar, the pending count)
     label : progress-bar label
+    imports : modules a pool's workers import while ``tasks`` is called (besides ``fn``'s)
 
     Returns
     -------
@@ -224,8 +232,11 @@ def run_chunks(
     from tqdm import tqdm
 
     done = store.finished()
-    pending = {i: t for i, t in tasks.items() if i not in done}
-    results = _results(fn, pending, execution, store.digest)
+
+    def pending() -> dict:
+        return {i: t for i, t in tasks().items() if i not in done}
+
+    results = _results(fn, pending, len(rows) - len(done), execution, store.digest, imports)
     bar = tqdm(
         total=sum(rows.values()),
         initial=sum(rows[i] for i in done),
@@ -242,23 +253,34 @@ def run_chunks(
     return len(done)
 
 
-def _results(fn: Callable[[Any], dict], pending: dict, execution: Execution, digest: str) -> Iterator[tuple[int, dict]]:
-    """An iterator of (index, columns) for every pending chunk, in completion order.
+def _results(
+    fn: Callable[[Any], dict],
+    pending: Callable[[], dict],
+    count: int,
+    execution: Execution,
+    digest: str,
+    imports: tuple[str, ...],
+) -> Iterator[tuple[int, dict]]:
+    """An iterator of (index, columns) for the ``count`` chunks ``pending()`` gives, in completion order.
 
     A Dask scheduler is connected to right away, so that a bad address fails before any output.
     """
-    if not pending:
+    if not count:
         return iter(())
     if execution.scheduler:
-        return _dask(fn, pending, _connect(execution.scheduler), digest)
-    workers = min(execution.workers or os.cpu_count() or 1, len(pending))
+        client = _connect(execution.scheduler)
+        return _dask(fn, pending(), client, digest)
+    workers = min(execution.workers or os.cpu_count() or 1, count)
     if workers == 1:
-        return ((index, fn(task)) for index, task in pending.items())
-    return _pool(fn, pending, workers)
+        return ((index, fn(task)) for index, task in pending().items())
+    return _pool(fn, pending, workers, (fn.__module__, *imports))
 
 
-def _pool(fn: Callable[[Any], dict], pending: dict, workers: int) -> Iterator[tuple[int, dict]]:
-    """The local process pool: every chunk submitted at once, results as they complete.
+def _pool(
+    fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...]
+) -> Iterator[tuple[int, dict]]:
+    """The local process pool: every worker started at once (importing ``imports`` while ``pending()``
+    builds the tasks here), then every chunk submitted, results as they complete.
 
     Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
     handles it), inherited from the parent, which blocks SIGINT while it spawns them. If
@@ -274,8 +296,12 @@ def _pool(fn: Callable[[Any], dict], pending: dict, workers: int) -> Iterator[tu
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
     finished = False
     try:
-        with _environ(WORKER_ENVIRON), _sigint_blocked():  # spawn starts the workers as tasks are submitted
-            futures = {pool.submit(fn, task): index for index, task in pending.items()}
+        with _environ(WORKER_ENVIRON), _sigint_blocked():  # spawn starts a worker per task submitted to a busy pool
+            for _ in range(workers):
+                pool.submit(_warm, imports)
+        tasks = pending()
+        with _environ(WORKER_ENVIRON), _sigint_blocked():
+            futures = {pool.submit(fn, task): index for index, task in tasks.items()}
         for future in as_completed(futures):
             yield futures[future], future.result()
         finished = True
@@ -284,6 +310,14 @@ def _pool(fn: Callable[[Any], dict], pending: dict, workers: int) -> Iterator[tu
             pool.shutdown()
         else:
             _terminate(pool)
+
+
+def _warm(modules: tuple[str, ...]) -> None:
+    """A pool worker's first task: import ``modules``."""
+    from importlib import import_module
+
+    for name in modules:
+        import_module(name)
 
 
 #: seconds the workers of an interrupted pool get to end after SIGTERM, before SIGKILL
