@@ -7,12 +7,15 @@ thesis-neighbourhood range, Sobol with seed 1. Every figure is the best of
 ``--repeat`` runs (the machine is shared; the best is the least disturbed), with
 the median beside it.
 
+End-to-end runs also give the CPU time (user + system of the command and every process
+it starts, median of the runs), which the machine's load inflates less than wall time.
+
 Sections, one function each in :data:`SECTIONS` (add a ``name: function`` entry
 for a new one; each takes the parsed arguments and prints its own table):
 
 ``cli``
     ``compdesign sweep evaluate`` as a subprocess, start-up, figures and files
-    included: default workers (every core; required ≤ 10 s, target ≤ 3 s for
+    included: default workers (every core; required ≤ 3 s, target ≤ 2 s for
     10,000 samples), ``--workers 1`` (in-process), and ``--workers 1`` with a
     single-threaded BLAS (``OPENBLAS_NUM_THREADS=1``, what the pool's workers use).
 ``dask``
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -37,7 +41,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DESIGN = ROOT / "results" / "phi-closed.json"
-REQUIRED_S, TARGET_S, DASK_RATIO = 10.0, 3.0, 0.6
+REQUIRED_S, TARGET_S, DASK_RATIO = 3.0, 2.0, 0.6
 
 
 def sweep_args(samples: int, out: Path) -> list[str]:
@@ -87,10 +91,14 @@ def section_cli(args) -> None:
             ("--workers 1, OPENBLAS_NUM_THREADS=1", ["--workers", "1"], {"OPENBLAS_NUM_THREADS": "1"}),
         )
         for label, extra, env in cases:
+            cpu = []
 
             def once():
                 cmd = [sys.executable, "-m", "compdesign", *sweep_args(args.samples, out), *extra]
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **env}, cwd=tmp)
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
                 if done.returncode != 0:
                     raise SystemExit(done.stderr)
 
@@ -103,7 +111,7 @@ def section_cli(args) -> None:
                     else ("meets the requirement" if best <= REQUIRED_S else "FAILS the requirement")
                 )
                 note = f"required ≤ {REQUIRED_S:g} s, target ≤ {TARGET_S:g} s: {verdict}"
-            line(label, best, median, note)
+            line(label, best, median, f"CPU {statistics.median(cpu):5.2f} s  {note}")
         summary = json.loads(out.with_suffix(".summary.json").read_text())
     band, frac = summary["metrics"]["band_hz"], summary["fraction"]
     print(

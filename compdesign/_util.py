@@ -408,17 +408,48 @@ def agg_figure(figsize: tuple[float, float], dpi: int = 120) -> Any:
 _SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 
-def decade_ticks(axis: Any, low: float, high: float) -> None:
-    """Log-axis ticks fixed from ``low`` to ``high`` (positive, in data units): labelled decades 10ⁿ
-    in plain text (no mathtext to lay out) and unlabelled 2…9 minor ticks."""
-    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+def decade_axis(ax: Any, low: float, high: float) -> None:
+    """A logarithmic frequency (x) axis of ``ax`` from ``low`` to ``high`` (positive, data units), cheap
+    to draw: labelled decades 10ⁿ in plain text (no mathtext to lay out), and the 2…9 minor ticks
+    and their grid lines as two artists rather than a tick object each (the grid in the style
+    of ``ax.grid(alpha=0.3)``)."""
+    from matplotlib import markers, rcParams
+    from matplotlib.collections import LineCollection
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
 
+    ax.set_xscale("log")
+    ax.set_xlim(low, high)
     first, last = math.floor(math.log10(low)), math.ceil(math.log10(high))
     decades = [10.0**n for n in range(first, last + 1)]
-    axis.set_major_locator(FixedLocator([d for d in decades if low <= d <= high]))
-    axis.set_minor_locator(FixedLocator([m * d for d in decades for m in range(2, 10) if low <= m * d <= high]))
-    axis.set_major_formatter(FuncFormatter(lambda x, _: "10" + str(round(math.log10(x))).translate(_SUPERSCRIPT)))
-    axis.set_minor_formatter(NullFormatter())
+    minor = [m * d for d in decades for m in range(2, 10) if low <= m * d <= high]
+    ax.xaxis.set_major_locator(FixedLocator([d for d in decades if low <= d <= high]))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: "10" + str(round(math.log10(x))).translate(_SUPERSCRIPT)))
+    ax.xaxis.set_minor_locator(NullLocator())
+    on_axis = ax.get_xaxis_transform()  # x in data, y in axes fractions
+    grid = LineCollection(
+        [[(x, 0.0), (x, 1.0)] for x in minor],
+        transform=on_axis,
+        colors=rcParams["grid.color"],
+        linewidths=rcParams["grid.linewidth"],
+        linestyles=rcParams["grid.linestyle"],
+        alpha=0.3,
+        zorder=1.5,
+    )
+    ax.add_collection(grid, autolim=False)
+    ax.plot(
+        minor,
+        [0.0] * len(minor),
+        ls="none",
+        marker=markers.TICKDOWN,
+        ms=rcParams["xtick.minor.size"],
+        mew=rcParams["xtick.minor.width"],
+        color=rcParams["xtick.color"],
+        transform=on_axis,
+        clip_on=False,
+        scalex=False,
+        scaley=False,
+        zorder=1.5,
+    )
 
 
 class FigureWorker:

@@ -130,8 +130,7 @@ def test_design_cli_reports_a_failed_figure_in_one_line(tmp_path, monkeypatch):
 def test_decade_labels_are_plain_text():
     fig = _util.agg_figure((2, 2))
     ax = fig.add_subplot()
-    ax.set_xscale("log")
-    _util.decade_ticks(ax.xaxis, 0.005, 2000.0)
+    _util.decade_axis(ax, 0.005, 2000.0)
     labels = [t.get_text() for t in ax.get_xticklabels()]
     assert labels == ["10⁻²", "10⁻¹", "10⁰", "10¹", "10²", "10³"]
     assert not any("$" in s for s in labels)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compdesign._util import agg_figure, decade_ticks, pyplot, save_figure
+from compdesign._util import agg_figure, decade_axis, pyplot, save_figure
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
@@ -185,10 +185,7 @@ def design_canvas(warm: bool = True) -> dict:
     ax_lp = fig.add_axes(DESIGN_AXES["loop_phase"], sharex=ax_lm)
     ax_n = fig.add_axes(DESIGN_AXES["nyquist"])
     for ax in (ax_t, ax_lm, ax_lp):
-        ax.set_xscale("log")
-    for ax in (ax_t, ax_lm):  # ax_lp shares ax_lm's x axis
-        ax.set_xlim(*BODE_LIMITS_HZ)
-        decade_ticks(ax.xaxis, *BODE_LIMITS_HZ)
+        decade_axis(ax, *BODE_LIMITS_HZ)
     ax_t.set_ylim(-20, 10)
     ax_t.set_xlabel("frequency [Hz]")
     ax_lm.set_ylabel("|L| [dB]")
@@ -199,8 +196,8 @@ def design_canvas(warm: bool = True) -> dict:
     ax_n.set_ylim(-2, 2)
     ax_n.set_aspect("equal")
     ax_n.set_title("Nyquist near −1", y=TITLE_Y)
-    for ax in (ax_t, ax_lm, ax_lp, ax_n):
-        ax.grid(True, which="both", alpha=0.3)
+    for ax in (ax_t, ax_lm, ax_lp, ax_n):  # the Bode axes' minor grid is decade_axis's
+        ax.grid(True, alpha=0.3)
     if warm:
         fig.canvas.draw()
     return {"figure": fig, "transparency": ax_t, "loop_gain": ax_lm, "loop_phase": ax_lp, "nyquist": ax_n}
