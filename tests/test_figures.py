@@ -157,3 +157,31 @@ def test_sweep_figure_in_a_worker_has_the_same_pixels(tmp_path):
         worker.submit(draw_evaluate_sweep, columns, parameters, limits, tmp_path / "there.png")
         there = worker.result()
     assert np.array_equal(_pixels(here), _pixels(there))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGINT to the group", "SIGTERM"])
+def test_an_interrupted_design_ends_its_figure_worker(tmp_path, how):
+    """Interrupted while the worker lays the figure out: exit 130/143, one line, no process left."""
+    import time
+
+    from test_hardening import assert_one_line, session_processes, spawn, wait_for
+
+    proc = spawn(["design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path)], tmp_path)
+    sig = signal.SIGTERM if "SIGTERM" in how else signal.SIGINT
+    try:
+        wait_for(lambda: len(session_processes(proc.pid)) >= 2, 60, proc)  # the worker is forked
+        if "group" in how:
+            os.killpg(proc.pid, sig)
+        else:
+            os.kill(proc.pid, sig)
+        t0 = time.perf_counter()
+        _, err = proc.communicate(timeout=30)
+        elapsed = time.perf_counter() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 128 + sig and elapsed < 5, (proc.returncode, elapsed, err)
+    assert_one_line(err, "compdesign: interrupted")
+    wait_for(lambda: session_processes(proc.pid) == [], 5)
+    assert not (tmp_path / "phi-closed.png").exists()
