@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from compdesign._util import pyplot, save_figure
+from compdesign._util import agg_figure, save_figure
 
 if TYPE_CHECKING:
     from compdesign.model.ranges import ParameterRange
@@ -54,7 +54,8 @@ def _histogram(ax: Any, values: np.ndarray, label: str, floor: float | None) -> 
     finite = values[np.isfinite(values)]
     if finite.size:
         bins = _bins(finite)
-        ax.hist(finite, bins=bins, color="C0", alpha=0.8, label=f"{finite.size} samples")
+        # one filled outline rather than a rectangle per bin: the same area, one artist to draw
+        ax.hist(finite, bins=bins, histtype="stepfilled", color="C0", alpha=0.8, label=f"{finite.size} samples")
         if bins[0] > 0 and bins[-1] / bins[0] > 10:
             _log(ax)
     if finite.size < values.size:
@@ -87,11 +88,12 @@ def _band_against(
     ax.legend(fontsize=7, markerscale=4)
 
 
-def _panels(plt: Any, count: int, title: str) -> tuple[Any, list[Any]]:
+def _panels(count: int, title: str) -> tuple[Any, list[Any]]:
     """A figure of ``count`` panels, COLUMNS per row; the spare ones hidden."""
     ncol = min(count, COLUMNS)
     nrow = -(-count // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow), squeeze=False)
+    fig = agg_figure((4.3 * ncol, 3.3 * nrow))
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     for ax in axes.flat[count:]:
         ax.set_visible(False)
     fig.suptitle(title, fontsize=10)
@@ -103,18 +105,41 @@ def plot_evaluate_sweep(
 ) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
-    plt = pyplot()
-    fig, axes = _panels(plt, COLUMNS * (1 + -(-len(parameters) // COLUMNS)), title)
+    return draw_evaluate_sweep(
+        evaluate_canvas(len(parameters), title, warm=False), columns, parameters, constraints, path
+    )
+
+
+def evaluate_canvas(parameters: int, title: str, warm: bool = True) -> tuple[Any, list[Any]]:
+    """The figure of :func:`plot_evaluate_sweep` before its data: the panels of ``parameters`` swept
+    values, the title, fixed spacing; ``warm``: drawn once, so that a worker process lays it out and
+    loads the fonts while the rows are evaluated (:class:`~compdesign._util.FigureWorker`)."""
+    fig, axes = _panels(COLUMNS * (1 + -(-parameters // COLUMNS)), title)
+    for ax in axes[COLUMNS + parameters :]:
+        ax.set_visible(False)
+    # fixed: tight_layout, or cropping when saved, would lay every tick label out again
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
+    if warm:
+        fig.canvas.draw()
+    return fig, axes
+
+
+def draw_evaluate_sweep(
+    canvas: tuple[Any, list[Any]],
+    columns: dict,
+    parameters: Sequence[ParameterRange],
+    constraints: dict,
+    path: str | Path,
+) -> Path:
+    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG)."""
+    fig, axes = canvas
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
     _histogram(axes[2], np.asarray(columns["pm_deg"], float), "PM [deg]", constraints["min_pm_deg"])
     band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
     for ax, parameter in zip(axes[COLUMNS:], parameters):
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
-    for ax in axes[COLUMNS + len(parameters) :]:
-        ax.set_visible(False)
-    fig.subplots_adjust(wspace=0.3, hspace=0.35, top=0.94)  # fixed: tight_layout would measure every tick label
-    return save_figure(fig, path)
+    return save_figure(fig, path, tight=False)
 
 
 def plot_design_sweep(
@@ -126,18 +151,18 @@ def plot_design_sweep(
     band, unverified designs starred. Otherwise: band against each parameter,
     unverified designs in red.
     """
-    plt = pyplot()
     band = np.asarray(columns["band_hz"], float)
     verified = np.asarray(columns["verified"], bool)
     if len(parameters) != 2:
-        fig, axes = _panels(plt, len(parameters), title)
+        fig, axes = _panels(len(parameters), title)
         for ax, parameter in zip(axes, parameters):
             _band_against(
                 ax, np.asarray(columns[parameter.key], float), band, verified, parameter, "verified", ms=3 * MARKER_SIZE
             )
         fig.tight_layout()
         return save_figure(fig, path)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig = agg_figure((7, 5))
+    ax = fig.subplots()
     px, py = parameters
     grid = band.reshape(points)  # (n_x, n_y): the first parameter varies slowest
     xs = np.asarray(columns[px.key], float).reshape(points)[:, 0]

@@ -43,11 +43,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from compdesign._util import content_hash, exclusive_lock
+from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -245,7 +246,7 @@ class SweepPaths:
     @classmethod
     def of(cls, out: str | Path) -> SweepPaths:
         """The files of ``--out X.parquet``, each checked writable before any work (nothing is created)."""
-        from compdesign._util import check_output, shown
+        from compdesign._util import check_output
 
         path = Path(out)
         if path.suffix != ".parquet":
@@ -308,8 +309,10 @@ def _execute(
     chunk_rows: int,
     label: str,
     started: float,
+    imports: tuple[str, ...] = (),
 ) -> SweepRun:
-    """Run every chunk (skipping finished ones) and write the table.
+    """Run every chunk (skipping finished ones) and write the table; a pool's workers import
+    ``imports`` while the sample table is drawn.
 
     The chunk store is left in place: :func:`_finish` removes it once summary and
     figures are written, so a failure before then can still be resumed.
@@ -321,13 +324,16 @@ def _execute(
     starts = list(range(0, space.rows, chunk_rows))
     store = ChunkStore(paths.chunks, digest, definition, len(starts))
     store.check(resume)
-    table = space.table()
-    tasks, rows = {}, {}
-    for i, start in enumerate(starts):
-        stop = min(start + chunk_rows, space.rows)
-        tasks[i] = make_task(start, {k: v[start:stop] for k, v in table.items()})
-        rows[i] = stop - start
-    reused = run_chunks(fn, tasks, store, execution, rows, label)
+    rows = {i: min(start + chunk_rows, space.rows) - start for i, start in enumerate(starts)}
+
+    def tasks() -> dict:
+        table = space.table()
+        return {
+            i: make_task(start, {k: v[start : start + rows[i]] for k, v in table.items()})
+            for i, start in enumerate(starts)
+        }
+
+    reused = run_chunks(fn, tasks, store, execution, rows, label, imports)
     origin = provenance()
     arrow = store.table({**definition, "hash": digest, "provenance": origin}, rows)
     write_atomic(paths.table, parquet_bytes(arrow))
@@ -448,14 +454,14 @@ def design_summary(columns: dict, space: SampleSpace) -> dict:
     }
 
 
-def _finish(run: SweepRun, summary: dict, draw: Callable[[SweepRun], Path] | None) -> dict:
-    """Write the figure (``draw(run)`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
+def _finish(run: SweepRun, summary: dict, draw: Callable[[], Path] | None) -> dict:
+    """Write the figure (``draw()`` → path; ``None``: no figure) and the summary JSON, remove the chunks.
 
     Returns the summary.
     """
     from compdesign._util import to_json, write_atomic
 
-    written = [draw(run)] if draw else []
+    written = [draw()] if draw else []
     summary = {
         "schema_version": SUMMARY_SCHEMA_VERSION,
         "command": run.definition["command"],
@@ -561,14 +567,15 @@ def sweep_evaluate(
     what = "no compensator" if compensator is None else f"C(s) = {compensator.zpk_string()}"
     title = f"{axis} · {arch} · {what} · {space.rows} samples ({space.name}, {space.method})"
 
-    def draw(run: SweepRun) -> Path:
-        from compdesign.sweep.plots import plot_evaluate_sweep
-
-        return plot_evaluate_sweep(run.columns, space.parameters, definition["constraints"], paths.figure, title)
-
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
-    with exclusive_lock(paths.table, "--out"):
+    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated
+    figure = None
+    if plot:
+        from compdesign.sweep.plots import evaluate_canvas
+
+        figure = FigureWorker(lambda: evaluate_canvas(len(space.parameters), title), f"--out {shown(paths.figure)}")
+    with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
             space,
@@ -580,12 +587,17 @@ def sweep_evaluate(
             chunk_rows,
             f"sweep {axis}/{arch}",
             started,
+            ("compdesign.analysis.evaluation", "compdesign.optimize.result"),
         )
+        if figure:
+            from compdesign.sweep.plots import draw_evaluate_sweep
+
+            figure.submit(draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure)
         summary = {
             "compensator_source": label or ("none" if compensator is None else "given"),
             **evaluate_summary(run.columns, space),
         }
-        return _finish(run, summary, draw if plot else None)
+        return _finish(run, summary, figure.result if figure else None)
 
 
 def sweep_design(
@@ -634,11 +646,6 @@ def sweep_design(
 
     title = f"{axis} · {arch} · optimal designs on a {' × '.join(map(str, space.points))} grid ({backend})"
 
-    def draw(run: SweepRun) -> Path:
-        from compdesign.sweep.plots import plot_design_sweep
-
-        return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
-
     with exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
@@ -651,5 +658,12 @@ def sweep_design(
             chunk_rows,
             f"design {axis}/{arch}",
             started,
+            ("compdesign.optimize",),
         )
+
+        def draw() -> Path:
+            from compdesign.sweep.plots import plot_design_sweep
+
+            return plot_design_sweep(run.columns, space.parameters, space.points, paths.figure, title)
+
         return _finish(run, design_summary(run.columns, space), draw if plot else None)
