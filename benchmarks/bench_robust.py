@@ -8,15 +8,16 @@ in the same process.
 
 ``speed``
     ``compdesign design --robust thesis-neighbourhood --scenarios 64`` end to end
-    (required ≤ 10 s) against a nominal ``compdesign design`` end to end; and
+    (required ≤ 10 s) against a nominal ``compdesign design`` end to end, and both in
+    process (the robust design's verification on 1000 fresh humans included); and
     ``compdesign tradeoff --vary design.max_gain_db=6:30:6`` (6 points, required
     ≤ 30 s) against 6 independent nominal designs of the same points in one process.
 ``quality``
     phi, closed, 64 scenarios of thesis-neighbourhood for each ``--seeds`` (the
     scenario seed), every design judged on the same 2000 fresh humans (a Sobol
     scramble no design saw): the robust design against the baselines the search must
-    not lose to — the previous robust design (the scenario-exchange NLP alone, worst
-    band of every scenario), and the best of nominal designs made for 24 humans drawn
+    not lose to — the previous search's robust design (scenario seed 0, its
+    coefficients below), and the best of nominal designs made for 24 humans drawn
     from the range widened ×/÷ 1.25 (judged on the scenarios, as a user could) — and
     the required fresh p5 ≥ 6.2 Hz (target 6.5), min ≥ 2.4 Hz, every human within the
     margins, nominal band ≥ 50 Hz.
@@ -29,6 +30,7 @@ in the same process.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -64,15 +66,25 @@ def section_speed(args) -> None:
             "design", "--axis", "phi", "--arch", "closed", "--robust", "thesis-neighbourhood", "--scenarios", "64"
         ),
     )
-    print(f"  nominal design (baseline)                 {nominal[0]:7.2f} s (median {nominal[1]:6.2f} s)")
+    print(f"  nominal design (baseline)                 {nominal[0]:7.2f} s (median {nominal[1]:6.2f} s)  {load()}")
     print(
         f"  robust design, 64 scenarios               {robust[0]:7.2f} s (median {robust[1]:6.2f} s)  "
-        f"{robust[0] / nominal[0]:.1f}× the nominal; required ≤ 10 s: {'met' if robust[0] <= 10 else 'NOT met'}"
+        f"{robust[0] / nominal[0]:.1f}× the nominal; required ≤ 10 s: {'met' if robust[0] <= 10 else 'NOT met'} "
+        f"{load()}"
+    )
+    from compdesign.optimize.robust import scenario_request
+
+    phi = load_problem("phi")
+    request = scenario_request(phi, "thesis-neighbourhood", 64, 1000, 0)
+    one = best_of(args.repeat, lambda: design(phi, "closed"))
+    lib = best_of(args.repeat, lambda: design(phi, "closed", robust=request))
+    print(
+        f"  in process: nominal design {one[0]:.2f} s, robust design (64 scenarios, verified on 1000 fresh "
+        f"humans) {lib[0]:.2f} s ({lib[0] / one[0]:.1f}× the nominal) {load()}"
     )
     curve = best_of(
         args.repeat, lambda: cli("tradeoff", "--axis", "phi", "--arch", "closed", "--vary", "design.max_gain_db=6:30:6")
     )
-    phi = load_problem("phi")
     values = np.linspace(6, 30, 6)
     cold = best_of(1, lambda: [design(phi, "closed", max_gain_db=float(v)) for v in values])
     warm = best_of(1, lambda: tradeoff(phi, "closed", "design.max_gain_db", values))
@@ -104,6 +116,10 @@ def judged(problem, spec, comp, fresh: dict) -> dict:
     return {**p, "nominal_band_hz": nominal}
 
 
+def load() -> str:
+    return f"(load {os.getloadavg()[0]:.1f})"
+
+
 def row(label: str, p: dict, seconds: float | None = None) -> str:
     t = f"{seconds:6.1f} s" if seconds is not None else " " * 8
     return (
@@ -113,16 +129,9 @@ def row(label: str, p: dict, seconds: float | None = None) -> str:
     )
 
 
-def previous_robust(problem, spec, request):
-    """The previous robust design: the scenario-exchange NLP alone, every scenario's worst band."""
-    from compdesign.optimize import robust
-
-    saved = robust.SIMPLEX_STARTS
-    robust.SIMPLEX_STARTS = 0
-    try:
-        return robust.run(problem, spec, request["scenarios"], band_quantile=0.0)[0]
-    finally:
-        robust.SIMPLEX_STARTS = saved
+#: the robust design of the previous search (the scenario-exchange NLP, then a polish on half of the
+#: scenarios; scenario seed 0), the committed design before the tied grid and the halves objective
+PREVIOUS_ROBUST = (9.99988487113613, (26.92689496819896, 26.92689496819896), (98.73468885917126, 98.73468885917126))
 
 
 def best_nominal(problem, spec, request, seed: int):
@@ -150,6 +159,7 @@ def best_nominal(problem, spec, request, seed: int):
 
 def section_quality(args) -> None:
     from compdesign import load_problem
+    from compdesign.model.compensator import Compensator
     from compdesign.optimize import design
     from compdesign.optimize.robust import scenario_request
     from compdesign.optimize.spec import DesignSpec
@@ -167,10 +177,8 @@ def section_quality(args) -> None:
         t0 = time.perf_counter()
         result = design(phi, "closed", robust=request, seed=seed)
         t_robust = time.perf_counter() - t0
-        print(row("robust design", judged(phi, spec, result.compensator, fresh), t_robust))
-        t0 = time.perf_counter()
-        prev = spec.compensator(previous_robust(phi, spec, request))
-        print(row("previous robust design (NLP alone)", judged(phi, spec, prev, fresh), time.perf_counter() - t0))
+        print(row("robust design", judged(phi, spec, result.compensator, fresh), t_robust), load())
+        print(row("previous robust design (seed 0)", judged(phi, spec, Compensator(*PREVIOUS_ROBUST), fresh)))
         t0 = time.perf_counter()
         nom = best_nominal(phi, spec, request, seed)
         print(row(f"best of {NOMINAL_HUMANS} nominal designs", judged(phi, spec, nom, fresh), time.perf_counter() - t0))

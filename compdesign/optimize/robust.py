@@ -15,23 +15,34 @@ takes S scenarios (sampled humans, the nominal always first) and
   (Campi & Garatti, J. Optim. Theory Appl. 148:257–280, 2011), and k is the largest
   with ε ≤ 1 − c at β = ``BETA``;
 - maximises, over the scenarios that keep their margins, the Harrell–Davis estimate
-  of the band's q-quantile (default the 5th percentile), plus ``W_MIN`` × the
-  narrowest band of those scenarios and of the range's corners (a box range's worst
-  humans sit at its corners, which few scenarios reach), plus ``W_NOMINAL`` × the
-  nominal's band (:meth:`ScenarioObjective.value`).
+  of the band's q-quantile (default the 5th percentile), the smaller of its two
+  estimates on the two halves of the scenarios (:func:`halves_statistic`), plus
+  ``W_MIN`` × the narrowest band of those scenarios and of the range's corners (a box
+  range's worst humans sit at its corners, which few scenarios reach), plus
+  ``W_NOMINAL`` × the nominal's band (:meth:`ScenarioObjective.value`).
 
-The search screens the equal-section family on every scenario and a general sample
-on a subset, climbs the worst band of the kept scenarios with the scenario-exchange
-NLP of :meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust`
-from the best starts, and takes the best point met by the objective. If the margins
-are short on kept scenarios, Nelder–Mead first reduces the shortfall on all of them.
-Nelder–Mead then climbs the objective (a quantile: piecewise smooth, with kinks where
-scenarios change rank) on half of the scenarios, and its
-result is kept only if the objective also improves on the other half and the narrowest
-band of the kept scenarios and corners does not fall: a quantile of a few dozen
-scenarios is easily overfitted (measured: maximised on all 64, the fresh 5th
-percentile fell by up to 0.9 Hz). Nominal designs for humans of the range, and warm
-starts, are added to the starts when given (``nominal_starts``, ``warm``).
+What limits the band on thesis-neighbourhood (phi, closed force control) is the
+corridor, not the margins (GM stays above 40 dB): humans with little finger damping
+(``human.bf`` near the range's low end) put a resonance peak above +3 dB near
+2.5 Hz, and their band falls to 2–5 Hz; the others exit the corridor after the
+peak, at 6–7 Hz, or far later. The fresh 5th percentile sits where these two modes
+meet, so a design that lets a few more humans into the lower mode loses it at once
+(a cliff in θ): the quantile of 64 scenarios rests on two or three of them and is
+easily overfitted, hence the halves.
+
+The search screens the equal-section family and a general sample on subsets of the
+scenarios, adds the nominal optimum (``auto`` on the design loop) and, when given,
+nominal designs for humans of the range and warm starts (``nominal_starts``,
+``warm``), and ranks every start by the objective. Only if no start meets the
+constraints on the kept scenarios does the scenario-exchange NLP of
+:meth:`~compdesign.optimize.backends.casadi.CasadiDesigner.polish_robust` climb the
+worst band from the best screened starts, and Nelder–Mead reduce the shortfall on
+all of them. The best points, their sections tied, are refined on a small grid of
+K, z and p (the robust optimum often leaves the peak-gain limit), and Nelder–Mead
+climbs the objective from the best; its result is kept if the objective improves
+and the narrowest band of the kept scenarios and corners does not fall. The
+scenarios and the corners are one batch of plants: every candidate is one exact
+evaluation.
 A request that no compensator tried stabilises on every scenario raises
 :class:`~compdesign.errors.InfeasibleError` naming the scenarios that none of them
 stabilises. The result is verified like any design (nominal, exact discrete loop), on
@@ -60,12 +71,17 @@ if TYPE_CHECKING:
 
 #: confidence parameter of the scenario bound (the guarantee holds with probability 1 − BETA)
 BETA = 1e-2
-#: NLP plant slots, screening subset and sample, NLP starts (equal-section ones first)
+#: NLP plant slots, screening subset and sample, screened starts (equal-section ones first)
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
+#: whether the nominal optimum is a start (0 or 1)
+NOMINAL_OPTIMUM = 1
+#: whether the best starts are refined on a tied-section grid (0 or 1), how many, and the grid's steps in ln K and ln z, ln p
+TIED_GRID, TIED_BASES = 1, 2
+TIED_GAIN_STEPS, TIED_ROOT_STEPS = (0.0, -0.025, -0.05, -0.075), (-0.05, 0.0, 0.05)
 #: the equal-section family is short-listed on this many scenarios, then ranked on all of them
-EQUAL_SCENARIOS, EQUAL_SHORTLIST = 16, 24
+EQUAL_SCENARIOS, EQUAL_SHORTLIST = 8, 24
 #: whether the best point is polished by Nelder–Mead on the exact objective (0 or 1), and its evaluations
-SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 200
+SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 120
 #: Nelder–Mead evaluations that reduce a margin shortfall on the kept scenarios before the polish
 REPAIR_EVALUATIONS = 400
 #: chunk of the population check (bigger chunks get slower: memory traffic)
@@ -94,6 +110,25 @@ def band_statistic(band_hz: np.ndarray, q: float) -> float:
 
     weights = np.diff(betainc((n + 1) * q, (n + 1) * (1 - q), np.arange(n + 1) / n))
     return float(weights @ b)
+
+
+def halves_statistic(band_hz: np.ndarray, keep: np.ndarray, q: float) -> float:
+    """The smaller :func:`band_statistic` of the two halves of the kept scenarios [Hz].
+
+    ``band_hz`` (S,) is split by scenario index (the nominal, scenario 0, in both
+    halves; the odd and the even others), ``keep`` (S,) bool selects the scenarios
+    counted. A quantile near 5 % of a few dozen scenarios rests on two or three of
+    them: a design can buy it by pushing just enough scenarios into the lower mode
+    of a bimodal band distribution, and on fresh humans that mode then holds more
+    than 5 % (measured: fresh p5 4.9 Hz for a design whose 64-scenario p5 was the
+    best). Both halves must then agree, which few such designs do. Ranges of fewer
+    than 8 kept scenarios use the whole set.
+    """
+    index = np.flatnonzero(keep)
+    if index.size < 8:
+        return band_statistic(band_hz[index], q)
+    halves = [index[(index == 0) | (index % 2 == r)] for r in (1, 0)]
+    return min(band_statistic(band_hz[h], q) for h in halves)
 
 
 # --------------------------------------------------------------------------- the scenario bound
@@ -206,7 +241,8 @@ class ScenarioObjective:
             ok = corners.violation <= 0
             if ok.any():
                 worst = min(worst, float(corners.band_hz[ok].min()))
-        return band_statistic(bands, self.band_quantile) + W_MIN * worst + W_NOMINAL * float(a.band_hz[0]) * keep[0]
+        quantile = halves_statistic(a.band_hz, keep, self.band_quantile)
+        return quantile + W_MIN * worst + W_NOMINAL * float(a.band_hz[0]) * keep[0]
 
     def worst_merit(self, a: Assessment, corners: Assessment | None = None) -> float:
         """As :meth:`merit` with the narrowest band of the kept scenarios and corners as the objective."""
@@ -260,51 +296,26 @@ def run(
     nsc = len(next(iter(scenarios.values())))
     dim = spec.dim + 1  # θ and the band level
     objective = ScenarioObjective(discard_count(nsc, coverage, dim), band_quantile)
-    loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
-    from compdesign.optimize.backends.casadi import CasadiDesigner
-
-    designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
-    evaluator = Evaluator(loop, problem.f_min_hz, problem.band_db - spec.band_guard_db, transparency=spec.transparency)
-
-    def assess_one(theta: np.ndarray) -> Assessment:
-        return assess(evaluator, spec, np.repeat(np.asarray(theta, float)[None], nsc, 0))
-
     ncorner = len(next(iter(corners.values()))) if corners else 0
-    corner_ev = (
-        Evaluator.for_values(
-            problem, spec.arch, spec.loop, corners, problem.band_db - spec.band_guard_db, spec.transparency
-        )
-        if corners
-        else None
+    if corners and set(corners) != set(scenarios):
+        raise ProblemError(f"robust corners {sorted(corners)}: need the scenarios' keys {sorted(scenarios)}")
+    # the scenarios and the corners are one batch of plants: one exact evaluation per candidate
+    plants = (
+        {k: np.concatenate([np.asarray(v, float), corners[k]]) for k, v in scenarios.items()} if corners else scenarios
+    )
+    evaluator = Evaluator.for_values(
+        problem, spec.arch, spec.loop, plants, problem.band_db - spec.band_guard_db, spec.transparency
     )
 
-    def assess_corners(theta: np.ndarray) -> Assessment | None:
-        if corner_ev is None:
-            return None
-        return assess(corner_ev, spec, np.repeat(np.asarray(theta, float)[None], ncorner, 0))
+    def assess_both(theta: np.ndarray) -> tuple[Assessment, Assessment | None]:
+        a = assess(evaluator, spec, np.repeat(np.asarray(theta, float)[None], nsc + ncorner, 0))
+        return _rows(a, slice(0, nsc)), (_rows(a, slice(nsc, None)) if ncorner else None)
 
-    def merit_on(ev: Evaluator, obj: ScenarioObjective) -> Callable[[np.ndarray], float]:
-        def merit(theta: np.ndarray) -> float:
-            theta = np.asarray(theta, float)
-            return obj.merit(assess(ev, spec, np.repeat(theta[None], ev.loop.batch, 0)), assess_corners(theta))
+    def assess_one(theta: np.ndarray) -> Assessment:
+        return assess_both(theta)[0]
 
-        return merit
-
-    merit_of = merit_on(evaluator, objective)
-    # the simplex climbs the objective on half of the scenarios (the nominal and the odd ones) and its
-    # result is kept only if the other half agrees: a quantile of a few dozen scenarios is easily overfitted
-    halves = [np.r_[0, np.arange(1, nsc, 2)], np.r_[0, np.arange(2, nsc, 2)]]
-    half_merits = []
-    for idx in halves:
-        ev = Evaluator.for_values(
-            problem,
-            spec.arch,
-            spec.loop,
-            {k: np.asarray(v)[idx] for k, v in scenarios.items()},
-            problem.band_db - spec.band_guard_db,
-            spec.transparency,
-        )
-        half_merits.append(merit_on(ev, ScenarioObjective(objective.discard * idx.size // nsc, band_quantile)))
+    def merit_of(theta: np.ndarray) -> float:
+        return objective.merit(*assess_both(theta))
 
     # screening: the equal-section family short-listed on a subset and ranked on every scenario (a
     # double lead is often the robust optimum, and its basin is narrow), the general sample on a subset
@@ -325,24 +336,43 @@ def run(
     ranked_eq, stable_sl = _best(np.array(shortlist), per_scenario, spec, EQUAL_STARTS)
     ranked_gen, stable_gen = _best(general, per_scenario[:SCREEN_SCENARIOS], spec, STARTS - EQUAL_STARTS)
     starts = [*ranked_eq, *ranked_gen]
+    if NOMINAL_OPTIMUM:
+        starts.append(nominal_optimum(problem, spec))
     if nominal_starts:
         starts += nominal_designs(problem, spec, scenarios, nominal_starts)
     if warm is not None:
         starts += [np.asarray(w, float) for w in np.atleast_2d(warm)]
     t_screen = time.perf_counter() - t0
 
-    # the NLP climbs the worst band of the kept scenarios from the best screened starts
+    # when no start meets the constraints on the kept scenarios (a wide range), the NLP climbs the worst
+    # band with the margins on the scenarios that limit them, from the best screened starts
     t0 = time.perf_counter()
-    nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
+    merits = [merit_of(th) for th in starts]
+    nlp = []
+    if min(merits) >= SHORT:
+        from compdesign.optimize.backends.casadi import CasadiDesigner
+
+        loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
+        designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
+        nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
     t_nlp = time.perf_counter() - t0
 
     # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
-    # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans); then
-    # Nelder–Mead on the objective from it, kept only if the objective improves on both halves
+    # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans),
+    # refined on a tied-section grid; then Nelder–Mead on the objective from it
     t0 = time.perf_counter()
-    met = [*(r.theta for r in nlp), *starts[STARTS:]]
-    merits = [merit_of(th) for th in met]
+    met = [*(r.theta for r in nlp), *starts]
+    merits = [merit_of(r.theta) for r in nlp] + merits
     theta, merit = met[int(np.argmin(merits))], min(merits)
+    if TIED_GRID and merit < SHORT:
+        # the best points' sections tied, on a small grid of K, z and p around each: the robust optimum
+        # often leaves the peak-gain limit (a lower K lowers the resonance humans' peak), which the
+        # NLP's worst band and the equal-section screening (K at the limit) do not reach
+        bases = [met[i] for i in np.argsort(merits, kind="stable")[:TIED_BASES] if merits[i] < SHORT]
+        grid = [g for base in bases for g in _tied_grid(base, spec)]
+        merits_g = [merit_of(th) for th in grid]
+        if min(merits_g) < merit:
+            theta, merit = grid[int(np.argmin(merits_g))], min(merits_g)
     lo, hi = spec.log_bounds()
     evaluations, accepted = 0, 0
     if SIMPLEX_STARTS and SHORT <= merit < UNSTABLE:
@@ -351,13 +381,10 @@ def run(
         if merit_r < merit and objective.band(assess_one(repaired)) > 0:  # never trade the band away for it
             theta, merit = repaired, merit_r
     if SIMPLEX_STARTS and merit < SHORT:
-        polished, _, n_eval = _simplex(half_merits[0], theta, half_merits[0](theta), lo, hi)
+        polished, merit_p, n_eval = _simplex(merit_of, theta, merit, lo, hi)
         evaluations += n_eval
-        merit_p = merit_of(polished)
-        keeps_worst = objective.worst_merit(assess_one(polished), assess_corners(polished)) <= objective.worst_merit(
-            assess_one(theta), assess_corners(theta)
-        )
-        if merit_p < merit and half_merits[1](polished) < half_merits[1](theta) and keeps_worst:
+        keeps_worst = objective.worst_merit(*assess_both(polished)) <= objective.worst_merit(*assess_both(theta))
+        if merit_p < merit and keeps_worst:
             theta, merit, accepted = polished, merit_p, 1
     t_simplex = time.perf_counter() - t0
     a = assess_one(theta)
@@ -390,6 +417,13 @@ def run(
         "seconds": {"screen": round(t_screen, 4), "nlp": round(t_nlp, 4), "simplex": round(t_simplex, 4)},
     }
     return theta, stats
+
+
+def _rows(a: Assessment, rows: slice) -> Assessment:
+    """Some rows of an :class:`Assessment` (without its evaluation)."""
+    return Assessment(
+        a.band_hz[rows], a.gm_db[rows], a.pm_deg[rows], a.stable[rows], a.peak_db[rows], a.violation[rows]
+    )
 
 
 def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable: np.ndarray) -> str:
@@ -469,6 +503,35 @@ def _best(candidates: np.ndarray, evaluators: list, spec: DesignSpec, count: int
         if len(chosen) == count:
             break
     return [candidates[i] for i in chosen], stabilised
+
+
+def _tied_grid(theta: np.ndarray, spec: DesignSpec) -> list[np.ndarray]:
+    """θ with its zeros and poles each replaced by their geometric mean, on a grid around it (in the box).
+
+    K × TIED_GAIN_STEPS (at or below θ's K: the peak-gain limit is usually active),
+    z and p × TIED_ROOT_STEPS: a list of (d,).
+    """
+    n = spec.sections
+    lo, hi = spec.log_bounds()
+    k0, z0, p0 = theta[0], float(np.mean(theta[1 : 1 + n])), float(np.mean(theta[1 + n :]))
+    out = []
+    for dk in TIED_GAIN_STEPS:
+        for dz in TIED_ROOT_STEPS:
+            for dp in TIED_ROOT_STEPS:
+                th = np.r_[k0 + dk, np.full(n, z0 + dz), np.full(n, p0 + dp)]
+                out.append(np.clip(th, lo, hi))
+    return out
+
+
+def nominal_optimum(problem: Problem, spec: DesignSpec) -> np.ndarray:
+    """θ of the nominal band-optimal design (``auto``) on the robust design loop: a start of the robust search.
+
+    A range whose nominal optimum meets every scenario's constraints (e.g. walls
+    the nominal design already renders) must not end below it.
+    """
+    from compdesign.optimize.backends import auto
+
+    return np.asarray(auto.run(problem, spec)[0], float)
 
 
 def nominal_designs(problem: Problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
