@@ -73,15 +73,15 @@ if TYPE_CHECKING:
 BETA = 1e-2
 #: NLP plant slots, screening subset and sample, screened starts (equal-section ones first)
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
-#: whether the nominal optimum is a start (0 or 1)
-NOMINAL_OPTIMUM = 1
+#: whether the nominal optimum is a start (0 or 1), and the NLP starts that find it
+NOMINAL_OPTIMUM, NOMINAL_NLP_STARTS = 1, 5
 #: whether the best starts are refined on a tied-section grid (0 or 1), how many, and the grid's steps in ln K and ln z, ln p
 TIED_GRID, TIED_BASES = 1, 2
 TIED_GAIN_STEPS, TIED_ROOT_STEPS = (0.0, -0.025, -0.05, -0.075), (-0.05, 0.0, 0.05)
 #: the equal-section family is short-listed on this many scenarios, then ranked on all of them
 EQUAL_SCENARIOS, EQUAL_SHORTLIST = 8, 24
 #: whether the best point is polished by Nelder–Mead on the exact objective (0 or 1), and its evaluations
-SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 120
+SIMPLEX_STARTS, SIMPLEX_EVALUATIONS = 1, 100
 #: Nelder–Mead evaluations that reduce a margin shortfall on the kept scenarios before the polish
 REPAIR_EVALUATIONS = 400
 #: chunk of the population check (bigger chunks get slower: memory traffic)
@@ -524,14 +524,18 @@ def _tied_grid(theta: np.ndarray, spec: DesignSpec) -> list[np.ndarray]:
 
 
 def nominal_optimum(problem: Problem, spec: DesignSpec) -> np.ndarray:
-    """θ of the nominal band-optimal design (``auto``) on the robust design loop: a start of the robust search.
+    """θ of the nominal band-optimal design on the robust design loop: a start of the robust search.
 
-    A range whose nominal optimum meets every scenario's constraints (e.g. walls
-    the nominal design already renders) must not end below it.
+    The ``auto`` backend's screening and multistart NLP with its ``NOMINAL_NLP_STARTS``
+    best screened starts (of its 10), without the discrete polish: the robust search
+    ranks it on the scenarios. A range whose nominal optimum meets every scenario's
+    constraints (e.g. walls the nominal design already renders) must not end below it.
     """
-    from compdesign.optimize.backends import auto
+    from compdesign.optimize.backends import casadi
 
-    return np.asarray(auto.run(problem, spec)[0], float)
+    scr = screen(problem, spec)
+    starts, tied = scr.starts(NOMINAL_NLP_STARTS)
+    return np.asarray(casadi.best_of(casadi.designer(problem, spec).polish(starts, tied)).theta, float)
 
 
 def nominal_designs(problem: Problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
