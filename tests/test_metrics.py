@@ -112,7 +112,7 @@ def test_interval_bounds_contain_the_dense_response(rng):
 
     c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
     m2 = np.abs(c) ** 2
-    assert np.all(m2 <= bounds.mag2[..., 1:2] * (1 + 1e-12))
-    assert np.all(m2 >= bounds.mag2[..., 0:1] * (1 - 1e-12))
+    assert np.all(m2 <= bounds.mag2_hi[..., None] * (1 + 1e-12))
+    assert np.all(m2 >= bounds.mag2_lo[..., None] * (1 - 1e-12))
     dphi = np.abs(np.angle(c / c[:, :, :1]))
     assert np.all(dphi <= bounds.phase_var[..., None] + 1e-12)

@@ -22,8 +22,11 @@ from compdesign.analysis.metrics import (
     CoarseBounds,
     Crossings,
     LoopFactors,
+    Margins,
+    band_search,
     coarse_bounds,
-    loop_margins,
+    crossing_search,
+    refine_roots,
     stiffness_error_pct,
     transparency_band,
 )
@@ -158,10 +161,9 @@ class Evaluator:
         bounds: CoarseBounds | None = None,
     ) -> Band:
         """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.analysis.metrics.Band`."""
-        factors, dc0, dc_b = self._definition(definition)
+        factors = self._definition(definition)[0]
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
         bounds = coarse_bounds(factors, gain, zeros, poles) if bounds is None else bounds
-        dc = comp_mod.dc_gain(gain, zeros, poles) * dc0 + (0.0 if dc_b is None else dc_b)
         return transparency_band(
             factors,
             bounds,
@@ -172,8 +174,13 @@ class Evaluator:
             2 * np.pi * self.f_min_hz,
             self.loop.nyquist,
             self.band_db,
-            dc,
+            self._dc(definition, gain, zeros, poles),
         )
+
+    def _dc(self, definition: str, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> np.ndarray:
+        """The transparency of ``definition`` at ``DC_HZ``: (B,) complex."""
+        _, dc0, dc_b = self._definition(definition)
+        return comp_mod.dc_gain(gain, zeros, poles) * dc0 + (0.0 if dc_b is None else dc_b)
 
     @classmethod
     def for_problem(
@@ -230,24 +237,15 @@ class Evaluator:
         the other definition's band is computed too (``bands``).
         """
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
-        loop = self.loop
         bounds = coarse_bounds(self.factors, gain, zeros, poles)
-        band = self.band(self.transparency, gain, zeros, poles, bounds)
+        band, margins = self._band_and_margins(gain, zeros, poles, bounds)
         bands = {self.transparency: band}
         if both:
             for other in TRANSPARENCY_DEFINITIONS:
                 if other != self.transparency:
                     bands[other] = self.band(other, gain, zeros, poles, bounds)
             bands = {name: bands[name] for name in TRANSPARENCY_DEFINITIONS}
-        margins = loop_margins(
-            self.factors,
-            bounds,
-            gain,
-            zeros,
-            poles,
-            loop.exact(gain, zeros, poles, 1),
-            loop.nyquist if loop.is_discrete else None,
-        )
+        loop = self.loop
         stable, abscissa = loop.stability(gain, zeros, poles)
         return BatchMetrics(
             loop.kind,
@@ -265,6 +263,35 @@ class Evaluator:
             self.transparency,
             bands,
         )
+
+    def _band_and_margins(
+        self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, bounds: CoarseBounds
+    ) -> tuple[Band, Margins]:
+        """The band of the evaluator's definition and the margins, their roots refined together.
+
+        The band's exits and the crossovers are bracketed first; one root refinement then
+        evaluates the transparency and L once per iteration for all of them.
+        """
+        loop, nb = self.loop, gain.shape[0]
+        band = band_search(
+            self.factors, bounds, gain, zeros, poles, 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db
+        )
+        cross = crossing_search(self.factors, bounds, gain, zeros, poles)
+        n_band = band.rows.size
+        rows = np.concatenate([band.rows, cross.rows])
+
+        def h(sel: np.ndarray, omega: np.ndarray) -> np.ndarray:
+            t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
+            split = int(np.searchsorted(sel, n_band))  # sel is increasing: the band's exits first
+            return np.concatenate(
+                [band.value(sel[:split], t[:split, 0]), cross.value(sel[split:] - n_band, lo[split:, 0])]
+            )
+
+        roots = refine_roots(h, *(np.concatenate(pair) for pair in zip(band.brackets, cross.brackets)))
+        margins = cross.finish(
+            nb, roots[n_band:], loop.exact(gain, zeros, poles, 1), loop.nyquist if loop.is_discrete else None
+        )
+        return band.finish(roots[:n_band], self._dc(self.transparency, gain, zeros, poles)), margins
 
 
 _CACHE: dict[tuple, Evaluator] = {}

@@ -173,36 +173,65 @@ class CoarseBounds:
     Attributes
     ----------
     c : (B, K+1) complex, C at the coarse points
-    mag2 : (B, K, 2) min and max of |C|² over each interval
+    mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
     phase_var : (B, K) bound on |∠C − ∠C(ω_k)| over each interval [rad]
     """
 
     c: np.ndarray
-    mag2: np.ndarray
+    mag2_lo: np.ndarray
+    mag2_hi: np.ndarray
     phase_var: np.ndarray
 
 
+#: rows per block of :func:`coarse_bounds`, so that its temporaries stay in cache (about 3× faster
+#: than one block of 1000 rows)
+BOUNDS_BLOCK = 256
+
+
 def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
-    """C at the coarse points and its interval bounds, in real arithmetic.
+    """C at the coarse points and its interval bounds, in real arithmetic, in blocks of rows.
 
     Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
-    and |·|² = (w² + z²)/(w² + p²), monotone in w.
+    and |·|² = (w² + z²)/(w² + p²), monotone in w. Its phase rises over [w_a, w_b] by at most
+    (w_b − w_a)·(z/(z² + w_a·w_b) + p/(p² + w_a·w_b)) (module docstring).
     """
     w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
-    w2 = w * w
-    dw = w[:, 1:] - w[:, :-1]
-    prod = w[:, 1:] * w[:, :-1]
     nb, npts = gain.shape[0], w.shape[1]
+    c = np.empty((nb, npts), complex)
+    lo, hi, var = np.empty((nb, npts - 1)), np.empty((nb, npts - 1)), np.zeros((nb, npts - 1))
+    for start in range(0, nb, BOUNDS_BLOCK):
+        blk = slice(start, start + BOUNDS_BLOCK)
+        _bounds_block(
+            w if w.shape[0] == 1 else w[blk], gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk], var[blk]
+        )
+    return CoarseBounds(c, lo, hi, var)
+
+
+def _bounds_block(
+    w: np.ndarray,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    c: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    var: np.ndarray,
+) -> None:
+    """:func:`coarse_bounds` of one block into ``c`` (b, K+1), ``lo``, ``hi`` and ``var`` (b, K; var zeroed)."""
+    w2 = w * w
+    prod = w[:, 1:] * w[:, :-1]
     k = gain[:, None]
-    lo, hi = k * k, k * k
+    lo[...] = k * k
+    hi[...] = lo
     if zeros.shape[1] == 0:
-        re, im, var = np.broadcast_to(k, (nb, npts)).astype(float), np.zeros((nb, npts)), np.zeros((nb, npts - 1))
-    # in place where the arrays are (B, K+1): the same operations in the same order, fewer temporaries
+        c[...] = k
+        return
+    tmp = np.empty(np.broadcast_shapes(lo.shape, prod.shape))
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         inv = w2 + p * p
         np.reciprocal(inv, out=inv)
-        nr = z * p + w2
+        nr = w2 + z * p
         nr *= inv
         ni = w * (p - z)
         ni *= inv
@@ -216,13 +245,14 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
             re -= im * ni
             im *= nr
             im += t
-        lo = lo * np.minimum(m2[:, :-1], m2[:, 1:])
-        hi = hi * np.maximum(m2[:, :-1], m2[:, 1:])
-        rate = z / (z * z + prod)
-        rate += p / (p * p + prod)
-        rate *= dw
-        var = rate if i == 0 else var + rate
-    return CoarseBounds(re + 1j * im, np.stack(np.broadcast_arrays(lo, hi), axis=-1), var)
+        lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
+        hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
+        for r in (z, p):
+            np.add(prod, r * r, out=tmp)
+            np.divide(r, tmp, out=tmp)
+            var += tmp
+    var *= w[:, 1:] - w[:, :-1]
+    c.real, c.imag = re, im
 
 
 def _gather(
@@ -249,9 +279,9 @@ def transparency_mag2_bounds(factors: LoopFactors, bounds: CoarseBounds) -> tupl
     |C|²·|a|² for the thesis definition; for a·C + b the triangle inequality on the
     per-interval bounds of |a·C| and |b|.
     """
-    nb = bounds.mag2.shape[0]
+    nb = bounds.mag2_lo.shape[0]
     t_m2 = _per_row(factors.transparency_mag2, nb)
-    lo, hi = bounds.mag2[..., 0] * t_m2[..., 0], bounds.mag2[..., 1] * t_m2[..., 1]
+    lo, hi = bounds.mag2_lo * t_m2[..., 0], bounds.mag2_hi * t_m2[..., 1]
     if factors.offset is None:
         return lo, hi
     assert factors.offset_mag2 is not None  # built with the offset
@@ -284,6 +314,39 @@ class Band:
     exit_db: np.ndarray
 
 
+@dataclass(frozen=True)
+class BandSearch:
+    """A band search whose exits are bracketed but not yet refined.
+
+    Attributes
+    ----------
+    band : (B,) [rad/s] the band where it is settled (the cap, 0, or an exit on a coarse point)
+    capped, exit_db : (B,) as in :class:`Band`
+    rows, side : (N,) the row of each bracketed exit and the side it leaves through (±1)
+    brackets : (lo, hi, h_lo, h_hi), each (N,): the exit's bracket [rad/s] and the values of
+        :meth:`value` at its ends
+    limit : band_db in natural-log units
+    """
+
+    band: np.ndarray
+    capped: np.ndarray
+    exit_db: np.ndarray
+    rows: np.ndarray
+    side: np.ndarray
+    brackets: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    limit: float
+
+    def value(self, sel: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The function whose root is exit ``sel`` (K,): side·ln|G| − limit, from the transparency G (K,)."""
+        return self.side[sel] * np.log(np.abs(g)) - self.limit
+
+    def finish(self, exits: np.ndarray, dc: np.ndarray) -> Band:
+        """The band with the refined exits (N,) [rad/s] and the DC transparency (B,)."""
+        band = self.band.copy()
+        band[self.rows] = exits
+        return Band(band / (2 * np.pi), self.capped, 20 * np.log10(np.abs(dc)), self.exit_db)
+
+
 def transparency_band(
     factors: LoopFactors,
     bounds: CoarseBounds,
@@ -297,6 +360,25 @@ def transparency_band(
     dc: np.ndarray,
 ) -> Band:
     """±``band_db`` band of the transparency (the thesis's ±3 dB band, §II), either definition.
+
+    :func:`band_search`, then its exits refined on ``exact``, the transparency.
+    """
+    search = band_search(factors, bounds, gain, zeros, poles, omega_min, omega_cap, band_db)
+    r = search.rows
+    return search.finish(refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets), dc)
+
+
+def band_search(
+    factors: LoopFactors,
+    bounds: CoarseBounds,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    omega_min: float,
+    omega_cap: float,
+    band_db: float,
+) -> BandSearch:
+    """Where the transparency first leaves the ±``band_db`` corridor above ``omega_min``, bracketed.
 
     ``omega_min`` [rad/s] must be a coarse point; the band is capped at
     ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
@@ -338,10 +420,11 @@ def transparency_band(
         brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
         pending[rows[hit]] = False
         pending &= candidate.any(axis=1)
-    if brackets:
-        r, side, a, b, ha, hb = (np.concatenate(x) for x in zip(*brackets))
-        band[r] = refine_roots(lambda sel, w: side[sel] * np.log(np.abs(exact(r[sel], w))) - limit, a, b, ha, hb)
-    return Band(band / (2 * np.pi), capped, 20 * np.log10(np.abs(dc)), exit_db)
+    empty = np.zeros(0)
+    r, side, a, b, ha, hb = (
+        (np.concatenate(x) for x in zip(*brackets)) if brackets else (np.zeros(0, int),) + (empty,) * 5
+    )
+    return BandSearch(band, capped, exit_db, r, side, (a, b, ha, hb), limit)
 
 
 def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -444,6 +527,64 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return intervals, points
 
 
+@dataclass(frozen=True)
+class CrossingSearch:
+    """Every gain and phase crossover of a batch, bracketed but not yet refined.
+
+    Attributes
+    ----------
+    rows : (N,) the row of each crossing, gain crossings first
+    n_gain : how many of them are gain crossings (|L| = 1; the others are ∠L = −180°)
+    brackets : (lo, hi, h_lo, h_hi), each (N,): the crossing's bracket [rad/s] and the
+        values of :meth:`value` at its ends
+    """
+
+    rows: np.ndarray
+    n_gain: int
+    brackets: tuple[np.ndarray, ...]
+
+    def value(self, sel: np.ndarray, loop: np.ndarray) -> np.ndarray:
+        """The function whose root is crossing ``sel`` (K,), from L (K,): ln|L| or Im L/|L|."""
+        mag = np.abs(loop)
+        return np.where(sel < self.n_gain, np.log(mag), loop.imag / mag)
+
+    def finish(self, nb: int, omega: np.ndarray, exact: Exact, nyquist: float | None = None) -> Margins:
+        """The margins of the B = ``nb`` rows from the refined crossings ``omega`` (N,) [rad/s].
+
+        ``exact`` evaluates L. With ``nyquist`` [rad/s], the real L(z = −1) of each row is
+        evaluated with the crossings; a negative value is a phase crossover at Nyquist.
+        """
+        n_g, rows = self.n_gain, self.rows
+        if nyquist is None:
+            loop = exact(rows, omega)
+        else:
+            l_all = exact(np.concatenate([rows, np.arange(nb)]), np.concatenate([omega, np.full(nb, nyquist)]))
+            loop, l_nyq = l_all[: rows.size], l_all[rows.size :].real
+        rows_g, rows_p = rows[:n_g], rows[n_g:]
+        wg, wp, l_gain, l_phase = omega[:n_g], omega[n_g:], loop[:n_g], loop[n_g:]
+        pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
+        pm = np.where(pm == -180.0, 180.0, pm)
+        dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
+        if nyquist is not None:
+            at_nyq = l_nyq < 0
+            rows_p = np.concatenate([rows_p, np.flatnonzero(at_nyq)])
+            wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
+            l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
+        keep = l_phase.real < 0
+        rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
+        gm = -20 * np.log10(np.abs(l_phase))
+        crossings = Crossings(
+            row=np.concatenate([rows_g, rows_p]),
+            kind=np.array(["gain"] * rows_g.size + ["phase"] * rows_p.size, dtype=object),
+            freq_hz=np.concatenate([wg, wp]) / (2 * np.pi),
+            value=np.concatenate([pm, gm]),
+            delay_margin_s=np.concatenate([dm, np.full(rows_p.size, np.nan)]),
+        )
+        pm_deg, pm_hz = _worst(nb, rows_g, pm, wg, key=pm)
+        gm_db, gm_hz = _worst(nb, rows_p, gm, wp, key=np.abs(gm))
+        return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
+
+
 def loop_margins(
     factors: LoopFactors,
     bounds: CoarseBounds,
@@ -455,21 +596,43 @@ def loop_margins(
 ) -> Margins:
     """All gain and phase crossovers of L with refined frequencies, and the worst margins.
 
+    :func:`crossing_search`, then its crossings refined on ``exact``, the loop L.
     ``nyquist`` [rad/s] marks a discrete loop whose grid stops just short of
     Nyquist: L(z = −1) is real, and a negative value is a phase crossover there
     (as MATLAB's ``allmargin`` reports it).
     """
+    search = crossing_search(factors, bounds, gain, zeros, poles)
+    r = search.rows
+    omega = refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets)
+    return search.finish(gain.shape[0], omega, exact, nyquist)
+
+
+def crossing_search(
+    factors: LoopFactors, bounds: CoarseBounds, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+) -> CrossingSearch:
+    """Brackets of every gain and phase crossover of L between dense points.
+
+    Only the intervals whose bounds may reach |L| = 1 or ∠L = ±180° are evaluated densely.
+    """
     nb = gain.shape[0]
     l_m2 = _per_row(factors.loop_mag2, nb)
     # gain crossovers: intervals where |L|² may reach 1
-    maybe = (bounds.mag2[..., 1] * l_m2[..., 1] >= 1) & (bounds.mag2[..., 0] * l_m2[..., 0] <= 1)
+    maybe = (bounds.mag2_hi * l_m2[..., 1] >= 1) & (bounds.mag2_lo * l_m2[..., 0] <= 1)
     rows_gain, k_gain = np.nonzero(maybe)
-    # phase crossovers: intervals whose phase may reach ±180°
-    l0c = np.concatenate([factors.loop[:, :, 0], factors.loop[:, -1:, -1]], axis=1)
-    lc = bounds.c * l0c
-    distance = np.pi - np.abs(np.angle(lc[:, :-1]))
-    maybe = distance <= bounds.phase_var + _per_row(factors.loop_phase_var, nb)
+    # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
+    # moves over the interval from its left end. A cheap test keeps a superset of them: for v < π/2,
+    # π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L|, and tan v < π²·v/(π² − 4v²)
+    # (Becker–Stark; v is widened by 1e-12 against rounding). The angle test then runs on that superset only.
+    lc = bounds.c[:, :-1] * factors.loop[:, :, 0]
+    x, y = lc.real, lc.imag
+    v = bounds.phase_var + _per_row(factors.loop_phase_var, nb)
+    vs = v + 1e-12
+    maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
+    maybe &= x < 0
+    maybe |= vs >= np.pi / 2
     rows, k = np.nonzero(maybe)
+    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
+    rows, k = rows[near], k[near]
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
     omega_all, lo_all = _gather(
@@ -485,54 +648,12 @@ def loop_margins(
     q, j = _dense_brackets(im)
     neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
     q, j = q[neg], j[neg]
-    rows_p = rows[q]
-
-    # both kinds refined together, one evaluation of L per iteration: log|L| = 0 and Im L/|L| = 0
-    n_g = rows_g.size
-    rows_gp = np.concatenate([rows_g, rows_p])
-    is_gain = np.arange(rows_gp.size) < n_g
-
-    def h_crossing(sel: np.ndarray, w: np.ndarray) -> np.ndarray:
-        v = exact(rows_gp[sel], w)
-        mag = np.abs(v)
-        return np.where(is_gain[sel], np.log(mag), v.imag / mag)
-
-    w_gp = refine_roots(
-        h_crossing,
-        *(
-            np.concatenate([a, b])
-            for a, b in zip(gain_brackets, (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1]))
-        ),
+    phase_brackets = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
+    return CrossingSearch(
+        np.concatenate([rows_g, rows[q]]),
+        rows_g.size,
+        tuple(np.concatenate([a, b]) for a, b in zip(gain_brackets, phase_brackets)),
     )
-    all_rows = np.arange(nb)
-    if nyquist is not None:  # L(z = −1), evaluated with the crossings
-        l_all = exact(np.concatenate([rows_gp, all_rows]), np.concatenate([w_gp, np.full(nb, nyquist)]))
-        l_nyq = l_all[rows_gp.size :].real
-    else:
-        l_all = exact(rows_gp, w_gp)
-    wg, wp, l_gain, l_phase = w_gp[:n_g], w_gp[n_g:], l_all[:n_g], l_all[n_g : rows_gp.size]
-    pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
-    pm = np.where(pm == -180.0, 180.0, pm)
-    dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
-    if nyquist is not None:
-        at_nyq = l_nyq < 0
-        rows_p = np.concatenate([rows_p, all_rows[at_nyq]])
-        wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
-        l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
-    keep = l_phase.real < 0
-    rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
-    gm = -20 * np.log10(np.abs(l_phase))
-
-    crossings = Crossings(
-        row=np.concatenate([rows_g, rows_p]),
-        kind=np.array(["gain"] * rows_g.size + ["phase"] * rows_p.size, dtype=object),
-        freq_hz=np.concatenate([wg, wp]) / (2 * np.pi),
-        value=np.concatenate([pm, gm]),
-        delay_margin_s=np.concatenate([dm, np.full(rows_p.size, np.nan)]),
-    )
-    pm_deg, pm_hz = _worst(nb, rows_g, pm, wg, key=pm)
-    gm_db, gm_hz = _worst(nb, rows_p, gm, wp, key=np.abs(gm))
-    return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
 
 
 def _worst(
