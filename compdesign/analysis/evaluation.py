@@ -280,16 +280,23 @@ class Evaluator:
         n_band = band.rows.size
         rows = np.concatenate([band.rows, cross.rows])
 
+        # L at each crossover's last iterate, which is where its refinement ends
+        have, l_last = np.zeros(cross.rows.size, bool), np.empty(cross.rows.size, complex)
+
         def h(sel: np.ndarray, omega: np.ndarray) -> np.ndarray:
             t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
             split = int(np.searchsorted(sel, n_band))  # sel is increasing: the band's exits first
-            return np.concatenate(
-                [band.value(sel[:split], t[:split, 0]), cross.value(sel[split:] - n_band, lo[split:, 0])]
-            )
+            at = sel[split:] - n_band
+            have[at], l_last[at] = True, lo[split:, 0]
+            return np.concatenate([band.value(sel[:split], t[:split, 0]), cross.value(at, lo[split:, 0])])
 
         roots = refine_roots(h, *(np.concatenate(pair) for pair in zip(band.brackets, cross.brackets)))
         margins = cross.finish(
-            nb, roots[n_band:], loop.exact(gain, zeros, poles, 1), loop.nyquist if loop.is_discrete else None
+            nb,
+            roots[n_band:],
+            loop.exact(gain, zeros, poles, 1),
+            loop.nyquist if loop.is_discrete else None,
+            (have, l_last),
         )
         return band.finish(roots[:n_band], self._dc(self.transparency, gain, zeros, poles)), margins
 

@@ -548,18 +548,32 @@ class CrossingSearch:
         mag = np.abs(loop)
         return np.where(sel < self.n_gain, np.log(mag), loop.imag / mag)
 
-    def finish(self, nb: int, omega: np.ndarray, exact: Exact, nyquist: float | None = None) -> Margins:
+    def finish(
+        self,
+        nb: int,
+        omega: np.ndarray,
+        exact: Exact,
+        nyquist: float | None = None,
+        known: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> Margins:
         """The margins of the B = ``nb`` rows from the refined crossings ``omega`` (N,) [rad/s].
 
-        ``exact`` evaluates L. With ``nyquist`` [rad/s], the real L(z = −1) of each row is
-        evaluated with the crossings; a negative value is a phase crossover at Nyquist.
+        ``exact`` evaluates L where ``known`` = (mask (N,) bool, L (N,) complex) does not
+        already give it (the refinement's last evaluation). With ``nyquist`` [rad/s], the
+        real L(z = −1) of each row is evaluated with them; a negative value is a phase
+        crossover at Nyquist.
         """
         n_g, rows = self.n_gain, self.rows
-        if nyquist is None:
-            loop = exact(rows, omega)
-        else:
-            l_all = exact(np.concatenate([rows, np.arange(nb)]), np.concatenate([omega, np.full(nb, nyquist)]))
-            loop, l_nyq = l_all[: rows.size], l_all[rows.size :].real
+        have, loop = known if known is not None else (np.zeros(rows.size, bool), np.empty(rows.size, complex))
+        need = np.flatnonzero(~have)
+        at_rows, at_omega = rows[need], omega[need]
+        if nyquist is not None:
+            at_rows = np.concatenate([at_rows, np.arange(nb)])
+            at_omega = np.concatenate([at_omega, np.full(nb, nyquist)])
+        l_all = exact(at_rows, at_omega)  # the evaluators return an empty array for no points
+        loop = loop.copy()
+        loop[need] = l_all[: need.size]
+        l_nyq = l_all[need.size :].real
         rows_g, rows_p = rows[:n_g], rows[n_g:]
         wg, wp, l_gain, l_phase = omega[:n_g], omega[n_g:], loop[:n_g], loop[n_g:]
         pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
