@@ -8,6 +8,8 @@ from compdesign.analysis.metrics import (
     LoopFactors,
     coarse_bounds,
     loop_margins,
+    phase_variation,
+    phase_variation_bound,
     refine_roots,
     transparency_band,
 )
@@ -103,7 +105,7 @@ def test_negative_gain_margin_for_conditionally_stable_loop():
 
 
 def test_interval_bounds_contain_the_dense_response(rng):
-    """|C|² and ∠C stay inside the coarse bounds at every dense point."""
+    """|C|² and ∠C stay inside the interval bounds at every dense point; the cheap phase bound holds."""
     fac = factors_for(lambda w: np.ones_like(w, dtype=complex), f_lo=1e-2, f_hi=1e4, ppd=8, m=50)
     gain = 10 ** rng.uniform(-1, 1, 30)
     zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
@@ -115,4 +117,7 @@ def test_interval_bounds_contain_the_dense_response(rng):
     assert np.all(m2 <= bounds.mag2_hi[..., None] * (1 + 1e-12))
     assert np.all(m2 >= bounds.mag2_lo[..., None] * (1 - 1e-12))
     dphi = np.abs(np.angle(c / c[:, :, :1]))
-    assert np.all(dphi <= bounds.phase_var[..., None] + 1e-12)
+    rows, k = (x.ravel() for x in np.indices(dphi.shape[:2]))
+    var = phase_variation(fac, zeros, poles, rows, k).reshape(dphi.shape[:2])
+    assert np.all(dphi <= var[..., None] + 1e-12)
+    assert np.all(var <= phase_variation_bound(fac, 2) * (1 + 1e-12))

@@ -9,7 +9,8 @@ On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.Int
 * each root factor |jΩ + r| is monotone in Ω, so |C|² lies between the products
   of the per-section endpoint extremes;
 * each root factor's phase atan(Ω/r) rises by atan((Ω_b − Ω_a)·r/(r² + Ω_aΩ_b))
-  ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), which bounds how far ∠C can move;
+  ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), and a section's phase, the difference of its zero's
+  and its pole's, moves by at most the larger rise: this bounds how far ∠C can move;
 * |X| and ∠X are bounded by their dense samples, computed once per problem.
 
 A transparency that is affine in C, a·C + b (the impedance definition,
@@ -174,13 +175,14 @@ class CoarseBounds:
     ----------
     c : (B, K+1) complex, C at the coarse points
     mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
-    phase_var : (B, K) bound on |∠C − ∠C(ω_k)| over each interval [rad]
+
+    The bound on how far ∠C moves over an interval is computed only where it is needed
+    (:func:`phase_variation`).
     """
 
     c: np.ndarray
     mag2_lo: np.ndarray
     mag2_hi: np.ndarray
-    phase_var: np.ndarray
 
 
 #: rows per block of :func:`coarse_bounds`, so that its temporaries stay in cache (about 3× faster
@@ -189,22 +191,19 @@ BOUNDS_BLOCK = 256
 
 
 def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
-    """C at the coarse points and its interval bounds, in real arithmetic, in blocks of rows.
+    """C at the coarse points and bounds of |C|² over each interval, in real arithmetic, in blocks of rows.
 
     Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
-    and |·|² = (w² + z²)/(w² + p²), monotone in w. Its phase rises over [w_a, w_b] by at most
-    (w_b − w_a)·(z/(z² + w_a·w_b) + p/(p² + w_a·w_b)) (module docstring).
+    and |·|² = (w² + z²)/(w² + p²), monotone in w.
     """
     w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
     nb, npts = gain.shape[0], w.shape[1]
     c = np.empty((nb, npts), complex)
-    lo, hi, var = np.empty((nb, npts - 1)), np.empty((nb, npts - 1)), np.zeros((nb, npts - 1))
+    lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))
     for start in range(0, nb, BOUNDS_BLOCK):
         blk = slice(start, start + BOUNDS_BLOCK)
-        _bounds_block(
-            w if w.shape[0] == 1 else w[blk], gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk], var[blk]
-        )
-    return CoarseBounds(c, lo, hi, var)
+        _bounds_block(w if w.shape[0] == 1 else w[blk], gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
+    return CoarseBounds(c, lo, hi)
 
 
 def _bounds_block(
@@ -215,18 +214,16 @@ def _bounds_block(
     c: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
-    var: np.ndarray,
 ) -> None:
-    """:func:`coarse_bounds` of one block into ``c`` (b, K+1), ``lo``, ``hi`` and ``var`` (b, K; var zeroed)."""
+    """:func:`coarse_bounds` of one block into ``c`` (b, K+1), ``lo`` and ``hi`` (b, K)."""
     w2 = w * w
-    prod = w[:, 1:] * w[:, :-1]
     k = gain[:, None]
     lo[...] = k * k
     hi[...] = lo
     if zeros.shape[1] == 0:
         c[...] = k
         return
-    tmp = np.empty(np.broadcast_shapes(lo.shape, prod.shape))
+    tmp = np.empty(lo.shape)
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         inv = w2 + p * p
@@ -247,12 +244,36 @@ def _bounds_block(
             im += t
         lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
         hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
-        for r in (z, p):
-            np.add(prod, r * r, out=tmp)
-            np.divide(r, tmp, out=tmp)
-            var += tmp
-    var *= w[:, 1:] - w[:, :-1]
     c.real, c.imag = re, im
+
+
+def phase_variation(
+    factors: LoopFactors, zeros: np.ndarray, poles: np.ndarray, rows: np.ndarray, k: np.ndarray
+) -> np.ndarray:
+    """Bound on |∠C − ∠C(Ω_a)| over interval k of compensator ``rows``: (N,) [rad] for (N,) pairs.
+
+    Over [Ω_a, Ω_b] each root factor's phase atan(Ω/r) rises by
+    atan(Δ·r/(r² + Ω_aΩ_b)) ≤ Δ·r/(r² + Ω_aΩ_b), Δ = Ω_b − Ω_a. A section's phase
+    atan(Ω/z) − atan(Ω/p) is the difference of two such increasing functions, so it moves
+    by at most the larger of their rises.
+    """
+    g = rows if factors.comp_omega.shape[0] > 1 else np.zeros_like(rows)
+    w_a, w_b = factors.comp_omega[g, k, 0], factors.comp_omega[g, k, -1]
+    prod = w_a * w_b
+    total = np.zeros(rows.size)
+    for i in range(zeros.shape[1]):
+        z, p = zeros[rows, i], poles[rows, i]
+        total += np.maximum(z / (prod + z * z), p / (prod + p * p))
+    return total * (w_b - w_a)
+
+
+def phase_variation_bound(factors: LoopFactors, sections: int) -> np.ndarray:
+    """A compensator-independent bound on :func:`phase_variation` for any ``sections`` sections: (G, K) [rad].
+
+    r/(r² + Ω_aΩ_b) ≤ 1/(2·√(Ω_aΩ_b)) for every r > 0, so the bound is sections·Δ/(2·√(Ω_aΩ_b)).
+    """
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
+    return sections * (w_b - w_a) / (2 * np.sqrt(w_a * w_b))
 
 
 def _gather(
@@ -634,18 +655,20 @@ def crossing_search(
     maybe = (bounds.mag2_hi * l_m2[..., 1] >= 1) & (bounds.mag2_lo * l_m2[..., 0] <= 1)
     rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
-    # moves over the interval from its left end. A cheap test keeps a superset of them: for v < π/2,
-    # π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L|, and tan v < π²·v/(π² − 4v²)
-    # (Becker–Stark; v is widened by 1e-12 against rounding). The angle test then runs on that superset only.
+    # moves over the interval from its left end. A cheap test keeps a superset of them: it takes
+    # the compensator-independent bound on ∠C's share of v, and for v < π/2, π − |∠L| ≤ v needs
+    # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v is
+    # widened by 1e-12 against rounding). The exact test then runs on that superset only.
     lc = bounds.c[:, :-1] * factors.loop[:, :, 0]
     x, y = lc.real, lc.imag
-    v = bounds.phase_var + _per_row(factors.loop_phase_var, nb)
-    vs = v + 1e-12
+    loop_var = _per_row(factors.loop_phase_var, nb)
+    vs = np.broadcast_to(phase_variation_bound(factors, zeros.shape[1]) + factors.loop_phase_var + 1e-12, x.shape)
     maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
     maybe &= x < 0
     maybe |= vs >= np.pi / 2
     rows, k = np.nonzero(maybe)
-    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
+    v = phase_variation(factors, zeros, poles, rows, k) + loop_var[rows, k]
+    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v
     rows, k = rows[near], k[near]
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
