@@ -1,24 +1,37 @@
 """evaluate_batch against control.stability_margins, per loop, in one run.
 
-    python benchmarks/bench_evaluate.py [--batch 1000] [--repeat 5]
+    python benchmarks/bench_evaluate.py [--batch 1000] [--repeat 7]
 
 For each architecture (open with C_h1, closed with C_h2) and each loop
-(continuous, pade, discrete) it times:
+(continuous, pade, discrete) it times, as CPU time of this process (other jobs on
+the machine inflate it less than wall time; the load average is printed):
 
 * python-control: ``control.stability_margins`` on the same loop as a transfer
   function (built once, outside the timing; for the discrete loop the sampled
   pieces are interconnected in state space first);
-* compdesign: ``evaluate_batch`` (band, every crossing, eigenvalue stability) for
-  one compensator, and per compensator in a batch of ``--batch``.
+* "one compensator": ``evaluate_batch`` of a single compensator on that loop, the
+  in-process evaluation of one compensator: the transparency band with its exit
+  refined, every gain and phase crossover refined to 1e-13 on the exact response,
+  and stability from the closed-loop eigenvalues, on the default interval grid whose
+  bounds certify every interval they clear. It is what design and sweeps call per
+  candidate; the plant factors are built once per problem and loop, outside the timing;
+* "per loop in a batch": ``evaluate_batch`` of ``--batch`` perturbed compensators,
+  divided by the batch size.
 
-It checks that the batch figures equal the dense-grid verification within
-0.5 dB / 0.5° / 2 % band, and prints the speed-up per loop.
+The figures of the batch are checked against the verification grid of ``evaluate``
+(about 40× denser) within 0.5 dB / 0.5° / 2 % band. Last, it times the full report
+``evaluate`` of the reference compensator (four loops, both transparency definitions,
+each recomputed on that denser grid, which is built for every call).
+
+The table is Markdown; the README quotes it.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
+import warnings
 
 import control as ct
 import numpy as np
@@ -29,6 +42,7 @@ from compdesign.analysis.evaluation import (
     VERIFY_SUBDIVISIONS,
     Evaluator,
     cached_evaluator,
+    evaluate,
 )
 from compdesign.analysis.loops import PADE4
 from compdesign.model.plant import PlantParameters, force_input_plant
@@ -57,25 +71,30 @@ def python_control_loop(problem, arch, comp, loop):
 
 
 def best_time(fn, repeat):
+    """Least CPU time of ``repeat`` calls of ``fn`` [s]."""
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=1000)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=7)
     args = ap.parse_args()
+    warnings.filterwarnings("ignore", message="stability_margins: Falling back")
     problem = load_problem("phi")
     rng = np.random.default_rng(0)
+    print(f"load average {os.getloadavg()[0]:.1f} (1 min), CPU time of this process")
+    print()
     print(
-        f"{'arch':6s} {'loop':10s} {'python-control':>15s} {'ours B=1':>10s} {'ours/loop B=' + str(args.batch):>18s}"
-        f" {'speed-up B=1':>12s} {'speed-up batch':>14s}  max deviation vs dense grid"
+        f"| arch | loop | python-control | one compensator | speed-up | per loop in a batch of {args.batch}"
+        " | speed-up | batch vs dense grid |"
     )
+    print("|---|---|---|---|---|---|---|---|")
     for arch in ("open", "closed"):
         comp = problem.reference(arch)
         g, z, p = comp.arrays()
@@ -85,17 +104,20 @@ def main() -> None:
         pb = p * 10 ** rng.uniform(-0.2, 0.2, (args.batch, p.shape[1]))
         for loop in ("continuous", "pade", "discrete"):
             tf = python_control_loop(problem, arch, comp, loop)
-            n_ct = 20
-            t_ct = best_time(lambda: [ct.stability_margins(tf) for _ in range(n_ct)], args.repeat) / n_ct
+            n_ct = 20 if loop != "discrete" else 2
             cached_evaluator(problem, arch, loop)  # build the cached plant response once, as design does
             n_one = 20
-            t_one = (
-                best_time(
-                    lambda: [evaluate_batch(problem, arch, g, z, p, loop=loop) for _ in range(n_one)], args.repeat
+            t_ct = t_one = t_batch = np.inf
+            for _ in range(args.repeat):  # interleaved, so that a change of load hits all three alike
+                t_ct = min(t_ct, best_time(lambda: [ct.stability_margins(tf) for _ in range(n_ct)], 1) / n_ct)
+                t_one = min(
+                    t_one,
+                    best_time(lambda: [evaluate_batch(problem, arch, g, z, p, loop=loop) for _ in range(n_one)], 1)
+                    / n_one,
                 )
-                / n_one
-            )
-            t_batch = best_time(lambda: evaluate_batch(problem, arch, gb, zb, pb, loop=loop), args.repeat) / args.batch
+                t_batch = min(
+                    t_batch, best_time(lambda: evaluate_batch(problem, arch, gb, zb, pb, loop=loop), 1) / args.batch
+                )
             ours = evaluate_batch(problem, arch, gb, zb, pb, loop=loop)
             dense = Evaluator.for_problem(problem, arch, loop, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS)(
                 gb, zb, pb
@@ -106,10 +128,19 @@ def main() -> None:
             dev_pm = np.max(np.abs(ours.pm_deg - dense.pm_deg))
             ok = dev_band <= 0.02 and dev_gm <= 0.5 and dev_pm <= 0.5 and np.all(ours.stable == dense.stable)
             print(
-                f"{arch:6s} {loop:10s} {t_ct * 1e3:12.3f} ms {t_one * 1e3:7.3f} ms {t_batch * 1e6:15.2f} µs"
-                f" {t_ct / t_one:11.1f}× {t_ct / t_batch:13.0f}×  band {dev_band:.1e}, GM {dev_gm:.1e} dB,"
-                f" PM {dev_pm:.1e}° {'ok' if ok else 'FAIL'}"
+                f"| {arch} | {loop} | {t_ct * 1e3:.3f} ms | {t_one * 1e3:.3f} ms | {t_ct / t_one:.1f}× |"
+                f" {t_batch * 1e6:.2f} µs | {t_ct / t_batch:.0f}× | band {dev_band:.0e}, GM {dev_gm:.0e} dB,"
+                f" PM {dev_pm:.0e}° {'ok' if ok else 'FAIL'} |"
             )
+    print()
+    for arch in ("open", "closed"):
+        comp = problem.reference(arch)
+        t_full = best_time(lambda: evaluate(problem, arch, comp), 3)
+        t_plain = best_time(lambda: evaluate(problem, arch, comp, verify=False), 3)
+        print(
+            f"evaluate({arch}, reference): {t_full * 1e3:.1f} ms with the denser-grid verification,"
+            f" {t_plain * 1e3:.1f} ms without (four loops, both definitions)"
+        )
 
 
 if __name__ == "__main__":

@@ -408,9 +408,10 @@ def band_search(
     lim_hi = 10 ** (band_db / 10)
     lim_lo = 1.0 / lim_hi
     t_lo, t_hi = transparency_mag2_bounds(factors, bounds)
-    inside: np.ndarray = (t_hi <= lim_hi) & (t_lo >= lim_lo)
-    start = _per_row(factors.omega[:, :, 0], nb)
-    candidate: np.ndarray = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    start = factors.omega[:, :, 0]
+    candidate = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
+    np.logical_not(candidate, out=candidate)
+    candidate &= (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
