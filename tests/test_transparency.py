@@ -388,7 +388,8 @@ def test_evaluate_impedance_json_keeps_the_keys_and_names_the_definition(tmp_pat
     assert data["transparency"]["definition"] == "impedance" and thesis["transparency"]["definition"] == "thesis"
     for kind, m in data["loops"].items():
         assert m["band_hz"] == m["bands"]["impedance"]["band_hz"]
-        assert thesis["loops"][kind]["band_hz"] == m["bands"]["thesis"]["band_hz"]
+        # the same band, its exit refined alone here and with the crossovers there: equal to rounding
+        assert thesis["loops"][kind]["band_hz"] == pytest.approx(m["bands"]["thesis"]["band_hz"], rel=1e-12)
     assert data["transparency"]["band_hz"] == pytest.approx(1.19238, abs=1e-4)
     assert data["loops"]["continuous"]["band_hz"] == pytest.approx(
         IMPEDANCE_BANDS_HZ[("closed", "reference")], abs=1e-5

@@ -186,8 +186,8 @@ class CoarseBounds:
 
 
 #: rows per block of :func:`coarse_bounds`, so that its temporaries stay in cache (about 3× faster
-#: than one block of 1000 rows)
-BOUNDS_BLOCK = 256
+#: than one block of 1000 rows here)
+BOUNDS_BLOCK = 128
 
 
 def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
