@@ -66,6 +66,11 @@ class FrequencyResponse:
         #: residues (P, p, m, n) and poles (P, n)
         self.residues = right[:, :, None, :] * np.swapaxes(left, 1, 2)[:, None, :, :]
         self.poles = lam
+        #: one system: its residues as an (n, p·m) matrix, so that a call is one matrix product
+        self._single = sys.batch == 1
+        if self._single:
+            self._residues_t = self.residues[0].reshape(-1, sys.order).T
+            self._feedthrough = sys.d[0].reshape(-1)
 
     def __call__(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Evaluate at complex points ``x``.
@@ -82,8 +87,16 @@ class FrequencyResponse:
         -------
         (R, p, m, F) complex
         """
+        if self._single:  # every row uses the one system, whatever ``rows`` says
+            if not self._all_modal:
+                return _solve_response(self.sys, x, np.zeros(x.shape[0], int))
+            d = x[:, :, None] - self.poles[0]  # (R, F, n)
+            inv = d.conj()
+            inv /= d.real * d.real + d.imag * d.imag
+            out = inv @ self._residues_t + self._feedthrough  # (R, F, p·m)
+            return np.moveaxis(out.reshape(x.shape + self.sys.d.shape[1:]), 1, -1)
         if rows is None:
-            rows = np.zeros(x.shape[0], int) if self.sys.batch == 1 else np.arange(x.shape[0])
+            rows = np.arange(x.shape[0])
         res = self.residues[rows]  # (R, p, m, n)
         lam = self.poles[rows]  # (R, n)
         d = x[:, None, :] - lam[:, :, None]

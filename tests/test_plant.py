@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compdesign.lti import FrequencyResponse, _solve_response
+from compdesign.lti import FrequencyResponse, StateSpaceBatch, _solve_response
 from compdesign.model.plant import (
     FORCE,
     POSITION,
@@ -91,3 +91,22 @@ def test_ill_conditioned_plant_falls_back_to_solve():
     fr = FrequencyResponse(human_manipulator(p))
     direct = _solve_response(fr.sys, S[None], np.zeros(1, int))
     np.testing.assert_allclose(fr(S[None]), direct, rtol=1e-9, atol=1e-15)
+
+
+def test_one_system_broadcasts_over_rows_like_a_batch():
+    # one system evaluates every row as one matrix product; a batch of two copies gathers per row
+    sys = human_manipulator(params(**PHI))
+    twice = StateSpaceBatch(*(np.concatenate([m, m]) for m in (sys.a, sys.b, sys.c, sys.d)))
+    x = np.stack([S, 2 * S, 0.5 * S])
+    one = FrequencyResponse(sys)(x, np.array([0, 0, 0]))
+    np.testing.assert_allclose(one, FrequencyResponse(twice)(x, np.array([1, 0, 1])), rtol=1e-10, atol=1e-14)
+    assert one.shape == (3, 2, 2, S.size)
+
+
+def test_one_ill_conditioned_system_solves_every_row():
+    kf, Mm = 100.0, 1.0
+    p = params(Ma=1e6, ba=1e6, ka=1e6, bf=2 * np.sqrt(kf * Mm) - 1.0, kf=kf, Mm=Mm, bm=1.0)
+    fr = FrequencyResponse(human_manipulator(p))
+    assert not fr.modal.any()
+    x = np.stack([S, 3 * S])
+    np.testing.assert_array_equal(fr(x), _solve_response(fr.sys, x, np.zeros(2, int)))

@@ -426,7 +426,8 @@ def evaluate(
     ``band_hz`` follows ``transparency`` (``thesis`` or ``impedance``); both
     definitions' bands are computed. With ``verify``, every figure is recomputed on
     a grid about 40× denser, and the change is reported; refinement must change
-    nothing that is reported.
+    nothing that is reported. Both grids' evaluators are cached per problem, arch,
+    loop and definition (:func:`cached_evaluator`), so repeated calls build neither again.
     """
     comp = compensator or Compensator(1.0)
     arrays = comp.arrays()
@@ -435,8 +436,8 @@ def evaluate(
         ev = evaluate_batch(problem, arch, *arrays, loop=kind, transparency=transparency, both=True)
         results[kind] = ev
         if verify:
-            dense = Evaluator.for_problem(
-                problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency
+            dense = cached_evaluator(
+                problem, arch, kind, VERIFY_POINTS_PER_DECADE, VERIFY_SUBDIVISIONS, transparency=transparency
             )(*arrays, both=True)
             checks[kind] = compare(ev, dense)
     return EvaluationReport(arch, compensator, results, checks, transparency)

@@ -87,6 +87,8 @@ NYQUIST_GAP = 1e-6
 
 # (4, 4) Padé approximant of e^{−x}: denominator Σ c_k x^k; numerator is D(−x)
 PADE4 = np.array([1.0, 1 / 2, 3 / 28, 1 / 84, 1 / 1680])
+#: the plant index of every row when a loop has one plant
+_ONE_PLANT = np.zeros(1, int)
 
 
 def pade_hold(x: np.ndarray) -> np.ndarray:
@@ -247,6 +249,7 @@ class HapticLoop:
             self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
         self._voluntary: FrequencyResponse | None = None
+        self._command_plant: StateSpaceBatch | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -371,9 +374,10 @@ class HapticLoop:
         return resp[:, FORCE], resp[:, POSITION]
 
     def _plant_rows(self, count: int, rows: np.ndarray | None) -> np.ndarray:
-        if rows is not None:
-            return rows if self.batch > 1 else np.zeros_like(rows)
-        return np.zeros(count, int) if self.batch == 1 else np.arange(count)
+        """The plant of each of ``count`` rows: ``rows``, or row r itself; (1,) zero for one plant (it broadcasts)."""
+        if self.batch == 1:
+            return _ONE_PLANT
+        return np.arange(count) if rows is None else rows
 
     def compensator_frequency(self, omega: np.ndarray) -> np.ndarray:
         """The compensator's frequency variable Ω [rad/s]: C is evaluated at s = jΩ.
@@ -536,6 +540,25 @@ class HapticLoop:
         return evaluate
 
     # ------------------------------------------------------------------ stability
+    @property
+    def command_plant(self) -> StateSpaceBatch:
+        """The plant from the command F_m to [F_h, X_m] as the stability test closes it, built once.
+
+        Discrete: the sampled plant with its whole-sample delay line; continuous: the plant
+        after the Padé hold (``zoh``, ``pade``) and the Padé transport delay.
+        """
+        if self._command_plant is None:
+            if self.is_discrete:
+                plant = delay_line(self.plant, self.delay_samples) if self.delayed else self.plant
+            else:
+                plant = self.continuous_plant
+                if self.kind in ("zoh", "pade"):
+                    plant = series(pade_hold_ss(self.T), plant)
+                if self.delayed:
+                    plant = series(pade_delay_ss(self.params.delay_s), plant)
+            self._command_plant = plant
+        return self._command_plant
+
     def stability(self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-loop stability from the eigenvalues of the interconnection.
 
@@ -545,14 +568,9 @@ class HapticLoop:
         c = self.constants
         if self.is_discrete:
             sections = comp_mod.discrete_sections(zeros, poles, self.T)
-            plant = delay_line(self.plant, self.delay_samples) if self.delayed else self.plant
         else:
             sections = comp_mod.continuous_sections(zeros, poles)
-            plant = self.continuous_plant
-            if self.kind in ("zoh", "pade"):
-                plant = series(pade_hold_ss(self.T), plant)
-            if self.delayed:
-                plant = series(pade_delay_ss(self.params.delay_s), plant)
+        plant = self.command_plant
         if np.any(c.Be != 0):  # the environment's dynamics become part of the plant's output
             plant = environment_plant(plant, c)
             c = replace(c, Ze=np.ones_like(c.Ze))
