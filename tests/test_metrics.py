@@ -39,6 +39,28 @@ def test_refine_roots_converges_to_machine_precision():
     np.testing.assert_allclose(roots, targets, rtol=1e-12)
 
 
+def test_refine_roots_probes_close_brackets_in_few_calls():
+    # brackets one dense interval wide, as the grid gives them; the probes around each iterate
+    # close a bracket where plain Illinois needs about six calls
+    targets = np.array([1.7e3, 3.3e3, 4.1e3])
+    lo, hi = targets * 0.99, targets * 1.013
+    calls = []
+
+    def h(sel, w):
+        calls.append(sel.size)
+        assert np.all(np.diff(sel) >= 0)
+        assert np.all((w >= lo[sel] * (1 - 1e-14)) & (w <= hi[sel] * (1 + 1e-14)))  # never outside the bracket
+        u = np.log(w / targets[sel])
+        return u + 0.3 * u**2
+
+    every = np.arange(3)
+    lo_h, hi_h = h(every, lo), h(every, hi)
+    calls.clear()
+    roots = refine_roots(h, lo, hi, lo_h, hi_h)
+    np.testing.assert_allclose(roots, targets, rtol=1e-12)
+    assert len(calls) <= 4
+
+
 def factors_for(fun, f_lo=1e-3, f_hi=1e3, ppd=16, m=6):
     """LoopFactors of a compensator-independent response ``fun(omega)`` used as both G and L."""
     grid = build_grid(f_lo, f_hi, np.zeros((1, 0)), ppd, m)

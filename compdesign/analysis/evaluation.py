@@ -285,9 +285,10 @@ class Evaluator:
 
         def h(sel: np.ndarray, omega: np.ndarray) -> np.ndarray:
             t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
-            split = int(np.searchsorted(sel, n_band))  # sel is increasing: the band's exits first
+            split = int(np.searchsorted(sel, n_band))  # sel is non-decreasing: the band's exits first
             at = sel[split:] - n_band
-            have[at], l_last[at] = True, lo[split:, 0]
+            last = np.flatnonzero(np.diff(at, append=-1))  # each crossing's iterate comes last among its points
+            have[at[last]], l_last[at[last]] = True, lo[split:, 0][last]
             return np.concatenate([band.value(sel[:split], t[:split, 0]), cross.value(at, lo[split:, 0])])
 
         roots = refine_roots(h, *(np.concatenate(pair) for pair in zip(band.brackets, cross.brackets)))

@@ -47,6 +47,9 @@ Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
 #: iterations of the bracketing root refinement (Illinois); converges to ~1e-13
 REFINE_ITERATIONS = 40
 REFINE_RTOL = 1e-13
+#: relative offsets (in log-frequency) of the probes :func:`refine_roots` evaluates on both
+#: sides of each iterate; the smallest is below REFINE_RTOL, so that it closes a bracket
+REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
 #: intervals the band search examines per pass over its pending rows (at least one per row): a
 #: single compensator settles its band in one or two passes instead of one pass per interval
 BAND_SCAN_INTERVALS = 16
@@ -62,33 +65,43 @@ def refine_roots(
     """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
 
     Illinois (modified regula falsi) in log-frequency: superlinear, and it never
-    leaves the bracket. ``h(sel, omega)`` evaluates the functions with indices
-    ``sel`` (K,) at ``omega`` (K,) [rad/s]. Returns (M,) [rad/s].
+    leaves the bracket. Each call also evaluates probes at x ± ``REFINE_PROBES``·max(1, |x|)
+    around the new iterate x (clipped to the bracket); when one of them brackets the root
+    with x, the tightest such one becomes the other end. The bracket then shrinks to the
+    probe's offset at once, where Illinois would need more calls: a call costs about the same
+    for one point or a dozen. ``h(sel, omega)`` evaluates the functions with indices ``sel``
+    (K,), non-decreasing, at ``omega`` (K,) [rad/s]; each index's iterate x comes last among
+    its points. Returns (M,) [rad/s], the last iterate of each bracket.
     """
     a, b = np.log(lo), np.log(hi)
     fa, fb = np.array(h_lo, float), np.array(h_hi, float)
-    everything = np.arange(a.size)
+    n_probe = REFINE_PROBES.size
+    offsets = np.concatenate([-REFINE_PROBES, REFINE_PROBES, [0.0]])  # x itself last
     for _ in range(REFINE_ITERATIONS):
-        mask = (np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0)
-        if mask.all():  # no gathering while every bracket is open (a few roots: most of the cost is overhead)
-            if not a.size:
-                break
-            x = np.minimum(np.maximum(b - fb * (b - a) / (fb - fa), np.minimum(a, b)), np.maximum(a, b))
-            fx = h(everything, np.exp(x))
-            flip = fx * fb < 0
-            a, fa = np.where(flip, b, a), np.where(flip, fb, 0.5 * fa)
-            b, fb = x, np.asarray(fx, float)
-            continue
-        active = np.flatnonzero(mask)
+        active = np.flatnonzero((np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0))
         if not active.size:
             break
-        aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
-        x = np.minimum(np.maximum(bb - ffb * (bb - aa) / (ffb - ffa), np.minimum(aa, bb)), np.maximum(aa, bb))
-        fx = h(active, np.exp(x))
+        whole = active.size == a.size  # no gathering while every bracket is open (most of the cost is overhead)
+        aa, bb, ffa, ffb = (a, b, fa, fb) if whole else (a[active], b[active], fa[active], fb[active])
+        left, right = np.minimum(aa, bb), np.maximum(aa, bb)
+        x = (bb - ffb * (bb - aa) / (ffb - ffa)).clip(left, right)
+        points = (x[:, None] + offsets * np.maximum(1.0, np.abs(x))[:, None]).clip(left[:, None], right[:, None])
+        f = h(np.repeat(active, offsets.size), np.exp(points).ravel()).reshape(points.shape)
+        fx = f[:, -1]
+        # the tightest probe (below or above x) across which the sign changes
+        change = f[:, :-1] * fx[:, None] <= 0
+        either = change[:, :n_probe] | change[:, n_probe:]
+        i = np.arange(x.size)
+        level = either.argmax(axis=1)
+        close = either[i, level] & (fx != 0)
+        j = np.where(change[i, level], level, level + n_probe)
         flip = fx * ffb < 0
-        a[active] = np.where(flip, bb, aa)
-        fa[active] = np.where(flip, ffb, 0.5 * ffa)
-        b[active], fb[active] = x, fx
+        new_a = np.where(close, points[i, j], np.where(flip, bb, aa))
+        new_fa = np.where(close, f[i, j], np.where(flip, ffb, 0.5 * ffa))
+        if whole:
+            a, fa, b, fb = new_a, new_fa, x, fx
+        else:
+            a[active], fa[active], b[active], fb[active] = new_a, new_fa, x, fx
     return np.exp(b)
 
 
