@@ -287,7 +287,8 @@ class Evaluator:
             t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
             split = int(np.searchsorted(sel, n_band))  # sel is non-decreasing: the band's exits first
             at = sel[split:] - n_band
-            last = np.flatnonzero(np.diff(at, append=-1))  # each crossing's iterate comes last among its points
+            last = np.ones(at.size, bool)  # each crossing's iterate comes last among its points
+            last[:-1] = at[1:] != at[:-1]
             have[at[last]], l_last[at[last]] = True, lo[split:, 0][last]
             return np.concatenate([band.value(sel[:split], t[:split, 0]), cross.value(at, lo[split:, 0])])
 
