@@ -50,6 +50,9 @@ REFINE_RTOL = 1e-13
 #: relative offsets (in log-frequency) of the probes :func:`refine_roots` evaluates on both
 #: sides of each iterate; the smallest is below REFINE_RTOL, so that it closes a bracket
 REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
+#: the probes are evaluated while at most this many brackets are open: for a large batch a call's
+#: cost grows with its points, and plain Illinois steps are cheaper
+REFINE_PROBE_LIMIT = 64
 #: intervals the band search examines per pass over its pending rows (at least one per row): a
 #: single compensator settles its band in one or two passes instead of one pass per interval
 BAND_SCAN_INTERVALS = 16
@@ -65,11 +68,11 @@ def refine_roots(
     """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
 
     Illinois (modified regula falsi) in log-frequency: superlinear, and it never
-    leaves the bracket. Each call also evaluates probes at x ± ``REFINE_PROBES``·max(1, |x|)
-    around the new iterate x (clipped to the bracket); when one of them brackets the root
-    with x, the tightest such one becomes the other end. The bracket then shrinks to the
-    probe's offset at once, where Illinois would need more calls: a call costs about the same
-    for one point or a dozen. ``h(sel, omega)`` evaluates the functions with indices ``sel``
+    leaves the bracket. While at most ``REFINE_PROBE_LIMIT`` brackets are open, each call also
+    evaluates probes at x ± ``REFINE_PROBES``·max(1, |x|) around the new iterate x (clipped to
+    the bracket); when one of them brackets the root with x, the tightest such one becomes the
+    other end. The bracket then shrinks to the probe's offset at once, where Illinois would need
+    more calls: for a few roots a call costs about the same for one point or a dozen. ``h(sel, omega)`` evaluates the functions with indices ``sel``
     (K,), non-decreasing, at ``omega`` (K,) [rad/s]; each index's iterate x comes last among
     its points. Returns (M,) [rad/s], the last iterate of each bracket.
     """
@@ -85,19 +88,25 @@ def refine_roots(
         aa, bb, ffa, ffb = (a, b, fa, fb) if whole else (a[active], b[active], fa[active], fb[active])
         left, right = np.minimum(aa, bb), np.maximum(aa, bb)
         x = (bb - ffb * (bb - aa) / (ffb - ffa)).clip(left, right)
-        points = (x[:, None] + offsets * np.maximum(1.0, np.abs(x))[:, None]).clip(left[:, None], right[:, None])
-        f = h(np.repeat(active, offsets.size), np.exp(points).ravel()).reshape(points.shape)
-        fx = f[:, -1]
-        # the tightest probe (below or above x) across which the sign changes
-        change = f[:, :-1] * fx[:, None] <= 0
-        either = change[:, :n_probe] | change[:, n_probe:]
-        i = np.arange(x.size)
-        level = either.argmax(axis=1)
-        close = either[i, level] & (fx != 0)
-        j = np.where(change[i, level], level, level + n_probe)
+        if active.size > REFINE_PROBE_LIMIT:
+            fx = np.asarray(h(active, np.exp(x)), float)
+            close = np.zeros(x.size, bool)
+            probe = probe_f = x  # unused where nothing closes
+        else:
+            points = (x[:, None] + offsets * np.maximum(1.0, np.abs(x))[:, None]).clip(left[:, None], right[:, None])
+            f = np.asarray(h(np.repeat(active, offsets.size), np.exp(points).ravel()), float).reshape(points.shape)
+            fx = f[:, -1]
+            # the tightest probe (below or above x) across which the sign changes
+            change = f[:, :-1] * fx[:, None] <= 0
+            either = change[:, :n_probe] | change[:, n_probe:]
+            i = np.arange(x.size)
+            level = either.argmax(axis=1)
+            close = either[i, level] & (fx != 0)
+            j = np.where(change[i, level], level, level + n_probe)
+            probe, probe_f = points[i, j], f[i, j]
         flip = fx * ffb < 0
-        new_a = np.where(close, points[i, j], np.where(flip, bb, aa))
-        new_fa = np.where(close, f[i, j], np.where(flip, ffb, 0.5 * ffa))
+        new_a = np.where(close, probe, np.where(flip, bb, aa))
+        new_fa = np.where(close, probe_f, np.where(flip, ffb, 0.5 * ffa))
         if whole:
             a, fa, b, fb = new_a, new_fa, x, fx
         else:

@@ -12,6 +12,7 @@ then in the copy shipped with the package, so the CLI works from any directory.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import tomllib
 from collections.abc import Callable
@@ -338,9 +339,9 @@ class Problem:
         """A JSON-ready echo of the validated problem, defaults filled in."""
         return copy.deepcopy(self.data)
 
-    @property
+    @functools.cached_property
     def hash(self) -> str:
-        """sha256 of the canonical JSON echo: identifies the problem in results."""
+        """sha256 of the canonical JSON echo: identifies the problem in results (computed once)."""
         return content_hash(self.data)
 
     def with_overrides(self, assignments: list[str]) -> Problem:
