@@ -120,3 +120,21 @@ def test_evaluation_json_shape(phi):
     assert d["loops"]["continuous"]["gm_db"] is None  # infinite margin → null
     for m in d["loops"].values():
         assert set(m) >= {"gm_db", "pm_deg", "gm_hz", "pm_hz", "stable", "crossings"}
+
+
+def test_repeated_evaluate_builds_no_evaluator(phi, monkeypatch):
+    # both grids' evaluators are cached per problem, arch, loop and definition
+    comp = phi.reference("closed")
+    first = evaluate(phi, "closed", comp)
+    built = []
+    init = Evaluator.__init__
+
+    def counting(self, *args, **kwargs):
+        built.append(args)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(Evaluator, "__init__", counting)
+    again = evaluate(phi, "closed", comp)
+    assert built == []
+    assert again.to_dict("phi") == first.to_dict("phi")
+    assert again.verified
