@@ -21,7 +21,8 @@ the machine inflate it less than wall time; the load average is printed):
 The figures of the batch are checked against the verification grid of ``evaluate``
 (about 40× denser) within 0.5 dB / 0.5° / 2 % band. Last, it times the full report
 ``evaluate`` of the reference compensator (four loops, both transparency definitions,
-each recomputed on that denser grid, which is built for every call).
+each recomputed on that denser grid; both grids' evaluators are cached after the first call,
+so this is the time of a repeated call in one process).
 
 The table is Markdown; the README quotes it.
 """
