@@ -8,6 +8,8 @@ from compdesign.analysis.metrics import (
     LoopFactors,
     coarse_bounds,
     loop_margins,
+    phase_variation,
+    phase_variation_bound,
     refine_roots,
     transparency_band,
 )
@@ -35,6 +37,28 @@ def test_refine_roots_converges_to_machine_precision():
         np.log(1.3) * np.ones(3),
     )
     np.testing.assert_allclose(roots, targets, rtol=1e-12)
+
+
+def test_refine_roots_probes_close_brackets_in_few_calls():
+    # brackets one dense interval wide, as the grid gives them; the probes around each iterate
+    # close a bracket where plain Illinois needs about six calls
+    targets = np.array([1.7e3, 3.3e3, 4.1e3])
+    lo, hi = targets * 0.99, targets * 1.013
+    calls = []
+
+    def h(sel, w):
+        calls.append(sel.size)
+        assert np.all(np.diff(sel) >= 0)
+        assert np.all((w >= lo[sel] * (1 - 1e-14)) & (w <= hi[sel] * (1 + 1e-14)))  # never outside the bracket
+        u = np.log(w / targets[sel])
+        return u + 0.3 * u**2
+
+    every = np.arange(3)
+    lo_h, hi_h = h(every, lo), h(every, hi)
+    calls.clear()
+    roots = refine_roots(h, lo, hi, lo_h, hi_h)
+    np.testing.assert_allclose(roots, targets, rtol=1e-12)
+    assert len(calls) <= 4
 
 
 def factors_for(fun, f_lo=1e-3, f_hi=1e3, ppd=16, m=6):
@@ -103,7 +127,7 @@ def test_negative_gain_margin_for_conditionally_stable_loop():
 
 
 def test_interval_bounds_contain_the_dense_response(rng):
-    """|C|² and ∠C stay inside the coarse bounds at every dense point."""
+    """|C|² and ∠C stay inside the interval bounds at every dense point; the cheap phase bound holds."""
     fac = factors_for(lambda w: np.ones_like(w, dtype=complex), f_lo=1e-2, f_hi=1e4, ppd=8, m=50)
     gain = 10 ** rng.uniform(-1, 1, 30)
     zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
@@ -112,7 +136,10 @@ def test_interval_bounds_contain_the_dense_response(rng):
 
     c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
     m2 = np.abs(c) ** 2
-    assert np.all(m2 <= bounds.mag2[..., 1:2] * (1 + 1e-12))
-    assert np.all(m2 >= bounds.mag2[..., 0:1] * (1 - 1e-12))
+    assert np.all(m2 <= bounds.mag2_hi[..., None] * (1 + 1e-12))
+    assert np.all(m2 >= bounds.mag2_lo[..., None] * (1 - 1e-12))
     dphi = np.abs(np.angle(c / c[:, :, :1]))
-    assert np.all(dphi <= bounds.phase_var[..., None] + 1e-12)
+    rows, k = (x.ravel() for x in np.indices(dphi.shape[:2]))
+    var = phase_variation(fac, zeros, poles, rows, k).reshape(dphi.shape[:2])
+    assert np.all(dphi <= var[..., None] + 1e-12)
+    assert np.all(var <= phase_variation_bound(fac, 2) * (1 + 1e-12))

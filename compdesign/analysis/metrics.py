@@ -9,7 +9,8 @@ On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.Int
 * each root factor |jΩ + r| is monotone in Ω, so |C|² lies between the products
   of the per-section endpoint extremes;
 * each root factor's phase atan(Ω/r) rises by atan((Ω_b − Ω_a)·r/(r² + Ω_aΩ_b))
-  ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), which bounds how far ∠C can move;
+  ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), and a section's phase, the difference of its zero's
+  and its pole's, moves by at most the larger rise: this bounds how far ∠C can move;
 * |X| and ∠X are bounded by their dense samples, computed once per problem.
 
 A transparency that is affine in C, a·C + b (the impedance definition,
@@ -46,6 +47,12 @@ Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
 #: iterations of the bracketing root refinement (Illinois); converges to ~1e-13
 REFINE_ITERATIONS = 40
 REFINE_RTOL = 1e-13
+#: relative offsets (in log-frequency) of the probes :func:`refine_roots` evaluates on both
+#: sides of each iterate; the smallest is below REFINE_RTOL, so that it closes a bracket
+REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
+#: the probes are evaluated while at most this many brackets are open: for a large batch a call's
+#: cost grows with its points, and plain Illinois steps are cheaper
+REFINE_PROBE_LIMIT = 64
 #: intervals the band search examines per pass over its pending rows (at least one per row): a
 #: single compensator settles its band in one or two passes instead of one pass per interval
 BAND_SCAN_INTERVALS = 16
@@ -61,33 +68,49 @@ def refine_roots(
     """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
 
     Illinois (modified regula falsi) in log-frequency: superlinear, and it never
-    leaves the bracket. ``h(sel, omega)`` evaluates the functions with indices
-    ``sel`` (K,) at ``omega`` (K,) [rad/s]. Returns (M,) [rad/s].
+    leaves the bracket. While at most ``REFINE_PROBE_LIMIT`` brackets are open, each call also
+    evaluates probes at x ± ``REFINE_PROBES``·max(1, |x|) around the new iterate x (clipped to
+    the bracket); when one of them brackets the root with x, the tightest such one becomes the
+    other end. The bracket then shrinks to the probe's offset at once, where Illinois would need
+    more calls: for a few roots a call costs about the same for one point or a dozen. ``h(sel, omega)`` evaluates the functions with indices ``sel``
+    (K,), non-decreasing, at ``omega`` (K,) [rad/s]; each index's iterate x comes last among
+    its points. Returns (M,) [rad/s], the last iterate of each bracket.
     """
     a, b = np.log(lo), np.log(hi)
     fa, fb = np.array(h_lo, float), np.array(h_hi, float)
-    everything = np.arange(a.size)
+    n_probe = REFINE_PROBES.size
+    offsets = np.concatenate([-REFINE_PROBES, REFINE_PROBES, [0.0]])  # x itself last
     for _ in range(REFINE_ITERATIONS):
-        mask = (np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0)
-        if mask.all():  # no gathering while every bracket is open (a few roots: most of the cost is overhead)
-            if not a.size:
-                break
-            x = np.minimum(np.maximum(b - fb * (b - a) / (fb - fa), np.minimum(a, b)), np.maximum(a, b))
-            fx = h(everything, np.exp(x))
-            flip = fx * fb < 0
-            a, fa = np.where(flip, b, a), np.where(flip, fb, 0.5 * fa)
-            b, fb = x, np.asarray(fx, float)
-            continue
-        active = np.flatnonzero(mask)
+        active = np.flatnonzero((np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0))
         if not active.size:
             break
-        aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
-        x = np.minimum(np.maximum(bb - ffb * (bb - aa) / (ffb - ffa), np.minimum(aa, bb)), np.maximum(aa, bb))
-        fx = h(active, np.exp(x))
+        whole = active.size == a.size  # no gathering while every bracket is open (most of the cost is overhead)
+        aa, bb, ffa, ffb = (a, b, fa, fb) if whole else (a[active], b[active], fa[active], fb[active])
+        left, right = np.minimum(aa, bb), np.maximum(aa, bb)
+        x = (bb - ffb * (bb - aa) / (ffb - ffa)).clip(left, right)
+        if active.size > REFINE_PROBE_LIMIT:
+            fx = np.asarray(h(active, np.exp(x)), float)
+            close = np.zeros(x.size, bool)
+            probe = probe_f = x  # unused where nothing closes
+        else:
+            points = (x[:, None] + offsets * np.maximum(1.0, np.abs(x))[:, None]).clip(left[:, None], right[:, None])
+            f = np.asarray(h(np.repeat(active, offsets.size), np.exp(points).ravel()), float).reshape(points.shape)
+            fx = f[:, -1]
+            # the tightest probe (below or above x) across which the sign changes
+            change = f[:, :-1] * fx[:, None] <= 0
+            either = change[:, :n_probe] | change[:, n_probe:]
+            i = np.arange(x.size)
+            level = either.argmax(axis=1)
+            close = either[i, level] & (fx != 0)
+            j = np.where(change[i, level], level, level + n_probe)
+            probe, probe_f = points[i, j], f[i, j]
         flip = fx * ffb < 0
-        a[active] = np.where(flip, bb, aa)
-        fa[active] = np.where(flip, ffb, 0.5 * ffa)
-        b[active], fb[active] = x, fx
+        new_a = np.where(close, probe, np.where(flip, bb, aa))
+        new_fa = np.where(close, probe_f, np.where(flip, ffb, 0.5 * ffa))
+        if whole:
+            a, fa, b, fb = new_a, new_fa, x, fx
+        else:
+            a[active], fa[active], b[active], fb[active] = new_a, new_fa, x, fx
     return np.exp(b)
 
 
@@ -173,36 +196,61 @@ class CoarseBounds:
     Attributes
     ----------
     c : (B, K+1) complex, C at the coarse points
-    mag2 : (B, K, 2) min and max of |C|² over each interval
-    phase_var : (B, K) bound on |∠C − ∠C(ω_k)| over each interval [rad]
+    mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
+
+    The bound on how far ∠C moves over an interval is computed only where it is needed
+    (:func:`phase_variation`).
     """
 
     c: np.ndarray
-    mag2: np.ndarray
-    phase_var: np.ndarray
+    mag2_lo: np.ndarray
+    mag2_hi: np.ndarray
+
+
+#: rows per block of :func:`coarse_bounds`, so that its temporaries stay in cache (about 3× faster
+#: than one block of 1000 rows here)
+BOUNDS_BLOCK = 128
 
 
 def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
-    """C at the coarse points and its interval bounds, in real arithmetic.
+    """C at the coarse points and bounds of |C|² over each interval, in real arithmetic, in blocks of rows.
 
     Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
     and |·|² = (w² + z²)/(w² + p²), monotone in w.
     """
     w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
-    w2 = w * w
-    dw = w[:, 1:] - w[:, :-1]
-    prod = w[:, 1:] * w[:, :-1]
     nb, npts = gain.shape[0], w.shape[1]
+    c = np.empty((nb, npts), complex)
+    lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))
+    for start in range(0, nb, BOUNDS_BLOCK):
+        blk = slice(start, start + BOUNDS_BLOCK)
+        _bounds_block(w if w.shape[0] == 1 else w[blk], gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
+    return CoarseBounds(c, lo, hi)
+
+
+def _bounds_block(
+    w: np.ndarray,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    c: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> None:
+    """:func:`coarse_bounds` of one block into ``c`` (b, K+1), ``lo`` and ``hi`` (b, K)."""
+    w2 = w * w
     k = gain[:, None]
-    lo, hi = k * k, k * k
+    lo[...] = k * k
+    hi[...] = lo
     if zeros.shape[1] == 0:
-        re, im, var = np.broadcast_to(k, (nb, npts)).astype(float), np.zeros((nb, npts)), np.zeros((nb, npts - 1))
-    # in place where the arrays are (B, K+1): the same operations in the same order, fewer temporaries
+        c[...] = k
+        return
+    tmp = np.empty(lo.shape)
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         inv = w2 + p * p
         np.reciprocal(inv, out=inv)
-        nr = z * p + w2
+        nr = w2 + z * p
         nr *= inv
         ni = w * (p - z)
         ni *= inv
@@ -216,13 +264,38 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
             re -= im * ni
             im *= nr
             im += t
-        lo = lo * np.minimum(m2[:, :-1], m2[:, 1:])
-        hi = hi * np.maximum(m2[:, :-1], m2[:, 1:])
-        rate = z / (z * z + prod)
-        rate += p / (p * p + prod)
-        rate *= dw
-        var = rate if i == 0 else var + rate
-    return CoarseBounds(re + 1j * im, np.stack(np.broadcast_arrays(lo, hi), axis=-1), var)
+        lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
+        hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
+    c.real, c.imag = re, im
+
+
+def phase_variation(
+    factors: LoopFactors, zeros: np.ndarray, poles: np.ndarray, rows: np.ndarray, k: np.ndarray
+) -> np.ndarray:
+    """Bound on |∠C − ∠C(Ω_a)| over interval k of compensator ``rows``: (N,) [rad] for (N,) pairs.
+
+    Over [Ω_a, Ω_b] each root factor's phase atan(Ω/r) rises by
+    atan(Δ·r/(r² + Ω_aΩ_b)) ≤ Δ·r/(r² + Ω_aΩ_b), Δ = Ω_b − Ω_a. A section's phase
+    atan(Ω/z) − atan(Ω/p) is the difference of two such increasing functions, so it moves
+    by at most the larger of their rises.
+    """
+    g = rows if factors.comp_omega.shape[0] > 1 else np.zeros_like(rows)
+    w_a, w_b = factors.comp_omega[g, k, 0], factors.comp_omega[g, k, -1]
+    prod = w_a * w_b
+    total = np.zeros(rows.size)
+    for i in range(zeros.shape[1]):
+        z, p = zeros[rows, i], poles[rows, i]
+        total += np.maximum(z / (prod + z * z), p / (prod + p * p))
+    return total * (w_b - w_a)
+
+
+def phase_variation_bound(factors: LoopFactors, sections: int) -> np.ndarray:
+    """A compensator-independent bound on :func:`phase_variation` for any ``sections`` sections: (G, K) [rad].
+
+    r/(r² + Ω_aΩ_b) ≤ 1/(2·√(Ω_aΩ_b)) for every r > 0, so the bound is sections·Δ/(2·√(Ω_aΩ_b)).
+    """
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
+    return sections * (w_b - w_a) / (2 * np.sqrt(w_a * w_b))
 
 
 def _gather(
@@ -249,9 +322,9 @@ def transparency_mag2_bounds(factors: LoopFactors, bounds: CoarseBounds) -> tupl
     |C|²·|a|² for the thesis definition; for a·C + b the triangle inequality on the
     per-interval bounds of |a·C| and |b|.
     """
-    nb = bounds.mag2.shape[0]
+    nb = bounds.mag2_lo.shape[0]
     t_m2 = _per_row(factors.transparency_mag2, nb)
-    lo, hi = bounds.mag2[..., 0] * t_m2[..., 0], bounds.mag2[..., 1] * t_m2[..., 1]
+    lo, hi = bounds.mag2_lo * t_m2[..., 0], bounds.mag2_hi * t_m2[..., 1]
     if factors.offset is None:
         return lo, hi
     assert factors.offset_mag2 is not None  # built with the offset
@@ -284,6 +357,39 @@ class Band:
     exit_db: np.ndarray
 
 
+@dataclass(frozen=True)
+class BandSearch:
+    """A band search whose exits are bracketed but not yet refined.
+
+    Attributes
+    ----------
+    band : (B,) [rad/s] the band where it is settled (the cap, 0, or an exit on a coarse point)
+    capped, exit_db : (B,) as in :class:`Band`
+    rows, side : (N,) the row of each bracketed exit and the side it leaves through (±1)
+    brackets : (lo, hi, h_lo, h_hi), each (N,): the exit's bracket [rad/s] and the values of
+        :meth:`value` at its ends
+    limit : band_db in natural-log units
+    """
+
+    band: np.ndarray
+    capped: np.ndarray
+    exit_db: np.ndarray
+    rows: np.ndarray
+    side: np.ndarray
+    brackets: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    limit: float
+
+    def value(self, sel: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The function whose root is exit ``sel`` (K,): side·ln|G| − limit, from the transparency G (K,)."""
+        return self.side[sel] * np.log(np.abs(g)) - self.limit
+
+    def finish(self, exits: np.ndarray, dc: np.ndarray) -> Band:
+        """The band with the refined exits (N,) [rad/s] and the DC transparency (B,)."""
+        band = self.band.copy()
+        band[self.rows] = exits
+        return Band(band / (2 * np.pi), self.capped, 20 * np.log10(np.abs(dc)), self.exit_db)
+
+
 def transparency_band(
     factors: LoopFactors,
     bounds: CoarseBounds,
@@ -298,6 +404,25 @@ def transparency_band(
 ) -> Band:
     """±``band_db`` band of the transparency (the thesis's ±3 dB band, §II), either definition.
 
+    :func:`band_search`, then its exits refined on ``exact``, the transparency.
+    """
+    search = band_search(factors, bounds, gain, zeros, poles, omega_min, omega_cap, band_db)
+    r = search.rows
+    return search.finish(refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets), dc)
+
+
+def band_search(
+    factors: LoopFactors,
+    bounds: CoarseBounds,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    omega_min: float,
+    omega_cap: float,
+    band_db: float,
+) -> BandSearch:
+    """Where the transparency first leaves the ±``band_db`` corridor above ``omega_min``, bracketed.
+
     ``omega_min`` [rad/s] must be a coarse point; the band is capped at
     ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
     """
@@ -305,9 +430,10 @@ def transparency_band(
     lim_hi = 10 ** (band_db / 10)
     lim_lo = 1.0 / lim_hi
     t_lo, t_hi = transparency_mag2_bounds(factors, bounds)
-    inside: np.ndarray = (t_hi <= lim_hi) & (t_lo >= lim_lo)
-    start = _per_row(factors.omega[:, :, 0], nb)
-    candidate: np.ndarray = ~inside & (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    start = factors.omega[:, :, 0]
+    candidate = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
+    np.logical_not(candidate, out=candidate)
+    candidate &= (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
@@ -338,10 +464,11 @@ def transparency_band(
         brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
         pending[rows[hit]] = False
         pending &= candidate.any(axis=1)
-    if brackets:
-        r, side, a, b, ha, hb = (np.concatenate(x) for x in zip(*brackets))
-        band[r] = refine_roots(lambda sel, w: side[sel] * np.log(np.abs(exact(r[sel], w))) - limit, a, b, ha, hb)
-    return Band(band / (2 * np.pi), capped, 20 * np.log10(np.abs(dc)), exit_db)
+    empty = np.zeros(0)
+    r, side, a, b, ha, hb = (
+        (np.concatenate(x) for x in zip(*brackets)) if brackets else (np.zeros(0, int),) + (empty,) * 5
+    )
+    return BandSearch(band, capped, exit_db, r, side, (a, b, ha, hb), limit)
 
 
 def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -444,6 +571,78 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return intervals, points
 
 
+@dataclass(frozen=True)
+class CrossingSearch:
+    """Every gain and phase crossover of a batch, bracketed but not yet refined.
+
+    Attributes
+    ----------
+    rows : (N,) the row of each crossing, gain crossings first
+    n_gain : how many of them are gain crossings (|L| = 1; the others are ∠L = −180°)
+    brackets : (lo, hi, h_lo, h_hi), each (N,): the crossing's bracket [rad/s] and the
+        values of :meth:`value` at its ends
+    """
+
+    rows: np.ndarray
+    n_gain: int
+    brackets: tuple[np.ndarray, ...]
+
+    def value(self, sel: np.ndarray, loop: np.ndarray) -> np.ndarray:
+        """The function whose root is crossing ``sel`` (K,), from L (K,): ln|L| or Im L/|L|."""
+        mag = np.abs(loop)
+        return np.where(sel < self.n_gain, np.log(mag), loop.imag / mag)
+
+    def finish(
+        self,
+        nb: int,
+        omega: np.ndarray,
+        exact: Exact,
+        nyquist: float | None = None,
+        known: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> Margins:
+        """The margins of the B = ``nb`` rows from the refined crossings ``omega`` (N,) [rad/s].
+
+        ``exact`` evaluates L where ``known`` = (mask (N,) bool, L (N,) complex) does not
+        already give it (the refinement's last evaluation). With ``nyquist`` [rad/s], the
+        real L(z = −1) of each row is evaluated with them; a negative value is a phase
+        crossover at Nyquist.
+        """
+        n_g, rows = self.n_gain, self.rows
+        have, loop = known if known is not None else (np.zeros(rows.size, bool), np.empty(rows.size, complex))
+        need = np.flatnonzero(~have)
+        at_rows, at_omega = rows[need], omega[need]
+        if nyquist is not None:
+            at_rows = np.concatenate([at_rows, np.arange(nb)])
+            at_omega = np.concatenate([at_omega, np.full(nb, nyquist)])
+        l_all = exact(at_rows, at_omega)  # the evaluators return an empty array for no points
+        loop = loop.copy()
+        loop[need] = l_all[: need.size]
+        l_nyq = l_all[need.size :].real
+        rows_g, rows_p = rows[:n_g], rows[n_g:]
+        wg, wp, l_gain, l_phase = omega[:n_g], omega[n_g:], loop[:n_g], loop[n_g:]
+        pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
+        pm = np.where(pm == -180.0, 180.0, pm)
+        dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
+        if nyquist is not None:
+            at_nyq = l_nyq < 0
+            rows_p = np.concatenate([rows_p, np.flatnonzero(at_nyq)])
+            wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
+            l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
+        keep = l_phase.real < 0
+        rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
+        gm = -20 * np.log10(np.abs(l_phase))
+        crossings = Crossings(
+            row=np.concatenate([rows_g, rows_p]),
+            kind=np.array(["gain"] * rows_g.size + ["phase"] * rows_p.size, dtype=object),
+            freq_hz=np.concatenate([wg, wp]) / (2 * np.pi),
+            value=np.concatenate([pm, gm]),
+            delay_margin_s=np.concatenate([dm, np.full(rows_p.size, np.nan)]),
+        )
+        pm_deg, pm_hz = _worst(nb, rows_g, pm, wg, key=pm)
+        gm_db, gm_hz = _worst(nb, rows_p, gm, wp, key=np.abs(gm))
+        return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
+
+
 def loop_margins(
     factors: LoopFactors,
     bounds: CoarseBounds,
@@ -455,21 +654,45 @@ def loop_margins(
 ) -> Margins:
     """All gain and phase crossovers of L with refined frequencies, and the worst margins.
 
+    :func:`crossing_search`, then its crossings refined on ``exact``, the loop L.
     ``nyquist`` [rad/s] marks a discrete loop whose grid stops just short of
     Nyquist: L(z = −1) is real, and a negative value is a phase crossover there
     (as MATLAB's ``allmargin`` reports it).
     """
+    search = crossing_search(factors, bounds, gain, zeros, poles)
+    r = search.rows
+    omega = refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets)
+    return search.finish(gain.shape[0], omega, exact, nyquist)
+
+
+def crossing_search(
+    factors: LoopFactors, bounds: CoarseBounds, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+) -> CrossingSearch:
+    """Brackets of every gain and phase crossover of L between dense points.
+
+    Only the intervals whose bounds may reach |L| = 1 or ∠L = ±180° are evaluated densely.
+    """
     nb = gain.shape[0]
     l_m2 = _per_row(factors.loop_mag2, nb)
     # gain crossovers: intervals where |L|² may reach 1
-    maybe = (bounds.mag2[..., 1] * l_m2[..., 1] >= 1) & (bounds.mag2[..., 0] * l_m2[..., 0] <= 1)
+    maybe = (bounds.mag2_hi * l_m2[..., 1] >= 1) & (bounds.mag2_lo * l_m2[..., 0] <= 1)
     rows_gain, k_gain = np.nonzero(maybe)
-    # phase crossovers: intervals whose phase may reach ±180°
-    l0c = np.concatenate([factors.loop[:, :, 0], factors.loop[:, -1:, -1]], axis=1)
-    lc = bounds.c * l0c
-    distance = np.pi - np.abs(np.angle(lc[:, :-1]))
-    maybe = distance <= bounds.phase_var + _per_row(factors.loop_phase_var, nb)
+    # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
+    # moves over the interval from its left end. A cheap test keeps a superset of them: it takes
+    # the compensator-independent bound on ∠C's share of v, and for v < π/2, π − |∠L| ≤ v needs
+    # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v is
+    # widened by 1e-12 against rounding). The exact test then runs on that superset only.
+    lc = bounds.c[:, :-1] * factors.loop[:, :, 0]
+    x, y = lc.real, lc.imag
+    loop_var = _per_row(factors.loop_phase_var, nb)
+    vs = np.broadcast_to(phase_variation_bound(factors, zeros.shape[1]) + factors.loop_phase_var + 1e-12, x.shape)
+    maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
+    maybe &= x < 0
+    maybe |= vs >= np.pi / 2
     rows, k = np.nonzero(maybe)
+    v = phase_variation(factors, zeros, poles, rows, k) + loop_var[rows, k]
+    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v
+    rows, k = rows[near], k[near]
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
     omega_all, lo_all = _gather(
@@ -485,54 +708,12 @@ def loop_margins(
     q, j = _dense_brackets(im)
     neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
     q, j = q[neg], j[neg]
-    rows_p = rows[q]
-
-    # both kinds refined together, one evaluation of L per iteration: log|L| = 0 and Im L/|L| = 0
-    n_g = rows_g.size
-    rows_gp = np.concatenate([rows_g, rows_p])
-    is_gain = np.arange(rows_gp.size) < n_g
-
-    def h_crossing(sel: np.ndarray, w: np.ndarray) -> np.ndarray:
-        v = exact(rows_gp[sel], w)
-        mag = np.abs(v)
-        return np.where(is_gain[sel], np.log(mag), v.imag / mag)
-
-    w_gp = refine_roots(
-        h_crossing,
-        *(
-            np.concatenate([a, b])
-            for a, b in zip(gain_brackets, (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1]))
-        ),
+    phase_brackets = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
+    return CrossingSearch(
+        np.concatenate([rows_g, rows[q]]),
+        rows_g.size,
+        tuple(np.concatenate([a, b]) for a, b in zip(gain_brackets, phase_brackets)),
     )
-    all_rows = np.arange(nb)
-    if nyquist is not None:  # L(z = −1), evaluated with the crossings
-        l_all = exact(np.concatenate([rows_gp, all_rows]), np.concatenate([w_gp, np.full(nb, nyquist)]))
-        l_nyq = l_all[rows_gp.size :].real
-    else:
-        l_all = exact(rows_gp, w_gp)
-    wg, wp, l_gain, l_phase = w_gp[:n_g], w_gp[n_g:], l_all[:n_g], l_all[n_g : rows_gp.size]
-    pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
-    pm = np.where(pm == -180.0, 180.0, pm)
-    dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
-    if nyquist is not None:
-        at_nyq = l_nyq < 0
-        rows_p = np.concatenate([rows_p, all_rows[at_nyq]])
-        wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
-        l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
-    keep = l_phase.real < 0
-    rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
-    gm = -20 * np.log10(np.abs(l_phase))
-
-    crossings = Crossings(
-        row=np.concatenate([rows_g, rows_p]),
-        kind=np.array(["gain"] * rows_g.size + ["phase"] * rows_p.size, dtype=object),
-        freq_hz=np.concatenate([wg, wp]) / (2 * np.pi),
-        value=np.concatenate([pm, gm]),
-        delay_margin_s=np.concatenate([dm, np.full(rows_p.size, np.nan)]),
-    )
-    pm_deg, pm_hz = _worst(nb, rows_g, pm, wg, key=pm)
-    gm_db, gm_hz = _worst(nb, rows_p, gm, wp, key=np.abs(gm))
-    return Margins(gm_db, gm_hz, pm_deg, pm_hz, crossings)
 
 
 def _worst(
