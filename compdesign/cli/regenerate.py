@@ -46,6 +46,33 @@ STEPS: tuple[tuple[str, ...], ...] = (
         "--out",
         "DIR",
     ),
+    (
+        "design",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "literature",
+        "--coverage",
+        "0.75",
+        "--out",
+        "DIR",
+    ),
+    (
+        "tradeoff",
+        "--axis",
+        "phi",
+        "--arch",
+        "closed",
+        "--robust",
+        "literature",
+        "--vary",
+        "coverage=0.5:1.0:6",
+        "--out",
+        "DIR",
+    ),
+    ("design", "--axis", "y", "--arch", "closed", "--robust", "calibration", "--out", "DIR"),
     *(
         (
             "sweep",
@@ -99,7 +126,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Run, in order, every command whose output is committed in results/: the "
         "reproduction of the thesis's simulation cases, the calibration reports, the "
         "nominal designs of every axis and architecture with their coefficient "
-        "exports, the impedance-definition designs, the robust design, the sweeps, the "
+        "exports, the impedance-definition designs, the robust designs (thesis-neighbourhood, "
+        "literature at coverage 0.75 with its coverage trade-off, y over its calibration), the sweeps, the "
         "Z-width regions and the summary README. Stops at the first command that "
         "fails and exits with its code (a calibration that misses its tolerance is "
         "reported, not a failure).",

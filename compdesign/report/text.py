@@ -179,9 +179,14 @@ def robust_lines(rob: dict) -> list[str]:
     conf = bound["confidence_of_coverage"]
     lines = [
         f"  robust over {scen['samples']} scenarios of {rob['range']}: coverage {rob['coverage']:g} — "
-        f"{bound['discarded']} scenario(s) may miss the margins; violation level ε = {bound['epsilon']:.3f} at "
-        f"confidence {1 - bound['beta']:g}"
-        + ("" if conf is None else f", coverage {rob['coverage']:g} holds with confidence {conf:.3f}")
+        f"{bound['discarded']} scenario(s) may miss the margins; scenario approach (Campi–Garatti): the margins "
+        f"hold on at least {1 - bound['epsilon']:.1%} of the range at confidence {1 - bound['beta']:g}"
+        + (
+            ""
+            if conf is None
+            else f", and on {rob['coverage']:.0%} of it at confidence {conf:.3f}"
+            + (" (too few scenarios for that bound; see the fresh humans)" if conf < 1 - bound["beta"] else "")
+        )
     ]
     for label, s in (("scenarios", scen), (f"fresh sample of {pop['samples']} humans", pop)):
         lines.append(
