@@ -452,27 +452,85 @@ def decade_axis(ax: Any, low: float, high: float) -> None:
     )
 
 
-class FigureWorker:
-    """A forked process that draws a figure, so that matplotlib's import and the figure's fixed layout
-    run on another core while this process computes what the figure shows.
+#: set by a command's entry (:func:`fork_workers`): this process may fork a :class:`ForkWorker` that
+#: computes beside it. Off by default, so that a sweep's pool workers, Dask workers and library callers
+#: never start one (they already fill the cores).
+_FORK_WORKERS = False
 
-    On entry the worker is forked and runs ``prepare()`` at once (imports, axes, a first draw); being
-    a fork, ``prepare`` may use anything this process holds, unpickled. :meth:`submit` sends
-    ``fn`` and ``args`` (pickled; ``fn`` a module-level function); the worker runs
-    ``fn(prepare(), *args)``; :meth:`result` waits for it and returns what ``fn`` returned, or
-    raises a one-line :class:`CompdesignError` if it raised or the worker died. On exit a worker
-    still running (nothing submitted, or an error here) is killed and reaped, so none outlives
-    the block. The worker ends at SIGINT/SIGTERM (default handlers): the process group's Ctrl-C
-    is this process's to report. Without ``os.fork`` everything runs here, in :meth:`result`.
+
+@contextmanager
+def fork_workers() -> Iterator[None]:
+    """Let code in the block fork a worker onto a spare core (:func:`spare_core`), as a command's entry does."""
+    global _FORK_WORKERS
+    before, _FORK_WORKERS = _FORK_WORKERS, True
+    try:
+        yield
+    finally:
+        _FORK_WORKERS = before
+
+
+def spare_core() -> bool:
+    """Whether a worker may compute beside this process: allowed by :func:`fork_workers`, ``os.fork``
+    exists and this process may run on two cores or more."""
+    if not (_FORK_WORKERS and hasattr(os, "fork")):
+        return False
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return cores >= 2
+
+
+def _send(fd: int, obj: Any) -> None:
+    """Write ``obj`` pickled to the pipe ``fd``, its length (8 bytes) first."""
+    import pickle
+
+    payload = pickle.dumps(obj)
+    view = memoryview(len(payload).to_bytes(8, "little") + payload)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _receive(fd: int) -> Any:
+    """One object that :func:`_send` wrote to the pipe ``fd``; ``None`` if the writer closed it first."""
+    import pickle
+
+    def read(n: int) -> bytes | None:
+        chunks, left = [], n
+        while left:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                return None
+            chunks.append(chunk)
+            left -= len(chunk)
+        return b"".join(chunks)
+
+    head = read(8)
+    body = None if head is None else read(int.from_bytes(head, "little"))
+    return None if body is None else pickle.loads(body)
+
+
+class ForkWorker:
+    """A forked process that computes beside this one, on another core.
+
+    On entry the worker is forked and runs ``prepare()`` at once; being a fork, ``prepare`` may use
+    anything this process holds, unpickled. Each :meth:`submit` sends ``fn`` and ``args`` (pickled;
+    ``fn`` a module-level function); the worker runs ``fn(prepare(), *args)``; the next :meth:`result`
+    waits for it and returns what ``fn`` returned, or raises a one-line :class:`CompdesignError` if
+    it raised or the worker died. One job is out at a time; a worker serves any number in turn. On
+    exit the worker is killed and reaped, so none outlives the block. The worker ends at
+    SIGINT/SIGTERM (default handlers): the process group's Ctrl-C is this process's to report.
+    Without ``os.fork`` everything runs here, in :meth:`result`.
     """
 
-    def __init__(self, prepare: Callable[[], Any], what: str = "figure") -> None:
+    #: how a failed job and a dead worker are reported, after ``what``
+    FAILED, ENDED = "cannot compute it", "the worker process ended without a result"
+
+    def __init__(self, prepare: Callable[[], Any], what: str = "worker") -> None:
         self.prepare, self.what = prepare, what
         self.pid: int | None = None
         self._job: tuple[Callable[..., Any], tuple] | None = None
         self._jobs = self._results = -1
+        self._prepared: Any = None
 
-    def __enter__(self) -> FigureWorker:
+    def __enter__(self) -> ForkWorker:
         if not hasattr(os, "fork"):
             return self
         jobs_r, self._jobs = os.pipe()
@@ -493,63 +551,57 @@ class FigureWorker:
         return self
 
     def _serve(self, jobs_r: int, results_w: int) -> None:
-        import pickle
         import signal
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
         try:
-            prepared = self.prepare()
-            with os.fdopen(jobs_r, "rb") as fh:
-                job = fh.read()
-            if not job:  # nothing submitted
-                return
-            fn, args = pickle.loads(job)
-            reply = (True, fn(prepared, *args))
-        except Exception as exc:  # reported by the parent, one line
-            reply = (False, str(exc) if isinstance(exc, CompdesignError) else f"{type(exc).__name__}: {exc}")
-        with os.fdopen(results_w, "wb") as fh:
-            fh.write(pickle.dumps(reply))
+            prepared, failed = self.prepare(), None
+        except Exception as exc:  # every job reports it
+            prepared, failed = None, _one_line(exc)
+        while (job := _receive(jobs_r)) is not None:
+            if failed is not None:
+                reply = (False, failed)
+            else:
+                try:
+                    fn, args = job
+                    reply = (True, fn(prepared, *args))
+                except Exception as exc:  # reported by the parent, one line
+                    reply = (False, _one_line(exc))
+            _send(results_w, reply)
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> None:
-        """Start ``fn(prepare(), *args)`` in the worker (once)."""
-        import pickle
-
+        """Start ``fn(prepare(), *args)`` in the worker."""
         if self.pid is None:
             self._job = (fn, args)
             return
-        payload = pickle.dumps((fn, args))
         try:
-            with os.fdopen(self._jobs, "wb") as fh:
-                fh.write(payload)
+            _send(self._jobs, (fn, args))
         except OSError:  # the worker died: result() reports it
             pass
-        self._jobs = -1
 
     def result(self) -> Any:
         """What the submitted ``fn`` returned; :class:`CompdesignError` naming ``what`` if it failed."""
-        import pickle
-
         if self.pid is None:
             if self._job is None:
                 raise CompdesignError(f"{self.what}: nothing was submitted")
-            fn, args = self._job
-            return fn(self.prepare(), *args)
-        with os.fdopen(self._results, "rb") as fh:
-            reply = fh.read()
-        self._results = -1
-        _, status = os.waitpid(self.pid, 0)
-        self.pid = None
-        if not reply:
+            (fn, args), self._job = self._job, None
+            if self._prepared is None:
+                self._prepared = self.prepare()
+            return fn(self._prepared, *args)
+        reply = _receive(self._results)
+        if reply is None:
+            _, status = os.waitpid(self.pid, 0)
+            self.pid = None
             how = (
                 f"signal {os.WTERMSIG(status)}"
                 if os.WIFSIGNALED(status)
                 else f"exit {os.waitstatus_to_exitcode(status)}"
             )
-            raise CompdesignError(f"{self.what}: the drawing process ended without drawing it ({how})")
-        ok, value = pickle.loads(reply)
+            raise CompdesignError(f"{self.what}: {self.ENDED} ({how})")
+        ok, value = reply
         if not ok:
-            raise CompdesignError(f"{self.what}: cannot draw it: {value}")
+            raise CompdesignError(f"{self.what}: {self.FAILED}: {value}")
         return value
 
     def __exit__(self, *exc: object) -> None:
@@ -563,6 +615,18 @@ class FigureWorker:
             os.kill(self.pid, signal.SIGKILL)
             os.waitpid(self.pid, 0)
             self.pid = None
+
+
+def _one_line(exc: Exception) -> str:
+    return str(exc) if isinstance(exc, CompdesignError) else f"{type(exc).__name__}: {exc}"
+
+
+class FigureWorker(ForkWorker):
+    """A :class:`ForkWorker` that draws a figure, so that matplotlib's import and the figure's fixed
+    layout (``prepare``: imports, axes, a first draw) run on another core while this process computes
+    what the figure shows; ``what`` names the figure's flag."""
+
+    FAILED, ENDED = "cannot draw it", "the drawing process ended without drawing it"
 
 
 #: zlib level of every PNG: the pixels are the same at any level; 1 encodes about 1.5× faster

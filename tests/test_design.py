@@ -1,13 +1,18 @@
 """Design: every backend on the shared reference problems, constraints, determinism, CLI."""
 
 import json
+import os
+import pickle
 
 import numpy as np
 import pytest
 from helpers import run
 
 from compdesign import evaluate
+from compdesign._util import ForkWorker, fork_workers, spare_core
 from compdesign.optimize import design
+from compdesign.optimize.backends import casadi
+from compdesign.optimize.search import screen
 from compdesign.optimize.spec import DesignSpec
 
 #: best bands of six long differential-evolution runs, phi axis, default constraints
@@ -178,3 +183,28 @@ def test_cli_design_bad_flags(tmp_path, args, message):
     assert out.returncode == 2
     assert message in out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_parallel_multistart_is_the_serial_one_to_the_bit(phi, monkeypatch):
+    """The IPOPT solves of each round shared with a forked worker: the same θ, figures, iteration
+    counts and statuses, bit for bit; the worker is reaped; no worker outside :func:`fork_workers`
+    or without ``os.fork``."""
+    spec = DesignSpec.from_problem(phi, "closed")
+    d = casadi.designer(phi, spec)
+    starts, tied = screen(phi, spec).starts(4)
+    assert tied.any() and not tied.all()
+    serial = d.polish(starts, tied)
+    assert not spare_core()
+    with fork_workers():
+        if not spare_core():
+            pytest.skip("one core: no worker")
+        with casadi.solve_worker(d) as worker:
+            assert isinstance(worker, ForkWorker) and worker.pid is not None
+            pid = worker.pid
+            parallel = d.polish(starts, tied, worker)
+        with pytest.raises(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)
+        monkeypatch.delattr(os, "fork")
+        assert not spare_core()
+    assert [pickle.dumps(r) for r in parallel] == [pickle.dumps(r) for r in serial]
+    assert sum(r.iterations for r in serial) > 0

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from compdesign import _util, load_problem
-from compdesign._util import FigureWorker
+from compdesign._util import FigureWorker, ForkWorker
 from compdesign.errors import CompdesignError
 from compdesign.report import plots
 from compdesign.report.plots import DesignFigure, design_canvas, draw_design, plot_design
@@ -70,6 +70,23 @@ def test_a_dead_worker_is_reported_and_nothing_outlives_the_block():
     with FigureWorker(_pid) as worker:  # never submitted: killed and reaped on exit
         pid = worker.pid
     assert pid is not None and _gone(pid)
+
+
+def test_a_worker_serves_jobs_in_turn_and_fails_one_line(monkeypatch):
+    with ForkWorker(_pid, "the multistart") as worker:
+        for extra in ("a", "b"):
+            worker.submit(_report, extra)
+            assert worker.result()[2] == extra
+        worker.submit(_raise)
+        with pytest.raises(CompdesignError, match=r"^the multistart: cannot compute it: ValueError: no ink$"):
+            worker.result()
+        worker.submit(_report, "c")  # still serving
+        assert worker.result()[0] == worker.pid
+    monkeypatch.delattr(os, "fork")
+    with ForkWorker(_pid) as worker:  # without os.fork: here, in result()
+        assert worker.pid is None
+        worker.submit(_report, "d")
+        assert worker.result() == (os.getpid(), os.getpid(), "d")
 
 
 @pytest.fixture(scope="module")

@@ -179,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     from contextlib import nullcontext
     from pathlib import Path
 
-    from compdesign._util import check_output, fmt, to_json, write_atomic
+    from compdesign._util import check_output, fmt, fork_workers, to_json, write_atomic
     from compdesign.errors import InfeasibleError
     from compdesign.optimize import design
     from compdesign.optimize.result import seal
@@ -246,7 +246,8 @@ def run(args: argparse.Namespace) -> int:
 
         figure = FigureWorker(design_canvas, f"--out {out / f'{stem}.png'}")
     with figure or nullcontext():
-        result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
+        with fork_workers():  # this command's own process: a worker may use the other core
+            result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
         if figure:
             figure.submit(draw_design, DesignFigure.of(result), out / f"{stem}.png")
         data = result.to_dict()

@@ -42,11 +42,13 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from compdesign._util import ForkWorker, spare_core
 from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import peak_gain
@@ -60,7 +62,7 @@ from compdesign.optimize.backends.casadi_nlp import (
     Structure,
     SymbolicLoop,
 )
-from compdesign.optimize.backends.casadi_solve import BandEdgeSolver, Duals
+from compdesign.optimize.backends.casadi_solve import BandEdgeSolver, Duals, Solution
 from compdesign.optimize.spec import Assessment, DesignSpec, assess, design_evaluator
 
 if TYPE_CHECKING:
@@ -75,6 +77,7 @@ __all__ = [
     "designer",
     "polish_all",
     "run",
+    "solve_worker",
 ]
 
 #: refinement rounds per start, and scenario-exchange rounds of a robust design
@@ -201,12 +204,16 @@ class CasadiDesigner:
         return n_w
 
     # ------------------------------------------------------------------ solve
-    def polish(self, starts: np.ndarray, tied: np.ndarray | None = None) -> list[LocalResult]:
+    def polish(
+        self, starts: np.ndarray, tied: np.ndarray | None = None, worker: ForkWorker | None = None
+    ) -> list[LocalResult]:
         """Climb the band edge from each start θ (k, d) on the nominal plant, with refinement.
 
         The starts advance in lockstep so that the exact checks of a round are one
         batch. ``tied`` (k,) bool keeps the sections of a start equal to each other.
-        Each result is the best θ met, with its exact design-loop figures.
+        Each result is the best θ met, with its exact design-loop figures. With a
+        ``worker`` (a :func:`solve_worker` of this designer) the IPOPT solves of a round
+        are shared between the two processes; the results are the same to the bit.
         """
         spec = self.spec
         theta = np.array(starts, float, ndmin=2)
@@ -232,13 +239,21 @@ class CasadiDesigner:
             idx = np.flatnonzero(active)
             if not idx.size:
                 break
-            peaks: dict[int, float | None] = {}
-            for i in idx.tolist():
-                peaks[i] = self.peak_point(theta[i])
-                slot = Slot(0, structure[i], True)
-                sol = self.solver.solve(
-                    theta[i], u[i], [slot], peaks[i], bool(tied[i]), t_extra[i], w_extra[i], duals[i]
+            peaks = {i: self.peak_point(theta[i]) for i in idx.tolist()}
+            jobs = [
+                (
+                    theta[i],
+                    u[i],
+                    [Slot(0, structure[i], True)],
+                    peaks[i],
+                    bool(tied[i]),
+                    t_extra[i],
+                    w_extra[i],
+                    duals[i],
                 )
+                for i in idx.tolist()
+            ]
+            for i, sol in zip(idx.tolist(), self._solve_all(jobs, worker), strict=True):
                 duals[i] = sol.duals
                 iterations[i] += sol.iterations
                 statuses[i].append(sol.status)
@@ -272,6 +287,16 @@ class CasadiDesigner:
             LocalResult(best_theta[i], best_row[i], int(iterations[i]), int(rounds[i]), tuple(statuses[i]))
             for i in range(k)
         ]
+
+    def _solve_all(self, jobs: list[tuple], worker: ForkWorker | None) -> list[Solution]:
+        """:meth:`BandEdgeSolver.solve` of each job (its arguments), in order; with a ``worker`` its
+        second half there while the first half is solved here."""
+        if worker is None or len(jobs) < 2:
+            return _solve_many(self.solver, jobs)
+        half = (len(jobs) + 1) // 2
+        worker.submit(_solve_many, jobs[half:])
+        here = _solve_many(self.solver, jobs[:half])
+        return here + worker.result()
 
     def polish_robust(self, theta0: np.ndarray, objective: ScenarioRanking, rounds: int = ROBUST_ROUNDS) -> LocalResult:
         """Climb the band of the scenarios that ``objective`` keeps, with the margins on the scenarios it keeps.
@@ -345,6 +370,17 @@ class CasadiDesigner:
         return LocalResult(best_theta, best_a, iterations, count, tuple(statuses))
 
 
+def _solve_many(solver: BandEdgeSolver, jobs: list[tuple]) -> list[Solution]:
+    """:meth:`BandEdgeSolver.solve` of each job, in order (also what a :func:`solve_worker` runs)."""
+    return [solver.solve(*job) for job in jobs]
+
+
+def solve_worker(d: CasadiDesigner) -> ForkWorker | nullcontext[None]:
+    """A worker that solves beside this process with ``d``'s IPOPT solvers (forked: the NLP is not
+    built again) when a core is spare (:func:`compdesign._util.spare_core`); a null context otherwise."""
+    return ForkWorker(lambda: d.solver, "the multistart") if spare_core() else nullcontext()
+
+
 def _row(a: Assessment, i: int) -> Assessment:
     """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
     return Assessment(
@@ -386,7 +422,8 @@ def polish_all(problem: Problem, spec: DesignSpec, scr: Screen) -> tuple[list[Lo
     fresh = (problem.hash, spec) not in _DESIGNERS
     d = designer(problem, spec)
     starts, tied = scr.starts(STARTS)
-    results = d.polish(starts, tied)
+    with solve_worker(d) as worker:
+        results = d.polish(starts, tied, worker)
     if tied.any():
         best_tied = best_of([r for r, t in zip(results, tied) if t])
         results += d.polish(best_tied.theta[None])
