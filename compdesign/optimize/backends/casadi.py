@@ -289,11 +289,11 @@ class CasadiDesigner:
         ]
 
     def _solve_all(self, jobs: list[tuple], worker: ForkWorker | None) -> list[Solution]:
-        """:meth:`BandEdgeSolver.solve` of each job (its arguments), in order; with a ``worker`` its
-        second half there while the first half is solved here."""
+        """:meth:`BandEdgeSolver.solve` of each job (its arguments), in order; with a ``worker`` the
+        second half (the larger one) there while the first half is solved here."""
         if worker is None or len(jobs) < 2:
             return _solve_many(self.solver, jobs)
-        half = (len(jobs) + 1) // 2
+        half = len(jobs) // 2
         worker.submit(_solve_many, jobs[half:])
         here = _solve_many(self.solver, jobs[:half])
         return here + worker.result()
