@@ -31,6 +31,8 @@ IPOPT_OPTIONS = {
     "ipopt.constr_viol_tol": 1e-10,
     "ipopt.acceptable_tol": 1e-8,
 }
+#: the derivative functions that IPOPT's solvers of one NLP share: nlpsol option → the built solver's function
+DERIVATIVES = {"hess_lag": "nlp_hess_l", "jac_g": "nlp_jac_g", "grad_f": "nlp_grad_f"}
 
 
 @dataclass(frozen=True)
@@ -64,9 +66,12 @@ class BandEdgeSolver:
 
     @property
     def warm(self) -> Any:
-        """The same NLP with IPOPT's warm start, built on first use."""
+        """The same NLP with IPOPT's warm start, built on first use from the cold solver's derivative
+        functions (the same functions: the same iterates; a quarter of the build time)."""
         if self._warm is None:
-            self._warm = self.nlp.ca.nlpsol("band_edge_warm", "ipopt", self.nlp.nlp, {**IPOPT_OPTIONS, **IPOPT_WARM})
+            shared = {option: self.cold.get_function(name) for option, name in DERIVATIVES.items()}
+            options = {**IPOPT_OPTIONS, **IPOPT_WARM, **shared}
+            self._warm = self.nlp.ca.nlpsol("band_edge_warm", "ipopt", self.nlp.nlp, options)
         return self._warm
 
     def solve(
