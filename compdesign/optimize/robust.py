@@ -539,7 +539,9 @@ def nominal_optimum(problem: Problem, spec: DesignSpec) -> np.ndarray:
 
     scr = screen(problem, spec)
     starts, tied = scr.starts(NOMINAL_NLP_STARTS)
-    return np.asarray(casadi.best_of(casadi.designer(problem, spec).polish(starts, tied)).theta, float)
+    d = casadi.designer(problem, spec)
+    with casadi.solve_worker(d) as worker:
+        return np.asarray(casadi.best_of(d.polish(starts, tied, worker)).theta, float)
 
 
 def nominal_designs(problem: Problem, spec: DesignSpec, scenarios: dict, count: int) -> list[np.ndarray]:
