@@ -15,7 +15,10 @@ less than wall time. Sections:
   design), the share left after the design when a worker has drawn the canvas
   (:func:`~compdesign.report.plots.draw_design` on a warm
   :func:`~compdesign.report.plots.design_canvas`), and the PNG at zlib level 6 (Pillow's
-  default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels.
+  default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels;
+* the multistart alone, in this process: the IPOPT solves of its rounds here (the baseline)
+  against shared with a forked worker (:func:`compdesign.optimize.backends.casadi.solve_worker`),
+  with a check that both give the same results to the bit.
 """
 
 from __future__ import annotations
@@ -148,6 +151,37 @@ def section_figure(repeat: int) -> None:
     print(f"  level {ours} / level 6: ×{min(times[ours]) / min(times[6]):.3f}; pixels identical: {same}")
 
 
+def section_multistart(repeat: int) -> None:
+    import pickle
+
+    from compdesign import _util, load_problem
+    from compdesign.optimize.backends import casadi
+    from compdesign.optimize.search import screen
+    from compdesign.optimize.spec import DesignSpec
+
+    print("\nthe multistart alone, in this process (phi closed: its starts from one screening)")
+    problem = load_problem("phi")
+    spec = DesignSpec.from_problem(problem, "closed")
+    d = casadi.designer(problem, spec)
+    starts, tied = screen(problem, spec).starts(casadi.STARTS)
+    serial, shared, same = [], [], True
+    for _ in range(repeat):  # interleaved, so that both see the same load; the warm solver built each time
+        d.solver._warm = None
+        t0 = time.perf_counter()
+        alone = d.polish(starts, tied)
+        serial.append(time.perf_counter() - t0)
+        d.solver._warm = None
+        with _util.fork_workers():
+            t0 = time.perf_counter()
+            with casadi.solve_worker(d) as worker:
+                beside = d.polish(starts, tied, worker)
+            shared.append(time.perf_counter() - t0)
+        same &= [pickle.dumps(r) for r in alone] == [pickle.dumps(r) for r in beside]
+    line(f"{len(starts)} starts in this process (baseline)", min(serial), statistics.median(serial))
+    line("their solves shared with a forked worker", min(shared), statistics.median(shared))
+    print(f"  shared / alone: ×{min(shared) / min(serial):.3f}; results identical to the bit: {same}")
+
+
 def _png(path: Path):
     import io
 
@@ -163,6 +197,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start")
     section_cli(args.repeat)
+    section_multistart(args.repeat)
     section_figure(args.repeat)
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
