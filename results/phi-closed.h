@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 3.84555 (s+17.5202)(s+1839.42) / ((s+361.095)(s+361.095))
- *   gain 3.8455465889975655, zeros [17.52016349965131, 1839.4236962247546] rad/s, poles [361.0945875204417, 361.0945875168724] rad/s
+ *   gain 3.845547087589725, zeros [17.52017319970219, 1839.4234294413916] rad/s, poles [361.09458437145867, 361.0945843699144] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
- *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130101 deg, peak 19.999900 dB, stable
- *   float32: band 60.526439 Hz, GM 34.166377 dB, PM 115.130321 deg, peak 19.999900 dB, stable
+ *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130073 deg, peak 19.999900 dB, stable
+ *   float32: band 60.526439 Hz, GM 34.166375 dB, PM 115.130148 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 8deb54bedc0f5c1d55839ca901688bcd62d63030f11f97abd8900c5fba967968 (phi-closed.json)
+ *   result sha256 9ec0d26126b484e7867c5f22dbb40f1c884196f8404593f4b88ebe9043a038ea (phi-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -28,8 +28,8 @@
 #define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    5.3433695f, -0.22347589f, 0.0f, 0.6941295f, 0.0f,
-    1.0f, -0.98263204f, 0.0f, 0.6941295f, 0.0f,
+    5.34337f, -0.22347629f, 0.0f, 0.6941295f, 0.0f,
+    1.0f, -0.982632f, 0.0f, 0.6941295f, 0.0f,
 };
 
 /* PI force controller C_m(z) = Kp + Ki*(T/2)*(z + 1)/(z - 1) (Tustin): one DF2T stage, a marginally

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 0.96649 (s+3.46742)(s+2000) / ((s+96.8254)(s+96.8254))
- *   gain 0.9664904632570942, zeros [3.467421986686706, 1999.9999650030754] rad/s, poles [96.82543584867737, 96.82543584867737] rad/s
+ *   gain 0.9664904632570955, zeros [3.4674219866867175, 1999.9999650030754] rad/s, poles [96.82543584867754, 96.82543584867746] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (23425 frequencies):
  *   float64: band 11.192568 Hz, GM 25.191339 dB, PM 88.811586 deg, peak 19.999900 dB, stable
  *   float32: band 11.192571 Hz, GM 25.191336 dB, PM 88.811578 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 f51a8943e077fc59a0b28d5e7f6768f29b6937c583e5d5dc7a7c13bfc743ef15 (phi-open.json)
+ *   result sha256 8c2620c44af7e84c3635fb34e1a034a8458c16d24924288ee38cb520c083fad6 (phi-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

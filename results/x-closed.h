@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+18.4601)(s+18.4601) / ((s+69.2999)(s+69.2999))
- *   gain 9.999884871765415, zeros [18.460072291599953, 18.460072291599953] rad/s, poles [69.29990784449927, 69.29990784449927] rad/s
+ *   gain 9.99988487162634, zeros [18.460072291297287, 18.460072291297287] rad/s, poles [69.29990784288104, 69.29990784288104] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (28033 frequencies):
  *   float64: band 11.975591 Hz, GM 15.041834 dB, PM 64.868259 deg, peak 19.999900 dB, stable
  *   float32: band 11.975593 Hz, GM 15.041841 dB, PM 64.868437 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
- *   result sha256 761ff9ba35b59178690d8db7b21c0261a37f8e3bd87f8612fdcc1ed5b98d2152 (x-closed.json)
+ * Provenance: problem sha256 8d68c664d43d9707a52e9d9784b12f3c6bb4adb0ce35224df62ae4396938f7c2
+ *   result sha256 9e419670b1bb0f8a966696708fb6c6fa880dca9b285753633b764fb4a9e0d640 (x-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 2.90761 (s+29.1421)(s+29.1421) / ((s+49.7336)(s+49.7336))
- *   gain 2.907606522340499, zeros [29.14209597121174, 29.14209597121174] rad/s, poles [49.733568750006874, 49.733568750006874] rad/s
+ * Continuous design: C(s) = 3.38738 (s+1.12076)(s+24.3903) / ((s+82.3604)(s+1.12664))
+ *   gain 3.3873795209855735, zeros [1.120757563443331, 24.390342639566047] rad/s, poles [82.36035830739524, 1.1266356464296956] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (26881 frequencies):
- *   float64: band 23.205334 Hz, GM 18.589047 dB, PM 90.869188 deg, peak 9.270713 dB, stable
- *   float32: band 23.205334 Hz, GM 18.589052 dB, PM 90.869395 deg, peak 9.270713 dB, stable
- * Provenance: problem sha256 1d5929cabf2c9690b77cc24410cb0c0baf02833571b68d572dfe64038bd54b94
- *   result sha256 1db22d7229326ad52b60fe95cced763392f08e2dea8d72627456af4c522f8c10 (x-open.json)
+ *   float64: band 25.116257 Hz, GM 18.894732 dB, PM 91.303348 deg, peak 10.597277 dB, stable
+ *   float32: band 25.116257 Hz, GM 18.894740 dB, PM 91.303634 deg, peak 10.597277 dB, stable
+ * Provenance: problem sha256 8d68c664d43d9707a52e9d9784b12f3c6bb4adb0ce35224df62ae4396938f7c2
+ *   result sha256 0efe08a990309244b55810c684ab2c7ec921ca3e245a83ddd985598047cdae0e (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
@@ -28,8 +28,8 @@
 #define COMPDESIGN_ENVIRONMENT_B1 -0.0f /* [N/m] */
 
 static const float COMPDESIGN_COEFFS[5*COMPDESIGN_NUM_STAGES] = {
-    2.8494806f, -2.7676337f, 0.0f, 0.9514732f, 0.0f,
-    1.0f, -0.97127646f, 0.0f, 0.9514732f, 0.0f,
+    3.2930698f, -3.2137187f, 0.0f, 0.9208971f, 0.0f,
+    1.0f, -0.9988799f, 0.0f, 0.998874f, 0.0f,
 };
 
 #endif /* COMPDESIGN_COEFFS_H */

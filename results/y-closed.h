@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+17.35)(s+17.35) / ((s+561.029)(s+3.80682))
- *   gain 9.999884709328455, zeros [17.350044740098305, 17.350044740098305] rad/s, poles [561.0287942916768, 3.806820982955758] rad/s
+ *   gain 9.999884736248003, zeros [17.350044740375232, 17.350044740375232] rad/s, poles [561.0287958149851, 3.8068209829889117] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (25729 frequencies):
  *   float64: band 9.425540 Hz, GM 14.490565 dB, PM 136.338944 deg, peak 19.999900 dB, stable
  *   float32: band 9.425539 Hz, GM 14.490572 dB, PM 136.339017 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
- *   result sha256 37f7d25e6bd25e3c143bc0c9b18b09b5528cec84d04bc0f0e7eb202d4e65ce72 (y-closed.json)
+ * Provenance: problem sha256 48fead41da0f5d4a4ebe6091b6cb197d86ac563ff25b09b2b94b6519ec740699
+ *   result sha256 9f155342773ac523cfec756305f35d823df0acac68e778c457d59e248784d8d2 (y-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -7,14 +7,14 @@
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
  * Continuous design: C(s) = 9.99988 (s+64.8209)(s+64.8209) / ((s+213.809)(s+213.809))
- *   gain 9.999884868039505, zeros [64.82092497089664, 64.82092497089664] rad/s, poles [213.8090263086735, 213.80902630867408] rad/s
+ *   gain 9.999884867876114, zeros [64.82092497227222, 64.82092497227222] rad/s, poles [213.80902631101497, 213.80902631101497] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (24577 frequencies):
  *   float64: band 13.728924 Hz, GM 22.469022 dB, PM inf deg, peak 19.999900 dB, stable
  *   float32: band 13.728920 Hz, GM 22.469034 dB, PM inf deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 260bcaebcc5d52a254c9fcf8e9390cd0f4a613277ff5c6f49a10f32bdabcafbd
- *   result sha256 51ee93b7656f503a3fa78b8b49755085aeed1868719d954090905850832f5498 (y-open.json)
+ * Provenance: problem sha256 48fead41da0f5d4a4ebe6091b6cb197d86ac563ff25b09b2b94b6519ec740699
+ *   result sha256 3489a7f12720cc5a63a995748d270ee688c5d528790ff7825ae5d5a3e62c2bab (y-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+9.04887)(s+9.04887) / ((s+304.512)(s+3.06974))
- *   gain 9.999884871585765, zeros [9.0488746195852, 9.048874619585249] rad/s, poles [304.51152386809156, 3.069736786861273] rad/s
+ * Continuous design: C(s) = 9.99988 (s+9.04887)(s+9.04887) / ((s+3.06974)(s+304.512))
+ *   gain 9.999884871585765, zeros [9.048874619585366, 9.048874619585398] rad/s, poles [3.0697367868615566, 304.5115238680842] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (26881 frequencies):
  *   float64: band 0.528704 Hz, GM 10.502276 dB, PM 45.501054 deg, peak 19.999900 dB, stable
  *   float32: band 0.528681 Hz, GM 10.502325 dB, PM 45.501429 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
- *   result sha256 1e28b03cce82c4e79ccf54e0383c27f37b73439c899066d6dc74dbc6053e2dea (z-closed.json)
+ * Provenance: problem sha256 5669521f33a3e1395965c303ecf783e5b06cac49376572f40aa72db1b0eafab1
+ *   result sha256 bfefee41b294ed851e2a50911796896bf42e054fecf4a94485abe720111ab672 (z-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -6,15 +6,15 @@
  *   arm_biquad_cascade_df2T_init_f32(&S, COMPDESIGN_NUM_STAGES, COMPDESIGN_COEFFS, state);
  *   with float32_t state[2 * COMPDESIGN_NUM_STAGES], run once every COMPDESIGN_SAMPLE_PERIOD_S.
  *
- * Continuous design: C(s) = 9.99988 (s+3.21684)(s+28.9782) / ((s+6.13826)(s+126.288))
- *   gain 9.999884871802536, zeros [3.2168393758126843, 28.978195159477522] rad/s, poles [6.138264567548083, 126.28802479830105] rad/s
+ * Continuous design: C(s) = 9.99988 (s+3.21684)(s+28.9782) / ((s+126.288)(s+6.13826))
+ *   gain 9.999884867510374, zeros [3.216839376304409, 28.97819515985108] rad/s, poles [126.28802474035268, 6.138264568643977] rad/s
  * Discretisation: tustin, T = 0.001 s, 2 first-order stage(s)
  * Constraints: |GM| >= 10 dB, PM >= 45 deg, peak |C| <= 20 dB, stable
  * Verified on the exact discrete loop (25729 frequencies):
  *   float64: band 7.790684 Hz, GM 21.666655 dB, PM 45.500988 deg, peak 19.999900 dB, stable
  *   float32: band 7.790680 Hz, GM 21.666700 dB, PM 45.501250 deg, peak 19.999900 dB, stable
- * Provenance: problem sha256 3f560011f736c922665807455f55952ecc709f3de776c5d1792c6c8942e65f6f
- *   result sha256 bca9934144b721f29bbb6c2821b5fb1b04dea7b86f3c4e3749488e92128b6e90 (z-open.json)
+ * Provenance: problem sha256 5669521f33a3e1395965c303ecf783e5b06cac49376572f40aa72db1b0eafab1
+ *   result sha256 eb3019c8ef3fca32540cbe362b2723940a7e7860dbcc92f9c7a132ea2fa356f1 (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
