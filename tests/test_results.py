@@ -17,8 +17,12 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 DESIGN_FILES = sorted(
     p
     for p in RESULTS.glob("*-*.json")
-    if not p.name.startswith(("calibration-", "sweep-", "zwidth-")) and not p.name.endswith(".coeffs.json")
+    if not p.name.startswith(("calibration-", "sweep-", "zwidth-"))
+    and not p.name.endswith(".coeffs.json")
+    and "-tradeoff-" not in p.name
 )
+#: trade-off curves: each point was verified when the curve was made; their provenance is checked
+TRADEOFF_FILES = sorted(RESULTS.glob("*-tradeoff-*.json"))
 REL = 1e-9
 
 
@@ -51,7 +55,7 @@ def test_every_committed_design_verifies_to_its_stored_figures(path):
     assert fresh["stable"] == stored["stable"] and fresh["passed"] == data["verified"]
 
 
-@pytest.mark.parametrize("path", DESIGN_FILES, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", DESIGN_FILES + TRADEOFF_FILES, ids=lambda p: p.stem)
 def test_committed_results_name_no_machine_and_no_modified_code(path):
     text = path.read_text(encoding="utf-8")
     assert "-dirty" not in text

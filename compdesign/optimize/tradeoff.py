@@ -76,6 +76,9 @@ class Tradeoff:
     seconds: float
 
     def to_dict(self) -> dict:
+        """The curve as JSON data, with the provenance of the code that made it."""
+        from compdesign._util import provenance
+
         return {
             "key": self.key,
             "axis": self.axis,
@@ -83,6 +86,7 @@ class Tradeoff:
             "robust": self.robust,
             "points": [p.to_dict() for p in self.points],
             "seconds": self.seconds,
+            "provenance": provenance(),
         }
 
 
