@@ -188,7 +188,8 @@ def robust_lines(rob: dict) -> list[str]:
             + (" (too few scenarios for that bound; see the fresh humans)" if conf < 1 - bound["beta"] else "")
         )
     ]
-    for label, s in (("scenarios", scen), (f"fresh sample of {pop['samples']} humans", pop)):
+    drawn = "draws of the calibrated region" if rob["range"] == "calibration" else "humans"
+    for label, s in (("scenarios", scen), (f"fresh sample of {pop['samples']} {drawn}", pop)):
         lines.append(
             f"  {label}: stable {s['fraction_stable']:.1%}, within the margins "
             f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
@@ -196,10 +197,10 @@ def robust_lines(rob: dict) -> list[str]:
         )
     if "coverage_lower_bound" in pop:
         lines.append(
-            f"  fresh humans within the margins: at least {pop['coverage_lower_bound']:.1%} of the range at "
-            f"confidence {pop['coverage_confidence']:g} (Clopper–Pearson; the humans are independent of the design)"
+            f"  fresh {drawn} within the margins: at least {pop['coverage_lower_bound']:.1%} of the range at "
+            f"confidence {pop['coverage_confidence']:g} (Clopper–Pearson; the draws are independent of the design)"
         )
-    lines.append("  worst fresh humans:")
+    lines.append(f"  worst fresh {drawn}:")
     for w in pop["worst_humans"]:
         lines.append(
             "    "
