@@ -50,7 +50,7 @@ from compdesign.optimize.robust import (
     band_statistic,
     coverage_report,
 )
-from compdesign.optimize.search import screen
+from compdesign.optimize.search import distinct_best, screen
 from compdesign.optimize.spec import Assessment, DesignSpec, assess
 
 if TYPE_CHECKING:
@@ -284,10 +284,4 @@ def _rank(candidates: np.ndarray, evaluators: list[Evaluator], spec: DesignSpec,
         )
         for i in range(candidates.shape[0])
     ]
-    chosen: list[int] = []
-    for i in np.argsort(merits, kind="stable"):
-        if all(np.linalg.norm(candidates[i] - candidates[j]) > 0.5 for j in chosen):
-            chosen.append(int(i))
-        if len(chosen) == STARTS:
-            break
-    return [candidates[i] for i in chosen]
+    return [candidates[i] for i in distinct_best(candidates, np.asarray(merits), STARTS)]

@@ -62,7 +62,7 @@ import numpy as np
 from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.loops import HapticLoop
 from compdesign.errors import InfeasibleError, ProblemError
-from compdesign.optimize.search import equal_sections, screen
+from compdesign.optimize.search import distinct_best, equal_sections, screen
 from compdesign.optimize.spec import Assessment, DesignSpec, assess
 
 if TYPE_CHECKING:
@@ -500,13 +500,7 @@ def _best(candidates: np.ndarray, evaluators: list, spec: DesignSpec, count: int
         bands[:, s], shortfall = a.band_hz, shortfall + a.violation
         stabilised[s] = bool(a.stable.any())
     merit = np.where(shortfall > 0, 1e3 + shortfall, -bands.min(axis=1))
-    chosen: list[int] = []
-    for i in np.argsort(merit, kind="stable"):
-        if all(np.linalg.norm(candidates[i] - candidates[j]) > 0.5 for j in chosen):
-            chosen.append(int(i))
-        if len(chosen) == count:
-            break
-    return [candidates[i] for i in chosen], stabilised
+    return [candidates[i] for i in distinct_best(candidates, merit, count)], stabilised
 
 
 def _tied_grid(theta: np.ndarray, spec: DesignSpec) -> list[np.ndarray]:

@@ -67,6 +67,18 @@ class Screen:
         return self.theta[chosen], np.array(chosen) < self.n_equal
 
 
+def distinct_best(candidates: np.ndarray, merit: np.ndarray, count: int) -> list[int]:
+    """Indices of up to ``count`` candidates (N, d), best ``merit`` (N,) first, each farther
+    than ``MIN_START_DISTANCE`` in θ from every one chosen before it."""
+    chosen: list[int] = []
+    for i in np.argsort(merit, kind="stable"):
+        if all(np.linalg.norm(candidates[i] - candidates[j]) > MIN_START_DISTANCE for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == count:
+            break
+    return chosen
+
+
 def root_pattern(theta: np.ndarray) -> tuple:
     """The ordering of the roots along the frequency axis, sections sorted by zero."""
     c = canonical(theta)
