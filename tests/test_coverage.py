@@ -10,6 +10,7 @@ from compdesign.optimize import design
 from compdesign.optimize.coverage import (
     NO_BAND,
     PEAK,
+    SLACK_BETA,
     CoverageObjective,
     fresh_bound,
     required_count,
@@ -24,10 +25,11 @@ def literature(problem, scenarios, coverage, seed=0):
 
 
 def test_required_count_is_the_binomial_slack_above_the_coverage():
-    """m is the fewest kept that a range covered only c reaches with probability ≤ 0.1."""
+    """m is the fewest kept that a range covered only c reaches with probability ≤ SLACK_BETA."""
     m = required_count(256, 0.75)
     assert m > 0.75 * 256
-    assert 1 - _binomial_cdf(256, m - 1, 0.75) <= 0.1 < 1 - _binomial_cdf(256, m - 2, 0.75)
+    assert 1 - _binomial_cdf(256, m - 1, 0.75) <= SLACK_BETA < 1 - _binomial_cdf(256, m - 2, 0.75)
+    assert m == 198  # SLACK_BETA = 0.25: 77.3 % of 256
     assert required_count(256, 1.0) == 256 and required_count(64, 1.0) == 64
     # more scenarios: less slack as a fraction
     assert required_count(1024, 0.75) / 1024 < m / 256 and required_count(1024, 0.75) > 768

@@ -57,7 +57,7 @@ if TYPE_CHECKING:
     from compdesign.model.problem import Problem
 
 #: the one-sided level of the slack above c·S: at most this chance that a range covered only c keeps m scenarios
-SLACK_BETA = 0.1
+SLACK_BETA = 0.25
 #: weight of the median band beside the band quantile in the objective
 W_MEDIAN = 1.0
 #: scenarios that rank the screened starts (those feasible on the nominal), the screened sample, the Nelder–Mead starts
