@@ -459,10 +459,11 @@ _FORK_WORKERS = False
 
 
 @contextmanager
-def fork_workers() -> Iterator[None]:
-    """Let code in the block fork a worker onto a spare core (:func:`spare_core`), as a command's entry does."""
+def fork_workers(allowed: bool = True) -> Iterator[None]:
+    """Let code in the block fork a worker onto a spare core (:func:`spare_core`), as a command's entry
+    does; ``allowed=False`` forbids it inside the block (code that already keeps both cores busy)."""
     global _FORK_WORKERS
-    before, _FORK_WORKERS = _FORK_WORKERS, True
+    before, _FORK_WORKERS = _FORK_WORKERS, allowed
     try:
         yield
     finally:

@@ -98,6 +98,23 @@ def test_coverage_curve_says_where_a_coverage_is_unattainable(phi):
     assert full.fresh is not None and full.scenario_bound["discarded"] == 0
 
 
+@pytest.mark.slow
+def test_robust_curve_halves_on_two_cores_are_the_serial_curve(phi):
+    """The upper half of a robust curve in a forked worker gives the points of the in-process run."""
+    from compdesign._util import fork_workers, spare_core
+
+    with fork_workers():
+        if not spare_core():
+            pytest.skip("needs os.fork and two cores")
+    request, values = literature(phi, 16, 0.5), [0.5, 0.6, 0.9, 1.0]
+    serial = tradeoff(phi, "closed", "coverage", values, robust=request)
+    with fork_workers():
+        parallel = tradeoff(phi, "closed", "coverage", values, robust=request)
+    assert [p.value for p in parallel.points] == values
+    for a, b in zip(serial.points, parallel.points):
+        assert (a.compensator, a.fresh, a.verified) == (b.compensator, b.fresh, b.verified)
+
+
 def test_coverage_request_with_an_unstabilisable_scenario_exits_3_naming_it(phi):
     from compdesign.errors import InfeasibleError
 

@@ -77,7 +77,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from compdesign._util import to_json, write_atomic
+    from compdesign._util import fork_workers, to_json, write_atomic
     from compdesign.cli.design import accuracy_overrides
     from compdesign.errors import InfeasibleError
     from compdesign.optimize.tradeoff import parse_vary, tradeoff
@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
     overrides = {"seed": args.seed, "sections": args.sections, **accuracy_overrides(args)}
-    curve = tradeoff(problem, args.arch, key, values, axis=axis, robust=robust, progress=progress, **overrides)
+    with fork_workers():  # this command's own process: a robust curve's upper half may use the other core
+        curve = tradeoff(problem, args.arch, key, values, axis=axis, robust=robust, progress=progress, **overrides)
     if progress is not None:
         bar.close()
     data = curve.to_dict()

@@ -22,6 +22,7 @@ from compdesign.errors import CompdesignError, ProblemError
 
 if TYPE_CHECKING:
     from compdesign.model.problem import Problem
+    from compdesign.optimize.spec import DesignSpec
 
 #: what a trade-off may vary: the DesignSpec field of each key ("coverage" and "band_quantile" are robust)
 SPEC_KEYS = {
@@ -120,20 +121,93 @@ def tradeoff(
     progress: Callable[[int, int], None] | None = None,
     **overrides: Any,
 ) -> Tradeoff:
-    """Design at every value of ``key`` in order, warm-started along the curve.
+    """Design at every value of ``key``, warm-started along the curve.
 
     ``robust``: a request as for :func:`compdesign.optimize.design` (``coverage`` and
     ``band_quantile`` may be the varied key); ``overrides``: DesignSpec overrides common
     to every point. An infeasible point (exit 3 of ``design``) is kept with its reason.
+
+    A nominal curve is one chain from the first value to the last. A robust curve, whose
+    every point is a robust design, is two chains warm-started inward from both ends (the
+    lower half upward, the upper half downward); the upper one runs in a forked worker
+    when a core is spare (:func:`compdesign._util.spare_core`), and in turn here otherwise,
+    with the same points either way.
     """
-    from compdesign.optimize import design
+    from compdesign._util import ForkWorker, fork_workers, spare_core
     from compdesign.optimize.spec import DesignSpec
 
     t0 = time.perf_counter()
     base = DesignSpec.from_problem(problem, arch, **overrides)
+    values = np.asarray(values, float)
+    total = len(values)
+
+    def run(chain: np.ndarray, report: Callable[[int, int], None] | None = None) -> list[TradeoffPoint]:
+        with fork_workers(False):  # a chain's designs run serially: the other core has the other chain
+            return _chain(problem, arch, key, chain, axis, robust, base, report)
+
+    if robust is None or total < 4:
+        points = run(values, progress)
+    else:
+        half = (total + 1) // 2
+        lower, upper = values[:half], values[half:][::-1]
+        with (
+            ForkWorker(lambda: run(upper), "the trade-off's upper half")
+            if spare_core()
+            else _InProcess(lambda: run(upper)) as worker
+        ):
+            points = run(lower, progress)
+            worker.submit(_prepared)
+            points += worker.result()[::-1]
+        if progress is not None:
+            progress(total, total)
+    meta = (
+        None if robust is None else {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
+    )
+    return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
+
+
+def _prepared(prepared: Any) -> Any:
+    """A :class:`ForkWorker` job that returns what the worker prepared."""
+    return prepared
+
+
+class _InProcess:
+    """Stands in for a :class:`ForkWorker` when no core is spare: ``prepare`` runs here, at ``result``."""
+
+    def __init__(self, prepare: Callable[[], Any]) -> None:
+        self.prepare = prepare
+        self._job: Callable[..., Any] | None = None
+
+    def __enter__(self) -> _InProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def submit(self, fn: Callable[..., Any]) -> None:
+        self._job = fn
+
+    def result(self) -> Any:
+        assert self._job is not None
+        return self._job(self.prepare())
+
+
+def _chain(
+    problem: Problem,
+    arch: str,
+    key: str,
+    values: np.ndarray,
+    axis: str | None,
+    robust: dict | None,
+    base: DesignSpec,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[TradeoffPoint]:
+    """The points of ``values`` (in that order), each design warm-started from the one before."""
+    from compdesign.optimize import design
+
     points: list[TradeoffPoint] = []
     previous = None
-    for i, value in enumerate(np.asarray(values, float)):
+    for i, value in enumerate(values):
         spec, request = base, robust
         if key in SPEC_KEYS:
             spec = replace(base, **{SPEC_KEYS[key]: float(value)})  # type: ignore[arg-type]
@@ -201,10 +275,7 @@ def tradeoff(
             )
         )
         previous = spec.theta(result.compensator)[None]
-    meta = (
-        None if robust is None else {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
-    )
-    return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
+    return points
 
 
 def _unmet(verification: dict, robust: dict | None) -> str:
