@@ -518,21 +518,21 @@ class ForkWorker:
     it raised or the worker died. One job is out at a time; a worker serves any number in turn. On
     exit the worker is killed and reaped, so none outlives the block. The worker ends at
     SIGINT/SIGTERM (default handlers): the process group's Ctrl-C is this process's to report.
-    Without ``os.fork`` everything runs here, in :meth:`result`.
+    With ``fork=False``, or without ``os.fork``, everything runs here, in :meth:`result`.
     """
 
     #: how a failed job and a dead worker are reported, after ``what``
     FAILED, ENDED = "cannot compute it", "the worker process ended without a result"
 
-    def __init__(self, prepare: Callable[[], Any], what: str = "worker") -> None:
-        self.prepare, self.what = prepare, what
+    def __init__(self, prepare: Callable[[], Any], what: str = "worker", fork: bool = True) -> None:
+        self.prepare, self.what, self.fork = prepare, what, fork
         self.pid: int | None = None
         self._job: tuple[Callable[..., Any], tuple] | None = None
         self._jobs = self._results = -1
         self._prepared: Any = None
 
     def __enter__(self) -> ForkWorker:
-        if not hasattr(os, "fork"):
+        if not (self.fork and hasattr(os, "fork")):
             return self
         jobs_r, self._jobs = os.pipe()
         self._results, results_w = os.pipe()

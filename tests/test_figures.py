@@ -182,7 +182,7 @@ def test_an_interrupted_design_ends_its_figure_worker(tmp_path, how):
     """Interrupted while the worker lays the figure out: exit 130/143, one line, no process left."""
     import time
 
-    from test_hardening import assert_one_line, session_processes, spawn, wait_for
+    from test_hardening import assert_interrupted, session_processes, spawn, wait_for
 
     proc = spawn(["design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path)], tmp_path)
     sig = signal.SIGTERM if "SIGTERM" in how else signal.SIGINT
@@ -198,7 +198,5 @@ def test_an_interrupted_design_ends_its_figure_worker(tmp_path, how):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 128 + sig and elapsed < 5, (proc.returncode, elapsed, err)
-    assert_one_line(err, "compdesign: interrupted")
-    wait_for(lambda: session_processes(proc.pid) == [], 5)
+    assert_interrupted(proc, sig, elapsed, err, 5)
     assert not (tmp_path / "phi-closed.png").exists()

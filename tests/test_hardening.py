@@ -655,6 +655,13 @@ def wait_for(predicate, timeout_s: float, proc: subprocess.Popen | None = None) 
         time.sleep(0.05)
 
 
+def assert_interrupted(proc: subprocess.Popen, sig: int, elapsed: float, err: str, reap_s: float) -> None:
+    """The command ended by ``sig`` within 5 s with one line, and its whole session is gone within ``reap_s``."""
+    assert proc.returncode == 128 + sig and elapsed < 5, (proc.returncode, elapsed, err)
+    assert_one_line(err, "compdesign: interrupted")
+    wait_for(lambda: session_processes(proc.pid) == [], reap_s)
+
+
 def session_processes(sid: int) -> list[int]:
     """Live (not zombie) processes of the session ``sid``."""
     import psutil
@@ -745,9 +752,7 @@ def test_signals_end_the_whole_tree_and_keep_the_chunks(workdir, how):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 128 + sig and elapsed < 5, (proc.returncode, elapsed, err)
-    assert_one_line(err, "compdesign: interrupted")
-    wait_for(lambda: session_processes(proc.pid) == [], 5 - elapsed)  # the whole tree, within the 5 s
+    assert_interrupted(proc, sig, elapsed, err, 5 - elapsed)  # the whole tree, within the 5 s
     kept = list((workdir / "s.chunks").glob("chunk-*.parquet"))
     assert kept and not (workdir / "s.parquet").exists() and not (workdir / "s.parquet.lock").exists()
     code, _, err = run_sub([*args, "--resume"], workdir)

@@ -8,114 +8,41 @@ import time
 
 from compdesign.cli.common import RAW
 
-#: the recipe: each step is the argument list of one compdesign command, DIR standing for the
+#: the recipe: each step is one compdesign command line (split at spaces), DIR standing for the
 #: output folder; steps that read an earlier step's output come after it
-STEPS: tuple[tuple[str, ...], ...] = (
-    ("reproduce", "--plot", "DIR/reproduce-phi.png"),
-    *(("calibrate", "--axis", axis, "--seed", "1", "--out", "DIR") for axis in ("x", "y", "z")),
-    *(
-        ("design", "--axis", axis, "--arch", arch, "--out", "DIR", "--export", "json,csv,c")
-        for axis in ("phi", "x", "y", "z")
-        for arch in ("open", "closed")
-    ),
-    *(
-        ("design", "--axis", "phi", "--arch", arch, "--transparency", "impedance", "--out", "DIR")
-        for arch in ("open", "closed")
-    ),
-    (
-        "evaluate",
-        "--axis",
-        "phi",
-        "--arch",
-        "closed",
-        "--design",
-        "DIR/phi-closed.json",
-        "--plot",
-        "DIR/transparency-phi-closed.png",
-    ),
-    (
-        "design",
-        "--axis",
-        "phi",
-        "--arch",
-        "closed",
-        "--robust",
-        "thesis-neighbourhood",
-        "--scenarios",
-        "64",
-        "--out",
-        "DIR",
-    ),
-    (
-        "design",
-        "--axis",
-        "phi",
-        "--arch",
-        "closed",
-        "--robust",
-        "literature",
-        "--coverage",
-        "0.75",
-        "--out",
-        "DIR",
-    ),
-    (
-        "tradeoff",
-        "--axis",
-        "phi",
-        "--arch",
-        "closed",
-        "--robust",
-        "literature",
-        "--vary",
-        "coverage=0.5:1.0:6",
-        "--out",
-        "DIR",
-    ),
-    ("design", "--axis", "y", "--arch", "closed", "--robust", "calibration", "--out", "DIR"),
-    *(
-        (
-            "sweep",
-            "evaluate",
-            "--axis",
-            "phi",
-            "--arch",
-            "closed",
-            *which,
-            "--ranges",
-            "thesis-neighbourhood",
-            "--samples",
-            "10000",
-            "--seed",
-            "1",
-            "--out",
-            f"DIR/sweep-phi-closed{suffix}.parquet",
-            "--quiet",
-        )
-        for which, suffix in (
-            (("--compensator", "none"), "-none"),
-            (("--design", "DIR/phi-closed.json"), ""),
-            (("--design", "DIR/phi-closed-robust-thesis-neighbourhood.json"), "-robust"),
-        )
-    ),
-    *(
-        (
-            "zwidth",
-            "--axis",
-            "phi",
-            "--arch",
-            "closed",
-            "--compensator",
-            "none",
-            "--compare",
-            "reference,DIR/phi-closed.json,DIR/phi-closed-robust-thesis-neighbourhood.json",
-            *human,
-            "--out",
-            "DIR",
-        )
-        for human in ((), ("--human", "thesis-neighbourhood"))
-    ),
-    ("summarize", "DIR"),
+_ROBUST = "DIR/phi-closed-robust-thesis-neighbourhood.json"
+STEPS: tuple[tuple[str, ...], ...] = tuple(
+    tuple(line.split())
+    for line in (
+        "reproduce --plot DIR/reproduce-phi.png",
+        *(f"calibrate --axis {axis} --seed 1 --out DIR" for axis in ("x", "y", "z")),
+        *(
+            f"design --axis {axis} --arch {arch} --out DIR --export json,csv,c"
+            for axis in ("phi", "x", "y", "z")
+            for arch in ("open", "closed")
+        ),
+        *(f"design --axis phi --arch {arch} --transparency impedance --out DIR" for arch in ("open", "closed")),
+        "evaluate --axis phi --arch closed --design DIR/phi-closed.json --plot DIR/transparency-phi-closed.png",
+        "design --axis phi --arch closed --robust thesis-neighbourhood --scenarios 64 --out DIR",
+        "design --axis phi --arch closed --robust literature --coverage 0.75 --out DIR",
+        "tradeoff --axis phi --arch closed --robust literature --vary coverage=0.5:1.0:6 --out DIR",
+        "design --axis y --arch closed --robust calibration --out DIR",
+        *(
+            f"sweep evaluate --axis phi --arch closed {which} --ranges thesis-neighbourhood --samples 10000"
+            f" --seed 1 --out DIR/sweep-phi-closed{suffix}.parquet --quiet"
+            for which, suffix in (
+                ("--compensator none", "-none"),
+                ("--design DIR/phi-closed.json", ""),
+                (f"--design {_ROBUST}", "-robust"),
+            )
+        ),
+        *(
+            "zwidth --axis phi --arch closed --compensator none --compare"
+            f" reference,DIR/phi-closed.json,{_ROBUST}{human} --out DIR"
+            for human in ("", " --human thesis-neighbourhood")
+        ),
+        "summarize DIR",
+    )
 )
 
 

@@ -141,8 +141,12 @@ class CoverageObjective:
         without first giving up its band (the margins of most humans are easiest met with no
         band at all); the search keeps the best point by :meth:`merit` met on the way.
         """
-        peak = 0.0 if self.max_gain_db is None else max(0.0, float(a.peak_db[0]) - self.max_gain_db)
+        peak = self.peak_excess(a)
         return -self.value(a) + PENALTY * self.shortfall(a) + (PEAK * (1.0 + peak) if peak > 0 else 0.0)
+
+    def peak_excess(self, a: Assessment) -> float:
+        """How far the compensator's peak gain is above ``max_gain_db`` [dB] (0 within it)."""
+        return 0.0 if self.max_gain_db is None else max(0.0, float(a.peak_db[0]) - self.max_gain_db)
 
     def merit(self, a: Assessment) -> float:
         """To minimise: −value if feasible; SHORT + the shortfall (+ NO_BAND without a band, + PEAK × (1 + the peak gain's excess [dB]));
@@ -150,7 +154,7 @@ class CoverageObjective:
         unstable = int(np.sum(~a.stable))
         if unstable:
             return UNSTABLE + 100.0 * unstable
-        peak = 0.0 if self.max_gain_db is None else max(0.0, float(a.peak_db[0]) - self.max_gain_db)
+        peak = self.peak_excess(a)
         short = self.shortfall(a)
         if peak > 0:
             return SHORT + PEAK * (1.0 + peak) + short
@@ -193,17 +197,19 @@ def run(
 
     seen: list = [None, np.inf]  # the best point met by the merit, and its merit
 
-    def merit(theta: np.ndarray) -> float:
-        m = objective.merit(assess_one(theta))
-        if m < seen[1]:
-            seen[0], seen[1] = np.clip(np.asarray(theta, float), lo, hi), m
-        return m
-
-    def penalised(theta: np.ndarray) -> float:
+    def merit_seen(theta: np.ndarray) -> tuple[float, Assessment]:
+        """The merit of θ and its assessment; the best point met is kept in ``seen``."""
         a = assess_one(theta)
         m = objective.merit(a)
         if m < seen[1]:
             seen[0], seen[1] = np.clip(np.asarray(theta, float), lo, hi), m
+        return m, a
+
+    def merit(theta: np.ndarray) -> float:
+        return merit_seen(theta)[0]
+
+    def penalised(theta: np.ndarray) -> float:
+        m, a = merit_seen(theta)
         return m if m >= UNSTABLE else objective.penalised(a)
 
     # starts: the problem's reference compensator, then the warm starts (a trade-off curve's neighbour, which

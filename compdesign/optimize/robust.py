@@ -73,10 +73,10 @@ if TYPE_CHECKING:
 BETA = 1e-2
 #: NLP plant slots, screening subset and sample, screened starts (equal-section ones first)
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
-#: whether the nominal optimum is a start (0 or 1), and the NLP starts that find it
-NOMINAL_OPTIMUM, NOMINAL_NLP_STARTS = 1, 5
-#: whether the best starts are refined on a tied-section grid (0 or 1), how many, and the grid's steps in ln K and ln z, ln p
-TIED_GRID, TIED_BASES = 1, 2
+#: the NLP starts that find the nominal optimum (a start of the robust search)
+NOMINAL_NLP_STARTS = 5
+#: the best starts refined on a tied-section grid, and the grid's steps in ln K and ln z, ln p
+TIED_BASES = 2
 TIED_GAIN_STEPS, TIED_ROOT_STEPS = (0.0, -0.025, -0.05, -0.075), (-0.05, 0.0, 0.05)
 #: the equal-section family is short-listed on this many scenarios, then ranked on all of them
 EQUAL_SCENARIOS, EQUAL_SHORTLIST = 8, 24
@@ -309,7 +309,7 @@ def run(
 
     def assess_both(theta: np.ndarray) -> tuple[Assessment, Assessment | None]:
         a = assess(evaluator, spec, np.repeat(np.asarray(theta, float)[None], nsc + ncorner, 0))
-        return _rows(a, slice(0, nsc)), (_rows(a, slice(nsc, None)) if ncorner else None)
+        return a.rows(slice(0, nsc)), (a.rows(slice(nsc, None)) if ncorner else None)
 
     def assess_one(theta: np.ndarray) -> Assessment:
         return assess_both(theta)[0]
@@ -336,8 +336,7 @@ def run(
     ranked_eq, stable_sl = _best(np.array(shortlist), per_scenario, spec, EQUAL_STARTS)
     ranked_gen, stable_gen = _best(general, per_scenario[:SCREEN_SCENARIOS], spec, STARTS - EQUAL_STARTS)
     starts = [*ranked_eq, *ranked_gen]
-    if NOMINAL_OPTIMUM:
-        starts.append(nominal_optimum(problem, spec))
+    starts.append(nominal_optimum(problem, spec))
     if nominal_starts:
         starts += nominal_designs(problem, spec, scenarios, nominal_starts)
     if warm is not None:
@@ -364,7 +363,7 @@ def run(
     met = [*(r.theta for r in nlp), *starts]
     merits = [merit_of(r.theta) for r in nlp] + merits
     theta, merit = met[int(np.argmin(merits))], min(merits)
-    if TIED_GRID and merit < SHORT:
+    if merit < SHORT:
         # the best points' sections tied, on a small grid of K, z and p around each: the robust optimum
         # often leaves the peak-gain limit (a lower K lowers the resonance humans' peak), which the
         # NLP's worst band and the equal-section screening (K at the limit) do not reach
@@ -417,13 +416,6 @@ def run(
         "seconds": {"screen": round(t_screen, 4), "nlp": round(t_nlp, 4), "simplex": round(t_simplex, 4)},
     }
     return theta, stats
-
-
-def _rows(a: Assessment, rows: slice) -> Assessment:
-    """Some rows of an :class:`Assessment` (without its evaluation)."""
-    return Assessment(
-        a.band_hz[rows], a.gm_db[rows], a.pm_deg[rows], a.stable[rows], a.peak_db[rows], a.violation[rows]
-    )
 
 
 def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable: np.ndarray) -> str:

@@ -175,6 +175,17 @@ class Assessment:
         """To minimise: −band for feasible candidates, 1e3 + violation otherwise."""
         return np.where(self.feasible, -self.band_hz, 1e3 + self.violation)
 
+    def rows(self, index: slice | np.ndarray) -> Assessment:
+        """The candidates ``index`` selects, as an Assessment of their own (without the evaluation)."""
+        return Assessment(
+            self.band_hz[index],
+            self.gm_db[index],
+            self.pm_deg[index],
+            self.stable[index],
+            self.peak_db[index],
+            self.violation[index],
+        )
+
 
 def assess(evaluator: Evaluator, spec: DesignSpec, theta: np.ndarray, guarded: bool = True) -> Assessment:
     """Exact band, margins, stability and peak gain of θ (B, 1 + 2n) on ``evaluator``'s loop.

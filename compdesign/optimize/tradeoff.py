@@ -150,11 +150,7 @@ def tradeoff(
     else:
         half = (total + 1) // 2
         lower, upper = values[:half], values[half:][::-1]
-        with (
-            ForkWorker(lambda: run(upper), "the trade-off's upper half")
-            if spare_core()
-            else _InProcess(lambda: run(upper)) as worker
-        ):
+        with ForkWorker(lambda: run(upper), "the trade-off's upper half", fork=spare_core()) as worker:
             points = run(lower, progress)
             worker.submit(_prepared)
             points += worker.result()[::-1]
@@ -169,27 +165,6 @@ def tradeoff(
 def _prepared(prepared: Any) -> Any:
     """A :class:`ForkWorker` job that returns what the worker prepared."""
     return prepared
-
-
-class _InProcess:
-    """Stands in for a :class:`ForkWorker` when no core is spare: ``prepare`` runs here, at ``result``."""
-
-    def __init__(self, prepare: Callable[[], Any]) -> None:
-        self.prepare = prepare
-        self._job: Callable[..., Any] | None = None
-
-    def __enter__(self) -> _InProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-    def submit(self, fn: Callable[..., Any]) -> None:
-        self._job = fn
-
-    def result(self) -> Any:
-        assert self._job is not None
-        return self._job(self.prepare())
 
 
 def _chain(

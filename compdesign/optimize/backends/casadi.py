@@ -232,7 +232,7 @@ class CasadiDesigner:
         statuses: list[list[str]] = [[] for _ in range(k)]
         structure = self.structures(theta, first.band_hz, first)
         best_theta = [theta[i].copy() for i in range(k)]
-        best_row = [_row(first, i) for i in range(k)]
+        best_row = [first.rows(slice(i, i + 1)) for i in range(k)]
         active = np.ones(k, bool)
         duals: list[Duals | None] = [None] * k
         for _ in range(EXCHANGE_ROUNDS):
@@ -269,7 +269,7 @@ class CasadiDesigner:
             band_nlp = np.exp(u[idx]) / (2 * np.pi)
             new = self.structures(theta[idx], np.maximum(exact.band_hz, band_nlp), exact)
             for j, i in enumerate(idx.tolist()):
-                row = _row(exact, j)
+                row = exact.rows(slice(j, j + 1))
                 if row.merit()[0] <= best_row[i].merit()[0]:
                     best_theta[i], best_row[i] = theta[i].copy(), row
                 changed = new[j].signature() != structure[i].signature()
@@ -379,13 +379,6 @@ def solve_worker(d: CasadiDesigner) -> ForkWorker | nullcontext[None]:
     """A worker that solves beside this process with ``d``'s IPOPT solvers (forked: the NLP is not
     built again) when a core is spare (:func:`compdesign._util.spare_core`); a null context otherwise."""
     return ForkWorker(lambda: d.solver, "the multistart") if spare_core() else nullcontext()
-
-
-def _row(a: Assessment, i: int) -> Assessment:
-    """Row ``i`` of an :class:`~compdesign.optimize.spec.Assessment` as a batch of one."""
-    return Assessment(
-        *(getattr(a, f)[i : i + 1] for f in ("band_hz", "gm_db", "pm_deg", "stable", "peak_db", "violation"))
-    )
 
 
 # --------------------------------------------------------------------------- backend
