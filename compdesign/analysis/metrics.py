@@ -207,8 +207,8 @@ class CoarseBounds:
     mag2_hi: np.ndarray
 
 
-#: rows per block of :func:`coarse_bounds`, so that its temporaries stay in cache (about 3× faster
-#: than one block of 1000 rows here)
+#: rows per block of :func:`coarse_bounds` and of the interval tests, so that their temporaries stay
+#: in cache (about 3× faster than one block of 1000 rows here)
 BOUNDS_BLOCK = 128
 
 
@@ -222,10 +222,23 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
     nb, npts = gain.shape[0], w.shape[1]
     c = np.empty((nb, npts), complex)
     lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))
-    for start in range(0, nb, BOUNDS_BLOCK):
-        blk = slice(start, start + BOUNDS_BLOCK)
-        _bounds_block(w if w.shape[0] == 1 else w[blk], gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
+    for blk in _row_blocks(nb):
+        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
     return CoarseBounds(c, lo, hi)
+
+
+def _row_blocks(nb: int) -> list[slice]:
+    """Slices of at most ``BOUNDS_BLOCK`` rows that cover a batch of ``nb``.
+
+    The interval tests run block by block, so that their temporaries (B, K) stay small: large
+    ones come from fresh pages of the allocator, which costs more than the arithmetic.
+    """
+    return [slice(start, start + BOUNDS_BLOCK) for start in range(0, nb, BOUNDS_BLOCK)]
+
+
+def _rows_of(arr: np.ndarray, blk: slice) -> np.ndarray:
+    """The rows of a per-plant array (G, ...) for the compensators ``blk``; one plant's row broadcasts."""
+    return arr if arr.shape[0] == 1 else arr[blk]
 
 
 def _bounds_block(
@@ -316,19 +329,20 @@ def _gather(
     return factors.omega[g, k], out
 
 
-def transparency_mag2_bounds(factors: LoopFactors, bounds: CoarseBounds) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of |transparency|² over each interval: each (B, K).
+def transparency_mag2_bounds(
+    factors: LoopFactors, bounds: CoarseBounds, blk: slice = slice(None)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of |transparency|² over each interval of rows ``blk``: each (B, K).
 
     |C|²·|a|² for the thesis definition; for a·C + b the triangle inequality on the
     per-interval bounds of |a·C| and |b|.
     """
-    nb = bounds.mag2_lo.shape[0]
-    t_m2 = _per_row(factors.transparency_mag2, nb)
-    lo, hi = bounds.mag2_lo * t_m2[..., 0], bounds.mag2_hi * t_m2[..., 1]
+    t_m2 = _rows_of(factors.transparency_mag2, blk)
+    lo, hi = bounds.mag2_lo[blk] * t_m2[..., 0], bounds.mag2_hi[blk] * t_m2[..., 1]
     if factors.offset is None:
         return lo, hi
     assert factors.offset_mag2 is not None  # built with the offset
-    b_m2 = _per_row(factors.offset_mag2, nb)
+    b_m2 = _rows_of(factors.offset_mag2, blk)
     p_lo, p_hi, b_lo, b_hi = np.sqrt(lo), np.sqrt(hi), np.sqrt(b_m2[..., 0]), np.sqrt(b_m2[..., 1])
     lower = np.maximum(0.0, np.maximum(p_lo - b_hi, b_lo - p_hi))
     return lower * lower, (p_hi + b_hi) ** 2
@@ -429,11 +443,14 @@ def band_search(
     nb = gain.shape[0]
     lim_hi = 10 ** (band_db / 10)
     lim_lo = 1.0 / lim_hi
-    t_lo, t_hi = transparency_mag2_bounds(factors, bounds)
     start = factors.omega[:, :, 0]
-    candidate = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
-    np.logical_not(candidate, out=candidate)
-    candidate &= (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    in_range = (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+    candidate = np.empty((nb, start.shape[1]), bool)
+    for blk in _row_blocks(nb):
+        t_lo, t_hi = transparency_mag2_bounds(factors, bounds, blk)
+        inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
+        np.logical_not(inside, out=inside)
+        np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
@@ -673,26 +690,36 @@ def crossing_search(
     Only the intervals whose bounds may reach |L| = 1 or ∠L = ±180° are evaluated densely.
     """
     nb = gain.shape[0]
-    l_m2 = _per_row(factors.loop_mag2, nb)
-    # gain crossovers: intervals where |L|² may reach 1
-    maybe = (bounds.mag2_hi * l_m2[..., 1] >= 1) & (bounds.mag2_lo * l_m2[..., 0] <= 1)
-    rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
     # moves over the interval from its left end. A cheap test keeps a superset of them: it takes
     # the compensator-independent bound on ∠C's share of v, and for v < π/2, π − |∠L| ≤ v needs
     # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v is
     # widened by 1e-12 against rounding). The exact test then runs on that superset only.
-    lc = bounds.c[:, :-1] * factors.loop[:, :, 0]
-    x, y = lc.real, lc.imag
-    loop_var = _per_row(factors.loop_phase_var, nb)
-    vs = np.broadcast_to(phase_variation_bound(factors, zeros.shape[1]) + factors.loop_phase_var + 1e-12, x.shape)
-    maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
-    maybe &= x < 0
-    maybe |= vs >= np.pi / 2
-    rows, k = np.nonzero(maybe)
-    v = phase_variation(factors, zeros, poles, rows, k) + loop_var[rows, k]
-    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v
-    rows, k = rows[near], k[near]
+    vs = phase_variation_bound(factors, zeros.shape[1]) + factors.loop_phase_var + 1e-12  # (G, K)
+    tan_den, tan_num, wide = np.pi**2 - 4 * vs * vs, np.pi**2 * vs, vs >= np.pi / 2
+    any_wide = bool(wide.any())
+    pairs: list[tuple[np.ndarray, ...]] = []
+    for blk in _row_blocks(nb):
+        # gain crossovers: intervals where |L|² may reach 1
+        l_m2 = _rows_of(factors.loop_mag2, blk)
+        maybe = bounds.mag2_hi[blk] * l_m2[..., 1] >= 1
+        maybe &= bounds.mag2_lo[blk] * l_m2[..., 0] <= 1
+        rows_gain, k_gain = np.nonzero(maybe)
+        lc = bounds.c[blk, :-1] * _rows_of(factors.loop, blk)[:, :, 0]
+        x, y = lc.real, lc.imag
+        maybe = np.abs(y) * _rows_of(tan_den, blk) <= _rows_of(tan_num, blk) * np.abs(x)
+        maybe &= x < 0
+        if any_wide:
+            maybe |= _rows_of(wide, blk)
+        rows, k = np.nonzero(maybe)
+        at = rows + blk.start
+        v = (
+            phase_variation(factors, zeros, poles, at, k)
+            + factors.loop_phase_var[at if factors.loop_phase_var.shape[0] > 1 else 0, k]
+        )
+        near = np.pi - np.abs(np.angle(lc[rows, k])) <= v
+        pairs.append((rows_gain + blk.start, k_gain, at[near], k[near]))
+    rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (np.zeros(0, int),) * 4
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
     omega_all, lo_all = _gather(
