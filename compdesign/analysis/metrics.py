@@ -294,12 +294,22 @@ def phase_variation(
     """
     g = rows if factors.comp_omega.shape[0] > 1 else np.zeros_like(rows)
     w_a, w_b = factors.comp_omega[g, k, 0], factors.comp_omega[g, k, -1]
-    prod = w_a * w_b
-    total = np.zeros(rows.size)
+    return _section_phase_rates(w_a * w_b, zeros[rows], poles[rows]) * (w_b - w_a)
+
+
+def _section_phase_rates(prod: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Σ_i max(z_i/(P + z_i²), p_i/(P + p_i²)) for P = Ω_aΩ_b: (N,) or (B, K).
+
+    ``prod`` (N,) with ``zeros``, ``poles`` (N, n), or (G, K) against (B, n) (a row of sections
+    per row of the result).
+    """
+    if prod.ndim == 2:
+        zeros, poles = zeros[:, :, None], poles[:, :, None]
+    total = np.zeros(np.broadcast_shapes(prod.shape, zeros.shape[:1] + prod.shape[1:]))
     for i in range(zeros.shape[1]):
-        z, p = zeros[rows, i], poles[rows, i]
+        z, p = zeros[:, i], poles[:, i]
         total += np.maximum(z / (prod + z * z), p / (prod + p * p))
-    return total * (w_b - w_a)
+    return total
 
 
 def phase_variation_bound(factors: LoopFactors, sections: int) -> np.ndarray:
@@ -691,13 +701,12 @@ def crossing_search(
     """
     nb = gain.shape[0]
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
-    # moves over the interval from its left end. A cheap test keeps a superset of them: it takes
-    # the compensator-independent bound on ∠C's share of v, and for v < π/2, π − |∠L| ≤ v needs
-    # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v is
-    # widened by 1e-12 against rounding). The exact test then runs on that superset only.
-    vs = phase_variation_bound(factors, zeros.shape[1]) + factors.loop_phase_var + 1e-12  # (G, K)
-    tan_den, tan_num, wide = np.pi**2 - 4 * vs * vs, np.pi**2 * vs, vs >= np.pi / 2
-    any_wide = bool(wide.any())
+    # moves over the interval from its left end (:func:`phase_variation`, on every interval of a
+    # block at once). For v < π/2, π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L| there,
+    # with tan v < π²·v/(π² − 4v²) (Becker–Stark; v widened by 1e-12 against rounding): that cheap
+    # test keeps a superset of the intervals, and the exact one runs on the superset only.
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
+    prod, width = w_a * w_b, w_b - w_a  # (G, K)
     pairs: list[tuple[np.ndarray, ...]] = []
     for blk in _row_blocks(nb):
         # gain crossovers: intervals where |L|² may reach 1
@@ -705,20 +714,18 @@ def crossing_search(
         maybe = bounds.mag2_hi[blk] * l_m2[..., 1] >= 1
         maybe &= bounds.mag2_lo[blk] * l_m2[..., 0] <= 1
         rows_gain, k_gain = np.nonzero(maybe)
+        v = _section_phase_rates(_rows_of(prod, blk), zeros[blk], poles[blk])
+        v *= _rows_of(width, blk)
+        v += _rows_of(factors.loop_phase_var, blk)
+        vs = v + 1e-12
         lc = bounds.c[blk, :-1] * _rows_of(factors.loop, blk)[:, :, 0]
         x, y = lc.real, lc.imag
-        maybe = np.abs(y) * _rows_of(tan_den, blk) <= _rows_of(tan_num, blk) * np.abs(x)
+        maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
         maybe &= x < 0
-        if any_wide:
-            maybe |= _rows_of(wide, blk)
+        maybe |= vs >= np.pi / 2
         rows, k = np.nonzero(maybe)
-        at = rows + blk.start
-        v = (
-            phase_variation(factors, zeros, poles, at, k)
-            + factors.loop_phase_var[at if factors.loop_phase_var.shape[0] > 1 else 0, k]
-        )
-        near = np.pi - np.abs(np.angle(lc[rows, k])) <= v
-        pairs.append((rows_gain + blk.start, k_gain, at[near], k[near]))
+        near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
+        pairs.append((rows_gain + blk.start, k_gain, rows[near] + blk.start, k[near]))
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (np.zeros(0, int),) * 4
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
