@@ -20,10 +20,9 @@ NO_SECTIONS = np.zeros((1, 0))
 def unit_gain_band(fun, fac):
     """The ±3 dB band of ``fun`` with C = 1 over 1 mHz–1 kHz, from its factors ``fac``."""
     gain = np.array([1.0])
-    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
     exact = exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS)
     return transparency_band(
-        fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact, 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1)
+        fac, gain, NO_SECTIONS, NO_SECTIONS, exact, 2 * np.pi * 1e-3, 2 * np.pi * 1e3, 3.0, np.ones(1)
     )
 
 
@@ -103,8 +102,7 @@ def test_margins_of_known_loop_with_sections():
     fac = factors_for(fun, f_lo=1e-3, f_hi=10)
     gain = np.array([1.0, 3.0])
     zeros, poles = np.array([[3.0], [5.0]]), np.array([[3.0], [5.0]])  # flat sections
-    bounds = coarse_bounds(fac, gain, zeros, poles)
-    m = loop_margins(fac, bounds, gain, zeros, poles, exact_of(fun, gain, zeros, poles))
+    m = loop_margins(fac, gain, zeros, poles, exact_of(fun, gain, zeros, poles))
     np.testing.assert_allclose(m.gm_db, 20 * np.log10(6 / gain), atol=1e-10)
     np.testing.assert_allclose(m.gm_hz, np.sqrt(2) / (2 * np.pi), rtol=1e-10)
     for b in range(2):
@@ -119,8 +117,7 @@ def test_negative_gain_margin_for_conditionally_stable_loop():
     fun = lambda w: 20.0 * (1j * w + 0.5) ** 2 / ((1j * w) ** 3 * (1j * w + 10))  # noqa: E731
     fac = factors_for(fun)
     gain = np.array([1.0])
-    bounds = coarse_bounds(fac, gain, NO_SECTIONS, NO_SECTIONS)
-    m = loop_margins(fac, bounds, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS))
+    m = loop_margins(fac, gain, NO_SECTIONS, NO_SECTIONS, exact_of(fun, gain, NO_SECTIONS, NO_SECTIONS))
     gms = [c["gm_db"] for c in m.crossings.for_row(0) if c["type"] == "phase"]
     assert any(g < 0 for g in gms)
     assert m.gm_db[0] == min(gms, key=abs)

@@ -19,13 +19,13 @@ from compdesign.analysis.grid import POINTS_PER_DECADE, SUBDIVISIONS
 from compdesign.analysis.loops import REPORTED_LOOPS, TRANSPARENCY_DEFINITIONS, HapticLoop
 from compdesign.analysis.metrics import (
     Band,
-    CoarseBounds,
     Crossings,
+    IntervalTests,
     LoopFactors,
     Margins,
     band_search,
-    coarse_bounds,
     crossing_search,
+    interval_tests,
     refine_roots,
     stiffness_error_pct,
     transparency_band,
@@ -158,15 +158,12 @@ class Evaluator:
         gain: npt.ArrayLike,
         zeros: npt.ArrayLike,
         poles: npt.ArrayLike,
-        bounds: CoarseBounds | None = None,
     ) -> Band:
         """The ±band_db band of B compensators under ``definition``: a :class:`~compdesign.analysis.metrics.Band`."""
         factors = self._definition(definition)[0]
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
-        bounds = coarse_bounds(factors, gain, zeros, poles) if bounds is None else bounds
         return transparency_band(
             factors,
-            bounds,
             gain,
             zeros,
             poles,
@@ -237,13 +234,14 @@ class Evaluator:
         the other definition's band is computed too (``bands``).
         """
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
-        bounds = coarse_bounds(self.factors, gain, zeros, poles)
-        band, margins = self._band_and_margins(gain, zeros, poles, bounds)
+        band_range = (2 * np.pi * self.f_min_hz, self.loop.nyquist, self.band_db)
+        tests = interval_tests(self.factors, gain, zeros, poles, band_range)
+        band, margins = self._band_and_margins(gain, zeros, poles, tests)
         bands = {self.transparency: band}
         if both:
             for other in TRANSPARENCY_DEFINITIONS:
                 if other != self.transparency:
-                    bands[other] = self.band(other, gain, zeros, poles, bounds)
+                    bands[other] = self.band(other, gain, zeros, poles)
             bands = {name: bands[name] for name in TRANSPARENCY_DEFINITIONS}
         loop = self.loop
         stable, abscissa = loop.stability(gain, zeros, poles)
@@ -265,7 +263,7 @@ class Evaluator:
         )
 
     def _band_and_margins(
-        self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, bounds: CoarseBounds
+        self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, tests: IntervalTests
     ) -> tuple[Band, Margins]:
         """The band of the evaluator's definition and the margins, their roots refined together.
 
@@ -273,10 +271,11 @@ class Evaluator:
         evaluates the transparency and L once per iteration for all of them.
         """
         loop, nb = self.loop, gain.shape[0]
+        assert tests.band is not None  # the evaluation's tests include the band's
         band = band_search(
-            self.factors, bounds, gain, zeros, poles, 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db
+            self.factors, tests.band, gain, zeros, poles, 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db
         )
-        cross = crossing_search(self.factors, bounds, gain, zeros, poles)
+        cross = crossing_search(self.factors, tests, gain, zeros, poles)
         n_band = band.rows.size
         rows = np.concatenate([band.rows, cross.rows])
 

@@ -207,8 +207,8 @@ class CoarseBounds:
     mag2_hi: np.ndarray
 
 
-#: rows per block of :func:`coarse_bounds` and of the interval tests, so that their temporaries stay
-#: in cache (about 3× faster than one block of 1000 rows here)
+#: rows per block of :func:`coarse_bounds` and of :func:`interval_tests`, so that their temporaries
+#: stay in cache (about 3× faster than one block of 1000 rows here)
 BOUNDS_BLOCK = 128
 
 
@@ -230,8 +230,7 @@ def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, pol
 def _row_blocks(nb: int) -> list[slice]:
     """Slices of at most ``BOUNDS_BLOCK`` rows that cover a batch of ``nb``.
 
-    The interval tests run block by block, so that their temporaries (B, K) stay small: large
-    ones come from fresh pages of the allocator, which costs more than the arithmetic.
+    The interval tests run block by block, so that their temporaries (B, K) stay in cache.
     """
     return [slice(start, start + BOUNDS_BLOCK) for start in range(0, nb, BOUNDS_BLOCK)]
 
@@ -342,13 +341,14 @@ def _gather(
 def transparency_mag2_bounds(
     factors: LoopFactors, bounds: CoarseBounds, blk: slice = slice(None)
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of |transparency|² over each interval of rows ``blk``: each (B, K).
+    """Lower and upper bounds of |transparency|² over each interval: each (B, K).
 
-    |C|²·|a|² for the thesis definition; for a·C + b the triangle inequality on the
-    per-interval bounds of |a·C| and |b|.
+    ``bounds`` are those of the compensators ``blk`` of the batch (for a batch of plants, the
+    factors' rows ``blk``). |C|²·|a|² for the thesis definition; for a·C + b the triangle
+    inequality on the per-interval bounds of |a·C| and |b|.
     """
     t_m2 = _rows_of(factors.transparency_mag2, blk)
-    lo, hi = bounds.mag2_lo[blk] * t_m2[..., 0], bounds.mag2_hi[blk] * t_m2[..., 1]
+    lo, hi = bounds.mag2_lo * t_m2[..., 0], bounds.mag2_hi * t_m2[..., 1]
     if factors.offset is None:
         return lo, hi
     assert factors.offset_mag2 is not None  # built with the offset
@@ -360,6 +360,105 @@ def transparency_mag2_bounds(
 
 def _per_row(arr: np.ndarray, nb: int) -> np.ndarray:
     return np.broadcast_to(arr, (nb,) + arr.shape[1:])
+
+
+@dataclass(frozen=True)
+class IntervalTests:
+    """The intervals of a batch that the interval bounds cannot clear.
+
+    Attributes
+    ----------
+    band : (B, K) bool, intervals in [ω_min, ω_cap) where the transparency may leave the corridor
+        (``None`` when not tested)
+    gain, phase : (rows, k), each (N,) int, ordered by row then interval: the intervals where |L|
+        may reach 1 and where ∠L may reach ±180° (empty when not tested)
+    """
+
+    band: np.ndarray | None
+    gain: tuple[np.ndarray, np.ndarray]
+    phase: tuple[np.ndarray, np.ndarray]
+
+
+def interval_tests(
+    factors: LoopFactors,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    band: tuple[float, float, float] | None,
+    crossings: bool = True,
+) -> IntervalTests:
+    """The band's and the crossovers' interval tests of B compensators, one block of rows at a time.
+
+    ``band`` = (ω_min [rad/s], ω_cap [rad/s], band_db), or ``None`` for no band test. Each block's
+    :class:`CoarseBounds` are made and used before the next block's, so that no temporary spans
+    the whole batch.
+    """
+    nb, n_int = gain.shape[0], factors.omega.shape[1]
+    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
+    candidate = None if band is None else np.empty((nb, n_int), bool)
+    if band is not None:
+        omega_min, omega_cap, band_db = band
+        start = factors.omega[:, :, 0]
+        in_range = (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+        lim_hi = 10 ** (band_db / 10)
+        lim_lo = 1.0 / lim_hi
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
+    prod, width = w_a * w_b, w_b - w_a  # (G, K)
+    pairs: list[tuple[np.ndarray, ...]] = []
+    for blk in _row_blocks(nb):
+        rows_blk = gain[blk].shape[0]
+        c, lo, hi = np.empty((rows_blk, n_int + 1), complex), np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
+        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c, lo, hi)
+        bounds = CoarseBounds(c, lo, hi)
+        if candidate is not None:
+            t_lo, t_hi = transparency_mag2_bounds(factors, bounds, blk)
+            inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
+            np.logical_not(inside, out=inside)
+            np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
+        if crossings:
+            pairs.append(_crossing_tests(factors, bounds, blk, zeros[blk], poles[blk], prod, width))
+    empty = np.zeros(0, int)
+    rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
+    return IntervalTests(candidate, (rows_gain, k_gain), (rows, k))
+
+
+def _crossing_tests(
+    factors: LoopFactors,
+    bounds: CoarseBounds,
+    blk: slice,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    prod: np.ndarray,
+    width: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """The gain and phase tests of one block of rows ``blk`` (``bounds``, ``zeros``, ``poles`` of those rows).
+
+    Returns (rows, k) of the intervals where |L|² may reach 1, then (rows, k) of those where ∠L
+    may reach ±180°, rows counted in the whole batch. ``prod`` and ``width`` (G, K) are Ω_aΩ_b
+    and Ω_b − Ω_a of each interval.
+    """
+    # gain crossovers: intervals where |L|² may reach 1
+    l_m2 = _rows_of(factors.loop_mag2, blk)
+    maybe = bounds.mag2_hi * l_m2[..., 1] >= 1
+    maybe &= bounds.mag2_lo * l_m2[..., 0] <= 1
+    rows_gain, k_gain = np.nonzero(maybe)
+    # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
+    # moves over the interval from its left end (:func:`phase_variation`, on every interval at
+    # once). For v < π/2, π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with
+    # tan v < π²·v/(π² − 4v²) (Becker–Stark; v widened by 1e-12 against rounding): that cheap test
+    # keeps a superset of the intervals, and the exact one runs on the superset only.
+    v = _section_phase_rates(_rows_of(prod, blk), zeros, poles)
+    v *= _rows_of(width, blk)
+    v += _rows_of(factors.loop_phase_var, blk)
+    vs = v + 1e-12
+    lc = bounds.c[:, :-1] * _rows_of(factors.loop, blk)[:, :, 0]
+    x, y = lc.real, lc.imag
+    maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
+    maybe &= x < 0
+    maybe |= vs >= np.pi / 2
+    rows, k = np.nonzero(maybe)
+    near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
+    return rows_gain + blk.start, k_gain, rows[near] + blk.start, k[near]
 
 
 # --------------------------------------------------------------------------- band
@@ -416,7 +515,6 @@ class BandSearch:
 
 def transparency_band(
     factors: LoopFactors,
-    bounds: CoarseBounds,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
@@ -430,14 +528,16 @@ def transparency_band(
 
     :func:`band_search`, then its exits refined on ``exact``, the transparency.
     """
-    search = band_search(factors, bounds, gain, zeros, poles, omega_min, omega_cap, band_db)
+    candidate = interval_tests(factors, gain, zeros, poles, (omega_min, omega_cap, band_db), crossings=False).band
+    assert candidate is not None  # tested with the band
+    search = band_search(factors, candidate, gain, zeros, poles, omega_min, omega_cap, band_db)
     r = search.rows
     return search.finish(refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets), dc)
 
 
 def band_search(
     factors: LoopFactors,
-    bounds: CoarseBounds,
+    candidate: np.ndarray,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
@@ -447,20 +547,11 @@ def band_search(
 ) -> BandSearch:
     """Where the transparency first leaves the ±``band_db`` corridor above ``omega_min``, bracketed.
 
-    ``omega_min`` [rad/s] must be a coarse point; the band is capped at
-    ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
+    ``candidate`` (B, K) bool: the intervals the bounds cannot clear (:func:`interval_tests`),
+    cleared in place as the search settles them. ``omega_min`` [rad/s] must be a coarse point;
+    the band is capped at ``omega_cap`` [rad/s], which must be a coarse point or lie above the grid.
     """
     nb = gain.shape[0]
-    lim_hi = 10 ** (band_db / 10)
-    lim_lo = 1.0 / lim_hi
-    start = factors.omega[:, :, 0]
-    in_range = (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
-    candidate = np.empty((nb, start.shape[1]), bool)
-    for blk in _row_blocks(nb):
-        t_lo, t_hi = transparency_mag2_bounds(factors, bounds, blk)
-        inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
-        np.logical_not(inside, out=inside)
-        np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
     band = np.full(nb, omega_cap)
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
@@ -672,7 +763,6 @@ class CrossingSearch:
 
 def loop_margins(
     factors: LoopFactors,
-    bounds: CoarseBounds,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
@@ -686,47 +776,21 @@ def loop_margins(
     Nyquist: L(z = −1) is real, and a negative value is a phase crossover there
     (as MATLAB's ``allmargin`` reports it).
     """
-    search = crossing_search(factors, bounds, gain, zeros, poles)
+    search = crossing_search(factors, interval_tests(factors, gain, zeros, poles, None), gain, zeros, poles)
     r = search.rows
     omega = refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets)
     return search.finish(gain.shape[0], omega, exact, nyquist)
 
 
 def crossing_search(
-    factors: LoopFactors, bounds: CoarseBounds, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+    factors: LoopFactors, tests: IntervalTests, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
 ) -> CrossingSearch:
     """Brackets of every gain and phase crossover of L between dense points.
 
-    Only the intervals whose bounds may reach |L| = 1 or ∠L = ±180° are evaluated densely.
+    Only the intervals whose bounds may reach |L| = 1 or ∠L = ±180° (``tests``, from
+    :func:`interval_tests`) are evaluated densely.
     """
-    nb = gain.shape[0]
-    # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
-    # moves over the interval from its left end (:func:`phase_variation`, on every interval of a
-    # block at once). For v < π/2, π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L| there,
-    # with tan v < π²·v/(π² − 4v²) (Becker–Stark; v widened by 1e-12 against rounding): that cheap
-    # test keeps a superset of the intervals, and the exact one runs on the superset only.
-    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
-    prod, width = w_a * w_b, w_b - w_a  # (G, K)
-    pairs: list[tuple[np.ndarray, ...]] = []
-    for blk in _row_blocks(nb):
-        # gain crossovers: intervals where |L|² may reach 1
-        l_m2 = _rows_of(factors.loop_mag2, blk)
-        maybe = bounds.mag2_hi[blk] * l_m2[..., 1] >= 1
-        maybe &= bounds.mag2_lo[blk] * l_m2[..., 0] <= 1
-        rows_gain, k_gain = np.nonzero(maybe)
-        v = _section_phase_rates(_rows_of(prod, blk), zeros[blk], poles[blk])
-        v *= _rows_of(width, blk)
-        v += _rows_of(factors.loop_phase_var, blk)
-        vs = v + 1e-12
-        lc = bounds.c[blk, :-1] * _rows_of(factors.loop, blk)[:, :, 0]
-        x, y = lc.real, lc.imag
-        maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
-        maybe &= x < 0
-        maybe |= vs >= np.pi / 2
-        rows, k = np.nonzero(maybe)
-        near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
-        pairs.append((rows_gain + blk.start, k_gain, rows[near] + blk.start, k[near]))
-    rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (np.zeros(0, int),) * 4
+    (rows_gain, k_gain), (rows, k) = tests.gain, tests.phase
     # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
     omega_all, lo_all = _gather(
