@@ -198,8 +198,8 @@ class CoarseBounds:
     c : (B, K+1) complex, C at the coarse points
     mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
 
-    The bound on how far ∠C moves over an interval is computed only where it is needed
-    (:func:`phase_variation`).
+    The bound on how far ∠C moves over an interval (:func:`phase_variation`) is computed with
+    the crossover tests (:func:`interval_tests`), which make these bounds block by block.
     """
 
     c: np.ndarray
