@@ -3,10 +3,13 @@
 import numpy as np
 import pytest
 
+from compdesign.analysis import metrics
+from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.grid import build_grid
 from compdesign.analysis.metrics import (
     LoopFactors,
     coarse_bounds,
+    interval_tests,
     loop_margins,
     phase_variation,
     phase_variation_bound,
@@ -140,3 +143,34 @@ def test_interval_bounds_contain_the_dense_response(rng):
     var = phase_variation(fac, zeros, poles, rows, k).reshape(dphi.shape[:2])
     assert np.all(dphi <= var[..., None] + 1e-12)
     assert np.all(var <= phase_variation_bound(fac, 2) * (1 + 1e-12))
+
+
+def perturbed_batch(rng, comp, size, spread):
+    """``size`` copies of ``comp`` with gain, zeros and poles scaled by up to 10**±spread."""
+    g, z, p = comp.arrays()
+    return (
+        g * 10 ** rng.uniform(-spread, spread, size),
+        z * 10 ** rng.uniform(-spread, spread, (size, z.shape[1])),
+        p * 10 ** rng.uniform(-spread, spread, (size, p.shape[1])),
+    )
+
+
+@pytest.mark.parametrize("arch", ["open", "closed"])
+def test_interval_tests_keep_every_dense_phase_crossover(phi, rng, monkeypatch, arch):
+    """Each interval whose dense points show ∠L crossing ±180° passes the phase test, and the
+    intervals do not depend on how the batch is cut into blocks."""
+    ev = Evaluator.for_problem(phi, arch, "discrete")
+    fac, batch = ev.factors, perturbed_batch(rng, phi.reference(arch), 200, 0.8)
+    band = (2 * np.pi * phi.f_min_hz, ev.loop.nyquist, phi.band_db)
+    whole = interval_tests(fac, *batch, band)
+    omega = fac.omega[0]
+    lo = ev.loop.responses(omega.reshape(1, -1), *batch)[1].reshape((200,) + omega.shape)
+    im, re = lo.imag, lo.real
+    rows, k, _ = np.nonzero((im[..., :-1] * im[..., 1:] < 0) & (np.minimum(re[..., :-1], re[..., 1:]) < 0))
+    assert rows.size > 0  # the batch has phase crossovers to find
+    assert set(zip(rows.tolist(), k.tolist())) <= set(zip(*(x.tolist() for x in whole.phase)))
+    monkeypatch.setattr(metrics, "BOUNDS_BLOCK", 7)
+    small = interval_tests(fac, *batch, band)
+    assert np.array_equal(small.band, whole.band)
+    for a, b in zip(small.gain + small.phase, whole.gain + whole.phase):
+        assert np.array_equal(a, b)
