@@ -17,6 +17,7 @@ from compdesign.studies.calibrate import (
     calibrate,
     case_ok,
     free_parameters,
+    global_search,
     measurement_consistency,
     region_scenarios,
     region_text,
@@ -63,6 +64,25 @@ def test_axis_files_follow_table_3_1(axis):
         assert p.Kp == 0.0
     assert p.reference("open").gain == {"x": 1.5, "y": 0.9, "z": 1.5}[axis]
     assert p.reference("closed").zeros == {"x": (7.7, 44.0), "y": (15.0, 30.0), "z": (9.5, 40.0)}[axis]
+
+
+#: the thesis's chapter IV X-axis measurements (case text; its Table 4-2 is missing) and Table 4-1's bands:
+#: case → (PM [deg], GM [dB], band [Hz]); C_h1x and C_h2x as printed in the case text
+THESIS_X = {"A": (88.0, 26.0, 0.32), "B": (42.0, 13.0, 3.0), "C": (14.0, 7.0, 3.0), "D": (12.0, 12.0, 3.5)}
+THESIS_X_COMPENSATORS = {"open": (1.5, (1.74, 38.5), (4.96, 27.1)), "closed": (1.015, (7.7, 44.0), (23.0, 19.2))}
+
+
+def test_x_cases_match_the_thesis():
+    """Every X target, compensator and loop setting is the thesis's (a transcription error would fake a conflict)."""
+    x = load_problem("x")
+    targets = x.calibration.targets
+    assert set(targets) == set(THESIS_X)
+    for case, (pm, gm, band) in THESIS_X.items():
+        assert targets[case] == {"pm_deg": pm, "gm_db": gm, "band_hz": band}, case
+    for arch, (gain, zeros, poles) in THESIS_X_COMPENSATORS.items():
+        ref = x.reference(arch)
+        assert (ref.gain, ref.zeros, ref.poles) == (gain, zeros, poles), arch
+    assert (x.Kp, x.Ki, x.Ze, x.T) == (0.0, 15.0, 100.0, 0.001)  # Table 3-1, ch. III's spring, the 1 kHz loop
 
 
 @pytest.mark.parametrize("axis", AXES)
@@ -414,3 +434,40 @@ def test_design_robust_calibration_holds_on_every_scenario(tmp_path):
     assert data["robust"]["range"] == "calibration"
     assert data["robust"]["design_scenarios"]["fraction_meeting_constraints"] == 1.0
     assert data["robust"]["fresh_sample"]["samples"] == 1000
+
+
+def test_global_search_reports_the_point_it_found():
+    """A tiny search: its largest violation is the one of its own point, and no worse than the problem's values."""
+    x = load_problem("x")
+    space = free_parameters(x)
+    found, unit = global_search(x, space, "AB", generations=2, seed=0, population=2)
+    again = report_cases(from_dict_values(x, found.values), "AB", "AB")
+    worst = max(abs(again[c]["difference"][k]) / tol for c in "AB" for k, tol in (("pm_deg", 10), ("gm_db", 3)))
+    assert found.worst == pytest.approx(worst, rel=1e-9)
+    start = report_cases(x, "AB", "AB")
+    at_start = max(abs(start[c]["difference"][k]) / t for c in "AB" for k, t in (("pm_deg", 10), ("gm_db", 3)))
+    assert found.worst <= at_start * (1 + 1e-9)  # the problem's own values are a member
+    assert np.allclose(space.values(unit[None])[0], list(found.values.values()))
+    assert found.to_dict()["consistent"] == (found.worst <= 1.0)
+
+
+def from_dict_values(problem, values):
+    from compdesign.studies.calibrate import with_values
+
+    return with_values(problem, list(values), list(values.values()))
+
+
+@pytest.mark.slow
+def test_x_cases_are_inconsistent_under_the_model():
+    """The whole physical box searched: A and B together with C and D miss the requirement; each pair alone meets it.
+
+    The same search budget finds points meeting PM ±10°/GM ±3 dB on A,B and on C,D, so it can find one when
+    one exists; on all four its best point violates the requirement by more than 15 %.
+    """
+    x = load_problem("x")
+    space = free_parameters(x)
+    for pair in ("AB", "CD"):
+        found, _ = global_search(x, space, pair, generations=40, seed=0, population=8)
+        assert found.consistent, (pair, found.worst)
+    found, _ = global_search(x, space, "ABCD", generations=40, seed=0, population=8)
+    assert found.worst > 1.15

@@ -27,7 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "writes DIR/calibration-<axis>.json and .md. Exit 1 if a fitted case misses PM ±10° or "
         "GM ±3 dB.",
         epilog="examples:\n  compdesign calibrate --axis y --cases A,B,C,D --write\n"
-        "  compdesign calibrate --axis x --free manipulator.Mm,human.kf --bounds human.kf=100:1000",
+        "  compdesign calibrate --axis x --free manipulator.Mm,human.kf --bounds human.kf=100:1000\n"
+        "  compdesign calibrate --axis x --global-search 200",
         formatter_class=RAW,
     )
     group = p.add_mutually_exclusive_group(required=True)
@@ -77,6 +78,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="parametric bootstrap replicates checking the standard errors (default 32; 0: none)",
     )
     p.add_argument(
+        "--global-search",
+        type=int,
+        default=0,
+        metavar="GENERATIONS",
+        help="also minimise the largest violation of PM ±10° / GM ±3 dB over the whole box by differential "
+        "evolution for this many generations (default 0: none); reported, and its best point starts the fit",
+    )
+    p.add_argument(
         "--validate",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -107,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
         raise CompdesignError(f"--starts {args.starts}: need at least one start")
     if args.screen < 1:
         raise CompdesignError(f"--screen {args.screen}: need at least one point")
+    if args.global_search < 0:
+        raise CompdesignError(f"--global-search {args.global_search}: need 0 (none) or a number of generations")
     if args.bootstrap < 0 or args.bootstrap == 1:
         raise CompdesignError(f"--bootstrap {args.bootstrap}: need 0 (none) or at least 2 replicates")
     path = resolve(args.problem or args.axis)
@@ -131,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         args.bootstrap,
         args.screen,
         progress_bars(not args.json),
+        args.global_search,
     )
     paths = []
     if args.out != "-":

@@ -180,10 +180,20 @@ class Fit:
     """
 
     def __init__(
-        self, problem: Problem, space: ParameterSpace, cases: Iterable[str], transparency: str = "thesis"
+        self,
+        problem: Problem,
+        space: ParameterSpace,
+        cases: Iterable[str],
+        transparency: str = "thesis",
+        figures: Collection[str] | None = None,
     ) -> None:
         self.problem, self.space, self.cases, self.transparency = problem, space, tuple(cases), transparency
-        self.targets = {c: problem.calibration.targets[c] for c in self.cases}  # type: ignore[union-attr]
+        self.figures = tuple(figures) if figures is not None else None
+        targets = problem.calibration.targets  # type: ignore[union-attr]
+        #: case → its targets (only ``figures`` of them, when given)
+        self.targets = {
+            c: {k: v for k, v in targets[c].items() if self.figures is None or k in self.figures} for c in self.cases
+        }
         sizes = [len(self.targets[c]) for c in self.cases]
         edges = np.cumsum([0, *sizes])
         #: case → slice of its residuals
@@ -210,7 +220,7 @@ class Fit:
         return ((r[1:] - r[0]) / (step * sign[:, None])).T
 
     def restrict(self, cases: Iterable[str]) -> Fit:
-        return Fit(self.problem, self.space, cases, self.transparency)
+        return Fit(self.problem, self.space, cases, self.transparency, self.figures)
 
     def columns(self, cases: Iterable[str]) -> np.ndarray:
         """Indices of the residuals of ``cases`` and of the stability residual: (r',)."""
@@ -286,6 +296,7 @@ class CalibrationResult:
     cases : case → {"target", "model", "difference", "residual", "fitted", ...}
     leave_one_out : case → the same for a fit on the other cases, with its parameters
     consistency : model-free checks between the measurements (:func:`measurement_consistency`)
+    global_search : the smallest largest violation over the whole box (:func:`global_search`), if run
     seed : the random seed of the screening and bootstrap
     passed : every fitted case within PM ±10°, GM ±3 dB and stable
     """
@@ -303,6 +314,7 @@ class CalibrationResult:
     cases: dict
     leave_one_out: dict = field(default_factory=dict)
     consistency: list = field(default_factory=list)
+    global_search: GlobalSearch | None = None
     seed: int = 0
     passed: bool = False
 
@@ -326,6 +338,7 @@ class CalibrationResult:
             "cases": self.cases,
             "leave_one_out": self.leave_one_out,
             "consistency": self.consistency,
+            "global_search": self.global_search.to_dict() if self.global_search else None,
             "seed": self.seed,
             "required": {"pm_tol_deg": PM_TOL_DEG, "gm_tol_db": GM_TOL_DB, "cases": list(self.fitted)},
             "passed": self.passed,
@@ -344,6 +357,7 @@ def calibrate(
     bootstrap_samples: int = BOOTSTRAP_SAMPLES,
     screen_samples: int = SCREEN_SAMPLES,
     progress: Callable[[str, int, int], None] | None = None,
+    global_generations: int = 0,
 ) -> CalibrationResult:
     """Fit the free parameters of ``problem`` to its measured cases; report every case.
 
@@ -359,6 +373,8 @@ def calibrate(
     bootstrap_samples : parametric bootstrap replicates (0: none)
     screen_samples : space-filling points screened for starts
     progress : ``progress(stage, i, n)`` after each step of a stage
+    global_generations : generations of the :func:`global_search` over the whole box (0: none); its
+        best point is also a start of the fit
     """
     if problem.calibration is None:
         raise ProblemError(f"{problem.source}: no [calibration] table: nothing to calibrate")
@@ -380,6 +396,10 @@ def calibrate(
     cost = 0.5 * np.sum(screened**2, axis=1)
     current = space.unit(current_values(problem, space.keys))
     pts = [current, *distinct_best(unit, cost, n_starts - 1)] if n_starts > 1 else [current]
+    searched = None
+    if global_generations:
+        searched, x_global = global_search(problem, space, cases, global_generations, seed)
+        pts.insert(1, x_global)
     best = local_fits(fit, pts, stage("fit"))
     x = best.x
     jac = jacobian(fit.residuals, x)
@@ -408,6 +428,7 @@ def calibrate(
         cases=report,
         leave_one_out=loo,
         consistency=measurement_consistency(problem),
+        global_search=searched,
         seed=seed,
         passed=meets_requirement(report, cases),
     )
@@ -438,6 +459,175 @@ def leave_one_out(
         if progress:
             progress(i + 1, len(fit.cases))
     return out
+
+
+# --------------------------------------------------------------------------- global search
+#: the figures the requirement concerns and their tolerances
+REQUIRED = {"pm_deg": PM_TOL_DEG, "gm_db": GM_TOL_DB}
+#: differential-evolution members per free parameter of :func:`global_search`
+GLOBAL_POPULATION = 20
+#: the polish minimises Σ v^POLISH_POWER (a smooth stand-in for max |v|) with this many evaluations
+POLISH_POWER, POLISH_NFEV = 8, 60
+
+
+class Violations(Fit):
+    """The requirement's violations v of the fitted cases for batches of unit-box points.
+
+    v = (PM − PM*)/10° and (|GM| − GM*)/3 dB per case (a missing margin scored as in
+    :func:`residuals`), then the stability residual (0, or ``UNSTABLE_PENALTY`` if a case is
+    unstable): every |v| ≤ 1 is the required fit. :meth:`residuals` returns
+    sign(v)·|v|^(POLISH_POWER/2), whose least squares minimise Σ v^POLISH_POWER.
+    """
+
+    def __init__(self, problem: Problem, space: ParameterSpace, cases: Iterable[str], transparency: str) -> None:
+        super().__init__(problem, space, cases, transparency, figures=tuple(REQUIRED))
+        scale = {"pm_deg": PM_SCALE_DEG / PM_TOL_DEG, "gm_db": GM_SCALE_DB / GM_TOL_DB}
+        #: residual → violation factor: (r,)
+        self.factor = np.array([*(scale[k] for c in self.cases for k in self.targets[c]), 1.0])
+
+    def violations(self, unit: np.ndarray) -> np.ndarray:
+        """(B, d) → (B, r)."""
+        return super().residuals(unit) * self.factor
+
+    def residuals(self, unit: np.ndarray) -> np.ndarray:
+        v = self.violations(unit)
+        return np.sign(v) * np.abs(v) ** (POLISH_POWER / 2)
+
+    def worst(self, unit: np.ndarray) -> np.ndarray:
+        """The largest |v| of each point: (B, d) → (B,)."""
+        return np.max(np.abs(self.violations(unit)), axis=1)
+
+
+@dataclass(frozen=True)
+class GlobalSearch:
+    """The smallest largest violation of the requirement found over the whole box.
+
+    Attributes
+    ----------
+    cases : the cases searched
+    worst : min over the points searched of max |v| (:class:`Violations`); ≤ 1 meets the requirement
+    values : dotted key → value at that point
+    figures : case → {figure: {"target", "model", "difference", "violation"}} at that point
+    unstable : the cases unstable at that point
+    generations, population, evaluations, seed : the differential evolution's budget and seed
+    """
+
+    cases: tuple[str, ...]
+    worst: float
+    values: dict
+    figures: dict
+    unstable: tuple[str, ...]
+    generations: int
+    population: int
+    evaluations: int
+    seed: int
+
+    @property
+    def consistent(self) -> bool:
+        return self.worst <= 1.0
+
+    def binding(self, within: float = 0.95) -> list[tuple[str, str, float, float]]:
+        """(case, figure, difference, violation) of every figure with |v| ≥ ``within``·worst, largest first."""
+        rows = [
+            (case, key, f["difference"], f["violation"])
+            for case, figs in self.figures.items()
+            for key, f in figs.items()
+            if f["violation"] is not None and abs(f["violation"]) >= within * self.worst
+        ]
+        return sorted(rows, key=lambda r: -abs(r[3]))
+
+    def to_dict(self) -> dict:
+        return {
+            "cases": list(self.cases),
+            "worst_violation": self.worst,
+            "consistent": self.consistent,
+            "parameters": self.values,
+            "figures": self.figures,
+            "unstable": list(self.unstable),
+            "generations": self.generations,
+            "population": self.population,
+            "evaluations": self.evaluations,
+            "seed": self.seed,
+        }
+
+
+def global_search(
+    problem: Problem,
+    space: ParameterSpace,
+    cases: Iterable[str],
+    generations: int,
+    seed: int = 0,
+    population: int = GLOBAL_POPULATION,
+) -> tuple[GlobalSearch, np.ndarray]:
+    """Minimise the requirement's largest violation over the whole box of ``space``.
+
+    Differential evolution (scipy, vectorised: each generation is one batch on the exact
+    discrete loop) of max |v| over the unit box, ``population``·d members started from a
+    Latin-hypercube sample and the problem's own values, ``generations`` generations; then a
+    trust-region least-squares polish of Σ v^8 from the best member, kept if it lowers max |v|.
+    A numerical search, not a certificate: its ``worst`` is an upper bound on the box's
+    minimum; ``worst`` > 1 means no point it found meets PM ±10° and GM ±3 dB on every case.
+    Returns the result and its unit-box point (d,).
+    """
+    from scipy.optimize import differential_evolution, least_squares
+    from scipy.stats import qmc
+
+    cases = tuple(cases)
+    calib = problem.calibration
+    assert calib is not None
+    vio = Violations(problem, space, cases, calib.transparency)
+    members = population * space.dim
+    init = np.vstack(
+        [
+            space.unit(current_values(problem, space.keys)),
+            qmc.LatinHypercube(space.dim, seed=np.random.default_rng(seed)).random(members - 1),
+        ]
+    )
+    de = differential_evolution(
+        lambda u: vio.worst(u.T),
+        [(0.0, 1.0)] * space.dim,
+        maxiter=generations,
+        popsize=population,
+        init=init,
+        seed=seed,
+        tol=0.0,
+        polish=False,
+        vectorized=True,
+        updating="deferred",
+    )
+    x, worst, evaluations = np.asarray(de.x), float(de.fun), int(de.nfev) * members
+    polished = least_squares(vio.fun, x, jac=vio.jac, bounds=(0.0, 1.0), method="trf", max_nfev=POLISH_NFEV)
+    evaluations += int(polished.nfev) * (space.dim + 1)
+    w = float(vio.worst(polished.x[None])[0])
+    if w < worst:
+        x, worst = np.asarray(polished.x), w
+    values = space.values(x[None])[0]
+    report = report_cases(with_values(problem, space.keys, values), cases, cases)
+    figures = {
+        c: {
+            k: {
+                "target": report[c]["target"][k],
+                "model": report[c]["model"][k],
+                "difference": report[c]["difference"][k],
+                "violation": None if report[c]["difference"][k] is None else report[c]["difference"][k] / tol,
+            }
+            for k, tol in REQUIRED.items()
+            if k in report[c]["target"]
+        }
+        for c in cases
+    }
+    result = GlobalSearch(
+        cases=cases,
+        worst=worst,
+        values=dict(zip(space.keys, map(float, values))),
+        figures=figures,
+        unstable=tuple(c for c in cases if not report[c]["model"]["stable"]),
+        generations=generations,
+        population=population,
+        evaluations=evaluations,
+        seed=seed,
+    )
+    return result, x
 
 
 def report_cases(problem: Problem, fitted: Collection[str], cases: Iterable[str] | None = None) -> dict:
@@ -777,6 +967,8 @@ def markdown(result: CalibrationResult) -> str:
                 f"{c['compensator_deg']:+.1f}° | {c['other_case']} | {c['implied_gm_db']:.1f} dB | "
                 f"{c['measured_gm_db']:g} dB | {verdict} |"
             )
+    if result.global_search:
+        lines += ["", *global_lines(result.global_search)]
     if result.leave_one_out:
         lines += [
             "",
@@ -790,6 +982,43 @@ def markdown(result: CalibrationResult) -> str:
         lines += _case_lines(result.leave_one_out, lambda case, c: ",".join(c["fitted_on"]))
         lines += ["", consistency(result)]
     return "\n".join(lines) + "\n"
+
+
+def global_lines(g: GlobalSearch) -> list[str]:
+    """The global search's section of the report."""
+    lines = [
+        "## Global search",
+        "",
+        f"Differential evolution over the whole box of the free parameters (the bounds above) on cases "
+        f"{', '.join(g.cases)}, minimising the largest violation of the requirement — |PM − PM*|/{PM_TOL_DEG:g}°, "
+        f"|GM − GM*|/{GM_TOL_DB:g} dB, an unstable case counted as {UNSTABLE_PENALTY:g} — then polished "
+        f"({g.generations} generations of {g.population} members per parameter, {g.evaluations} loop "
+        f"evaluations, seed {g.seed}). A numerical search, not a certificate: its value bounds the box's "
+        "minimum from above.",
+        "",
+    ]
+    if g.consistent:
+        lines.append(f"Best point: largest violation {g.worst:.3g} — it meets the requirement on every case.")
+    else:
+        worst = "; ".join(
+            f"case {c} {NAMES[k]} {d:+.3g}{UNITS[k]} ({abs(v):.2f}× its tolerance)" for c, k, d, v in g.binding()
+        )
+        lines.append(
+            f"Best point: largest violation {g.worst:.3g} — no point found meets the requirement on cases "
+            f"{', '.join(g.cases)}: at the best, {worst}"
+            + (f"; unstable: {', '.join(g.unstable)}" if g.unstable else "")
+            + "."
+        )
+    lines += ["", "| case | figure | thesis | model | difference | violation |", "|---|---|---|---|---|---|"]
+    for c, figs in g.figures.items():
+        for k, f in figs.items():
+            model = "none" if f["model"] is None else f"{f['model']:.3g}{UNITS[k]}"
+            diff = "-" if f["difference"] is None else f"{f['difference']:+.3g}{UNITS[k]}"
+            vio = "-" if f["violation"] is None else f"{f['violation']:+.2f}"
+            lines.append(f"| {c} | {NAMES[k]} | {f['target']:g}{UNITS[k]} | {model} | {diff} | {vio} |")
+    lines += ["", "| parameter | value |", "|---|---|"]
+    lines += [f"| `{k}` | {v:.6g} |" for k, v in g.values.items()]
+    return lines
 
 
 def consistency(result: CalibrationResult) -> str:
