@@ -12,6 +12,7 @@ from compdesign.optimize import design
 from compdesign.optimize.robust import (
     BETA,
     ScenarioObjective,
+    _bandless_message,
     band_statistic,
     discard_count,
     halves_statistic,
@@ -164,6 +165,39 @@ def test_band_zero_is_never_a_design(phi):
         max_gain_db=None,
     )
     assert not r.verified and r.status == "infeasible"
+
+
+def test_margins_met_only_without_a_band_exit_3_with_the_reason(phi):
+    """Gain and root boxes whose every compensator has C(0) near −35 dB: the margins hold, no band anywhere."""
+    with pytest.raises(InfeasibleError, match=r"margins have none \(the result: C\(0\) -3\d\.\d dB\), and none keeps"):
+        design(
+            phi,
+            "closed",
+            robust=request(phi, 8),
+            gain_bounds=(0.01, 0.012),
+            root_bounds_rad_s=(100.0, 120.0),
+            max_gain_db=None,
+        )
+
+
+def test_bandless_message_names_the_scenarios_the_best_banded_candidate_misses():
+    def assessment(band, gm, violation):
+        band, gm, violation = (np.asarray(x, float) for x in (band, gm, violation))
+        return Assessment(band, gm, gm * 0 + 50.0, np.ones(band.size, bool), band * 0, violation)
+
+    scen = {"human.kf": np.array([100.0, 200.0, 300.0])}
+    theta = np.log([10.0, 1.0, 0.1])  # C(0) = 10·1/0.1 = 100: +40 dB
+    tried = [
+        (theta, assessment([0, 0, 0], [20, 20, 20], [0, 0, 0])),  # margins everywhere, no band
+        (theta, assessment([2, 1, 3], [5, 8, 20], [5, 2, 0])),  # banded, misses scenarios 0 and 1
+        (theta, assessment([2, 0.5, 3], [20, 20, 8], [0, 0, 2])),  # banded, misses scenario 2 only
+    ]
+    msg = _bandless_message(scen, ScenarioObjective(), theta, tried)
+    assert "C(0) +40.0 dB" in msg
+    assert "narrowest 0.5 Hz" in msg and "misses the margins on 1 of 3: scenario 2: GM 8.0 dB" in msg
+    assert "human.kf=300" in msg and "scenario 0" not in msg
+    none = _bandless_message(scen, ScenarioObjective(), theta, tried[:1])
+    assert none.endswith("none keeps a band on every scenario: lower --coverage or narrow the range")
 
 
 def test_designer_cache_keeps_memory_flat(phi, monkeypatch):

@@ -45,7 +45,10 @@ scenarios and the corners are one batch of plants: every candidate is one exact
 evaluation.
 A request that no compensator tried stabilises on every scenario raises
 :class:`~compdesign.errors.InfeasibleError` naming the scenarios that none of them
-stabilises. The result is verified like any design (nominal, exact discrete loop), on
+stabilises; so does one whose margins are met on every scenario only without a band
+(on a wide region the margins of its slowest devices need a loop gain far from 1 at
+low frequencies, where the ±3 dB corridor needs |C| near 1), naming the scenarios that
+the candidate keeping a band everywhere with the fewest failures misses the margins on. The result is verified like any design (nominal, exact discrete loop), on
 every design scenario, and on a fresh, independent sample of humans.
 """
 
@@ -286,7 +289,8 @@ def run(
     ``corners`` (key → (2^p,)): the corners of the range, whose narrowest band (among
     those meeting the margins) enters the objective's minimum; ``warm`` (k, d): extra
     starts (a neighbouring design of a trade-off curve). Raises InfeasibleError
-    when no compensator tried stabilises every scenario.
+    when no compensator tried stabilises every scenario, or when those meeting every kept
+    scenario's margins keep no band (naming the scenarios the best banded one misses).
     """
     if not 0 < coverage <= 1:
         raise ProblemError(f"--coverage {coverage}: must be in (0, 1]")
@@ -396,6 +400,8 @@ def run(
         for th in met:
             stabilised |= assess_one(th).stable
         raise InfeasibleError(_unstabilisable_message(scenarios, stabilised, a.stable))
+    if merit < SHORT and objective_hz <= 0:
+        raise InfeasibleError(_bandless_message(scenarios, objective, theta, [(th, assess_one(th)) for th in met]))
     kept = objective.kept(a)
     stats = {
         "coverage": coverage_report(nsc, objective.discard, dim, coverage),
@@ -436,6 +442,45 @@ def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable
     return (
         f"--robust: every scenario is stabilised by some compensator tried, but none stabilises them all; "
         f"the best leaves {which.size} unstable: {humans}{more}"
+    )
+
+
+def _bandless_message(scenarios: dict, objective: ScenarioObjective, theta: np.ndarray, tried: list) -> str:
+    """The exit-3 message when every scenario's margins are met only without a band.
+
+    ``theta``: the search's result (margins met, no band); ``tried``: (θ, Assessment) of the
+    candidates. Names the scenarios that the candidate keeping a band on every scenario with the
+    fewest margin failures (ties: the widest narrowest band) misses the margins on.
+    """
+    zeros, poles = np.split(np.asarray(theta[1:], float), 2)  # θ = ln[K, z…, p…]
+    dc_db = 20 / np.log(10) * float(theta[0] + zeros.sum() - poles.sum())  # C(0) = K·∏z/∏p
+    head = (
+        "--robust: no compensator tried keeps a band on every scenario within the margins: those meeting every "
+        f"scenario's margins have none (the result: C(0) {dc_db:+.1f} dB)"
+    )
+    banded = []
+    for _, a in tried:
+        if a.band_hz.min() > 0:
+            short = _margin_shortfall(a) > 0
+            short[list(objective.discarded(a))] = False
+            banded.append((int(short.sum()), -float(a.band_hz.min()), a, short))
+    if not banded:
+        return head + ", and none keeps a band on every scenario: lower --coverage or narrow the range"
+    count, neg_band, a, short = min(banded, key=lambda b: b[:2])
+    which = np.flatnonzero(short)
+    listed = "; ".join(
+        f"scenario {s}: GM {a.gm_db[s]:.1f} dB, PM {a.pm_deg[s]:.1f}°"
+        + ("" if a.stable[s] else ", unstable")
+        + " ("
+        + ", ".join(f"{k}={float(v[s]):.4g}" for k, v in scenarios.items())
+        + ")"
+        for s in which[:WORST_LISTED]
+    )
+    more = f" (and {which.size - WORST_LISTED} more)" if which.size > WORST_LISTED else ""
+    return (
+        f"{head}, and the one keeping a band on every scenario (narrowest {-neg_band:.3g} Hz) with the fewest "
+        f"failures misses the margins on {count} of {a.band_hz.size}: {listed}{more}; lower --coverage or "
+        "narrow the range"
     )
 
 
