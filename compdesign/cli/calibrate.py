@@ -83,7 +83,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0,
         metavar="GENERATIONS",
         help="also minimise the largest violation of PM ±10° / GM ±3 dB over the whole box by differential "
-        "evolution for this many generations (default 0: none); reported, and its best point starts the fit",
+        "evolution for this many generations (default 0: none): the smallest found is reported beside the fit",
     )
     p.add_argument(
         "--validate",

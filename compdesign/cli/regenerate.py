@@ -11,11 +11,14 @@ from compdesign.cli.common import RAW
 #: the recipe: each step is one compdesign command line (split at spaces), DIR standing for the
 #: output folder; steps that read an earlier step's output come after it
 _ROBUST = "DIR/phi-closed-robust-thesis-neighbourhood.json"
+#: the calibrations that also run the global search of the required fit
+GLOBAL = {"x": " --global-search 300"}
 STEPS: tuple[tuple[str, ...], ...] = tuple(
     tuple(line.split())
     for line in (
         "reproduce --plot DIR/reproduce-phi.png",
-        *(f"calibrate --axis {axis} --seed 1 --out DIR" for axis in ("x", "y", "z")),
+        # X's fit misses A and B: the global search bounds how close any device of the box comes
+        *(f"calibrate --axis {axis} --seed 1 --out DIR" + GLOBAL.get(axis, "") for axis in ("x", "y", "z")),
         *(
             f"design --axis {axis} --arch {arch} --out DIR --export json,csv,c"
             for axis in ("phi", "x", "y", "z")

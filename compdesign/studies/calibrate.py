@@ -373,8 +373,8 @@ def calibrate(
     bootstrap_samples : parametric bootstrap replicates (0: none)
     screen_samples : space-filling points screened for starts
     progress : ``progress(stage, i, n)`` after each step of a stage
-    global_generations : generations of the :func:`global_search` over the whole box (0: none); its
-        best point is also a start of the fit
+    global_generations : generations of the :func:`global_search` over the whole box (0: none), reported
+        beside the fit (which it leaves as it is)
     """
     if problem.calibration is None:
         raise ProblemError(f"{problem.source}: no [calibration] table: nothing to calibrate")
@@ -396,10 +396,7 @@ def calibrate(
     cost = 0.5 * np.sum(screened**2, axis=1)
     current = space.unit(current_values(problem, space.keys))
     pts = [current, *distinct_best(unit, cost, n_starts - 1)] if n_starts > 1 else [current]
-    searched = None
-    if global_generations:
-        searched, x_global = global_search(problem, space, cases, global_generations, seed)
-        pts.insert(1, x_global)
+    searched = global_search(problem, space, cases, global_generations, seed)[0] if global_generations else None
     best = local_fits(fit, pts, stage("fit"))
     x = best.x
     jac = jacobian(fit.residuals, x)
