@@ -594,7 +594,7 @@ def global_search(
     )
     x, worst, evaluations = np.asarray(de.x), float(de.fun), int(de.nfev) * members
     polished = least_squares(vio.fun, x, jac=vio.jac, bounds=(0.0, 1.0), method="trf", max_nfev=POLISH_NFEV)
-    evaluations += int(polished.nfev) * (space.dim + 1)
+    evaluations += int(polished.nfev) + int(polished.njev) * (space.dim + 1)
     w = float(vio.worst(polished.x[None])[0])
     if w < worst:
         x, worst = np.asarray(polished.x), w
