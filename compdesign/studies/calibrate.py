@@ -20,7 +20,9 @@ transparency definition the measurement used (``[calibration] transparency``).
 Every fit reports its parameters' uncertainty (:mod:`.uncertainty`: standard
 errors and a 95 % confidence region from the Jacobian, checked by a parametric
 bootstrap), flags every value on a bound, and is validated case by case: for each
-case, a fit on the other cases predicts it (leave-one-case-out).
+case, a fit on the other cases predicts it (leave-one-case-out). Where the fit misses,
+:func:`global_search` asks the requirement itself of the whole box: the smallest largest
+violation of PM ±10° / GM ±3 dB over the cases that differential evolution finds.
 """
 
 from __future__ import annotations
