@@ -440,7 +440,7 @@ def test_global_search_reports_the_point_it_found():
     """A tiny search: its largest violation is the one of its own point, and no worse than the problem's values."""
     x = load_problem("x")
     space = free_parameters(x)
-    found, unit = global_search(x, space, "AB", generations=2, seed=0, population=2)
+    found, unit = global_search(x, space, "AB", generations=2, seed=0, population=2, polish_iterations=3)
     again = report_cases(from_dict_values(x, found.values), "AB", "AB")
     worst = max(abs(again[c]["difference"][k]) / tol for c in "AB" for k, tol in (("pm_deg", 10), ("gm_db", 3)))
     assert found.worst == pytest.approx(worst, rel=1e-9)

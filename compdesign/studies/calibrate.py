@@ -465,8 +465,8 @@ def leave_one_out(
 REQUIRED = {"pm_deg": PM_TOL_DEG, "gm_db": GM_TOL_DB}
 #: differential-evolution members per free parameter of :func:`global_search`
 GLOBAL_POPULATION = 20
-#: the polish minimises Σ v^POLISH_POWER (a smooth stand-in for max |v|) with this many evaluations
-POLISH_POWER, POLISH_NFEV = 8, 60
+#: iterations of the minimax polish (SLSQP on the epigraph: min t subject to |v_i| ≤ t)
+POLISH_ITERATIONS = 80
 
 
 class Violations(Fit):
@@ -474,8 +474,7 @@ class Violations(Fit):
 
     v = (PM − PM*)/10° and (|GM| − GM*)/3 dB per case (a missing margin scored as in
     :func:`residuals`), then the stability residual (0, or ``UNSTABLE_PENALTY`` if a case is
-    unstable): every |v| ≤ 1 is the required fit. :meth:`residuals` returns
-    sign(v)·|v|^(POLISH_POWER/2), whose least squares minimise Σ v^POLISH_POWER.
+    unstable): every |v| ≤ 1 is the required fit. :meth:`residuals` (and so :meth:`jac`) are v.
     """
 
     def __init__(self, problem: Problem, space: ParameterSpace, cases: Iterable[str], transparency: str) -> None:
@@ -484,17 +483,46 @@ class Violations(Fit):
         #: residual → violation factor: (r,)
         self.factor = np.array([*(scale[k] for c in self.cases for k in self.targets[c]), 1.0])
 
-    def violations(self, unit: np.ndarray) -> np.ndarray:
-        """(B, d) → (B, r)."""
-        return super().residuals(unit) * self.factor
-
     def residuals(self, unit: np.ndarray) -> np.ndarray:
-        v = self.violations(unit)
-        return np.sign(v) * np.abs(v) ** (POLISH_POWER / 2)
+        """v: (B, d) → (B, r)."""
+        return super().residuals(unit) * self.factor
 
     def worst(self, unit: np.ndarray) -> np.ndarray:
         """The largest |v| of each point: (B, d) → (B,)."""
-        return np.max(np.abs(self.violations(unit)), axis=1)
+        return np.max(np.abs(self.residuals(unit)), axis=1)
+
+    def polish(self, u0: np.ndarray, iterations: int = POLISH_ITERATIONS) -> tuple[np.ndarray, int]:
+        """Minimax from u0 (d,): SLSQP on (u, t), min t subject to −t ≤ v_i(u) ≤ t (stability left out,
+        checked by :meth:`worst`). Returns the point (d,) and the loop evaluations."""
+        from scipy.optimize import minimize
+
+        d = self.space.dim
+        memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+        def vj(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            u = np.clip(x[:d], 0.0, 1.0)
+            if u.tobytes() not in memo:
+                memo[u.tobytes()] = (self.fun(u)[:-1], self.jac(u)[:-1])
+            return memo[u.tobytes()]
+
+        def both(x: np.ndarray, sign: float) -> np.ndarray:
+            return x[d] + sign * vj(x)[0]
+
+        def both_jac(x: np.ndarray, sign: float) -> np.ndarray:
+            jac = vj(x)[1]
+            return np.hstack([sign * jac, np.ones((jac.shape[0], 1))])
+
+        x0 = np.r_[u0, float(np.max(np.abs(self.fun(u0)[:-1])))]
+        res = minimize(
+            lambda x: x[d],
+            x0,
+            jac=lambda x: np.r_[np.zeros(d), 1.0],
+            method="SLSQP",
+            bounds=[(0.0, 1.0)] * d + [(0.0, None)],
+            constraints=[{"type": "ineq", "fun": both, "jac": both_jac, "args": (sign,)} for sign in (-1.0, 1.0)],
+            options={"maxiter": iterations, "ftol": 1e-6},
+        )
+        return np.clip(res.x[:d], 0.0, 1.0), 1 + len(memo) * (d + 2)
 
 
 @dataclass(frozen=True)
@@ -557,18 +585,20 @@ def global_search(
     generations: int,
     seed: int = 0,
     population: int = GLOBAL_POPULATION,
+    polish_iterations: int = POLISH_ITERATIONS,
 ) -> tuple[GlobalSearch, np.ndarray]:
     """Minimise the requirement's largest violation over the whole box of ``space``.
 
     Differential evolution (scipy, vectorised: each generation is one batch on the exact
     discrete loop) of max |v| over the unit box, ``population``·d members started from a
     Latin-hypercube sample and the problem's own values, ``generations`` generations; then a
-    trust-region least-squares polish of Σ v^8 from the best member, kept if it lowers max |v|.
+    minimax polish (:meth:`Violations.polish`, ``polish_iterations``) from the best member, kept if
+    it lowers max |v|.
     A numerical search, not a certificate: its ``worst`` is an upper bound on the box's
     minimum; ``worst`` > 1 means no point it found meets PM ±10° and GM ±3 dB on every case.
     Returns the result and its unit-box point (d,).
     """
-    from scipy.optimize import differential_evolution, least_squares
+    from scipy.optimize import differential_evolution
     from scipy.stats import qmc
 
     cases = tuple(cases)
@@ -595,11 +625,12 @@ def global_search(
         updating="deferred",
     )
     x, worst, evaluations = np.asarray(de.x), float(de.fun), int(de.nfev) * members
-    polished = least_squares(vio.fun, x, jac=vio.jac, bounds=(0.0, 1.0), method="trf", max_nfev=POLISH_NFEV)
-    evaluations += int(polished.nfev) + int(polished.njev) * (space.dim + 1)
-    w = float(vio.worst(polished.x[None])[0])
-    if w < worst:
-        x, worst = np.asarray(polished.x), w
+    if polish_iterations:
+        polished, n_eval = vio.polish(x, polish_iterations)
+        evaluations += n_eval
+        w = float(vio.worst(polished[None])[0])
+        if w < worst:
+            x, worst = polished, w
     values = space.values(x[None])[0]
     report = report_cases(with_values(problem, space.keys, values), cases, cases)
     figures = {
