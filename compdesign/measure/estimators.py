@@ -15,7 +15,11 @@
   *Random Data*, 4th ed., eqs. 9.90 and 9.91): ε = √(1 − γ²)/(|γ|·√(2·n_d)) for the relative
   error of |H| and the standard deviation of its phase [rad], with n_d the effective number
   of averages (Welch's overlap correction for the Hann window at 50 %). The bounds are
-  ±1.96·ε (95 %, normal approximation).
+  ±1.96·ε (95 %, normal approximation). Where adjacent bins are merged, ε comes from each
+  bin's own noise spectrum S_nn = S_FF − |S_xF|²/S_xx: ε² = mean(S_xx·S_nn)/(2·n_eff·|mean S_xF|²),
+  which is the formula above for a single bin. The merged spectra's coherence would also
+  count the change of H across the merged bins as noise; at high frequencies, where many
+  bins merge, that overstated ε five- to tenfold.
 * **Band**: the ±band_db corridor (the thesis's ±3 dB) from the first estimated bin, on
   bins with γ² ≥ ``min_coherence`` only; where the coherence falls below it first, the band
   stops there (``limited_by: coherence``). Its uncertainty is the band of the lower and the
@@ -160,13 +164,18 @@ def h1(
     mean_hz = np.where(np.isfinite(mean_hz), mean_hz, f_out)
     spread = np.where(np.isfinite(var_hz2), np.sqrt(var_hz2), 0.0)
     nodes = np.stack([mean_hz - spread, mean_hz + spread], axis=1)
+    # the noise of each bin, S_nn = S_yy − |S_xy|²/S_xx, before merging: the merged spectra's own
+    # coherence also drops where H changes across the merged bins, which is shape, not noise
+    with np.errstate(divide="ignore", invalid="ignore"):
+        noise = np.where(sxx > 0, np.maximum(syy - np.abs(sxy) ** 2 / sxx, 0.0), np.inf) * sxx
+    noise = np.add.reduceat(noise, groups[:-1]) / counts
     sxx, syy, sxy = (np.add.reduceat(v, groups[:-1]) / counts for v in (sxx, syy, sxy))
     n_eff = averages * counts / _bin_variance_factor(w, counts)
     with np.errstate(divide="ignore", invalid="ignore"):
         h = sxy / sxx
         coh = np.clip(np.abs(sxy) ** 2 / (sxx * syy), 0.0, 1.0)
         coh = np.where(np.isfinite(coh), coh, 0.0)
-        err = np.sqrt(1 - coh) / (np.sqrt(coh) * np.sqrt(2 * n_eff))
+        err = np.sqrt(noise / (2 * n_eff)) / np.abs(sxy)
     err = np.where(np.isfinite(err), err, np.inf)
     return FrequencyResponseEstimate(
         f_out, h, coh, err, float(averages), segments, nperseg, counts, n_eff, fs / nperseg, nodes

@@ -55,10 +55,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from compdesign._util import ForkWorker, spare_core
 from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.loops import HapticLoop
 from compdesign.errors import InfeasibleError, ProblemError
@@ -68,6 +70,7 @@ from compdesign.optimize.spec import Assessment, DesignSpec, assess
 if TYPE_CHECKING:
     from compdesign.model.compensator import Compensator
     from compdesign.model.problem import Problem
+    from compdesign.optimize.backends.casadi import CasadiDesigner, LocalResult
 
 #: confidence parameter of the scenario bound (the guarantee holds with probability 1 − BETA)
 BETA = 1e-2
@@ -344,48 +347,60 @@ def run(
     t_screen = time.perf_counter() - t0
 
     # when no start meets the constraints on the kept scenarios (a wide range), the NLP climbs the worst
-    # band with the margins on the scenarios that limit them, from the best screened starts
+    # band with the margins on the scenarios that limit them, from the best screened starts; otherwise
+    # it climbs from the best start beside the grid and Nelder–Mead below (on the other core when one
+    # is spare), which cannot enter a narrow basin: measured on a model identified from logs, 6.1 Hz on
+    # every scenario without it and 11.8 Hz with it
     t0 = time.perf_counter()
     merits = [merit_of(th) for th in starts]
     nlp = []
     if min(merits) >= SHORT:
-        from compdesign.optimize.backends.casadi import CasadiDesigner
-
-        loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
-        designer = CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
+        designer = _robust_designer(problem, spec, scenarios)
         nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
     t_nlp = time.perf_counter() - t0
+    climb = min(merits) < SHORT
+    worker = ForkWorker(partial(_robust_designer, problem, spec, scenarios), "the robust NLP", climb and spare_core())
+    with worker:
+        if climb:
+            worker.submit(_climb, starts[int(np.argmin(merits))], objective)
 
-    # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
-    # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans),
-    # refined on a tied-section grid; then Nelder–Mead on the objective from it
-    t0 = time.perf_counter()
-    met = [*(r.theta for r in nlp), *starts]
-    merits = [merit_of(r.theta) for r in nlp] + merits
-    theta, merit = met[int(np.argmin(merits))], min(merits)
-    if merit < SHORT:
-        # the best points' sections tied, on a small grid of K, z and p around each: the robust optimum
-        # often leaves the peak-gain limit (a lower K lowers the resonance humans' peak), which the
-        # NLP's worst band and the equal-section screening (K at the limit) do not reach
-        bases = [met[i] for i in np.argsort(merits, kind="stable")[:TIED_BASES] if merits[i] < SHORT]
-        grid = [g for base in bases for g in _tied_grid(base, spec)]
-        merits_g = [merit_of(th) for th in grid]
-        if min(merits_g) < merit:
-            theta, merit = grid[int(np.argmin(merits_g))], min(merits_g)
-    lo, hi = spec.log_bounds()
-    evaluations, accepted = 0, 0
-    if SIMPLEX_STARTS and SHORT <= merit < UNSTABLE:
-        # margins short on kept scenarios (a wide range, coverage below 1): reduce the shortfall first
-        repaired, merit_r, evaluations = _simplex(merit_of, theta, merit, lo, hi, REPAIR_EVALUATIONS)
-        if merit_r < merit and objective.band(assess_one(repaired)) > 0:  # never trade the band away for it
-            theta, merit = repaired, merit_r
-    if SIMPLEX_STARTS and merit < SHORT:
-        polished, merit_p, n_eval = _simplex(merit_of, theta, merit, lo, hi)
-        evaluations += n_eval
-        keeps_worst = objective.worst_merit(*assess_both(polished)) <= objective.worst_merit(*assess_both(theta))
-        if merit_p < merit and keeps_worst:
-            theta, merit, accepted = polished, merit_p, 1
-    t_simplex = time.perf_counter() - t0
+        # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
+        # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans),
+        # refined on a tied-section grid; then Nelder–Mead on the objective from it
+        t0 = time.perf_counter()
+        met = [*(r.theta for r in nlp), *starts]
+        merits = [merit_of(r.theta) for r in nlp] + merits
+        theta, merit = met[int(np.argmin(merits))], min(merits)
+        if merit < SHORT:
+            # the best points' sections tied, on a small grid of K, z and p around each: the robust optimum
+            # often leaves the peak-gain limit (a lower K lowers the resonance humans' peak), which the
+            # NLP's worst band and the equal-section screening (K at the limit) do not reach
+            bases = [met[i] for i in np.argsort(merits, kind="stable")[:TIED_BASES] if merits[i] < SHORT]
+            grid = [g for base in bases for g in _tied_grid(base, spec)]
+            merits_g = [merit_of(th) for th in grid]
+            if min(merits_g) < merit:
+                theta, merit = grid[int(np.argmin(merits_g))], min(merits_g)
+        lo, hi = spec.log_bounds()
+        evaluations, accepted = 0, 0
+        if SIMPLEX_STARTS and SHORT <= merit < UNSTABLE:
+            # margins short on kept scenarios (a wide range, coverage below 1): reduce the shortfall first
+            repaired, merit_r, evaluations = _simplex(merit_of, theta, merit, lo, hi, REPAIR_EVALUATIONS)
+            if merit_r < merit and objective.band(assess_one(repaired)) > 0:  # never trade the band away for it
+                theta, merit = repaired, merit_r
+        if SIMPLEX_STARTS and merit < SHORT:
+            polished, merit_p, n_eval = _simplex(merit_of, theta, merit, lo, hi)
+            evaluations += n_eval
+            keeps_worst = objective.worst_merit(*assess_both(polished)) <= objective.worst_merit(*assess_both(theta))
+            if merit_p < merit and keeps_worst:
+                theta, merit, accepted = polished, merit_p, 1
+        t_simplex = time.perf_counter() - t0
+        if climb:
+            t0 = time.perf_counter()
+            climbed = worker.result()
+            t_nlp += time.perf_counter() - t0
+            nlp.append(climbed)
+            if (merit_c := merit_of(climbed.theta)) < merit:
+                theta, merit = climbed.theta, merit_c
     a = assess_one(theta)
     objective_hz = -merit if merit < 0 else 0.0
     if merit >= UNSTABLE:
@@ -416,6 +431,19 @@ def run(
         "seconds": {"screen": round(t_screen, 4), "nlp": round(t_nlp, 4), "simplex": round(t_simplex, 4)},
     }
     return theta, stats
+
+
+def _robust_designer(problem: Problem, spec: DesignSpec, scenarios: dict) -> CasadiDesigner:
+    """The robust NLP over ``scenarios``' plants (:meth:`CasadiDesigner.polish_robust`)."""
+    from compdesign.optimize.backends.casadi import CasadiDesigner
+
+    loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
+    return CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
+
+
+def _climb(designer: CasadiDesigner, theta: np.ndarray, objective: ScenarioObjective) -> LocalResult:
+    """The robust NLP's climb from ``theta`` (a job of the worker)."""
+    return designer.polish_robust(theta, objective)
 
 
 def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable: np.ndarray) -> str:
