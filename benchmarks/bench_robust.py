@@ -1,6 +1,6 @@
 """Robust designs and trade-off curves: speed end to end, and quality against cheap baselines.
 
-    python benchmarks/bench_robust.py [--repeat 2] [--only speed,quality,literature,coverage] [--seeds 0,1,2]
+    python benchmarks/bench_robust.py [--repeat 2] [--only speed,quality,literature,frontier,coverage] [--seeds 0,1,2]
 
 Every figure is measured on this machine, which is shared: timings are the best of
 ``--repeat`` runs with the median beside it, and each is set against a baseline run
@@ -25,6 +25,14 @@ in the same process.
     ``--coverage 0.75`` over the literature range (256 scenarios) against the thesis's
     C_h2 on the same 2000 fresh humans: required 100 % stable, ≥ 75 % within the
     margins, p5 and median each ≥ C_h2's and one of them ≥ 20 % higher.
+``frontier``
+    the same literature design (scenario seed 0) and C_h2 on three samples of 4000 fresh
+    humans (Sobol seeds 7, 11, 13: the humans of ``compdesign sweep evaluate --ranges
+    literature --samples 4000 --seed S``, judged as it judges them), then the compensators
+    on the line in θ = ln[K, z…, p…] (zeros and poles each sorted) from the design to the
+    coverage-0.5 design of results/phi-closed-tradeoff-coverage-literature.json: the least
+    fraction within the margins and the least gains of p5 and median over the samples, i.e.
+    what a wider median costs in coverage.
 ``coverage``
     ``compdesign tradeoff --robust literature --vary coverage=0.5:1.0:6`` end to end
     (required ≤ 30 s) against one ``compdesign design --robust literature --coverage
@@ -222,6 +230,76 @@ def section_literature(args) -> None:
         )
 
 
+#: the fresh samples of the frontier (as ``sweep evaluate --samples 4000 --seed S``) and the steps along its line
+FRONTIER_SAMPLES, FRONTIER_SEEDS = 4000, (7, 11, 13)
+FRONTIER_STEPS = (0.0, 0.02, 0.04, 0.06, 0.1, 0.2, 0.3, 0.5, 1.0)
+
+
+def swept(problem, spec, comp, values: dict) -> dict:
+    """Fraction stable, fraction within the margins, band p5 and median [Hz] as ``sweep evaluate`` reports them."""
+    from compdesign.analysis.evaluation import Evaluator
+    from compdesign.optimize.result import CONSTRAINT_SLACK
+    from compdesign.sweep.run import percentiles
+
+    n, parts = len(next(iter(values.values()))), []
+    for s in range(0, n, 500):
+        part = {k: np.asarray(v)[s : s + 500] for k, v in values.items()}
+        parts.append(Evaluator.for_values(problem, spec.arch, "discrete", part).population(comp))
+    band, gm, pm, stable = (
+        np.concatenate([getattr(m, f) for m in parts]) for f in ("band_hz", "gm_db", "pm_deg", "stable")
+    )
+    within = stable & (np.abs(gm) >= spec.min_gm_db - CONSTRAINT_SLACK) & (pm >= spec.min_pm_deg - CONSTRAINT_SLACK)
+    q = percentiles(band)
+    return {"stable": float(stable.mean()), "within": float(within.mean()), "p5": q["p5"], "median": q["median"]}
+
+
+def section_frontier(args) -> None:
+    import json
+    from pathlib import Path
+
+    from compdesign import load_problem
+    from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.optimize import design
+    from compdesign.optimize.robust import scenario_request
+
+    phi = load_problem("phi")
+    result = design(phi, "closed", robust=scenario_request(phi, "literature", 256, 1000, 0, coverage=0.75))
+    spec, rng = result.spec, load_ranges("literature", SWEEPABLE)
+    samples = {
+        seed: SampleSpace(rng.name, rng.parameters, "sobol", samples=FRONTIER_SAMPLES, seed=seed).table()
+        for seed in FRONTIER_SEEDS
+    }
+    ch2 = {seed: swept(phi, spec, phi.reference("closed"), v) for seed, v in samples.items()}
+    print(f"\nfrontier, literature, --coverage 0.75 (scenario seed 0) on {FRONTIER_SAMPLES} fresh humans per sample")
+    for seed, p in ch2.items():
+        o = swept(phi, spec, result.compensator, samples[seed])
+        print(
+            f"  seed {seed:3d}: design stable {o['stable']:6.1%} within margins {o['within']:6.1%} p5 {o['p5']:.3f} Hz "
+            f"({o['p5'] / p['p5'] - 1:+.1%}) median {o['median']:.3f} Hz ({o['median'] / p['median'] - 1:+.1%}); "
+            f"C_h2 stable {p['stable']:6.1%} within {p['within']:6.1%} p5 {p['p5']:.3f} median {p['median']:.3f} Hz"
+        )
+    curve = json.loads(
+        (Path(__file__).resolve().parents[1] / "results/phi-closed-tradeoff-coverage-literature.json").read_text()
+    )
+    far = next(p for p in curve["points"] if p["value"] == 0.5)["compensator"]
+
+    def theta(c) -> np.ndarray:
+        return np.log([c.gain, *sorted(c.zeros), *sorted(c.poles)])
+
+    a = theta(result.compensator)
+    b = theta(Compensator(far["gain"], tuple(far["zeros"]), tuple(far["poles"])))
+    print("  toward the coverage-0.5 design: step, least over the samples of (within margins, p5 gain, median gain)")
+    for step in FRONTIER_STEPS:
+        comp = spec.compensator((1 - step) * a + step * b)
+        got = [(swept(phi, spec, comp, v), ch2[seed]) for seed, v in samples.items()]
+        print(
+            f"  {step:4.2f}: stable {min(o['stable'] for o, _ in got):6.1%} within {min(o['within'] for o, _ in got):6.1%}"
+            f"  p5 {min(o['p5'] / p['p5'] for o, p in got) - 1:+6.1%}  median {min(o['median'] / p['median'] for o, p in got) - 1:+6.1%}"
+        )
+
+
 def cpu_wall(run) -> tuple[float, float]:
     """Wall and child-process CPU time [s] of one ``run()``."""
     import resource
@@ -252,6 +330,7 @@ SECTIONS = {
     "speed": section_speed,
     "quality": section_quality,
     "literature": section_literature,
+    "frontier": section_frontier,
     "coverage": section_coverage,
 }
 
