@@ -11,17 +11,28 @@ from compdesign.optimize.coverage import (
     NO_BAND,
     PEAK,
     SLACK_BETA,
+    VALIDATION_BETA,
     CoverageObjective,
+    candidate_figures,
+    choose,
     fresh_bound,
     required_count,
 )
-from compdesign.optimize.robust import SHORT, UNSTABLE, _binomial_cdf, population_check, scenario_request
+from compdesign.optimize.robust import (
+    SHORT,
+    UNSTABLE,
+    VALIDATION_SAMPLES,
+    _binomial_cdf,
+    population_check,
+    scenario_request,
+)
 from compdesign.optimize.spec import Assessment
 from compdesign.optimize.tradeoff import tradeoff
 
 
-def literature(problem, scenarios, coverage, seed=0):
-    return scenario_request(problem, "literature", scenarios, 1000, seed, coverage)
+def literature(problem, scenarios, coverage, seed=0, validation=0):
+    """The literature request; without the validation stage unless ``validation`` humans are asked for."""
+    return scenario_request(problem, "literature", scenarios, 1000, seed, coverage, validation_samples=validation)
 
 
 def test_required_count_is_the_binomial_slack_above_the_coverage():
@@ -43,6 +54,30 @@ def test_fresh_bound_is_the_clopper_pearson_lower_bound():
     assert fresh_bound(0, 1000) == 0.0
     lows = [fresh_bound(k, 1000) for k in (700, 750, 800, 1000)]
     assert lows == sorted(lows) and lows[-1] < 1.0 and lows[2] < 0.8
+
+
+def test_validation_choice_is_the_best_objective_whose_bound_keeps_the_coverage():
+    """choose(): among stable candidates with Clopper–Pearson bound ≥ c, the largest objective; None if none."""
+    rng = np.random.default_rng(3)
+    n, c = 400, 0.75
+    # within fractions falling and bands widening along the steps, as along a trade-off direction
+    steps = [(0.83, 1.0, True), (0.80, 1.1, True), (0.79, 1.3, False), (0.785, 1.2, True), (0.76, 1.4, True)]
+    cands = []
+    for within, scale, stable in steps:
+        meets = np.arange(n) < round(within * n)
+        cands.append(candidate_figures(scale * rng.uniform(1, 3, n), meets, stable, 0.05))
+    bounds = [x["bound"] for x in cands]
+    assert bounds == [fresh_bound(round(w * n), n, VALIDATION_BETA) for w, _, _ in steps]
+    assert bounds[0] > bounds[1] > c and bounds[3] >= c > bounds[4]  # 0.76 of 400: bound below 0.75
+    assert cands[2]["objective_hz"] > cands[3]["objective_hz"] > cands[1]["objective_hz"]
+    chosen = choose(cands, c)
+    assert chosen == 3  # the unstable one (2) and the one below the bound (4) are passed over despite wider bands
+    eligible = [i for i, x in enumerate(cands) if x["stable"] and x["bound"] >= c]
+    assert cands[chosen]["bound"] >= c and all(
+        cands[chosen]["objective_hz"] >= cands[i]["objective_hz"] for i in eligible
+    )
+    assert cands[0]["objective_hz"] == pytest.approx(cands[0]["band_quantile_hz"] + cands[0]["band_median_hz"])
+    assert choose(cands, 0.9) is None  # no candidate certifies 90 %: the caller keeps t = 0
 
 
 def _assessment(band, violation, stable, peak_db=0.0):
@@ -86,6 +121,23 @@ def test_coverage_design_keeps_the_required_scenarios_and_reports_fresh_bounds(p
     assert r.verification["checks"]["fresh_coverage"] and fresh["fraction_meeting_constraints"] >= 0.5
     assert 0 < fresh["coverage_lower_bound"] < fresh["fraction_meeting_constraints"]
     assert fresh["band_min_hz"] <= fresh["band_p5_hz"] <= fresh["band_p25_hz"] <= fresh["band_median_hz"]
+
+
+def test_validation_stage_settles_the_design_on_its_own_humans(phi):
+    """The design is the chosen step's, whose figures are those of its validation humans; the bound replaces the count."""
+    request = literature(phi, 16, 0.5, validation=300)
+    r = design(phi, "closed", robust=request)
+    val = r.robust["validation"]
+    assert val["samples"] == 300 and val["seed"] == request["validation_seed"] != request["fresh_seed"]
+    assert val["direction_coverage"] == 0.25 and [c["step"] for c in val["candidates"]] == val["steps"]
+    chosen = next(c for c in val["candidates"] if c["step"] == val["chosen_step"])
+    assert val["bound_met"] and chosen["stable"] and chosen["bound"] >= 0.5
+    assert chosen == val["candidates"][choose(val["candidates"], 0.5)]
+    # the result's compensator on the validation humans gives the chosen candidate's figures
+    check = population_check(phi, r.spec, r.compensator, request["validation"])
+    assert check["fraction_meeting_constraints"] == pytest.approx(chosen["within"])
+    assert "validation_coverage" in r.verification["checks"] and "scenario_coverage" not in r.verification["checks"]
+    assert r.verified == all(r.verification["checks"].values())
 
 
 def test_coverage_curve_says_where_a_coverage_is_unattainable(phi):
@@ -134,7 +186,7 @@ def literature_design(phi):
     """`design --robust literature --coverage 0.75` (256 scenarios) and C_h2 on 2000 humans it has not seen."""
     from compdesign.model.problem import SWEEPABLE
 
-    r = design(phi, "closed", robust=literature(phi, 256, 0.75))
+    r = design(phi, "closed", robust=literature(phi, 256, 0.75, validation=VALIDATION_SAMPLES))
     rng = load_ranges("literature", SWEEPABLE, "--robust")
     unseen = SampleSpace(rng.name, rng.parameters, "sobol", samples=2000, seed=424242).table()
     ours = population_check(phi, r.spec, r.compensator, unseen)

@@ -72,6 +72,7 @@ def design(
         overrides = {**overrides, "loop": "zoh"}
     spec = spec or DesignSpec.from_problem(problem, arch, **overrides)
     t0 = time.perf_counter()
+    validation = None  # the validation stage's report (a coverage-constrained design with a validation sample)
     if robust is None:
         theta, solver = _backend_run(backend)(problem, spec)
         if starts is not None and len(starts):
@@ -79,9 +80,13 @@ def design(
     elif robust.get("coverage", 1.0) < 1 or robust.get("search") == "coverage":
         from compdesign.optimize import coverage
 
-        theta, solver = coverage.run(
-            problem, spec, robust["scenarios"], robust.get("coverage", 1.0), robust.get("band_quantile", 0.05), starts
-        )
+        cover, quantile = robust.get("coverage", 1.0), robust.get("band_quantile", 0.05)
+        theta, solver = coverage.run(problem, spec, robust["scenarios"], cover, quantile, starts)
+        if robust.get("validation") is not None and cover < 1:
+            theta, validation = coverage.validate(
+                problem, spec, robust["scenarios"], cover, quantile, theta, robust["validation"]
+            )
+            validation = {"seed": robust.get("validation_seed"), **validation}
         backend = "robust"
     else:
         from compdesign.optimize import robust as robust_mod
@@ -101,7 +106,7 @@ def design(
     result = finalize(problem, axis or problem.name, spec, backend, theta, solver, {})
     changes = {}
     if robust is not None:
-        changes = _robust_report(result, robust, solver)
+        changes = _robust_report(result, robust, solver, validation)
     t2 = time.perf_counter()
     timings = {"design": round(t1 - t0, 4), "verification": round(t2 - t1, 4), "total": round(t2 - t0, 4)}
     return DesignResult(**{**result.__dict__, **changes, "timings": timings})
@@ -125,14 +130,17 @@ def _warm(problem: Problem, spec: DesignSpec, theta: np.ndarray, solver: dict, s
     return (best if used else theta), {**solver, "warm_starts": {"count": len(polished), "used": bool(used)}}
 
 
-def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
+def _robust_report(result: DesignResult, robust: dict, solver: dict, validation: dict | None = None) -> dict:
     """Every design scenario and a fresh population on the exact discrete loop; the verdict.
 
     The design passes if it passes nominally, is stable on every scenario, meets the
     margins on every scenario the coverage keeps (all but the discarded), and keeps a
     positive band at the objective's quantile; a coverage-constrained design
     (:mod:`.coverage`) also needs the coverage on the fresh humans. The fresh sample
-    reports its Clopper–Pearson lower bound of the coverage at confidence 1 − BETA.
+    reports its Clopper–Pearson lower bound of the coverage at confidence 1 − BETA. After a
+    validation stage (``validation``, :func:`compdesign.optimize.coverage.validate`) its
+    bound on the validation sample replaces the scenario count as the coverage check (the
+    scenarios are still reported).
     """
     from compdesign.optimize.coverage import fresh_bound
     from compdesign.optimize.robust import BETA, population_check
@@ -142,18 +150,18 @@ def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
     cover = solver["coverage"]
     required = (cover["scenarios"] - cover["discarded"]) / cover["scenarios"]
     verification = dict(result.verification)
-    checks = {
-        **verification["checks"],
-        "every_scenario_stable": scen["fraction_stable"] == 1.0,
-        "scenario_coverage": scen["fraction_meeting_constraints"] >= required - 1e-12,
-        "robust_band": solver["objective_hz"] > 0,
-    }
+    checks = {**verification["checks"], "every_scenario_stable": scen["fraction_stable"] == 1.0}
+    if validation is not None:  # the validation sample's bound, not the scenario count, settled the coverage
+        checks["validation_coverage"] = validation["bound_met"]
+    else:
+        checks["scenario_coverage"] = scen["fraction_meeting_constraints"] >= required - 1e-12
+    checks["robust_band"] = solver["objective_hz"] > 0
     meeting = round(pop["fraction_meeting_constraints"] * pop["samples"])
     pop = {**pop, "coverage_lower_bound": fresh_bound(meeting, pop["samples"]), "coverage_confidence": 1 - BETA}
     if solver.get("search") == "coverage":  # the coverage asked for, seen on the fresh humans
         checks["fresh_coverage"] = pop["fraction_meeting_constraints"] >= robust.get("coverage", 1.0)
     verification.update(checks=checks, passed=all(checks.values()))
-    meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
+    meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "validation", "corners")}
     report = {
         **meta,
         "coverage": robust.get("coverage", 1.0),
@@ -162,6 +170,7 @@ def _robust_report(result: DesignResult, robust: dict, solver: dict) -> dict:
         "required_scenario_fraction": required,
         "design_scenarios": scen,
         "fresh_sample": pop,
+        "validation": validation,
     }
     status = result.status if verification["passed"] else "infeasible"
     return {"verification": verification, "status": status, "robust": report}

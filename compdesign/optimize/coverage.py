@@ -26,6 +26,14 @@ Garatti 2011, :func:`compdesign.optimize.robust.coverage_report`) is reported fo
 S − m scenarios the design may leave out; the fresh-sample check of
 :func:`compdesign.optimize._robust_report` gives the guarantee that holds whatever the
 search (the fresh humans are independent of the design).
+
+:func:`validate` then settles the design on a validation sample of the range: S
+scenarios are few, so the m required over-deliver coverage, and a larger independent
+sample can spend the surplus on band. Along the line (in θ) from the design toward the
+design for a lower coverage it keeps the step with the best objective whose fraction
+within the margins still has a one-sided Clopper–Pearson lower bound at confidence
+1 − ``VALIDATION_BETA`` of at least the coverage, every validation human and scenario
+stable.
 """
 
 from __future__ import annotations
@@ -73,6 +81,11 @@ PENALTY = 0.02
 NO_BAND = 500.0
 #: merit offset per dB of peak gain above its limit (above every margin shortfall, below UNSTABLE)
 PEAK = 1e3
+#: the validation stage: steps t along the line θ(t) = (1 − t)·θ_c + t·θ_low, and the one-sided level of its bound
+VALIDATION_STEPS = (0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.12, 0.14, 0.16, 0.18, 0.2)
+VALIDATION_BETA = 0.1
+#: θ_low is the design for coverage − DIRECTION_DROP, not below DIRECTION_FLOOR (half the coverage below it)
+DIRECTION_DROP, DIRECTION_FLOOR = 0.25, 0.5
 
 
 def required_count(scenarios: int, coverage: float, level: float = SLACK_BETA) -> int:
@@ -291,3 +304,76 @@ def _rank(candidates: np.ndarray, evaluators: list[Evaluator], spec: DesignSpec,
         for i in range(candidates.shape[0])
     ]
     return [candidates[i] for i in distinct_best(candidates, np.asarray(merits), STARTS)]
+
+
+def candidate_figures(band_hz: np.ndarray, meets: np.ndarray, stable: bool, band_quantile: float) -> dict:
+    """One validation candidate: bands (N,) [Hz], ``meets`` (N,) its margins, ``stable`` on every human and scenario.
+
+    The fraction within the margins, its Clopper–Pearson lower bound at confidence
+    1 − VALIDATION_BETA, the Harrell–Davis p_q and median band and the objective (as
+    :meth:`CoverageObjective.value`: every human's band counts).
+    """
+    n, meeting = band_hz.size, int(np.sum(meets))
+    quantile, median = band_statistic(band_hz, band_quantile), band_statistic(band_hz, 0.5)
+    return {
+        "stable": bool(stable),
+        "within": meeting / n,
+        "bound": fresh_bound(meeting, n, VALIDATION_BETA),
+        "band_quantile_hz": quantile,
+        "band_median_hz": median,
+        "objective_hz": quantile + W_MEDIAN * median,
+    }
+
+
+def choose(candidates: list[dict], coverage: float) -> int | None:
+    """The index of the candidate with the largest objective among the stable ones whose bound is ≥ ``coverage``.
+
+    None if no candidate qualifies.
+    """
+    ok = [i for i, c in enumerate(candidates) if c["stable"] and c["bound"] >= coverage]
+    return max(ok, key=lambda i: candidates[i]["objective_hz"]) if ok else None
+
+
+def validate(
+    problem: Problem,
+    spec: DesignSpec,
+    scenarios: dict,
+    coverage: float,
+    band_quantile: float,
+    theta: np.ndarray,
+    validation: dict,
+) -> tuple[np.ndarray, dict]:
+    """The validation stage: θ (d,) of :func:`run` moved along a trade-off direction as far as a validation sample allows.
+
+    θ_low: :func:`run` for the lower coverage max(c − DIRECTION_DROP, DIRECTION_FLOOR) (c/2
+    for c ≤ DIRECTION_FLOOR), warm-started from θ. Every θ(t), t in VALIDATION_STEPS, on
+    the exact discrete loop over ``validation`` (key → (N_V,), humans independent of the
+    scenarios and of the fresh sample) and the scenarios: :func:`choose` picks the step,
+    t = 0 (θ itself) if none qualifies. Returns the chosen θ and the stage's report.
+    """
+    from compdesign.optimize.robust import population_arrays
+
+    t0 = time.perf_counter()
+    lower = max(coverage - DIRECTION_DROP, DIRECTION_FLOOR) if coverage > DIRECTION_FLOOR else coverage / 2
+    low, _ = run(problem, spec, scenarios, lower, band_quantile, warm=np.asarray(theta, float)[None])
+    lo, hi = spec.log_bounds()
+    thetas = [np.clip((1 - t) * np.asarray(theta, float) + t * low, lo, hi) for t in VALIDATION_STEPS]
+    candidates = []
+    for th in thetas:
+        comp = spec.compensator(th)
+        humans = population_arrays(problem, spec, comp, validation)
+        stable = bool(np.all(humans["stable"]) and np.all(population_arrays(problem, spec, comp, scenarios)["stable"]))
+        candidates.append(candidate_figures(humans["band_hz"], humans["meets"], stable, band_quantile))
+    chosen = choose(candidates, coverage)
+    index = 0 if chosen is None else chosen
+    report = {
+        "samples": len(next(iter(validation.values()))),
+        "confidence": 1 - VALIDATION_BETA,
+        "direction_coverage": lower,
+        "steps": list(VALIDATION_STEPS),
+        "candidates": [{"step": t, **c} for t, c in zip(VALIDATION_STEPS, candidates)],
+        "chosen_step": VALIDATION_STEPS[index],
+        "bound_met": chosen is not None,
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
+    return thetas[index], report

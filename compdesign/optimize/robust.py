@@ -544,12 +544,13 @@ def nominal_designs(problem: Problem, spec: DesignSpec, scenarios: dict, count: 
 
 
 # --------------------------------------------------------------------------- verification on populations
-def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, values: dict, chunk: int = CHUNK) -> dict:
-    """A compensator on a population of humans, exact discrete loop, unguarded constraints.
+def population_arrays(
+    problem: Problem, spec: DesignSpec, comp: Compensator, values: dict, chunk: int = CHUNK
+) -> dict[str, np.ndarray]:
+    """A compensator on a population of N humans, exact discrete loop, unguarded constraints: arrays (N,).
 
-    Returns the band's 5th and 25th percentiles, median and minimum [Hz], the fractions
-    stable and meeting GM, PM, stability (and the DC limit), and the worst humans
-    (failed constraints first, then the narrowest bands).
+    ``band_hz`` [Hz], ``gm_db``, ``pm_deg``, ``dc_db``, ``stable`` and ``meets`` (stable, the
+    margins and the DC limit kept), evaluated ``chunk`` humans at a time.
     """
     n = len(next(iter(values.values())))
     band, gm, pm, stable, dc = (np.zeros(n) for _ in range(5))
@@ -563,7 +564,25 @@ def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, valu
         within = (np.abs(gm) >= spec.min_gm_db) & (pm >= spec.min_pm_deg)
     if spec.max_dc_error_db is not None:
         within &= np.abs(dc) <= spec.max_dc_error_db
-    meets = (stable > 0) & within
+    return {
+        "band_hz": band,
+        "gm_db": gm,
+        "pm_deg": pm,
+        "dc_db": dc,
+        "stable": stable > 0,
+        "meets": (stable > 0) & within,
+    }
+
+
+def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, values: dict, chunk: int = CHUNK) -> dict:
+    """A compensator on a population of humans, exact discrete loop, unguarded constraints.
+
+    Returns the band's 5th and 25th percentiles, median and minimum [Hz], the fractions
+    stable and meeting GM, PM, stability (and the DC limit), and the worst humans
+    (failed constraints first, then the narrowest bands).
+    """
+    arrays = population_arrays(problem, spec, comp, values, chunk)
+    band, gm, pm, stable, meets = (arrays[k] for k in ("band_hz", "gm_db", "pm_deg", "stable", "meets"))
     order = np.lexsort((band, meets))  # failures first, then by band
 
     def finite(x: float) -> float | None:
@@ -580,14 +599,14 @@ def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, valu
         }
 
     return {
-        "samples": n,
+        "samples": band.size,
         "band_p5_hz": float(np.percentile(band, 5)),
         "band_p25_hz": float(np.percentile(band, 25)),
         "band_median_hz": float(np.median(band)),
         "band_min_hz": float(band.min()),
         "fraction_meeting_constraints": float(meets.mean()),
-        "fraction_stable": float((stable > 0).mean()),
-        "fraction_within_margins": float(((stable > 0) & within).mean()),
+        "fraction_stable": float(stable.mean()),
+        "fraction_within_margins": float(meets.mean()),
         "worst": human(int(order[0])),
         "worst_humans": [human(int(i)) for i in order[:WORST_LISTED]],
     }
@@ -597,6 +616,10 @@ def population_check(problem: Problem, spec: DesignSpec, comp: Compensator, valu
 MAX_CORNER_PARAMETERS = 6
 #: the fresh verification sample of a robust design uses this seed offset
 FRESH_SEED_OFFSET = 1_000_003
+#: the validation sample of a coverage-constrained design (:func:`compdesign.optimize.coverage.validate`) uses this one
+VALIDATION_SEED_OFFSET = 2_000_029
+#: humans of that validation sample
+VALIDATION_SAMPLES = 4000
 
 
 def scenario_request(
@@ -607,12 +630,15 @@ def scenario_request(
     seed: int,
     coverage: float = 1.0,
     band_quantile: float = 0.05,
+    validation_samples: int = VALIDATION_SAMPLES,
 ) -> dict:
     """The ``robust`` request of :func:`compdesign.optimize.design` from a named range.
 
     Scenarios: the nominal first, then ``scenarios − 1`` scrambled Sobol draws of the
     range; the population: ``verify_samples`` draws of another scramble (an
-    independent sample). Arrays (S,) and (N,) per swept key.
+    independent sample). Arrays (S,) and (N,) per swept key. Below full coverage also
+    ``validation``: ``validation_samples`` draws of a third scramble, (N_V,) per key, on
+    which :func:`compdesign.optimize.coverage.validate` settles the design (0: none).
     """
     from compdesign._util import repo_relative
     from compdesign.errors import CompdesignError
@@ -634,6 +660,11 @@ def scenario_request(
     population = SampleSpace(
         rng.name, rng.parameters, "sobol", samples=verify_samples, seed=seed + FRESH_SEED_OFFSET
     ).table()
+    validation = None
+    if coverage < 1 and validation_samples > 0:
+        validation = SampleSpace(
+            rng.name, rng.parameters, "sobol", samples=validation_samples, seed=seed + VALIDATION_SEED_OFFSET
+        ).table()
     corners = None
     if len(rng.parameters) <= MAX_CORNER_PARAMETERS:
         grid = np.array(np.meshgrid(*[(p.low, p.high) for p in rng.parameters], indexing="ij")).reshape(
@@ -643,6 +674,7 @@ def scenario_request(
     return {
         "scenarios": table,
         "population": population,
+        "validation": validation,
         "corners": corners,
         "coverage": coverage,
         "band_quantile": band_quantile,
@@ -651,4 +683,5 @@ def scenario_request(
         "sampler": "sobol",
         "seed": seed,
         "fresh_seed": seed + FRESH_SEED_OFFSET,
+        "validation_seed": None if validation is None else seed + VALIDATION_SEED_OFFSET,
     }

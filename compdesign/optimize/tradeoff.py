@@ -131,12 +131,16 @@ def tradeoff(
     every point is a robust design, is two chains warm-started inward from both ends (the
     lower half upward, the upper half downward); the upper one runs in a forked worker
     when a core is spare (:func:`compdesign._util.spare_core`), and in turn here otherwise,
-    with the same points either way.
+    with the same points either way. The points skip the validation stage of a single
+    coverage design (:func:`compdesign.optimize.coverage.validate`): each is the search's
+    design, verified on its fresh humans (the curve's ``robust.validation`` says so).
     """
     from compdesign._util import ForkWorker, fork_workers, spare_core
     from compdesign.optimize.spec import DesignSpec
 
     t0 = time.perf_counter()
+    if robust is not None:
+        robust = {**robust, "validation": None, "validation_seed": None}
     base = DesignSpec.from_problem(problem, arch, **overrides)
     values = np.asarray(values, float)
     total = len(values)
@@ -156,9 +160,10 @@ def tradeoff(
             points += worker.result()[::-1]
         if progress is not None:
             progress(total, total)
-    meta = (
-        None if robust is None else {k: v for k, v in robust.items() if k not in ("scenarios", "population", "corners")}
-    )
+    meta = None
+    if robust is not None:
+        meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "validation", "corners")}
+        meta["validation"] = "not run: each point is the search's design, verified on its fresh humans"
     return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
 
 

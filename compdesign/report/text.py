@@ -195,6 +195,21 @@ def robust_lines(rob: dict) -> list[str]:
             f"{s['fraction_meeting_constraints']:.1%}; band p5 {s['band_p5_hz']:.2f} Hz, p25 "
             f"{s['band_p25_hz']:.2f} Hz, median {s['band_median_hz']:.2f} Hz, min {s['band_min_hz']:.2f} Hz"
         )
+    val = rob.get("validation")
+    if val:
+        chosen = next(c for c in val["candidates"] if c["step"] == val["chosen_step"])
+        lines.append(
+            f"  validation on {val['samples']} more humans: step t = {val['chosen_step']:g} toward the coverage-"
+            f"{val['direction_coverage']:g} design, "
+            + (
+                f"the widest objective ({chosen['objective_hz']:.3f} Hz) stable on all with within-margins "
+                f"{chosen['within']:.1%} ≥ {rob['coverage']:.1%} at confidence {val['confidence']:g} (bound "
+                f"{chosen['bound']:.1%})"
+                if val["bound_met"]
+                else f"the search's design kept: no step keeps {rob['coverage']:.1%} at confidence "
+                f"{val['confidence']:g} (t = 0: within {chosen['within']:.1%}, bound {chosen['bound']:.1%})"
+            )
+        )
     if "coverage_lower_bound" in pop:
         lines.append(
             f"  fresh {drawn} within the margins: at least {pop['coverage_lower_bound']:.1%} of the range at "
