@@ -28,11 +28,11 @@ in the same process.
 ``frontier``
     the same literature design (scenario seed 0) and C_h2 on three samples of 4000 fresh
     humans (Sobol seeds 7, 11, 13: the humans of ``compdesign sweep evaluate --ranges
-    literature --samples 4000 --seed S``, judged as it judges them), then the compensators
-    on the line in θ = ln[K, z…, p…] (zeros and poles each sorted) from the design to the
-    coverage-0.5 design of results/phi-closed-tradeoff-coverage-literature.json: the least
-    fraction within the margins and the least gains of p5 and median over the samples, i.e.
-    what a wider median costs in coverage.
+    literature --samples 4000 --seed S``, judged as it judges them), the step its
+    validation stage chose, then the compensators on that stage's line in θ = ln[K, z…, p…]
+    (zeros and poles each sorted) from the search's design toward the lower-coverage
+    design: the least fraction within the margins and the least gains of p5 and median over
+    the samples, i.e. what a wider median costs in coverage.
 ``coverage``
     ``compdesign tradeoff --robust literature --vary coverage=0.5:1.0:6`` end to end
     (required ≤ 30 s) against one ``compdesign design --robust literature --coverage
@@ -254,11 +254,8 @@ def swept(problem, spec, comp, values: dict) -> dict:
 
 
 def section_frontier(args) -> None:
-    import json
-    from pathlib import Path
 
     from compdesign import load_problem
-    from compdesign.model.compensator import Compensator
     from compdesign.model.problem import SWEEPABLE
     from compdesign.model.ranges import SampleSpace, load_ranges
     from compdesign.optimize import design
@@ -280,17 +277,19 @@ def section_frontier(args) -> None:
             f"({o['p5'] / p['p5'] - 1:+.1%}) median {o['median']:.3f} Hz ({o['median'] / p['median'] - 1:+.1%}); "
             f"C_h2 stable {p['stable']:6.1%} within {p['within']:6.1%} p5 {p['p5']:.3f} median {p['median']:.3f} Hz"
         )
-    curve = json.loads(
-        (Path(__file__).resolve().parents[1] / "results/phi-closed-tradeoff-coverage-literature.json").read_text()
+    val = result.robust["validation"]
+    print(
+        f"  validation stage ({val['samples']} humans, seed {val['seed']}): step {val['chosen_step']:g} toward the "
+        f"coverage-{val['direction_coverage']:g} design, bound met: {val['bound_met']}"
     )
-    far = next(p for p in curve["points"] if p["value"] == 0.5)["compensator"]
 
-    def theta(c) -> np.ndarray:
-        return np.log([c.gain, *sorted(c.zeros), *sorted(c.poles)])
+    def theta(c: dict) -> np.ndarray:
+        return np.log([c["gain"], *sorted(c["zeros"]), *sorted(c["poles"])])
 
-    a = theta(result.compensator)
-    b = theta(Compensator(far["gain"], tuple(far["zeros"]), tuple(far["poles"])))
-    print("  toward the coverage-0.5 design: step, least over the samples of (within margins, p5 gain, median gain)")
+    a, b = theta(val["search_design"]), theta(val["direction_design"])
+    print(
+        "  the search's design toward that design: step, least over the samples of (within margins, p5 gain, median gain)"
+    )
     for step in FRONTIER_STEPS:
         comp = spec.compensator((1 - step) * a + step * b)
         got = [(swept(phi, spec, comp, v), ch2[seed]) for seed, v in samples.items()]

@@ -205,14 +205,8 @@ def test_literature_coverage_design_does_not_lose_to_the_thesis_compensator(lite
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "measured on these humans: median +19.7 % over C_h2 (+20.1, +21.0 and +19.7 % on three 4000-human samples), "
-        "p5 +5.7 %; 20 % required. About the most two sections give at 77 % within the margins (README, Design)"
-    ),
-)
 def test_literature_coverage_design_dominates_the_thesis_compensator_by_20_percent(literature_design):
+    """p5 or median at least 20 % above C_h2's on the unseen humans (the validation stage spends the coverage's surplus)."""
     _, ours, thesis = literature_design
     gain = max(ours["band_p5_hz"] / thesis["band_p5_hz"], ours["band_median_hz"] / thesis["band_median_hz"])
     assert gain >= 1.2 and not math.isnan(gain)

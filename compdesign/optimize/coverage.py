@@ -370,6 +370,8 @@ def validate(
         "samples": len(next(iter(validation.values()))),
         "confidence": 1 - VALIDATION_BETA,
         "direction_coverage": lower,
+        "search_design": spec.compensator(thetas[0]).to_dict(),
+        "direction_design": spec.compensator(low).to_dict(),
         "steps": list(VALIDATION_STEPS),
         "candidates": [{"step": t, **c} for t, c in zip(VALIDATION_STEPS, candidates)],
         "chosen_step": VALIDATION_STEPS[index],
