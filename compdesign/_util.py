@@ -508,6 +508,11 @@ def _receive(fd: int) -> Any:
     return None if body is None else pickle.loads(body)
 
 
+def prepared(value: Any) -> Any:
+    """A :class:`ForkWorker` job that returns what the worker prepared (``ForkWorker(lambda: work())``)."""
+    return value
+
+
 class ForkWorker:
     """A forked process that computes beside this one, on another core.
 

@@ -140,6 +140,23 @@ def test_validation_stage_settles_the_design_on_its_own_humans(phi):
     assert r.verified == all(r.verification["checks"].values())
 
 
+@pytest.mark.slow
+def test_validation_steps_on_two_cores_are_the_serial_steps(phi):
+    """The validation's upper steps in a forked worker give the figures and the choice of the in-process run."""
+    from compdesign._util import fork_workers, spare_core
+
+    with fork_workers():
+        if not spare_core():
+            pytest.skip("needs os.fork and two cores")
+    request = literature(phi, 16, 0.5, validation=300)
+    serial = design(phi, "closed", robust=request)
+    with fork_workers():
+        parallel = design(phi, "closed", robust=request)
+    a, b = serial.robust["validation"], parallel.robust["validation"]
+    assert a["candidates"] == b["candidates"] and a["chosen_step"] == b["chosen_step"]
+    assert serial.compensator == parallel.compensator
+
+
 def test_coverage_curve_says_where_a_coverage_is_unattainable(phi):
     """No compensator keeps the margins of every literature human: that point is reported, not fatal."""
     curve = tradeoff(phi, "closed", "coverage", [0.5, 1.0], robust=literature(phi, 16, 0.5))

@@ -351,6 +351,7 @@ def validate(
     scenarios and of the fresh sample) and the scenarios: :func:`choose` picks the step,
     t = 0 (θ itself) if none qualifies. Returns the chosen θ and the stage's report.
     """
+    from compdesign._util import ForkWorker, prepared, spare_core
     from compdesign.optimize.robust import population_arrays
 
     t0 = time.perf_counter()
@@ -358,12 +359,22 @@ def validate(
     low, _ = run(problem, spec, scenarios, lower, band_quantile, warm=np.asarray(theta, float)[None])
     lo, hi = spec.log_bounds()
     thetas = [np.clip((1 - t) * np.asarray(theta, float) + t * low, lo, hi) for t in VALIDATION_STEPS]
-    candidates = []
-    for th in thetas:
-        comp = spec.compensator(th)
-        humans = population_arrays(problem, spec, comp, validation)
-        stable = bool(np.all(humans["stable"]) and np.all(population_arrays(problem, spec, comp, scenarios)["stable"]))
-        candidates.append(candidate_figures(humans["band_hz"], humans["meets"], stable, band_quantile))
+
+    def figures(steps: list) -> list[dict]:
+        out = []
+        for th in steps:
+            comp = spec.compensator(th)
+            humans = population_arrays(problem, spec, comp, validation)
+            stable = np.all(humans["stable"]) and np.all(population_arrays(problem, spec, comp, scenarios)["stable"])
+            out.append(candidate_figures(humans["band_hz"], humans["meets"], bool(stable), band_quantile))
+        return out
+
+    # the upper steps in a forked worker when a core is spare (the same figures either way)
+    half = (len(thetas) + 1) // 2
+    with ForkWorker(lambda: figures(thetas[half:]), "the validation's upper steps", fork=spare_core()) as worker:
+        candidates = figures(thetas[:half])
+        worker.submit(prepared)
+        candidates += worker.result()
     chosen = choose(candidates, coverage)
     index = 0 if chosen is None else chosen
     report = {

@@ -135,7 +135,7 @@ def tradeoff(
     coverage design (:func:`compdesign.optimize.coverage.validate`): each is the search's
     design, verified on its fresh humans (the curve's ``robust.validation`` says so).
     """
-    from compdesign._util import ForkWorker, fork_workers, spare_core
+    from compdesign._util import ForkWorker, fork_workers, prepared, spare_core
     from compdesign.optimize.spec import DesignSpec
 
     t0 = time.perf_counter()
@@ -156,7 +156,7 @@ def tradeoff(
         lower, upper = values[:half], values[half:][::-1]
         with ForkWorker(lambda: run(upper), "the trade-off's upper half", fork=spare_core()) as worker:
             points = run(lower, progress)
-            worker.submit(_prepared)
+            worker.submit(prepared)
             points += worker.result()[::-1]
         if progress is not None:
             progress(total, total)
@@ -165,11 +165,6 @@ def tradeoff(
         meta = {k: v for k, v in robust.items() if k not in ("scenarios", "population", "validation", "corners")}
         meta["validation"] = "not run: each point is the search's design, verified on its fresh humans"
     return Tradeoff(key, axis or problem.name, arch, tuple(points), meta, round(time.perf_counter() - t0, 4))
-
-
-def _prepared(prepared: Any) -> Any:
-    """A :class:`ForkWorker` job that returns what the worker prepared."""
-    return prepared
 
 
 def _chain(
