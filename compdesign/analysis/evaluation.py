@@ -112,7 +112,8 @@ class Evaluator:
 
     ``transparency`` names the definition whose band the evaluation reports as
     ``band_hz`` (``thesis`` or ``impedance``, docs/transparency.md); the other
-    definition's factors are built on first use (:meth:`band`).
+    definition's factors are built on first use (:meth:`band`), or at once, sharing the
+    plant's response, when ``also`` names it.
     """
 
     def __init__(
@@ -123,6 +124,7 @@ class Evaluator:
         points_per_decade: int = POINTS_PER_DECADE,
         subdivisions: int = SUBDIVISIONS,
         transparency: str = "thesis",
+        also: Iterable[str] = (),
     ):
         if transparency not in TRANSPARENCY_DEFINITIONS:
             raise ProblemError(
@@ -131,26 +133,38 @@ class Evaluator:
         self.loop, self.f_min_hz, self.band_db, self.transparency = loop, f_min_hz, band_db, transparency
         self.grid = loop.grid(MARGIN_GRID_LOW * f_min_hz, points_per_decade, subdivisions, include_hz=(f_min_hz,))
         self._factors: dict[str, tuple[LoopFactors, np.ndarray, np.ndarray | None]] = {}
+        self.prepare((transparency, *also))
         self.factors, self.dc0, self.dc_offset = self._definition(transparency)
 
     def _definition(self, definition: str) -> tuple[LoopFactors, np.ndarray, np.ndarray | None]:
         """Interval factors of one transparency definition, and its DC factor and offset (P,)."""
         if definition not in self._factors:
-            loop, omega = self.loop, self.grid.omega
-            flat = omega.reshape(omega.shape[0], -1)
-            t0, l0, b = loop.transparency_factors(definition, flat)
-            shape = omega.shape
-            factors = LoopFactors.build(
-                omega,
-                loop.compensator_frequency(omega),
-                t0.reshape(shape),
-                l0.reshape(shape),
-                None if b is None else b.reshape(shape),
-            )
-            dc_omega = np.full((omega.shape[0], 1), 2 * np.pi * DC_HZ)
-            dc0, _, dc_b = loop.transparency_factors(definition, dc_omega)
-            self._factors[definition] = (factors, dc0[:, 0], None if dc_b is None else dc_b[:, 0])
+            self.prepare((definition,))
         return self._factors[definition]
+
+    def prepare(self, definitions: Iterable[str]) -> None:
+        """Build the factors of ``definitions`` not built yet, sharing the plant's response and L's bounds."""
+        todo = tuple(d for d in definitions if d not in self._factors)
+        if not todo:
+            return
+        loop, omega = self.loop, self.grid.omega
+        shape = omega.shape
+        flat = omega.reshape(shape[0], -1)
+        dc_omega = np.full((shape[0], 1), 2 * np.pi * DC_HZ)
+        grid, dc = loop.definition_factors(todo, flat), loop.definition_factors(todo, dc_omega)
+        built = next(iter(self._factors.values()), (None,))[0]
+        for definition in todo:
+            t0, l0, b = grid[definition]
+            offset = None if b is None else b.reshape(shape)
+            if built is None:
+                built = LoopFactors.build(
+                    omega, loop.compensator_frequency(omega), t0.reshape(shape), l0.reshape(shape), offset
+                )
+                factors = built
+            else:
+                factors = built.with_transparency(t0.reshape(shape), offset)
+            dc0, _, dc_b = dc[definition]
+            self._factors[definition] = (factors, dc0[:, 0], None if dc_b is None else dc_b[:, 0])
 
     def band(
         self,
@@ -210,6 +224,7 @@ class Evaluator:
         values: dict,
         band_db: float | None = None,
         transparency: str = "thesis",
+        also: Iterable[str] = (),
     ) -> Evaluator:
         """Evaluator of N plants: ``problem`` with ``values`` (dotted key → (N,)) replaced.
 
@@ -220,6 +235,7 @@ class Evaluator:
             problem.f_min_hz,
             problem.band_db if band_db is None else band_db,
             transparency=transparency,
+            also=also,
         )
 
     def population(self, comp: Compensator, both: bool = False) -> BatchMetrics:

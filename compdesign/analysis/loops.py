@@ -248,7 +248,6 @@ class HapticLoop:
         else:
             self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
-        self._voluntary: FrequencyResponse | None = None
         self._command_plant: StateSpaceBatch | None = None
 
     # ------------------------------------------------------------------ constructors
@@ -418,16 +417,15 @@ class HapticLoop:
         sys = human_manipulator(self.params)
         return StateSpaceBatch(sys.a, sys.b[:, :, 1:], sys.c, sys.d[:, :, 1:])
 
-    def voluntary_response(self, omega: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """G_f = F_h/X_hv and G_x = X_m/X_hv of the continuous plant at s = jω, each (R, F).
+    def manipulator_impedance(self, omega: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Z_m = M_m s² + b_m s at s = jω (eq. 2-2), (R, F) [N·s/m·rad/s = N/m].
 
-        The voluntary motion is a continuous signal on every loop kind: on the discrete
-        loop a sinusoid X_hv = e^{jωt} adds G·e^{jωnT} to the samples, exactly.
+        With the command at zero, eq. 2-2 gives F_h = −Z_m·X_m for the continuous voluntary
+        motion on every loop kind, so G_f = F_h/X_hv = −Z_m·G_x (G_x = X_m/X_hv).
         """
-        if self._voluntary is None:
-            self._voluntary = FrequencyResponse(self.voluntary_plant)
-        h = self._voluntary(1j * omega, self._plant_rows(omega.shape[0], rows))[:, :, 0, :]
-        return h[:, FORCE], h[:, POSITION]
+        r = self._plant_rows(omega.shape[0], rows)
+        s = 1j * omega
+        return s * (self.params.Mm[r][:, None] * s + self.params.bm[r][:, None])
 
     def transparency_factors(
         self, definition: str, omega: np.ndarray, rows: np.ndarray | None = None
@@ -438,20 +436,36 @@ class HapticLoop:
         ``thesis``: a = G_transp/C and b = None (:meth:`factors`); ``impedance``:
         Z_t/Z_e = a·C + b (:func:`impedance_factors`).
         """
-        if definition not in TRANSPARENCY_DEFINITIONS:
-            raise ProblemError(
-                f"--transparency {definition}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
-            )
+        return self.definition_factors((definition,), omega, rows)[definition]
+
+    def definition_factors(
+        self, definitions: Iterable[str], omega: np.ndarray, rows: np.ndarray | None = None
+    ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """:meth:`transparency_factors` of several definitions, the plant's response computed once.
+
+        a and b of ``impedance`` depend on the voluntary motion only through G_f/G_x = −Z_m
+        (:meth:`manipulator_impedance`): :func:`impedance_factors` gets G_x = 1, G_f = −Z_m, and
+        the human's response to X_hv cancels. Returns definition → (a, L/C, b), each (R, F).
+        """
+        definitions = tuple(definitions)
+        for definition in definitions:
+            if definition not in TRANSPARENCY_DEFINITIONS:
+                raise ProblemError(
+                    f"--transparency {definition}: unknown definition (known: {', '.join(TRANSPARENCY_DEFINITIONS)})"
+                )
         x = self._variable(omega)
         pf, px = self.plant_response(omega, rows, x)
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
         ze = self.environment_response(omega, rows, x)
         t0, l0 = combine(self.arch, pf, px, cm, ze)
-        if definition == "thesis":
-            return t0, l0, None
-        gf, gx = self.voluntary_response(omega, rows)
-        a, b = impedance_factors(self.arch, pf, px, gf, gx, cm, ze)
-        return a, l0, b
+        out: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
+        for definition in definitions:
+            if definition == "thesis":
+                out[definition] = (t0, l0, None)
+            else:
+                a, b = impedance_factors(self.arch, pf, px, -self.manipulator_impedance(omega, rows), 1.0, cm, ze)
+                out[definition] = (a, l0, b)
+        return out
 
     def environment_response(
         self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None

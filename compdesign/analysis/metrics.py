@@ -34,7 +34,7 @@ Conventions (docs/references.md §1, MATLAB ``allmargin``):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -169,6 +169,16 @@ class LoopFactors:
             var,
             offset,
             None if offset is None else _extremes(np.abs(offset) ** 2),
+        )
+
+    def with_transparency(self, transparency: np.ndarray, offset: np.ndarray | None = None) -> LoopFactors:
+        """The same grid and L with another transparency a (and offset b), e.g. another definition's."""
+        return replace(
+            self,
+            transparency=transparency,
+            transparency_mag2=_extremes(np.abs(transparency) ** 2),
+            offset=offset,
+            offset_mag2=None if offset is None else _extremes(np.abs(offset) ** 2),
         )
 
     @property

@@ -148,13 +148,14 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
     import numpy as np
 
     from compdesign.analysis.evaluation import Evaluator
+    from compdesign.analysis.loops import TRANSPARENCY_DEFINITIONS
     from compdesign.optimize.result import CONSTRAINT_SLACK
 
     problem = task.problem.load()
     n = _rows(task.values)
-    m = Evaluator.for_values(problem, task.arch, "discrete", task.values, transparency=task.transparency).population(
-        task.compensator, both=True
-    )
+    m = Evaluator.for_values(
+        problem, task.arch, "discrete", task.values, transparency=task.transparency, also=TRANSPARENCY_DEFINITIONS
+    ).population(task.compensator, both=True)
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - CONSTRAINT_SLACK
     pm_ok = m.pm_deg >= task.min_pm_deg - CONSTRAINT_SLACK
     return {
