@@ -122,6 +122,35 @@ def test_sobol_rows_are_a_prefix_of_the_sequence():
     assert all(np.array_equal(short[k], long[k][:100]) for k in short)
 
 
+@pytest.mark.parametrize(("dim", "count", "seed"), [(5, 10_000, 1), (1, 7, 0), (3, 4096, 3), (12, 1000, 42), (2, 1, 5)])
+def test_sobol_points_are_scipys_bit_for_bit(dim, count, seed):
+    """compdesign.model.sampling.sobol draws scipy.stats.qmc.Sobol's scrambled points without importing it."""
+    import math
+
+    from scipy.stats import qmc
+
+    from compdesign.model.sampling import sobol
+
+    engine = qmc.Sobol(dim, scramble=True, seed=np.random.default_rng(seed))
+    expected = engine.random_base2(max(0, math.ceil(math.log2(count))))[:count]
+    assert np.array_equal(sobol(count, dim, seed), expected)
+
+
+def test_sobol_table_does_not_import_scipy_stats():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from compdesign.model.ranges import SampleSpace, ParameterRange; "
+        "SampleSpace('r', (ParameterRange('human.kf', 20.0, 90.0),), 'sobol', 100, 1).table(); "
+        "print('scipy.stats' in sys.modules)"
+    )
+    assert (
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+        == "False"
+    )
+
+
 def test_latin_hypercube_fills_every_stratum_once_in_log_space():
     n = 50
     table = space("lhs", samples=n).table()

@@ -13,7 +13,8 @@ worker and resumed run sees the same rows in the same order:
 
 ``sobol`` (default)
     the first N points of a scrambled Sobol sequence seeded with ``seed``
-    (scipy.stats.qmc), mapped through each parameter's distribution;
+    (scipy.stats.qmc's, drawn without importing scipy.stats), mapped through each
+    parameter's distribution;
 ``lhs``
     a Latin hypercube of N points seeded with ``seed``;
 ``grid``
@@ -309,18 +310,21 @@ class SampleSpace:
     def unit_points(self) -> np.ndarray:
         """The space-filling points in the unit cube, (samples, d).
 
-        Sobol: the first ``samples`` points of the 2^m ≥ samples sequence (a prefix,
-        identical to ``Sobol.random(samples)`` without its power-of-two warning).
-        The generator is passed as ``seed=np.random.default_rng(seed)``, which scipy
+        Sobol: the first ``samples`` points of the 2^m ≥ samples sequence of
+        ``scipy.stats.qmc.Sobol`` (a prefix, identical to ``Sobol.random(samples)`` without its
+        power-of-two warning), drawn by :func:`compdesign.model.sampling.sobol` without importing
+        ``scipy.stats``. The generator is passed as ``seed=np.random.default_rng(seed)``, which scipy
         ≥ 1.11 accepts and which equals ``rng=seed`` where that exists.
         """
+        d, n = len(self.parameters), self.samples
+        if self.method == "sobol":
+            from compdesign.model.sampling import sobol
+
+            return sobol(n, d, self.seed)
         import numpy as np
         from scipy.stats import qmc
 
-        d, n = len(self.parameters), self.samples
         gen = np.random.default_rng(self.seed)
-        if self.method == "sobol":
-            return qmc.Sobol(d, scramble=True, seed=gen).random_base2(max(0, math.ceil(math.log2(n))))[:n]
         return qmc.LatinHypercube(d, seed=gen).random(n)
 
     def to_dict(self) -> dict:
