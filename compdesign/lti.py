@@ -66,6 +66,9 @@ class FrequencyResponse:
         #: residues (P, p, m, n) and poles (P, n)
         self.residues = right[:, :, None, :] * np.swapaxes(left, 1, 2)[:, None, :, :]
         self.poles = lam
+        #: the residues as real matrices [[Re, −Im], [Im, Re]] (P, 2·p·m, 2n) for :func:`_modal_sum`
+        flat = self.residues.reshape(sys.batch, -1, sys.order)
+        self._stacked = np.block([[flat.real, -flat.imag], [flat.imag, flat.real]])
         #: one system: its residues as an (n, p·m) matrix, so that a call is one matrix product
         self._single = sys.batch == 1
         if self._single:
@@ -97,19 +100,38 @@ class FrequencyResponse:
             return np.moveaxis(out.reshape(x.shape + self.sys.d.shape[1:]), 1, -1)
         if rows is None:
             rows = np.arange(x.shape[0])
-        res = self.residues[rows]  # (R, p, m, n)
-        lam = self.poles[rows]  # (R, n)
-        d = x[:, None, :] - lam[:, :, None]
-        inv = d.conj()
-        inv /= d.real * d.real + d.imag * d.imag  # 1/d without numpy's slower complex division
-        out = np.einsum("rpmn,rnf->rpmf", res, inv)
-        out += self.sys.d[rows][..., None]
+        out = _modal_sum(self._stacked[rows], self.poles[rows], x)
+        out += self.sys.d[rows].reshape(rows.size, -1, 1)
+        out = out.reshape((rows.size,) + self.sys.d.shape[1:] + (x.shape[1],))
         if self._all_modal:
             return out
         bad = ~self.modal[rows]
         if bad.any():
             out[bad] = _solve_response(self.sys, x[bad], rows[bad])
         return out
+
+
+def _modal_sum(stacked: np.ndarray, poles: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Σ_k r_k/(x − λ_k) per row in real arithmetic: (R, p·m, F) complex.
+
+    ``stacked`` (R, 2q, 2n) holds the residues r (R, q, n) as [[Re r, −Im r], [Im r, Re r]],
+    ``poles`` λ (R, n), ``x`` (R, F). With x − λ = u + jv, 1/(x − λ) = (u − jv)/(u² + v²): its
+    real and imaginary parts stacked (R, 2n, F), one real matrix product gives both parts of
+    the sum (numpy's complex division and complex einsum are both slower).
+    """
+    n, q = poles.shape[1], stacked.shape[1] // 2
+    u = x.real[:, None, :] - poles.real[:, :, None]
+    v = poles.imag[:, :, None] - x.imag[:, None, :]  # −Im(x − λ)
+    scale = u * u
+    scale += v * v
+    np.reciprocal(scale, out=scale)
+    parts = np.empty((x.shape[0], 2 * n, x.shape[1]))
+    np.multiply(u, scale, out=parts[:, :n])
+    np.multiply(v, scale, out=parts[:, n:])
+    both = stacked @ parts  # (R, 2q, F)
+    out = np.empty((x.shape[0], q, x.shape[1]), complex)
+    out.real, out.imag = both[:, :q], both[:, q:]
+    return out
 
 
 def _solve_response(sys: StateSpaceBatch, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
