@@ -17,7 +17,8 @@ if TYPE_CHECKING:
 def _execution(args: argparse.Namespace) -> Execution:
     from compdesign.sweep.scheduler import Execution
 
-    return Execution(workers=args.workers, scheduler=args.scheduler, progress=not (args.quiet or args.json))
+    # this command's own process, its BLAS single-threaded by the entry point: the pool's workers may be forked
+    return Execution(workers=args.workers, scheduler=args.scheduler, progress=not (args.quiet or args.json), fork=True)
 
 
 def _grid(args: argparse.Namespace, allowed: Collection[str]) -> SampleSpace:

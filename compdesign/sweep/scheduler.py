@@ -16,9 +16,10 @@ Modes (:class:`Execution`):
 * ``workers=1``: in the calling process;
 * ``workers=N`` (default ``os.cpu_count()``): a ``ProcessPoolExecutor`` whose
   workers are spawned with a single-threaded BLAS (:data:`WORKER_ENVIRON`; the
-  setting only takes effect in a fresh interpreter, hence spawn rather than
-  fork). As with any spawned pool, a script that calls a sweep needs the
-  ``if __name__ == "__main__":`` guard;
+  setting only takes effect in a fresh interpreter). As with any spawned pool, a
+  script that calls a sweep needs the ``if __name__ == "__main__":`` guard. A
+  command's own process, whose BLAS is single-threaded already, forks them instead
+  (``Execution(fork=True)``): they inherit its imports and start at once;
 * ``scheduler="tcp://HOST:PORT"``: ``dask.distributed.Client`` on a running
   scheduler; its workers need the same compdesign installed.
 """
@@ -65,11 +66,15 @@ class Execution:
     workers : processes of the local pool; 1 runs in-process; ``None`` = every core
     scheduler : address of a Dask scheduler (``tcp://HOST:PORT``); overrides ``workers``
     progress : show a progress bar on stderr
+    fork : fork the local pool's workers from this process, which has imported what they need,
+        rather than spawn fresh interpreters: for a command's own process, whose entry point made
+        its BLAS single-threaded (:data:`WORKER_ENVIRON`; with any other setting they are spawned)
     """
 
     workers: int | None = None
     scheduler: str | None = None
     progress: bool = False
+    fork: bool = False
 
     def __post_init__(self) -> None:
         if self.workers is not None and self.workers < 1:
@@ -273,14 +278,17 @@ def _results(
     workers = min(execution.workers or os.cpu_count() or 1, count)
     if workers == 1:
         return ((index, fn(task)) for index, task in pending().items())
-    return _pool(fn, pending, workers, (fn.__module__, *imports))
+    single = all(os.environ.get(k) == v for k, v in WORKER_ENVIRON.items())
+    method = "fork" if execution.fork and single and hasattr(os, "fork") else "spawn"
+    return _pool(fn, pending, workers, (fn.__module__, *imports), method)
 
 
 def _pool(
-    fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...]
+    fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...], method: str
 ) -> Iterator[tuple[int, dict]]:
-    """The local process pool: every worker started at once (importing ``imports`` while ``pending()``
-    builds the tasks here), then every chunk submitted, results as they complete.
+    """The local process pool, its workers started by ``method`` (``fork`` or ``spawn``): every worker
+    started at once (a spawned one importing ``imports`` while ``pending()`` builds the tasks here), then
+    every chunk submitted, results as they complete.
 
     Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
     handles it), inherited from the parent, which blocks SIGINT while it spawns them. If
@@ -293,7 +301,7 @@ def _pool(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method), initializer=_worker_init)
     finished = False
     try:
         with _environ(WORKER_ENVIRON), _sigint_blocked():  # spawn starts a worker per task submitted to a busy pool
@@ -325,9 +333,11 @@ TERMINATE_GRACE_S = 2.0
 
 
 def _worker_init() -> None:
+    """A pool worker ignores SIGINT and ends at SIGTERM (a forked one would inherit the command's handlers)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextmanager
