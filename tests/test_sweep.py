@@ -17,7 +17,7 @@ from compdesign import evaluate_batch, load_problem
 from compdesign.model.problem import SWEEPABLE
 from compdesign.model.ranges import SampleSpace, load_ranges
 from compdesign.sweep.run import assignments, sweep_evaluate
-from compdesign.sweep.scheduler import Execution
+from compdesign.sweep.scheduler import WORKER_ENVIRON, Execution, start_method
 
 #: the band-optimal nominal design for closed on phi (compdesign design --axis phi --arch closed)
 NOMINAL_CLOSED = DESIGNS["closed"].to_dict()
@@ -63,8 +63,15 @@ def test_table_layout(in_process):
     assert not path.with_suffix(".chunks").exists()
 
 
-def test_local_pool_is_identical_row_for_row(in_process, tmp_path, phi):
-    path, summary = sweep(tmp_path, "pool", phi, Execution(workers=2))
+@pytest.mark.parametrize("fork", [False, True])
+def test_local_pool_is_identical_row_for_row(in_process, tmp_path, phi, monkeypatch, fork):
+    """Spawned workers, and forked ones (a command's own process, its BLAS single-threaded)."""
+    if fork:
+        for key, value in WORKER_ENVIRON.items():
+            monkeypatch.setenv(key, value)
+    execution = Execution(workers=2, fork=fork)
+    assert start_method(execution) == ("fork" if fork else "spawn")
+    path, summary = sweep(tmp_path, "pool", phi, execution)
     assert pq.read_table(path).equals(pq.read_table(in_process[0]))
     assert summary["hash"] == in_process[1]["hash"]
 

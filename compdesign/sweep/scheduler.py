@@ -278,9 +278,14 @@ def _results(
     workers = min(execution.workers or os.cpu_count() or 1, count)
     if workers == 1:
         return ((index, fn(task)) for index, task in pending().items())
+    return _pool(fn, pending, workers, (fn.__module__, *imports), start_method(execution))
+
+
+def start_method(execution: Execution) -> str:
+    """How the local pool starts its workers: ``fork`` for ``Execution(fork=True)`` where this process's
+    BLAS settings are :data:`WORKER_ENVIRON` and ``os.fork`` exists, else ``spawn``."""
     single = all(os.environ.get(k) == v for k, v in WORKER_ENVIRON.items())
-    method = "fork" if execution.fork and single and hasattr(os, "fork") else "spawn"
-    return _pool(fn, pending, workers, (fn.__module__, *imports), method)
+    return "fork" if execution.fork and single and hasattr(os, "fork") else "spawn"
 
 
 def _pool(
