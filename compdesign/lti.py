@@ -15,6 +15,9 @@ import numpy as np
 #: eigenvector matrices worse conditioned than this fall back to a linear solve
 #: (near-defective modes: the modal sum then loses ~cond·1e-13 of relative accuracy)
 MODAL_COND_LIMIT = 1e4
+#: rows per block of a batch's modal sum, so that its (rows, n, F) temporaries stay in a core's cache (a block
+#: of 16 plants on ~800 frequencies took two thirds of the time of one block of 250)
+MODAL_BLOCK_ROWS = 16
 
 
 @dataclass(frozen=True)
@@ -100,7 +103,10 @@ class FrequencyResponse:
             return np.moveaxis(out.reshape(x.shape + self.sys.d.shape[1:]), 1, -1)
         if rows is None:
             rows = np.arange(x.shape[0])
-        out = _modal_sum(self._stacked[rows], self.poles[rows], x)
+        out = np.empty((rows.size, self._stacked.shape[1] // 2, x.shape[1]), complex)
+        for start in range(0, rows.size, MODAL_BLOCK_ROWS):  # blocks whose temporaries stay in cache
+            blk = slice(start, start + MODAL_BLOCK_ROWS)
+            out[blk] = _modal_sum(self._stacked[rows[blk]], self.poles[rows[blk]], x[blk])
         out += self.sys.d[rows].reshape(rows.size, -1, 1)
         out = out.reshape((rows.size,) + self.sys.d.shape[1:] + (x.shape[1],))
         if self._all_modal:
