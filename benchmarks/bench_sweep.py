@@ -18,6 +18,12 @@ for a new one; each takes the parsed arguments and prints its own table):
     included: default workers (every core; required ≤ 3 s, target ≤ 2 s for
     10,000 samples), ``--workers 1`` (in-process), and ``--workers 1`` with a
     single-threaded BLAS (``OPENBLAS_NUM_THREADS=1``, what the pool's workers use).
+``rows``
+    the rows alone, in this process: CPU time per row of
+    :func:`compdesign.sweep.run.evaluate_chunk` over the sample table (chunks of
+    ``EVALUATE_CHUNK_ROWS``, no files), against the same chunks with each transparency
+    definition's factors built from its own plant response (the evaluator without ``also``),
+    interleaved; both give the same rows.
 ``dask``
     :func:`compdesign.sweep.run.sweep_evaluate` on a ``dask.distributed.LocalCluster``
     with 1 and then 2 worker processes of one thread (cluster start-up and worker
@@ -120,6 +126,53 @@ def section_cli(args) -> None:
     )
 
 
+def section_rows(args) -> None:
+    """CPU per row of the sweep's chunks in this process: shared plant response against one per definition."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # as the pool's workers (unless
+        os.environ.setdefault(var, "1")  # numpy was imported before: then the setting is the caller's)
+    import numpy as np
+
+    from compdesign import Compensator, load_problem
+    from compdesign.analysis.evaluation import Evaluator
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.sweep.run import EVALUATE_CHUNK_ROWS, EvaluateTask, ProblemData, evaluate_chunk
+
+    phi = load_problem("phi")
+    comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference("closed")
+    rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
+    table = SampleSpace(rng.name, rng.parameters, "sobol", args.samples, 1).table()
+    starts = range(0, args.samples, EVALUATE_CHUNK_ROWS)
+    chunks = [{k: v[i : i + EVALUATE_CHUNK_ROWS] for k, v in table.items()} for i in starts]
+    data = ProblemData.of(phi)
+
+    def shared() -> list:
+        return [evaluate_chunk(EvaluateTask(data, "closed", comp, 10.0, 45.0, i, c)) for i, c in zip(starts, chunks)]
+
+    def separate() -> list:
+        return [Evaluator.for_values(phi, "closed", "discrete", c).population(comp, both=True) for c in chunks]
+
+    cpu: dict = {"shared": [], "separate": []}
+    for _ in range(args.repeat):
+        for name, fn in (("shared", shared), ("separate", separate)):
+            t0 = time.process_time()
+            out = fn()
+            cpu[name].append(time.process_time() - t0)
+            if name == "shared":
+                band = np.concatenate([c["band_impedance_hz"] for c in out])
+            else:
+                other = np.concatenate([m.bands["impedance"].band_hz for m in out])
+    best = {k: min(v) / args.samples * 1e3 for k, v in cpu.items()}
+    print(
+        f"\nthe rows alone, {args.samples} samples in chunks of {EVALUATE_CHUNK_ROWS}, CPU per row (best of {args.repeat})"
+    )
+    print(f"  shared plant response (the sweep)   {best['shared']:.3f} ms")
+    print(
+        f"  one per definition                  {best['separate']:.3f} ms  (ratio {best['shared'] / best['separate']:.2f})"
+    )
+    print(f"  largest relative change of the impedance band: {np.max(np.abs(band - other) / other):.1e}")
+
+
 def section_dask(args) -> None:
     """LocalCluster with 1 and 2 single-threaded worker processes; the time ratio."""
     from dask.distributed import LocalCluster
@@ -164,7 +217,7 @@ def section_dask(args) -> None:
 
 
 #: every section, in the order they run; add a ``name: function(args)`` entry for a new one
-SECTIONS = {"cli": section_cli, "dask": section_dask}
+SECTIONS = {"cli": section_cli, "rows": section_rows, "dask": section_dask}
 
 
 def run_sections(ap: argparse.ArgumentParser, sections: dict) -> None:
