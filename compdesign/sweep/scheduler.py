@@ -33,7 +33,7 @@ import shutil
 import socket
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -127,11 +127,11 @@ class ChunkStore:
 
     def _finished(self, index: int) -> bool:
         """A readable chunk file of this sweep (an unreadable one is recomputed)."""
-        import pyarrow.parquet as pq
-
         path = self.path(index)
         if not path.is_file():
             return False
+        import pyarrow.parquet as pq  # only once a chunk is there: a fresh sweep imports it while its workers compute
+
         try:
             meta = pq.read_schema(path).metadata or {}
         except (OSError, ValueError):
@@ -234,27 +234,29 @@ def run_chunks(
     -------
     the number of chunks reused from the store
     """
-    from tqdm import tqdm
-
     done = store.finished()
 
     def pending() -> dict:
         return {i: t for i, t in tasks().items() if i not in done}
 
     results = _results(fn, pending, len(rows) - len(done), execution, store.digest, imports)
-    bar = tqdm(
-        total=sum(rows.values()),
-        initial=sum(rows[i] for i in done),
-        unit="row",
-        desc=label,
-        file=sys.stderr,
-        disable=not execution.progress,
-        dynamic_ncols=True,
-    )
-    with bar:
+    bar = None
+    if execution.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=sum(rows.values()),
+            initial=sum(rows[i] for i in done),
+            unit="row",
+            desc=label,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+    with bar or nullcontext():
         for index, columns in results:
             store.write(index, columns)
-            bar.update(rows[index])
+            if bar is not None:
+                bar.update(rows[index])
     return len(done)
 
 
@@ -292,7 +294,8 @@ def _pool(
     fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...], method: str
 ) -> Iterator[tuple[int, dict]]:
     """The local process pool, its workers started by ``method`` (``fork`` or ``spawn``): every worker
-    started at once (a spawned one importing ``imports`` while ``pending()`` builds the tasks here), then
+    started at once (a spawned one importing ``imports`` while ``pending()`` builds the tasks here; a forked
+    one inherits them, imported here first), then
     every chunk submitted, results as they complete.
 
     Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
@@ -306,6 +309,8 @@ def _pool(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    if method == "fork":  # imported here once, inherited by every worker
+        _warm(imports)
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method), initializer=_worker_init)
     finished = False
     try:
