@@ -347,7 +347,7 @@ def _execute(
 BYTES_PER_CELL = 8 * 4
 #: columns a sweep writes besides the swept values (evaluate: 14; design: up to 10 + 2·MAX_SECTIONS)
 RESULT_COLUMNS = 24
-#: seconds one row costs one worker, about: sweep evaluate (10,000 rows in 3-5 s on 2 cores) and one design
+#: seconds one row costs one worker, about: sweep evaluate (10,000 rows in about 3 s on 2 cores) and one design
 SECONDS_PER_ROW = {"evaluate": 1e-3, "design": 3.0}
 #: sweeps expected to take longer than this get a warning [s]
 SLOW_SWEEP_S = 600.0
