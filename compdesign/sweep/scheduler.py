@@ -16,9 +16,10 @@ Modes (:class:`Execution`):
 * ``workers=1``: in the calling process;
 * ``workers=N`` (default ``os.cpu_count()``): a ``ProcessPoolExecutor`` whose
   workers are spawned with a single-threaded BLAS (:data:`WORKER_ENVIRON`; the
-  setting only takes effect in a fresh interpreter, hence spawn rather than
-  fork). As with any spawned pool, a script that calls a sweep needs the
-  ``if __name__ == "__main__":`` guard;
+  setting only takes effect in a fresh interpreter). As with any spawned pool, a
+  script that calls a sweep needs the ``if __name__ == "__main__":`` guard. A
+  command's own process, whose BLAS is single-threaded already, forks them instead
+  (``Execution(fork=True)``): they inherit its imports and start at once;
 * ``scheduler="tcp://HOST:PORT"``: ``dask.distributed.Client`` on a running
   scheduler; its workers need the same compdesign installed.
 """
@@ -32,7 +33,7 @@ import shutil
 import socket
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -65,11 +66,15 @@ class Execution:
     workers : processes of the local pool; 1 runs in-process; ``None`` = every core
     scheduler : address of a Dask scheduler (``tcp://HOST:PORT``); overrides ``workers``
     progress : show a progress bar on stderr
+    fork : fork the local pool's workers from this process, which has imported what they need,
+        rather than spawn fresh interpreters: for a command's own process, whose entry point made
+        its BLAS single-threaded (:data:`WORKER_ENVIRON`; with any other setting they are spawned)
     """
 
     workers: int | None = None
     scheduler: str | None = None
     progress: bool = False
+    fork: bool = False
 
     def __post_init__(self) -> None:
         if self.workers is not None and self.workers < 1:
@@ -122,11 +127,11 @@ class ChunkStore:
 
     def _finished(self, index: int) -> bool:
         """A readable chunk file of this sweep (an unreadable one is recomputed)."""
-        import pyarrow.parquet as pq
-
         path = self.path(index)
         if not path.is_file():
             return False
+        import pyarrow.parquet as pq  # only once a chunk is there: a fresh sweep imports it while its workers compute
+
         try:
             meta = pq.read_schema(path).metadata or {}
         except (OSError, ValueError):
@@ -229,27 +234,29 @@ def run_chunks(
     -------
     the number of chunks reused from the store
     """
-    from tqdm import tqdm
-
     done = store.finished()
 
     def pending() -> dict:
         return {i: t for i, t in tasks().items() if i not in done}
 
     results = _results(fn, pending, len(rows) - len(done), execution, store.digest, imports)
-    bar = tqdm(
-        total=sum(rows.values()),
-        initial=sum(rows[i] for i in done),
-        unit="row",
-        desc=label,
-        file=sys.stderr,
-        disable=not execution.progress,
-        dynamic_ncols=True,
-    )
-    with bar:
+    bar = None
+    if execution.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=sum(rows.values()),
+            initial=sum(rows[i] for i in done),
+            unit="row",
+            desc=label,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+    with bar or nullcontext():
         for index, columns in results:
             store.write(index, columns)
-            bar.update(rows[index])
+            if bar is not None:
+                bar.update(rows[index])
     return len(done)
 
 
@@ -273,14 +280,23 @@ def _results(
     workers = min(execution.workers or os.cpu_count() or 1, count)
     if workers == 1:
         return ((index, fn(task)) for index, task in pending().items())
-    return _pool(fn, pending, workers, (fn.__module__, *imports))
+    return _pool(fn, pending, workers, (fn.__module__, *imports), start_method(execution))
+
+
+def start_method(execution: Execution) -> str:
+    """How the local pool starts its workers: ``fork`` for ``Execution(fork=True)`` where this process's
+    BLAS settings are :data:`WORKER_ENVIRON` and ``os.fork`` exists, else ``spawn``."""
+    single = all(os.environ.get(k) == v for k, v in WORKER_ENVIRON.items())
+    return "fork" if execution.fork and single and hasattr(os, "fork") else "spawn"
 
 
 def _pool(
-    fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...]
+    fn: Callable[[Any], dict], pending: Callable[[], dict], workers: int, imports: tuple[str, ...], method: str
 ) -> Iterator[tuple[int, dict]]:
-    """The local process pool: every worker started at once (importing ``imports`` while ``pending()``
-    builds the tasks here), then every chunk submitted, results as they complete.
+    """The local process pool, its workers started by ``method`` (``fork`` or ``spawn``): every worker
+    started at once (a spawned one importing ``imports`` while ``pending()`` builds the tasks here; a forked
+    one inherits them, imported here first), then
+    every chunk submitted, results as they complete.
 
     Workers ignore SIGINT (a Ctrl-C reaches the whole process group; the parent alone
     handles it), inherited from the parent, which blocks SIGINT while it spawns them. If
@@ -293,7 +309,9 @@ def _pool(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
+    if method == "fork":  # imported here once, inherited by every worker
+        _warm(imports)
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method), initializer=_worker_init)
     finished = False
     try:
         with _environ(WORKER_ENVIRON), _sigint_blocked():  # spawn starts a worker per task submitted to a busy pool
@@ -325,9 +343,11 @@ TERMINATE_GRACE_S = 2.0
 
 
 def _worker_init() -> None:
+    """A pool worker ignores SIGINT and ends at SIGTERM (a forked one would inherit the command's handlers)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextmanager
