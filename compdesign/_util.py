@@ -635,20 +635,109 @@ class FigureWorker(ForkWorker):
 PNG_COMPRESS_LEVEL = 1
 
 
-def save_figure(fig: Any, path: str | Path, dpi: int = 120, tight: bool = True) -> Path:
+class TextLayer:
+    """A figure's fixed texts (tick labels, axis labels, titles outside its axes) drawn once, before the
+    figure's data exist, then pasted into every later drawing of it instead of drawn again: text is
+    most of what drawing a figure costs (:func:`save_figure`).
+
+    Made from a drawn figure (``fig.canvas.draw()`` done) and its fixed ``texts``: it keeps the
+    drawing's pixels in each text's box (the text's window extent, widened by :data:`TEXT_MARGIN_PX`)
+    and draws the figure again with the texts hidden, to keep the same boxes as they are without
+    them. The pasted drawing is the one drawn in one go, pixel for pixel, when nothing but the texts
+    differs between the two drawings outside the boxes (checked here, or the layer is not
+    :attr:`usable`) and a later drawing with the texts hidden leaves the boxes as they were without
+    them (checked by :meth:`paste`): then nothing else draws in the boxes, and what the texts draw
+    there does not depend on when they are drawn.
+
+    Attributes
+    ----------
+    texts : the fixed text artists
+    mask : (H, W) bool, the pixels of the texts' boxes (rows from the top)
+    drawn, bare : (M, 4) uint8 RGBA, the mask's pixels with the texts and without them
+    state : each text's string, position, rotation, colour and size, as when the layer was made
+    usable : whether the texts draw nothing outside the mask
+    """
+
+    def __init__(self, fig: Any, texts: list) -> None:
+        import numpy as np
+
+        renderer = fig.canvas.get_renderer()
+        self.texts = [t for t in texts if t.get_visible()]
+        drawn = np.asarray(fig.canvas.buffer_rgba()).copy()
+        height, width = drawn.shape[:2]
+        self.mask = np.zeros((height, width), dtype=bool)
+        for text in self.texts:
+            box = text.get_window_extent(renderer)
+            if not text.get_text() or not np.isfinite(box.bounds).all():
+                continue
+            x0, x1 = max(math.floor(box.x0) - TEXT_MARGIN_PX, 0), min(math.ceil(box.x1) + TEXT_MARGIN_PX, width)
+            y0 = max(height - math.ceil(box.y1) - TEXT_MARGIN_PX, 0)  # rows count from the top
+            y1 = min(height - math.floor(box.y0) + TEXT_MARGIN_PX, height)
+            self.mask[y0:y1, x0:x1] = True
+        with self.hidden():
+            fig.canvas.draw()
+            bare = np.asarray(fig.canvas.buffer_rgba())
+            self.usable = not (drawn != bare).any(axis=-1)[~self.mask].any()
+            self.drawn, self.bare = drawn[self.mask], bare[self.mask].copy()
+            self.state = self._state()
+
+    def _state(self) -> list[tuple]:
+        return [
+            (t.get_text(), tuple(t.get_position()), t.get_rotation(), str(t.get_color()), t.get_fontsize())
+            for t in self.texts
+        ]
+
+    @contextmanager
+    def hidden(self) -> Iterator[None]:
+        """The texts hidden for the block."""
+        for text in self.texts:
+            text.set_visible(False)
+        try:
+            yield
+        finally:
+            for text in self.texts:
+                text.set_visible(True)
+
+    def paste(self, fig: Any) -> bool:
+        """Draw ``fig`` with the texts hidden and paste them in: ``True``; ``False`` (nothing pasted, the
+        figure left to be drawn in one go) if the layer is not usable, a text changed since it was made
+        or something else drew in the texts' boxes."""
+        import numpy as np
+
+        if not self.usable:
+            return False
+        with self.hidden():
+            if self._state() != self.state:
+                return False
+            fig.canvas.draw()
+        pixels = np.asarray(fig.canvas.buffer_rgba())
+        if not np.array_equal(pixels[self.mask], self.bare):
+            return False
+        pixels[self.mask] = self.drawn
+        return True
+
+
+#: pixels around a text's window extent that its drawing may touch (antialiased glyph edges)
+TEXT_MARGIN_PX = 2
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 120, tight: bool = True, texts: TextLayer | None = None) -> Path:
     """Render ``fig`` to PNG, close it and write it atomically.
 
     ``tight``: crop to the drawn content (``bbox_inches="tight"``, which costs a second
-    draw); a figure whose axes are placed at fixed positions passes ``False``.
+    draw); a figure whose axes are placed at fixed positions passes ``False``. ``texts``: the
+    figure's fixed texts drawn beforehand (:class:`TextLayer`, figures at ``dpi`` and not
+    cropped): pasted in rather than drawn again when the layer allows it, the same PNG.
     """
     buf = io.BytesIO()
-    fig.savefig(
-        buf,
-        format="png",
-        dpi=dpi,
-        bbox_inches="tight" if tight else None,
-        pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL},
-    )
+    pil_kwargs = {"compress_level": PNG_COMPRESS_LEVEL}
+    if texts is not None and not tight and fig.dpi == dpi and texts.paste(fig):
+        from matplotlib.image import imsave
+
+        # what savefig writes after its own drawing (FigureCanvasAgg.print_png)
+        imsave(buf, fig.canvas.buffer_rgba(), format="png", origin="upper", dpi=dpi, pil_kwargs=pil_kwargs)
+    else:
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None, pil_kwargs=pil_kwargs)
     if fig.canvas.manager is not None:  # a pyplot figure
         pyplot().close(fig)
     return write_atomic(path, buf.getvalue())

@@ -101,15 +101,63 @@ def _pixels(path) -> np.ndarray:
 
 
 def test_design_figure_in_a_worker_has_the_same_pixels(phi_closed, tmp_path):
-    """The warm canvas in a worker, then the data: the same image as drawn in one go in process."""
+    """As the command draws it: the worker's warm canvas, the compensator as soon as it is fixed; the same
+    PNG as drawn in one go in process, of the same numbers as the result's."""
     here = plot_design(phi_closed, tmp_path / "here.png")
-    with FigureWorker(design_canvas) as worker:
-        worker.submit(draw_design, DesignFigure.of(phi_closed), tmp_path / "there.png")
-        there = worker.result()
+    problem = load_problem("phi")
+    with FigureWorker(lambda: plots.design_worker(problem, "closed", "thesis")) as worker:
+        worker.submit(
+            plots.draw_design_of, problem, phi_closed.spec, phi_closed.compensator, "phi", tmp_path / "there.png"
+        )
+        there, shown = worker.result()
     assert there == tmp_path / "there.png"
-    assert np.array_equal(_pixels(here), _pixels(there))
+    assert shown.same_as(DesignFigure.of(phi_closed))
+    assert here.read_bytes() == there.read_bytes()
     pixels = _pixels(here)
     assert pixels.shape[:2] == (960, 1440) and pixels.std() > 10  # 12 × 8 in at 120 dpi, not blank
+
+
+def _pasted(monkeypatch) -> list[bool]:
+    """What every :meth:`TextLayer.paste` of this process returns, in turn."""
+    calls: list[bool] = []
+    paste = _util.TextLayer.paste
+    monkeypatch.setattr(_util.TextLayer, "paste", lambda self, fig: calls.append(paste(self, fig)) or calls[-1])
+    return calls
+
+
+def test_fixed_texts_are_pasted_into_the_same_pixels(phi_closed, tmp_path, monkeypatch):
+    """The warm canvas's fixed texts pasted in: the PNG of one drawing in one go, byte for byte; a text
+    changed after the layer was made, or something drawn over a text, is drawn in one go instead."""
+    data = DesignFigure.of(phi_closed)
+    here = plot_design(phi_closed, tmp_path / "here.png").read_bytes()
+    pasted = _pasted(monkeypatch)
+    canvas = design_canvas()
+    layer = canvas["texts"]
+    assert layer.usable and 30 <= len(layer.texts) and 0 < layer.mask.mean() < 0.2
+    assert draw_design(canvas, data, tmp_path / "pasted.png").read_bytes() == here
+    assert pasted == [True]
+
+    changed = design_canvas()
+    changed["nyquist"].set_title("Nyquist near −1 (changed)", y=plots.TITLE_Y)
+    draw_design(changed, data, tmp_path / "changed.png")
+    covered = design_canvas()
+    covered["figure"].text(0.06, 0.53, "over the frequency label", fontsize=14)  # not a fixed text
+    draw_design(covered, data, tmp_path / "covered.png")
+    assert pasted == [True, False, False]
+    assert not np.array_equal(_pixels(tmp_path / "changed.png"), _pixels(tmp_path / "pasted.png"))
+    one_go = design_canvas(warm=False)
+    one_go["figure"].text(0.06, 0.53, "over the frequency label", fontsize=14)
+    draw_design(one_go, data, tmp_path / "one-go.png")
+    assert np.array_equal(_pixels(tmp_path / "covered.png"), _pixels(tmp_path / "one-go.png"))
+
+
+def test_figure_of_the_compensator_is_the_results(phi_closed):
+    """What the worker draws before the result exists is what the result shows, to the last bit."""
+    shown = DesignFigure.of_compensator(load_problem("phi"), phi_closed.spec, phi_closed.compensator, "phi")
+    assert shown.same_as(DesignFigure.of(phi_closed))
+    assert not shown.same_as(
+        DesignFigure.of_compensator(load_problem("phi"), phi_closed.spec, phi_closed.compensator, "x")
+    )
 
 
 def test_design_figure_content(phi_closed):
@@ -142,6 +190,27 @@ def test_design_cli_reports_a_failed_figure_in_one_line(tmp_path, monkeypatch):
         f"compdesign: --out {tmp_path / 'phi-closed.png'}: cannot draw it: OSError: [Errno 28] No space left on device"
     ]
     assert (tmp_path / "phi-closed.json").is_file() and not (tmp_path / "phi-closed.png").exists()
+
+
+def _redraw_marked(canvas, data, path):
+    (path.parent / "redrawn").touch()
+    return _REDRAW(canvas, data, path)
+
+
+_REDRAW = plots.redraw_design
+
+
+def test_design_cli_redraws_a_figure_that_differs_from_the_result(phi_closed, tmp_path, monkeypatch):
+    """Should the figure drawn before the result differ from the result's, the command draws it again."""
+    from test_hardening import run_inprocess
+
+    monkeypatch.setattr(DesignFigure, "same_as", lambda self, other: False)
+    monkeypatch.setattr(plots, "redraw_design", _redraw_marked)
+    code, _, err = run_inprocess(["design", "--axis", "phi", "--arch", "closed", "--out", str(tmp_path)])
+    assert code == 0, err
+    assert (tmp_path / "redrawn").is_file()
+    here = plot_design(phi_closed, tmp_path / "here.png")
+    assert here.read_bytes() == (tmp_path / "phi-closed.png").read_bytes()
 
 
 def test_decade_labels_are_plain_text():

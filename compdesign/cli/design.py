@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from compdesign.cli.common import (
     RAW,
@@ -16,6 +17,11 @@ from compdesign.cli.common import (
     seed,
 )
 from compdesign.errors import CompdesignError
+
+if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
+    from compdesign.model.problem import Problem
+    from compdesign.optimize.spec import DesignSpec
 
 #: working memory of one human of a robust design's scenarios or fresh sample, about [B]
 BYTES_PER_HUMAN = 64 * 1024
@@ -239,17 +245,30 @@ def run(args: argparse.Namespace) -> int:
             robust = scenario_request(
                 problem, args.robust, scenarios, args.verify_samples, args.seed, args.coverage, args.band_quantile
             )
-    figure = None
+    figure, on_compensator = None, None
+    png = out / f"{stem}.png"
     if args.plot and args.out != "-":  # matplotlib and the figure's layout in a worker, during the design
-        from compdesign._util import FigureWorker
-        from compdesign.report.plots import DesignFigure, design_canvas, draw_design
+        from functools import partial
 
-        figure = FigureWorker(design_canvas, f"--out {out / f'{stem}.png'}")
+        from compdesign._util import FigureWorker
+        from compdesign.report.plots import DesignFigure, design_worker, draw_design_of, redraw_design
+
+        figure = FigureWorker(partial(design_worker, problem, args.arch, args.transparency), f"--out {png}")
+
+        def on_compensator(problem: Problem, spec: DesignSpec, comp: Compensator) -> None:
+            figure.submit(draw_design_of, problem, spec, comp, axis, png)  # drawn while the result is made
+
     with figure or nullcontext():
         with fork_workers():  # this command's own process: a worker may use the other core
-            result = design(problem, args.arch, backend=args.backend, axis=axis, robust=robust, **overrides)
-        if figure:
-            figure.submit(draw_design, DesignFigure.of(result), out / f"{stem}.png")
+            result = design(
+                problem,
+                args.arch,
+                backend=args.backend,
+                axis=axis,
+                robust=robust,
+                on_compensator=on_compensator,
+                **overrides,
+            )
         data = result.to_dict()
         data["zwidth"] = report_summary(problem, args.arch, result.compensator)
         data = seal(data)  # the result's own hash covers the Z-width summary too
@@ -257,7 +276,11 @@ def run(args: argparse.Namespace) -> int:
         if args.out != "-":
             paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
         if figure:
-            paths.append(str(figure.result()))
+            drawn, shown = figure.result()
+            if not shown.same_as(of_result := DesignFigure.of(result)):  # the figure shows the result's numbers
+                figure.submit(redraw_design, of_result, png)
+                drawn = figure.result()
+            paths.append(str(drawn))
     print(to_json(data) if args.json else format_design(data, paths))
     if not result.verified or result.status != "optimal":
         failed = [k for k, v in data["verification"]["checks"].items() if not v]

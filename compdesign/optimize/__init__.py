@@ -20,6 +20,7 @@ from compdesign.optimize.result import DesignResult, finalize
 from compdesign.optimize.spec import DesignSpec
 
 if TYPE_CHECKING:
+    from compdesign.model.compensator import Compensator
     from compdesign.model.problem import Problem
 
 BACKENDS = ("auto", "casadi", "scipy", "cvxpy")
@@ -41,6 +42,7 @@ def design(
     spec: DesignSpec | None = None,
     robust: dict | None = None,
     starts: np.ndarray | None = None,
+    on_compensator: Callable[[Problem, DesignSpec, Compensator], Any] | None = None,
     **overrides: Any,
 ) -> DesignResult:
     """Design a lead/lag compensator that maximises the transparency band.
@@ -63,6 +65,8 @@ def design(
     starts : extra start points θ = ln[K, z…, p…], (k, 1 + 2n), e.g. the neighbouring design of
         a trade-off curve: polished by the casadi NLP besides the backend's own search (nominal),
         or added to the robust search's starts; the best by exact merit is kept
+    on_compensator : called with the problem, the spec and the designed compensator as soon as the
+        search has fixed it, before its verification (a command starts drawing it meanwhile)
     """
     if backend not in BACKENDS:
         raise ProblemError(f"--backend {backend}: unknown backend (known: {', '.join(BACKENDS)})")
@@ -98,6 +102,8 @@ def design(
         )
         backend = "robust"
     t1 = time.perf_counter()
+    if on_compensator is not None:
+        on_compensator(problem, spec, spec.compensator(theta))
     result = finalize(problem, axis or problem.name, spec, backend, theta, solver, {})
     changes = {}
     if robust is not None:

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compdesign._util import agg_figure, decade_axis, pyplot, save_figure
+from compdesign._util import TextLayer, agg_figure, decade_axis, pyplot, save_figure
 from compdesign.analysis.loops import HapticLoop
 from compdesign.model.compensator import Compensator
 
 if TYPE_CHECKING:
     from compdesign.model.problem import Problem
     from compdesign.optimize.result import DesignResult
+    from compdesign.optimize.spec import DesignSpec
 
 #: frequency axis of every Bode plot [Hz]
 PLOT_HZ = np.logspace(-2, np.log10(499.0), 1200)
@@ -130,24 +131,56 @@ class DesignFigure:
     @classmethod
     def of(cls, result: DesignResult) -> DesignFigure:
         """The figure of one design, everything on the exact discrete loop, the uncompensated loop beside it."""
-        problem, arch, comp = result.problem, result.spec.arch, result.compensator
-        chosen = result.spec.transparency
+        return cls._of(
+            result.problem,
+            result.spec,
+            result.compensator,
+            result.axis,
+            result.verification,
+            result.evaluation.loops["discrete"].crossings.for_row(0),
+        )
+
+    @classmethod
+    def of_compensator(cls, problem: Problem, spec: DesignSpec, comp: Compensator, axis: str) -> DesignFigure:
+        """The figure of the design of ``comp`` before its result exists: :meth:`of` of the result that
+        :func:`compdesign.optimize.design` makes of it, its band and crossovers computed as the result's
+        (:func:`~compdesign.optimize.result.finalize`: the verification, the discrete loop's evaluation)."""
+        from compdesign.analysis.evaluation import evaluate_batch
+        from compdesign.optimize.result import verify, with_design_table
+
+        problem = with_design_table(problem, spec)
+        discrete = evaluate_batch(
+            problem, spec.arch, *comp.arrays(), loop="discrete", transparency=spec.transparency, both=True
+        )
+        return cls._of(problem, spec, comp, axis, verify(problem, spec, comp), discrete.crossings.for_row(0))
+
+    @classmethod
+    def _of(
+        cls, problem: Problem, spec: DesignSpec, comp: Compensator, axis: str, verification: dict, crossings: list
+    ) -> DesignFigure:
+        arch, chosen = spec.arch, spec.transparency
         other = "impedance" if chosen == "thesis" else "thesis"
         gt_c, lo_c = responses(problem, arch, comp, transparency=chosen)
         gt_u, lo_u = responses(problem, arch, None, transparency=chosen)
         gt_o, _ = responses(problem, arch, comp, transparency=other)
-        ver = result.verification
         return cls(
-            title=f"{result.axis} · {arch}: C(s) = {comp.zpk_string()}",
+            title=f"{axis} · {arch}: C(s) = {comp.zpk_string()}",
             chosen=chosen,
             other=other,
             band_db=problem.band_db,
             f_min_hz=problem.f_min_hz,
-            band_hz=ver["band_hz"],
-            other_band_hz=ver.get("bands_hz", {}).get(other),
+            band_hz=verification["band_hz"],
+            other_band_hz=verification.get("bands_hz", {}).get(other),
             transparency=np.stack([gt_u, gt_c, gt_o]),
             loop=np.stack([lo_u, lo_c]),
-            crossings=tuple(result.evaluation.loops["discrete"].crossings.for_row(0)),
+            crossings=tuple(crossings),
+        )
+
+    def same_as(self, other: DesignFigure) -> bool:
+        """Whether ``other`` draws the same figure: every array equal, every other value written the same."""
+        return all(
+            np.array_equal(a, b) if isinstance(a, np.ndarray) else repr(a) == repr(b)
+            for a, b in ((getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
         )
 
 
@@ -171,13 +204,17 @@ BODE_LIMITS_HZ = (
 
 def plot_design(result: DesignResult, path: str | Path) -> Path:
     """Transparency Bode with the band shaded, loop Bode with GM/PM marked, and Nyquist (:class:`DesignFigure`)."""
-    return draw_design(design_canvas(warm=False), DesignFigure.of(result), path)
+    return draw_design(design_canvas(result.spec.transparency, warm=False), DesignFigure.of(result), path)
 
 
-def design_canvas(warm: bool = True) -> dict:
-    """The design figure's fixed part: the figure and its four axes (``figure``, then the keys of
-    :data:`DESIGN_AXES`), frequency axes, ticks, grids and labels; ``warm``: drawn once, so that a
-    worker process lays them out and loads the fonts before the data arrive (:class:`FigureWorker`).
+def design_canvas(chosen: str = "thesis", warm: bool = True) -> dict:
+    """The design figure's fixed part for a design of transparency definition ``chosen``: the figure and
+    its four axes (``figure``, then the keys of :data:`DESIGN_AXES`), frequency axes, ticks, grids, labels
+    and titles, and ``chosen``. ``warm``: drawn once, so that a worker process lays them out and loads
+    the fonts before the data arrive (:class:`FigureWorker`), and the texts that no design changes kept
+    as a :class:`~compdesign._util.TextLayer` (``texts``): every label of an axis whose limits are fixed
+    (the frequency axes, the transparency's magnitude, the Nyquist plane) and the titles. (The loop's
+    magnitude and phase scale to the design: their values and labels are drawn with it.)
     """
     fig = agg_figure((12, 8))
     ax_t = fig.add_axes(DESIGN_AXES["transparency"])
@@ -188,6 +225,8 @@ def design_canvas(warm: bool = True) -> dict:
         decade_axis(ax, *BODE_LIMITS_HZ)
     ax_t.set_ylim(-20, 10)
     ax_t.set_xlabel("frequency [Hz]")
+    ax_t.set_ylabel(f"|{DEFINITION_LABEL[chosen].split()[-1]}| [dB]")
+    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[chosen]} (exact discrete loop)", y=TITLE_Y)
     ax_lm.set_ylabel("|L| [dB]")
     ax_lm.set_title("Loop L = Ze·C·Gm'·Yh (exact discrete loop)", y=TITLE_Y)
     ax_lp.set_ylabel("∠L [deg]")
@@ -198,13 +237,24 @@ def design_canvas(warm: bool = True) -> dict:
     ax_n.set_title("Nyquist near −1", y=TITLE_Y)
     for ax in (ax_t, ax_lm, ax_lp, ax_n):  # the Bode axes' minor grid is decade_axis's
         ax.grid(True, alpha=0.3)
+    canvas = {"figure": fig, "transparency": ax_t, "loop_gain": ax_lm, "loop_phase": ax_lp, "nyquist": ax_n}
+    canvas["chosen"] = chosen
     if warm:
         fig.canvas.draw()
-    return {"figure": fig, "transparency": ax_t, "loop_gain": ax_lm, "loop_phase": ax_lp, "nyquist": ax_n}
+        fixed = [ax_t.xaxis, ax_t.yaxis, ax_lm.xaxis, ax_lp.xaxis, ax_n.xaxis, ax_n.yaxis]
+        texts = [ax.title for ax in (ax_t, ax_lm, ax_n)]
+        for axis in fixed:
+            low, high = sorted(axis.get_view_interval())
+            texts += [axis.label] + [t.label1 for t in axis.get_major_ticks() if low <= t.get_loc() <= high]
+        canvas["texts"] = TextLayer(fig, texts)
+    return canvas
 
 
 def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
-    """Draw :class:`DesignFigure` ``data`` on a :func:`design_canvas` and write it to ``path`` (PNG)."""
+    """Draw :class:`DesignFigure` ``data`` on a :func:`design_canvas` of its definition and write it to
+    ``path`` (PNG)."""
+    if canvas["chosen"] != data.chosen:
+        raise ValueError(f"a canvas of the {canvas['chosen']} transparency for a design of the {data.chosen} one")
     fig, ax_t, ax_lm = canvas["figure"], canvas["transparency"], canvas["loop_gain"]
     ax_lp, ax_n = canvas["loop_phase"], canvas["nyquist"]
     gt_u, gt_c, gt_o = data.transparency
@@ -225,8 +275,6 @@ def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
     ax_t.axvspan(data.f_min_hz, band, color="C0", alpha=0.08)
     ax_t.axvline(band, color="C0", ls="--", lw=1)
     ax_t.annotate(f"band {band:.2f} Hz", (band, data.band_db), xytext=(5, 8), textcoords="offset points", color="C0")
-    ax_t.set_ylabel(f"|{DEFINITION_LABEL[data.chosen].split()[-1]}| [dB]")
-    ax_t.set_title(f"Transparency, {DEFINITION_LABEL[data.chosen]} (exact discrete loop)", y=TITLE_Y)
     ax_t.legend(fontsize=8, loc="lower left")
 
     for lo, color, label in ((lo_u, "0.5", "uncompensated"), (lo_c, "C1", "compensated")):
@@ -269,7 +317,35 @@ def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
     ax_n.plot(-1, 0, "r+", ms=12)
     ax_n.legend(fontsize=8, loc="lower right")
     fig.suptitle(data.title, fontsize=10)
-    return save_figure(fig, path, tight=False)
+    return save_figure(fig, path, tight=False, texts=canvas.get("texts"))
+
+
+def design_worker(problem: Problem, arch: str, chosen: str) -> dict:
+    """A figure worker's preparation (:class:`compdesign._util.FigureWorker`) for a design of ``problem``
+    on ``arch`` for the transparency ``chosen``: :func:`design_canvas`, then the evaluators that
+    :meth:`DesignFigure.of_compensator` uses built (by its figure of C = 1), as it waits for the design."""
+    from compdesign.optimize.spec import DesignSpec
+
+    canvas = design_canvas(chosen)
+    DesignFigure.of_compensator(
+        problem, DesignSpec.from_problem(problem, arch, transparency=chosen), Compensator(1.0), ""
+    )
+    return canvas
+
+
+def draw_design_of(
+    canvas: dict, problem: Problem, spec: DesignSpec, comp: Compensator, axis: str, path: str | Path
+) -> tuple[Path, DesignFigure]:
+    """:func:`draw_design` of :meth:`DesignFigure.of_compensator` on a worker's ``canvas``, as soon as the
+    design is fixed and while its result is made (:class:`compdesign._util.FigureWorker`): the PNG's path
+    and the figure's data, for the command to check against the result's (:meth:`DesignFigure.same_as`)."""
+    data = DesignFigure.of_compensator(problem, spec, comp, axis)
+    return draw_design(canvas, data, path), data
+
+
+def redraw_design(_canvas: dict, data: DesignFigure, path: str | Path) -> Path:
+    """:func:`draw_design` of ``data`` on a new canvas (a worker's job once its canvas is drawn on)."""
+    return draw_design(design_canvas(data.chosen, warm=False), data, path)
 
 
 def plot_zwidth(results: list, path: str | Path, title: str = "") -> Path:
