@@ -344,6 +344,20 @@ def provenance() -> dict:
 
 
 def _dist_version(name: str) -> str | None:
+    """The installed version of the distribution ``name``: from the first ``NAME-VERSION.dist-info`` folder on
+    ``sys.path`` (the wheel's own record, no import: importing ``importlib.metadata`` costs more than writing
+    a result), else as ``importlib.metadata`` finds it (eggs, zip archives); ``None`` if not installed."""
+    import re
+
+    prefix = re.sub(r"[-_.]+", "_", name).lower() + "-"
+    for entry in sys.path:
+        try:
+            names = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for folder in names:
+            if folder.endswith(".dist-info") and folder.lower().startswith(prefix):
+                return folder[len(prefix) : -len(".dist-info")]
     from importlib import metadata
 
     try:
@@ -653,7 +667,7 @@ class TextLayer:
     ----------
     texts : the fixed text artists
     mask : (H, W) bool, the pixels of the texts' boxes (rows from the top)
-    drawn, bare : (M, 4) uint8 RGBA, the mask's pixels with the texts and without them
+    drawn, bare : (M,) uint32 (RGBA bytes), the mask's pixels with the texts and without them
     state : each text's string, position, rotation, colour and size, as when the layer was made
     usable : whether the texts draw nothing outside the mask
     """
@@ -663,8 +677,8 @@ class TextLayer:
 
         renderer = fig.canvas.get_renderer()
         self.texts = [t for t in texts if t.get_visible()]
-        drawn = np.asarray(fig.canvas.buffer_rgba()).copy()
-        height, width = drawn.shape[:2]
+        drawn = _pixels(fig).copy()
+        height, width = drawn.shape
         self.mask = np.zeros((height, width), dtype=bool)
         for text in self.texts:
             box = text.get_window_extent(renderer)
@@ -676,9 +690,9 @@ class TextLayer:
             self.mask[y0:y1, x0:x1] = True
         with self.hidden():
             fig.canvas.draw()
-            bare = np.asarray(fig.canvas.buffer_rgba())
-            self.usable = not (drawn != bare).any(axis=-1)[~self.mask].any()
-            self.drawn, self.bare = drawn[self.mask], bare[self.mask].copy()
+            bare = _pixels(fig)
+            self.usable = not ((drawn != bare) & ~self.mask).any()
+            self.drawn, self.bare = drawn[self.mask], bare[self.mask]
             self.state = self._state()
 
     def _state(self) -> list[tuple]:
@@ -710,7 +724,7 @@ class TextLayer:
             if self._state() != self.state:
                 return False
             fig.canvas.draw()
-        pixels = np.asarray(fig.canvas.buffer_rgba())
+        pixels = _pixels(fig)
         if not np.array_equal(pixels[self.mask], self.bare):
             return False
         pixels[self.mask] = self.drawn
@@ -719,6 +733,13 @@ class TextLayer:
 
 #: pixels around a text's window extent that its drawing may touch (antialiased glyph edges)
 TEXT_MARGIN_PX = 2
+
+
+def _pixels(fig: Any) -> Any:
+    """The drawn canvas of ``fig``, (H, W) uint32: one RGBA pixel each (a view: writing it writes the canvas)."""
+    import numpy as np
+
+    return np.asarray(fig.canvas.buffer_rgba()).view(np.uint32)[..., 0]
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 120, tight: bool = True, texts: TextLayer | None = None) -> Path:

@@ -137,6 +137,17 @@ def test_result_json_holds_what_the_issue_lists(phi):
     json.dumps(d, allow_nan=False)
 
 
+def test_provenance_versions_are_the_installed_ones():
+    """The versions read from the wheels' folder names are the ones importlib.metadata reads."""
+    from importlib import metadata
+
+    from compdesign._util import _dist_version
+
+    for name in ("control", "cvxpy", "casadi", "numpy", "import-linter"):
+        assert _dist_version(name) == metadata.version(name)
+    assert _dist_version("no-such-distribution") is None
+
+
 def test_cli_design_writes_result_and_plot(tmp_path):
     out = run("design", "--axis", "phi", "--arch", "open", "--out", str(tmp_path))
     assert out.returncode == 0, out.stderr

@@ -276,8 +276,9 @@ def run(args: argparse.Namespace) -> int:
         if args.out != "-":
             paths.append(str(write_atomic(out / f"{stem}.json", to_json(data) + "\n")))
         if figure:
+            of_result = DesignFigure.of(result)  # while the worker draws
             drawn, shown = figure.result()
-            if not shown.same_as(of_result := DesignFigure.of(result)):  # the figure shows the result's numbers
+            if not shown.same_as(of_result):  # the figure shows the result's numbers
                 figure.submit(redraw_design, of_result, png)
                 drawn = figure.result()
             paths.append(str(drawn))
