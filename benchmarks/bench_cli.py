@@ -12,10 +12,12 @@ less than wall time. Sections:
   pays before it does anything (the interpreter, numpy and ``compdesign --version``);
 * the figure alone, in this process: :func:`compdesign.report.plots.plot_design` of the
   same design in one go (the baseline: what a command without a worker pays after the
-  design), the share left after the design when a worker has drawn the canvas
-  (:func:`~compdesign.report.plots.draw_design` on a warm
-  :func:`~compdesign.report.plots.design_canvas`), and the PNG at zlib level 6 (Pillow's
-  default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels;
+  design), and the share left once the design is fixed when a worker has prepared the canvas
+  (:func:`~compdesign.report.plots.draw_design_of` on a
+  :func:`~compdesign.report.plots.design_worker`'s canvas: the figure's band and crossovers
+  computed, the figure drawn with its fixed texts pasted in, :class:`compdesign._util.TextLayer`),
+  the same without the pasted texts (every text drawn again), and the PNG at zlib level 6
+  (Pillow's default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels;
 * the multistart alone, in this process: the IPOPT solves of its rounds here (the baseline)
   against shared with a forked worker (:func:`compdesign.optimize.backends.casadi.solve_worker`),
   with a check that both give the same results to the bit.
@@ -106,26 +108,39 @@ def section_figure(repeat: int) -> None:
 
     from compdesign import _util, load_problem
     from compdesign.optimize import design
-    from compdesign.report.plots import DesignFigure, design_canvas, draw_design, plot_design
+    from compdesign.report.plots import DesignFigure, design_worker, draw_design, draw_design_of, plot_design
 
     print("\nthe figure alone, in this process (the phi closed design)")
-    result = design(load_problem("phi"), "closed", axis="phi")
+    problem = load_problem("phi")
+    result = design(problem, "closed", axis="phi")
     data = DesignFigure.of(result)
     with tempfile.TemporaryDirectory() as tmp:
         plot_design(result, Path(tmp) / "warm.png")  # fonts and text caches once
-        one_go, after = [], []
+        one_go, after, unpasted = [], [], []
         for _ in range(repeat):  # interleaved, so that both see the same load
             t0 = time.perf_counter()
             plot_design(result, Path(tmp) / "one-go.png")
             one_go.append(time.perf_counter() - t0)
-            canvas = design_canvas()  # a worker draws this during the design
+            canvas = design_worker(problem, "closed", "thesis")  # a worker prepares this during the design
             t0 = time.perf_counter()
-            draw_design(canvas, data, Path(tmp) / "after.png")
+            draw_design_of(canvas, problem, result.spec, result.compensator, "phi", Path(tmp) / "after.png")
             after.append(time.perf_counter() - t0)
+            canvas = design_worker(problem, "closed", "thesis")
+            canvas.pop("texts")
+            t0 = time.perf_counter()
+            draw_design(canvas, data, Path(tmp) / "unpasted.png")
+            unpasted.append(time.perf_counter() - t0)
         line("plot_design in one go (baseline)", min(one_go), statistics.median(one_go))
-        line("after the design, on a worker's warm canvas", min(after), statistics.median(after))
-        same_figure = bool(np.array_equal(_png(Path(tmp) / "one-go.png"), _png(Path(tmp) / "after.png")))
-        print(f"  after / one go: ×{min(after) / min(one_go):.3f}; pixels identical: {same_figure}")
+        line("once the design is fixed, on a worker's canvas", min(after), statistics.median(after))
+        line("the same, every text drawn again", min(unpasted), statistics.median(unpasted))
+        same_figure = all(
+            (Path(tmp) / f).read_bytes() == (Path(tmp) / "one-go.png").read_bytes()
+            for f in ("after.png", "unpasted.png")
+        )
+        print(
+            f"  worker's canvas / one go: ×{min(after) / min(one_go):.3f} (×{min(unpasted) / min(one_go):.3f} with "
+            f"every text drawn again); the same PNG byte for byte: {same_figure}"
+        )
 
         ours = _util.PNG_COMPRESS_LEVEL
         levels = (6, ours)
