@@ -14,7 +14,7 @@ less than wall time. Sections:
   same design in one go (the baseline: what a command without a worker pays after the
   design), and the share left once the design is fixed when a worker has prepared the canvas
   (:func:`~compdesign.report.plots.draw_design_of` on a
-  :func:`~compdesign.report.plots.design_worker`'s canvas: the figure's band and crossovers
+  :func:`~compdesign.report.plots.design_canvas`: the figure's band and crossovers
   computed, the figure drawn with its fixed texts pasted in, :class:`compdesign._util.TextLayer`),
   the same without the pasted texts (every text drawn again), and the PNG at zlib level 6
   (Pillow's default) against :data:`compdesign._util.PNG_COMPRESS_LEVEL`: the same pixels;
@@ -108,24 +108,24 @@ def section_figure(repeat: int) -> None:
 
     from compdesign import _util, load_problem
     from compdesign.optimize import design
-    from compdesign.report.plots import DesignFigure, design_worker, draw_design, draw_design_of, plot_design
+    from compdesign.report.plots import DesignFigure, design_canvas, draw_design, draw_design_of, plot_design
 
     print("\nthe figure alone, in this process (the phi closed design)")
     problem = load_problem("phi")
     result = design(problem, "closed", axis="phi")
     data = DesignFigure.of(result)
     with tempfile.TemporaryDirectory() as tmp:
-        plot_design(result, Path(tmp) / "warm.png")  # fonts and text caches once
+        plot_design(result, Path(tmp) / "warm.png")  # fonts, text caches and evaluators once
         one_go, after, unpasted = [], [], []
         for _ in range(repeat):  # interleaved, so that both see the same load
             t0 = time.perf_counter()
             plot_design(result, Path(tmp) / "one-go.png")
             one_go.append(time.perf_counter() - t0)
-            canvas = design_worker(problem, "closed", "thesis")  # a worker prepares this during the design
+            canvas = design_canvas()  # a worker prepares this during the design
             t0 = time.perf_counter()
             draw_design_of(canvas, problem, result.spec, result.compensator, "phi", Path(tmp) / "after.png")
             after.append(time.perf_counter() - t0)
-            canvas = design_worker(problem, "closed", "thesis")
+            canvas = design_canvas()
             canvas.pop("texts")
             t0 = time.perf_counter()
             draw_design(canvas, data, Path(tmp) / "unpasted.png")

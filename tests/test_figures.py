@@ -105,7 +105,8 @@ def test_design_figure_in_a_worker_has_the_same_pixels(phi_closed, tmp_path):
     PNG as drawn in one go in process, of the same numbers as the result's."""
     here = plot_design(phi_closed, tmp_path / "here.png")
     problem = load_problem("phi")
-    with FigureWorker(lambda: plots.design_worker(problem, "closed", "thesis")) as worker:
+    plots.prepare_design_figure(problem, "closed", "thesis")
+    with FigureWorker(design_canvas) as worker:
         worker.submit(
             plots.draw_design_of, problem, phi_closed.spec, phi_closed.compensator, "phi", tmp_path / "there.png"
         )

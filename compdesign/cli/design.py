@@ -251,9 +251,16 @@ def run(args: argparse.Namespace) -> int:
         from functools import partial
 
         from compdesign._util import FigureWorker
-        from compdesign.report.plots import DesignFigure, design_worker, draw_design_of, redraw_design
+        from compdesign.report.plots import (
+            DesignFigure,
+            design_canvas,
+            draw_design_of,
+            prepare_design_figure,
+            redraw_design,
+        )
 
-        figure = FigureWorker(partial(design_worker, problem, args.arch, args.transparency), f"--out {png}")
+        prepare_design_figure(problem, args.arch, args.transparency)  # shared with the worker and the design
+        figure = FigureWorker(partial(design_canvas, args.transparency), f"--out {png}")
 
         def on_compensator(problem: Problem, spec: DesignSpec, comp: Compensator) -> None:
             figure.submit(draw_design_of, problem, spec, comp, axis, png)  # drawn while the result is made

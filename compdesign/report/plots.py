@@ -320,17 +320,15 @@ def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
     return save_figure(fig, path, tight=False, texts=canvas.get("texts"))
 
 
-def design_worker(problem: Problem, arch: str, chosen: str) -> dict:
-    """A figure worker's preparation (:class:`compdesign._util.FigureWorker`) for a design of ``problem``
-    on ``arch`` for the transparency ``chosen``: :func:`design_canvas`, then the evaluators that
-    :meth:`DesignFigure.of_compensator` uses built (by its figure of C = 1), as it waits for the design."""
+def prepare_design_figure(problem: Problem, arch: str, chosen: str) -> None:
+    """Build the evaluators that :meth:`DesignFigure.of_compensator` uses for a design of ``problem`` on
+    ``arch`` for the transparency ``chosen`` (by its figure of C = 1). A command calls it before it forks
+    its figure worker, which then has them ready; the design's own verification uses the same ones."""
     from compdesign.optimize.spec import DesignSpec
 
-    canvas = design_canvas(chosen)
     DesignFigure.of_compensator(
         problem, DesignSpec.from_problem(problem, arch, transparency=chosen), Compensator(1.0), ""
     )
-    return canvas
 
 
 def draw_design_of(
