@@ -471,3 +471,13 @@ def test_x_cases_are_inconsistent_under_the_model():
         assert found.consistent, (pair, found.worst)
     found, _ = global_search(x, space, "ABCD", generations=40, seed=0, population=8)
     assert found.worst > 1.15
+
+
+def test_unit_box_corners_map_inside_the_bounds():
+    """exp(ln 20) is 19.999999999999996: a value at a logarithmic bound must still be inside it."""
+    from compdesign.studies.calibrate import free_parameters
+
+    space = free_parameters(load_problem("x"))
+    corners = space.values(np.stack([np.zeros(space.dim), np.ones(space.dim)]))
+    assert np.all((space.low <= corners) & (corners <= space.high))
+    assert np.allclose(corners, np.stack([space.low, space.high]), rtol=1e-12, atol=0)

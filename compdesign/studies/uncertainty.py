@@ -111,9 +111,9 @@ class ParameterSpace:
         return np.where(log, np.exp(np.where(log, coords, 0.0)), coords)
 
     def values(self, unit: np.ndarray) -> np.ndarray:
-        """Unit-box points (B, d) → parameter values (B, d)."""
+        """Unit-box points (B, d) → parameter values (B, d), within the bounds (exp(ln b) can round past b)."""
         lo, span = self.scale()
-        return self.from_coordinates(lo + unit * span)
+        return np.clip(self.from_coordinates(lo + unit * span), self.low, self.high)
 
     def unit(self, values: np.ndarray) -> np.ndarray:
         """Parameter values (d,) → unit-box point (d,), clipped to the box."""
