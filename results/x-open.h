@@ -14,7 +14,7 @@
  *   float64: band 25.116257 Hz, GM 18.894732 dB, PM 91.303348 deg, peak 10.597277 dB, stable
  *   float32: band 25.116257 Hz, GM 18.894740 dB, PM 91.303634 deg, peak 10.597277 dB, stable
  * Provenance: problem sha256 8d68c664d43d9707a52e9d9784b12f3c6bb4adb0ce35224df62ae4396938f7c2
- *   result sha256 0efe08a990309244b55810c684ab2c7ec921ca3e245a83ddd985598047cdae0e (x-open.json)
+ *   result sha256 73aeb3ea229c437c76d5d2e5cbd8fd619bb6d2fef65eef150322d540e87461fc (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 7.790684 Hz, GM 21.666655 dB, PM 45.500988 deg, peak 19.999900 dB, stable
  *   float32: band 7.790680 Hz, GM 21.666700 dB, PM 45.501250 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 5669521f33a3e1395965c303ecf783e5b06cac49376572f40aa72db1b0eafab1
- *   result sha256 eb3019c8ef3fca32540cbe362b2723940a7e7860dbcc92f9c7a132ea2fa356f1 (z-open.json)
+ *   result sha256 4cf7258da8ca58fd20c3d1bc7b065abc758653023c863969b45611dc39dbee18 (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
