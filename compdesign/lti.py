@@ -15,9 +15,10 @@ import numpy as np
 #: eigenvector matrices worse conditioned than this fall back to a linear solve
 #: (near-defective modes: the modal sum then loses ~cond·1e-13 of relative accuracy)
 MODAL_COND_LIMIT = 1e4
-#: rows per block of a batch's modal sum, so that its (rows, n, F) temporaries stay in a core's cache (a block
-#: of 16 plants on ~800 frequencies took two thirds of the time of one block of 250)
-MODAL_BLOCK_ROWS = 16
+#: rows × frequencies per block of a batch's modal sum, so that its (rows, n, F) temporaries stay in a core's
+#: cache (a block of 16 plants on ~800 frequencies took two thirds of the time of one block of 250); a call on
+#: a few frequencies per row (root refinement) takes many rows per block, since each block costs ~20 µs
+MODAL_BLOCK_POINTS = 16 * 800
 
 
 @dataclass(frozen=True)
@@ -104,8 +105,9 @@ class FrequencyResponse:
         if rows is None:
             rows = np.arange(x.shape[0])
         out = np.empty((rows.size, self._stacked.shape[1] // 2, x.shape[1]), complex)
-        for start in range(0, rows.size, MODAL_BLOCK_ROWS):  # blocks whose temporaries stay in cache
-            blk = slice(start, start + MODAL_BLOCK_ROWS)
+        step = max(1, MODAL_BLOCK_POINTS // max(x.shape[1], 1))
+        for start in range(0, rows.size, step):  # blocks whose temporaries stay in cache
+            blk = slice(start, start + step)
             out[blk] = _modal_sum(self._stacked[rows[blk]], self.poles[rows[blk]], x[blk])
         out += self.sys.d[rows].reshape(rows.size, -1, 1)
         out = out.reshape((rows.size,) + self.sys.d.shape[1:] + (x.shape[1],))

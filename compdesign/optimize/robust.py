@@ -81,6 +81,9 @@ BETA = 1e-2
 SLOTS, SCREEN_SCENARIOS, SCREEN_SAMPLES, STARTS, EQUAL_STARTS = 8, 8, 256, 3, 2
 #: the NLP starts that find the nominal optimum (a start of the robust search)
 NOMINAL_NLP_STARTS = 5
+#: IPOPT iterations per solve and exchange rounds of the climb beside the grid (a model identified from logs: 115 in 2 rounds;
+#: phi over thesis-neighbourhood humans: 341, without gain over the grid, twice the grid's time)
+CLIMB_MAX_ITER, CLIMB_ROUNDS = 80, 3
 #: the best starts refined on a tied-section grid, and the grid's steps in ln K and ln z, ln p
 TIED_BASES = 2
 TIED_GAIN_STEPS, TIED_ROOT_STEPS = (0.0, -0.025, -0.05, -0.075), (-0.05, 0.0, 0.05)
@@ -342,31 +345,34 @@ def run(
     general = screen(problem, spec, SCREEN_SAMPLES).theta
     ranked_eq, stable_sl = _best(np.array(shortlist), per_scenario, spec, EQUAL_STARTS)
     ranked_gen, stable_gen = _best(general, per_scenario[:SCREEN_SCENARIOS], spec, STARTS - EQUAL_STARTS)
-    starts = [*ranked_eq, *ranked_gen]
-    starts.append(nominal_optimum(problem, spec))
-    if nominal_starts:
-        starts += nominal_designs(problem, spec, scenarios, nominal_starts)
-    if warm is not None:
-        starts += [np.asarray(w, float) for w in np.atleast_2d(warm)]
-    t_screen = time.perf_counter() - t0
-
     # when no start meets the constraints on the kept scenarios (a wide range), the NLP climbs the worst
     # band with the margins on the scenarios that limit them, from the best screened starts; otherwise
-    # it climbs from the best start beside the grid and Nelder–Mead below (on the other core when one
-    # is spare), which cannot enter a narrow basin: measured on a model identified from logs, 6.1 Hz on
-    # every scenario without it and 11.8 Hz with it
-    t0 = time.perf_counter()
+    # it climbs from the best screened start beside everything below (on the other core when one is
+    # spare): the tied grid and Nelder–Mead cannot enter a narrow basin (measured on a model identified
+    # from logs: 6.1 Hz on every scenario without the climb, 11.8 Hz with it)
+    starts = [*ranked_eq, *ranked_gen]
     merits = [merit_of(th) for th in starts]
-    nlp = []
-    if min(merits) >= SHORT:
-        designer = _robust_designer(problem, spec, scenarios)
-        nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
-    t_nlp = time.perf_counter() - t0
     climb = min(merits) < SHORT
-    worker = ForkWorker(partial(_robust_designer, problem, spec, scenarios), "the robust NLP", climb and spare_core())
+    climber = partial(_robust_designer, problem, spec, scenarios, CLIMB_MAX_ITER)
+    worker = ForkWorker(climber, "the robust NLP", climb and spare_core())
     with worker:
         if climb:
             worker.submit(_climb, starts[int(np.argmin(merits))], objective)
+        more = [nominal_optimum(problem, spec)]
+        if nominal_starts:
+            more += nominal_designs(problem, spec, scenarios, nominal_starts)
+        if warm is not None:
+            more += [np.asarray(w, float) for w in np.atleast_2d(warm)]
+        starts += more
+        merits += [merit_of(th) for th in more]
+        t_screen = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        nlp = []
+        if min(merits) >= SHORT:
+            designer = _robust_designer(problem, spec, scenarios)
+            nlp = [designer.polish_robust(theta, objective) for theta in starts[:STARTS]]
+        t_nlp = time.perf_counter() - t0
 
         # the base: the best point met by the objective (the NLP's worst band alone can pick a basin whose
         # corners of the range lose their band: measured 4.49 Hz worst of 64 scenarios, 1.23 Hz on fresh humans),
@@ -439,17 +445,20 @@ def run(
     return theta, stats
 
 
-def _robust_designer(problem: Problem, spec: DesignSpec, scenarios: dict) -> CasadiDesigner:
-    """The robust NLP over ``scenarios``' plants (:meth:`CasadiDesigner.polish_robust`)."""
+def _robust_designer(
+    problem: Problem, spec: DesignSpec, scenarios: dict, max_iter: int | None = None
+) -> CasadiDesigner:
+    """The robust NLP over ``scenarios``' plants (:meth:`CasadiDesigner.polish_robust`), IPOPT's
+    iterations per solve capped at ``max_iter`` (None: the nominal NLP's cap)."""
     from compdesign.optimize.backends.casadi import CasadiDesigner
 
     loop = HapticLoop.from_values(problem, spec.arch, spec.loop, scenarios)
-    return CasadiDesigner(problem, spec, loop=loop, slots=SLOTS)
+    return CasadiDesigner(problem, spec, loop=loop, slots=SLOTS, max_iter=max_iter)
 
 
 def _climb(designer: CasadiDesigner, theta: np.ndarray, objective: ScenarioObjective) -> LocalResult:
-    """The robust NLP's climb from ``theta`` (a job of the worker)."""
-    return designer.polish_robust(theta, objective)
+    """The robust NLP's climb from ``theta``, ``CLIMB_ROUNDS`` rounds of exchange (a job of the worker)."""
+    return designer.polish_robust(theta, objective, CLIMB_ROUNDS)
 
 
 def _unstabilisable_message(scenarios: dict, stabilised: np.ndarray, best_stable: np.ndarray) -> str:

@@ -120,7 +120,14 @@ class CasadiDesigner:
     each slot only changes bounds, never the NLP.
     """
 
-    def __init__(self, problem: Problem, spec: DesignSpec, loop: HapticLoop | None = None, slots: int = 1) -> None:
+    def __init__(
+        self,
+        problem: Problem,
+        spec: DesignSpec,
+        loop: HapticLoop | None = None,
+        slots: int = 1,
+        max_iter: int | None = None,
+    ) -> None:
         import casadi as ca
 
         self.problem, self.spec, self.slots = problem, spec, slots
@@ -132,7 +139,7 @@ class CasadiDesigner:
             )
         t0 = time.perf_counter()
         self.nlp = BandEdgeNLP(ca, problem, spec, self.evaluator, slots)
-        self.solver = BandEdgeSolver(self.nlp)
+        self.solver = BandEdgeSolver(self.nlp, max_iter)
         self.build_seconds = time.perf_counter() - t0
         self.plants, self.lw_min = self.nlp.plants, self.nlp.lw_min
         self.nyquist_possible = self.nlp.nyquist_possible

@@ -59,9 +59,10 @@ class Solution:
 class BandEdgeSolver:
     """IPOPT solvers of one :class:`~compdesign.optimize.backends.casadi_nlp.BandEdgeNLP` (cold now, warm on first use)."""
 
-    def __init__(self, nlp: BandEdgeNLP) -> None:
+    def __init__(self, nlp: BandEdgeNLP, max_iter: int | None = None) -> None:
         self.nlp = nlp
-        self.cold = nlp.ca.nlpsol("band_edge", "ipopt", nlp.nlp, IPOPT_OPTIONS)
+        self.options = {**IPOPT_OPTIONS, **({"ipopt.max_iter": max_iter} if max_iter else {})}
+        self.cold = nlp.ca.nlpsol("band_edge", "ipopt", nlp.nlp, self.options)
         self._warm: Any = None
 
     @property
@@ -70,7 +71,7 @@ class BandEdgeSolver:
         functions (the same functions: the same iterates; a quarter of the build time)."""
         if self._warm is None:
             shared = {option: self.cold.get_function(name) for option, name in DERIVATIVES.items()}
-            options = {**IPOPT_OPTIONS, **IPOPT_WARM, **shared}
+            options = {**self.options, **IPOPT_WARM, **shared}
             self._warm = self.nlp.ca.nlpsol("band_edge_warm", "ipopt", self.nlp.nlp, options)
         return self._warm
 
