@@ -14,7 +14,7 @@
  *   float64: band 60.526439 Hz, GM 34.166372 dB, PM 115.130073 deg, peak 19.999900 dB, stable
  *   float32: band 60.526439 Hz, GM 34.166375 dB, PM 115.130148 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 0962f008ddc28fd63f8c885609213fb56e5953e9d5a50abacdafdfc164d99867 (phi-closed.json)
+ *   result sha256 32c858988efe529caae6d90e891c82e4691cbb6e956775521af2f4e102ebd4d5 (phi-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

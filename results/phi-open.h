@@ -14,7 +14,7 @@
  *   float64: band 11.192568 Hz, GM 25.191339 dB, PM 88.811586 deg, peak 19.999900 dB, stable
  *   float32: band 11.192571 Hz, GM 25.191336 dB, PM 88.811578 deg, peak 19.999901 dB, stable
  * Provenance: problem sha256 d73e7ab6ca4fe8ec4f806a103097e6a9f77160e00ad9cf0ec3824bd44cb07b84
- *   result sha256 35407de667f180fcf7820b2e4e7742dfcc89ee2e7957f3dbf1143b71d94f76b0 (phi-open.json)
+ *   result sha256 cf69e7b5349f59960f3f9a1b710e5c96105432aa8a2b287ec30ce1ee3366d98a (phi-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 11.975591 Hz, GM 15.041834 dB, PM 64.868259 deg, peak 19.999900 dB, stable
  *   float32: band 11.975593 Hz, GM 15.041841 dB, PM 64.868437 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 8d68c664d43d9707a52e9d9784b12f3c6bb4adb0ce35224df62ae4396938f7c2
- *   result sha256 817c33458cdc1c726e7a80df2e420561feda06547264a9ee26a7218644fe30a7 (x-closed.json)
+ *   result sha256 73b11d073136ae855f3e49171a3334f39fadd6365f6f6c03e3e6cb66dec92e38 (x-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 25.116257 Hz, GM 18.894732 dB, PM 91.303348 deg, peak 10.597277 dB, stable
  *   float32: band 25.116257 Hz, GM 18.894740 dB, PM 91.303634 deg, peak 10.597277 dB, stable
  * Provenance: problem sha256 8d68c664d43d9707a52e9d9784b12f3c6bb4adb0ce35224df62ae4396938f7c2
- *   result sha256 73aeb3ea229c437c76d5d2e5cbd8fd619bb6d2fef65eef150322d540e87461fc (x-open.json)
+ *   result sha256 47f77e2d0a0ac49b6fc8e732c3e6d1f3d0bcd645c661a955fa9f9d8f6dbadebe (x-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

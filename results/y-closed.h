@@ -14,7 +14,7 @@
  *   float64: band 9.425540 Hz, GM 14.490565 dB, PM 136.338944 deg, peak 19.999900 dB, stable
  *   float32: band 9.425539 Hz, GM 14.490572 dB, PM 136.339017 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 48fead41da0f5d4a4ebe6091b6cb197d86ac563ff25b09b2b94b6519ec740699
- *   result sha256 231b1233d91f4caf10af60f28b74bda218743052274f5aec19385a774d4fc601 (y-closed.json)
+ *   result sha256 7ef5019b640a0dd53a3dbd5670aed240031bb8ecf9a9cb7fa950b807689da7fd (y-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 13.728924 Hz, GM 22.469022 dB, PM inf deg, peak 19.999900 dB, stable
  *   float32: band 13.728920 Hz, GM 22.469034 dB, PM inf deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 48fead41da0f5d4a4ebe6091b6cb197d86ac563ff25b09b2b94b6519ec740699
- *   result sha256 41114369a2033b6703e556b5461cd030b8b8072ccec294a0dfb29880484602b1 (y-open.json)
+ *   result sha256 8c16eaf017a483b5a2afabd97ca98d2a17dccd9e44099bc7d42a33eed474ee97 (y-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

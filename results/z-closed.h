@@ -14,7 +14,7 @@
  *   float64: band 0.528704 Hz, GM 10.502276 dB, PM 45.501054 deg, peak 19.999900 dB, stable
  *   float32: band 0.528681 Hz, GM 10.502325 dB, PM 45.501429 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 5669521f33a3e1395965c303ecf783e5b06cac49376572f40aa72db1b0eafab1
- *   result sha256 9f0c9bc9ac59e358668dba1be22baf0f3a91da00aa6a5e77c34347bddc8e78ca (z-closed.json)
+ *   result sha256 199270504e47d54b551592125966f6db290620e1ba6fc9a08c795030c996f385 (z-closed.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H

@@ -14,7 +14,7 @@
  *   float64: band 7.790684 Hz, GM 21.666655 dB, PM 45.500988 deg, peak 19.999900 dB, stable
  *   float32: band 7.790680 Hz, GM 21.666700 dB, PM 45.501250 deg, peak 19.999900 dB, stable
  * Provenance: problem sha256 5669521f33a3e1395965c303ecf783e5b06cac49376572f40aa72db1b0eafab1
- *   result sha256 4cf7258da8ca58fd20c3d1bc7b065abc758653023c863969b45611dc39dbee18 (z-open.json)
+ *   result sha256 2373e8c5aab361146a76ce604c17a708873b20c8c5dc70d4c3f7854395c97d97 (z-open.json)
  */
 #ifndef COMPDESIGN_COEFFS_H
 #define COMPDESIGN_COEFFS_H
