@@ -143,7 +143,7 @@ def test_provenance_versions_are_the_installed_ones():
 
     from compdesign._util import _dist_version
 
-    for name in ("control", "cvxpy", "casadi", "numpy", "import-linter"):
+    for name in ("control", "cvxpy", "casadi", "numpy", "python-dateutil"):  # a dash in the name: matplotlib needs it
         assert _dist_version(name) == metadata.version(name)
     assert _dist_version("no-such-distribution") is None
 
