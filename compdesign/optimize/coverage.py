@@ -355,10 +355,11 @@ def validate(
     from compdesign.optimize.robust import population_arrays
 
     t0 = time.perf_counter()
+    theta = np.asarray(theta, float)
     lower = max(coverage - DIRECTION_DROP, DIRECTION_FLOOR) if coverage > DIRECTION_FLOOR else coverage / 2
-    low, _ = run(problem, spec, scenarios, lower, band_quantile, warm=np.asarray(theta, float)[None])
+    low, _ = run(problem, spec, scenarios, lower, band_quantile, warm=theta[None])
     lo, hi = spec.log_bounds()
-    thetas = [np.clip((1 - t) * np.asarray(theta, float) + t * low, lo, hi) for t in VALIDATION_STEPS]
+    thetas = [np.clip((1 - t) * theta + t * low, lo, hi) for t in VALIDATION_STEPS]
 
     def figures(steps: list) -> list[dict]:
         out = []
