@@ -174,3 +174,35 @@ def test_interval_tests_keep_every_dense_phase_crossover(phi, rng, monkeypatch, 
     assert np.array_equal(small.band, whole.band)
     for a, b in zip(small.gain + small.phase, whole.gain + whole.phase):
         assert np.array_equal(a, b)
+
+
+def exact_phase_intervals(fac, gain, zeros, poles):
+    """(row, k) of every interval where π − |∠L(Ω_a)| ≤ v, v from :func:`phase_variation`, on every interval."""
+    bounds = coarse_bounds(fac, gain, zeros, poles)
+    nb, n_int = bounds.mag2_lo.shape
+    rows, k = (x.ravel() for x in np.indices((nb, n_int)))
+    g = rows if fac.loop.shape[0] > 1 else np.zeros_like(rows)
+    v = phase_variation(fac, zeros, poles, rows, k) + fac.loop_phase_var[g, k]
+    lc = bounds.c[rows, k] * fac.loop[g, k, 0]
+    near = np.pi - np.abs(np.angle(lc)) <= v
+    return set(zip(rows[near].tolist(), k[near].tolist()))
+
+
+@pytest.mark.parametrize(("arch", "loop"), [("open", "continuous"), ("closed", "continuous"), ("closed", "discrete")])
+def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypatch, arch, loop):
+    """The block pre-test on the ranges of the roots only skips intervals the exact phase test rejects:
+    the phase intervals are those of the exact test run on every interval, for lead and lag sections,
+    negative gains, and blocks of mixed signs (which skip the pre-test)."""
+    ev = Evaluator.for_problem(phi, arch, loop)
+    fac = ev.factors
+    gain, zeros, poles = perturbed_batch(rng, phi.reference(arch), 300, 0.8)
+    gain[::7] *= -1  # blocks of mixed signs
+    gain[:40] = -np.abs(gain[:40])  # a block of negative gains only
+    monkeypatch.setattr(metrics, "BOUNDS_BLOCK", 40)
+    tests = interval_tests(fac, gain, zeros, poles, None)
+    got = set(zip(*(x.tolist() for x in tests.phase)))
+    assert got == exact_phase_intervals(fac, gain, zeros, poles)
+    assert len(got) > 0  # the batch has intervals to keep
+    assert metrics._phase_candidates(fac, slice(40, 80), gain[40:80], zeros[40:80], poles[40:80]).all()  # mixed
+    kept = metrics._phase_candidates(fac, slice(0, 40), gain[:40], zeros[:40], poles[:40])
+    assert not kept.all()  # the pre-test does skip intervals

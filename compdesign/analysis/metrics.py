@@ -128,6 +128,7 @@ class LoopFactors:
     transparency_mag2 : (G, K, 2) min and max of |G_transp/C|² over each interval
     loop_mag2 : (G, K, 2) min and max of |L/C|² over each interval
     loop_phase_var : (G, K) max |∠(L/C) − ∠(L/C)(ω_k)| over each interval [rad]
+    loop_phase : (G, K) ∠(L/C)(ω_k) at each interval's left end [rad], unwrapped
     offset : (G, K, m+1) complex or None, b of a transparency a·C + b (``transparency`` is a);
         None for the thesis definition (b = 0)
     offset_mag2 : (G, K, 2) min and max of |b|² over each interval, or None
@@ -140,6 +141,7 @@ class LoopFactors:
     transparency_mag2: np.ndarray
     loop_mag2: np.ndarray
     loop_phase_var: np.ndarray
+    loop_phase: np.ndarray
     offset: np.ndarray | None = None
     offset_mag2: np.ndarray | None = None
 
@@ -167,6 +169,7 @@ class LoopFactors:
             _extremes(t2),
             _extremes(l2),
             var,
+            ph[:, :, 0],
             offset,
             None if offset is None else _extremes(np.abs(offset) ** 2),
         )
@@ -208,8 +211,7 @@ class CoarseBounds:
     c : (B, K+1) complex, C at the coarse points
     mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
 
-    The bound on how far ∠C moves over an interval (:func:`phase_variation`) is computed with
-    the crossover tests (:func:`interval_tests`), which make these bounds block by block.
+    :func:`interval_tests` makes the bounds block by block and C only where its phase test needs it.
     """
 
     c: np.ndarray
@@ -255,19 +257,40 @@ def _bounds_block(
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
-    c: np.ndarray,
+    c: np.ndarray | None,
     lo: np.ndarray,
     hi: np.ndarray,
 ) -> None:
-    """:func:`coarse_bounds` of one block into ``c`` (b, K+1), ``lo`` and ``hi`` (b, K)."""
+    """:func:`coarse_bounds` of one block into ``c`` (b, K+1) (unless ``None``), ``lo`` and ``hi`` (b, K)."""
     w2 = w * w
     k = gain[:, None]
     lo[...] = k * k
     hi[...] = lo
-    if zeros.shape[1] == 0:
-        c[...] = k
-        return
     tmp = np.empty(lo.shape)
+    for i in range(zeros.shape[1]):
+        z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
+        m2 = w2 + p * p
+        np.reciprocal(m2, out=m2)
+        m2 *= w2 + z * z
+        lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
+        hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
+    if c is not None:
+        c.real, c.imag = _response_parts(w, w2, k, zeros, poles)
+
+
+def _response_parts(
+    w: np.ndarray, w2: np.ndarray, k: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re C(jw) and Im C(jw), C = k·∏(jw + z_i)/(jw + p_i), in real arithmetic: each (b, F).
+
+    Per section, (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²). ``w`` and ``w2`` = w²
+    (b or 1, F) [rad/s] against ``k`` (b, 1), ``zeros`` and ``poles`` (b, n): the same operations
+    in the same order at every point, so that C on a few gathered points (F = 1) is C on the
+    coarse points to the bit.
+    """
+    shape = np.broadcast_shapes(k.shape, w.shape)
+    if zeros.shape[1] == 0:
+        return np.broadcast_to(k, shape), np.zeros(shape)
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         inv = w2 + p * p
@@ -276,8 +299,6 @@ def _bounds_block(
         nr *= inv
         ni = w * (p - z)
         ni *= inv
-        m2 = w2 + z * z
-        m2 *= inv
         if i == 0:
             re, im = k * nr, k * ni
         else:
@@ -286,9 +307,7 @@ def _bounds_block(
             re -= im * ni
             im *= nr
             im += t
-        lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
-        hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
-    c.real, c.imag = re, im
+    return re, im
 
 
 def phase_variation(
@@ -349,16 +368,16 @@ def _gather(
 
 
 def transparency_mag2_bounds(
-    factors: LoopFactors, bounds: CoarseBounds, blk: slice = slice(None)
+    factors: LoopFactors, mag2_lo: np.ndarray, mag2_hi: np.ndarray, blk: slice = slice(None)
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of |transparency|² over each interval: each (B, K).
 
-    ``bounds`` are those of the compensators ``blk`` of the batch (for a batch of plants, the
-    factors' rows ``blk``). |C|²·|a|² for the thesis definition; for a·C + b the triangle
-    inequality on the per-interval bounds of |a·C| and |b|.
+    ``mag2_lo``, ``mag2_hi`` (B, K) bound |C|² over each interval for the compensators ``blk`` of
+    the batch (for a batch of plants, the factors' rows ``blk``). |C|²·|a|² for the thesis
+    definition; for a·C + b the triangle inequality on the per-interval bounds of |a·C| and |b|.
     """
     t_m2 = _rows_of(factors.transparency_mag2, blk)
-    lo, hi = bounds.mag2_lo * t_m2[..., 0], bounds.mag2_hi * t_m2[..., 1]
+    lo, hi = mag2_lo * t_m2[..., 0], mag2_hi * t_m2[..., 1]
     if factors.offset is None:
         return lo, hi
     assert factors.offset_mag2 is not None  # built with the offset
@@ -400,8 +419,8 @@ def interval_tests(
     """The band's and the crossovers' interval tests of B compensators, one block of rows at a time.
 
     ``band`` = (ω_min [rad/s], ω_cap [rad/s], band_db), or ``None`` for no band test. Each block's
-    :class:`CoarseBounds` are made and used before the next block's, so that no temporary spans
-    the whole batch.
+    bounds of |C|² are made and used before the next block's, so that no temporary spans the
+    whole batch; C itself is computed only where the phase test needs it (:func:`_crossing_tests`).
     """
     nb, n_int = gain.shape[0], factors.omega.shape[1]
     w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
@@ -412,21 +431,18 @@ def interval_tests(
         in_range = (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
         lim_hi = 10 ** (band_db / 10)
         lim_lo = 1.0 / lim_hi
-    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]
-    prod, width = w_a * w_b, w_b - w_a  # (G, K)
     pairs: list[tuple[np.ndarray, ...]] = []
     for blk in _row_blocks(nb):
         rows_blk = gain[blk].shape[0]
-        c, lo, hi = np.empty((rows_blk, n_int + 1), complex), np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
-        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c, lo, hi)
-        bounds = CoarseBounds(c, lo, hi)
+        lo, hi = np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
+        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], None, lo, hi)
         if candidate is not None:
-            t_lo, t_hi = transparency_mag2_bounds(factors, bounds, blk)
+            t_lo, t_hi = transparency_mag2_bounds(factors, lo, hi, blk)
             inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
             np.logical_not(inside, out=inside)
             np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
         if crossings:
-            pairs.append(_crossing_tests(factors, bounds, blk, zeros[blk], poles[blk], prod, width))
+            pairs.append(_crossing_tests(factors, lo, hi, blk, gain, zeros, poles))
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
     return IntervalTests(candidate, (rows_gain, k_gain), (rows, k))
@@ -434,41 +450,98 @@ def interval_tests(
 
 def _crossing_tests(
     factors: LoopFactors,
-    bounds: CoarseBounds,
+    lo: np.ndarray,
+    hi: np.ndarray,
     blk: slice,
+    gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
-    prod: np.ndarray,
-    width: np.ndarray,
 ) -> tuple[np.ndarray, ...]:
-    """The gain and phase tests of one block of rows ``blk`` (``bounds``, ``zeros``, ``poles`` of those rows).
+    """The gain and phase tests of the rows ``blk`` of the batch.
 
-    Returns (rows, k) of the intervals where |L|² may reach 1, then (rows, k) of those where ∠L
-    may reach ±180°, rows counted in the whole batch. ``prod`` and ``width`` (G, K) are Ω_aΩ_b
-    and Ω_b − Ω_a of each interval.
+    ``lo``, ``hi`` (b, K) bound |C|² over each interval of those rows; ``gain``, ``zeros`` and
+    ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
+    then (rows, k) of those where ∠L may reach ±180°, rows counted in the whole batch.
     """
     # gain crossovers: intervals where |L|² may reach 1
     l_m2 = _rows_of(factors.loop_mag2, blk)
-    maybe = bounds.mag2_hi * l_m2[..., 1] >= 1
-    maybe &= bounds.mag2_lo * l_m2[..., 0] <= 1
+    maybe = hi * l_m2[..., 1] >= 1
+    maybe &= lo * l_m2[..., 0] <= 1
     rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
-    # moves over the interval from its left end (:func:`phase_variation`, on every interval at
-    # once). For v < π/2, π − |∠L| ≤ v needs Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with
-    # tan v < π²·v/(π² − 4v²) (Becker–Stark; v widened by 1e-12 against rounding): that cheap test
-    # keeps a superset of the intervals, and the exact one runs on the superset only.
-    v = _section_phase_rates(_rows_of(prod, blk), zeros, poles)
-    v *= _rows_of(width, blk)
-    v += _rows_of(factors.loop_phase_var, blk)
+    # moves over the interval from its left end (:func:`phase_variation`). The block's pre-test
+    # (:func:`_phase_candidates`) keeps a superset of them; on it, for v < π/2, π − |∠L| ≤ v needs
+    # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v
+    # widened by 1e-12 against rounding): that cheap test keeps a smaller superset, and the exact
+    # one runs on it. v and L at the left ends are computed on the intervals the pre-test keeps.
+    zeros, poles = zeros[blk], poles[blk]
+    cols = np.flatnonzero(_phase_candidates(factors, blk, gain[blk], zeros, poles).any(axis=0))
+    w_a, w_b = _rows_of(factors.comp_omega[:, cols, 0], blk), _rows_of(factors.comp_omega[:, cols, -1], blk)
+    v = _section_phase_rates(w_a * w_b, zeros, poles)
+    v *= w_b - w_a
+    v += _rows_of(factors.loop_phase_var[:, cols], blk)
     vs = v + 1e-12
-    lc = bounds.c[:, :-1] * _rows_of(factors.loop, blk)[:, :, 0]
+    lc = np.empty(v.shape, complex)  # L at the left ends
+    lc.real, lc.imag = _response_parts(w_a, w_a * w_a, gain[blk, None], zeros, poles)
+    lc *= _rows_of(factors.loop[:, cols, 0], blk)
     x, y = lc.real, lc.imag
     maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
     maybe &= x < 0
     maybe |= vs >= np.pi / 2
     rows, k = np.nonzero(maybe)
     near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
-    return rows_gain + blk.start, k_gain, rows[near] + blk.start, k[near]
+    return rows_gain + blk.start, k_gain, rows[near] + blk.start, cols[k[near]]
+
+
+#: slack of the phase pre-test (:func:`_phase_candidates`) against rounding [rad]
+PHASE_PRETEST_SLACK = 1e-9
+
+
+def _phase_candidates(
+    factors: LoopFactors, blk: slice, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+) -> np.ndarray:
+    """The phase pre-test of the block ``blk``: (b or 1, K) bool, False where no row's ∠L can reach ±180°.
+
+    ``gain`` (b,), ``zeros`` and ``poles`` (b, n) are the block's; it tests each interval once
+    for the whole block, on the ranges of its roots. For Ω > 0 a section's phase
+    atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so at each interval's left end Ω_a
+    ∠C lies in Σ_i [atan(Ω_a/z_i,max) − atan(Ω_a/p_i,min), atan(Ω_a/z_i,min) − atan(Ω_a/p_i,max)]
+    (π more for K < 0). The bound v of :func:`phase_variation` is at most
+    Σ_i max(f(z_i), f(p_i))·Δ + ``loop_phase_var``, f(r) = r/(P + r²) with P = Ω_aΩ_b: f rises up
+    to r = √P, where it is 1/(2√P), and falls beyond, so its largest value over a range of r is
+    at an end of the range or at √P. With ∠L = ∠C + ∠(L/C), an interval where ∠(L/C)(Ω_a) plus
+    that range of ∠C stays farther than that bound from ±180° has, for every row of the block,
+    π − |∠L(Ω_a)| > v: the exact test could not keep it. A block whose gains are zero, of both
+    signs or not finite, or whose roots are not positive and finite, keeps every interval.
+    """
+    psi = _rows_of(factors.loop_phase, blk)
+    if not (
+        (np.all(gain > 0) or np.all(gain < 0))
+        and np.all((zeros > 0) & (poles > 0))
+        and np.all(np.isfinite(gain))
+        and np.all(np.isfinite(zeros) & np.isfinite(poles))
+    ):
+        return np.ones(psi.shape, bool)
+    w_a, w_b = _rows_of(factors.comp_omega[:, :, 0], blk), _rows_of(factors.comp_omega[:, :, -1], blk)
+    prod = w_a * w_b
+    root = np.sqrt(prod)
+    lo = np.full(w_a.shape, np.pi if gain[0] < 0 else 0.0)  # range of ∠C(Ω_a)
+    hi = lo.copy()
+    rate = np.zeros(w_a.shape)  # bound of the sections' phase rates
+    z_min, z_max, p_min, p_max = zeros.min(axis=0), zeros.max(axis=0), poles.min(axis=0), poles.max(axis=0)
+    for i in range(zeros.shape[1]):
+        lo += np.arctan(w_a / z_max[i]) - np.arctan(w_a / p_min[i])
+        hi += np.arctan(w_a / z_min[i]) - np.arctan(w_a / p_max[i])
+        section = np.zeros(w_a.shape)
+        for r_min, r_max in ((z_min[i], z_max[i]), (p_min[i], p_max[i])):
+            np.maximum(section, r_min / (prod + r_min * r_min), out=section)
+            np.maximum(section, r_max / (prod + r_max * r_max), out=section)
+            np.maximum(section, np.where((r_min <= root) & (root <= r_max), 0.5 / root, 0.0), out=section)
+        rate += section
+    reach = rate * (w_b - w_a) + _rows_of(factors.loop_phase_var, blk) + PHASE_PRETEST_SLACK
+    reach += 0.5 * (hi - lo)
+    off = np.remainder(psi + 0.5 * (lo + hi), 2 * np.pi)  # ∠(L/C) + the centre of ∠C, in [0, 2π)
+    return np.abs(off - np.pi) <= reach
 
 
 # --------------------------------------------------------------------------- band
