@@ -188,12 +188,24 @@ def exact_phase_intervals(fac, gain, zeros, poles):
     return set(zip(rows[near].tolist(), k[near].tolist()))
 
 
-@pytest.mark.parametrize(("arch", "loop"), [("open", "continuous"), ("closed", "continuous"), ("closed", "discrete")])
-def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypatch, arch, loop):
+@pytest.mark.parametrize(
+    ("arch", "loop", "plants"),
+    [
+        ("open", "continuous", False),
+        ("closed", "continuous", False),
+        ("closed", "discrete", False),
+        ("open", "discrete", True),
+    ],
+)
+def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypatch, arch, loop, plants):
     """The block pre-test on the ranges of the roots only skips intervals the exact phase test rejects:
     the phase intervals are those of the exact test run on every interval, for lead and lag sections,
-    negative gains, and blocks of mixed signs (which skip the pre-test)."""
-    ev = Evaluator.for_problem(phi, arch, loop)
+    negative gains, blocks of mixed signs (which skip the pre-test), and a batch of plants (one per row)."""
+    if plants:
+        values = {"human.Ma": 3.25 * 2 ** rng.uniform(-1, 1, 300), "human.ba": 93 * 2 ** rng.uniform(-1, 1, 300)}
+        ev = Evaluator.for_values(phi, arch, loop, values)
+    else:
+        ev = Evaluator.for_problem(phi, arch, loop)
     fac = ev.factors
     gain, zeros, poles = perturbed_batch(rng, phi.reference(arch), 300, 0.8)
     gain[::7] *= -1  # blocks of mixed signs
@@ -203,6 +215,7 @@ def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypa
     got = set(zip(*(x.tolist() for x in tests.phase)))
     assert got == exact_phase_intervals(fac, gain, zeros, poles)
     assert len(got) > 0  # the batch has intervals to keep
-    assert metrics._phase_candidates(fac, slice(40, 80), gain[40:80], zeros[40:80], poles[40:80]).all()  # mixed
-    kept = metrics._phase_candidates(fac, slice(0, 40), gain[:40], zeros[:40], poles[:40])
-    assert not kept.all()  # the pre-test does skip intervals
+    kept = metrics._phase_candidates(fac, metrics._row_blocks(300), gain, zeros, poles)
+    kept = kept[::40] if plants else kept  # per row for a batch of plants, else per block
+    assert kept[1].all()  # a block of mixed signs keeps every interval
+    assert not kept[0].all()  # the pre-test does skip intervals

@@ -432,7 +432,10 @@ def interval_tests(
         lim_hi = 10 ** (band_db / 10)
         lim_lo = 1.0 / lim_hi
     pairs: list[tuple[np.ndarray, ...]] = []
-    for blk in _row_blocks(nb):
+    blocks = _row_blocks(nb)
+    keep = _phase_candidates(factors, blocks, gain, zeros, poles) if crossings else None
+    per_row = factors.comp_omega.shape[0] > 1  # a batch of plants: the pre-test is per row
+    for j, blk in enumerate(blocks):
         rows_blk = gain[blk].shape[0]
         lo, hi = np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
         _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], None, lo, hi)
@@ -441,8 +444,9 @@ def interval_tests(
             inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
             np.logical_not(inside, out=inside)
             np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
-        if crossings:
-            pairs.append(_crossing_tests(factors, lo, hi, blk, gain, zeros, poles))
+        if keep is not None:
+            cols = np.flatnonzero(keep[blk if per_row else slice(j, j + 1)].any(axis=0))
+            pairs.append(_crossing_tests(factors, lo, hi, blk, cols, gain, zeros, poles))
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
     return IntervalTests(candidate, (rows_gain, k_gain), (rows, k))
@@ -453,13 +457,15 @@ def _crossing_tests(
     lo: np.ndarray,
     hi: np.ndarray,
     blk: slice,
+    cols: np.ndarray,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
 ) -> tuple[np.ndarray, ...]:
     """The gain and phase tests of the rows ``blk`` of the batch.
 
-    ``lo``, ``hi`` (b, K) bound |C|² over each interval of those rows; ``gain``, ``zeros`` and
+    ``lo``, ``hi`` (b, K) bound |C|² over each interval of those rows; the phase test runs on the
+    intervals ``cols`` (the pre-test's, :func:`_phase_candidates`); ``gain``, ``zeros`` and
     ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
     then (rows, k) of those where ∠L may reach ±180°, rows counted in the whole batch.
     """
@@ -469,13 +475,12 @@ def _crossing_tests(
     maybe &= lo * l_m2[..., 0] <= 1
     rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
-    # moves over the interval from its left end (:func:`phase_variation`). The block's pre-test
-    # (:func:`_phase_candidates`) keeps a superset of them; on it, for v < π/2, π − |∠L| ≤ v needs
+    # moves over the interval from its left end (:func:`phase_variation`). The pre-test's ``cols``
+    # are a superset of them; on those, for v < π/2, π − |∠L| ≤ v needs
     # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v
     # widened by 1e-12 against rounding): that cheap test keeps a smaller superset, and the exact
     # one runs on it. v and L at the left ends are computed on the intervals the pre-test keeps.
     zeros, poles = zeros[blk], poles[blk]
-    cols = np.flatnonzero(_phase_candidates(factors, blk, gain[blk], zeros, poles).any(axis=0))
     w_a, w_b = _rows_of(factors.comp_omega[:, cols, 0], blk), _rows_of(factors.comp_omega[:, cols, -1], blk)
     v = _section_phase_rates(w_a * w_b, zeros, poles)
     v *= w_b - w_a
@@ -498,50 +503,57 @@ PHASE_PRETEST_SLACK = 1e-9
 
 
 def _phase_candidates(
-    factors: LoopFactors, blk: slice, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+    factors: LoopFactors, blocks: list[slice], gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
 ) -> np.ndarray:
-    """The phase pre-test of the block ``blk``: (b or 1, K) bool, False where no row's ∠L can reach ±180°.
+    """The phase pre-test of each block of rows: False where no row of the block can have ∠L reach ±180°.
 
-    ``gain`` (b,), ``zeros`` and ``poles`` (b, n) are the block's; it tests each interval once
-    for the whole block, on the ranges of its roots. For Ω > 0 a section's phase
-    atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so at each interval's left end Ω_a
-    ∠C lies in Σ_i [atan(Ω_a/z_i,max) − atan(Ω_a/p_i,min), atan(Ω_a/z_i,min) − atan(Ω_a/p_i,max)]
-    (π more for K < 0). The bound v of :func:`phase_variation` is at most
-    Σ_i max(f(z_i), f(p_i))·Δ + ``loop_phase_var``, f(r) = r/(P + r²) with P = Ω_aΩ_b: f rises up
-    to r = √P, where it is 1/(2√P), and falls beyond, so its largest value over a range of r is
-    at an end of the range or at √P. With ∠L = ∠C + ∠(L/C), an interval where ∠(L/C)(Ω_a) plus
-    that range of ∠C stays farther than that bound from ±180° has, for every row of the block,
-    π − |∠L(Ω_a)| > v: the exact test could not keep it. A block whose gains are zero, of both
-    signs or not finite, or whose roots are not positive and finite, keeps every interval.
+    Returns (blocks, K) bool for one plant's grid, (B, K) for a batch of plants (each row with
+    its block's ranges). It tests each interval once per block, on the ranges of the block's
+    roots. For Ω > 0 a section's phase atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so
+    at each interval's left end Ω_a ∠C lies in
+    Σ_i [atan(Ω_a/z_i,max) − atan(Ω_a/p_i,min), atan(Ω_a/z_i,min) − atan(Ω_a/p_i,max)] (π more for
+    K < 0). The bound v of :func:`phase_variation` is at most Σ_i max(f(z_i), f(p_i))·Δ +
+    ``loop_phase_var``, f(r) = r/(P + r²) with P = Ω_aΩ_b: f rises up to r = √P, where it is
+    1/(2√P), and falls beyond, so its largest value over a range of r is at an end of the range
+    or at √P. With ∠L = ∠C + ∠(L/C), an interval where ∠(L/C)(Ω_a) plus that range of ∠C stays
+    farther than that bound from ±180° has π − |∠L(Ω_a)| > v for every row of the block: the
+    exact test could not keep it. A block whose gains are zero, of both signs or not finite, or
+    whose roots are not positive and finite, keeps every interval.
     """
-    psi = _rows_of(factors.loop_phase, blk)
-    if not (
-        (np.all(gain > 0) or np.all(gain < 0))
-        and np.all((zeros > 0) & (poles > 0))
-        and np.all(np.isfinite(gain))
-        and np.all(np.isfinite(zeros) & np.isfinite(poles))
-    ):
-        return np.ones(psi.shape, bool)
-    w_a, w_b = _rows_of(factors.comp_omega[:, :, 0], blk), _rows_of(factors.comp_omega[:, :, -1], blk)
+    starts = np.array([blk.start for blk in blocks])
+    per_row = factors.comp_omega.shape[0] > 1
+    ok = np.isfinite(gain) & np.all((zeros > 0) & (poles > 0) & np.isfinite(zeros) & np.isfinite(poles), axis=1)
+    ok = np.logical_and.reduceat(ok, starts)
+    sign = np.sign(np.minimum.reduceat(gain, starts))
+    ok &= sign == np.sign(np.maximum.reduceat(gain, starts))
+    ok &= sign != 0
+    ranges = [np.minimum.reduceat(zeros, starts), np.maximum.reduceat(zeros, starts)]
+    ranges += [np.minimum.reduceat(poles, starts), np.maximum.reduceat(poles, starts)]
+    if per_row:  # each row with its block's ranges
+        sizes = np.diff(np.append(starts, gain.shape[0]))
+        sign, ok, *ranges = (np.repeat(x, sizes, axis=0) for x in (sign, ok, *ranges))
+    sign, ok = sign[:, None], ok[:, None]
+    z_min, z_max, p_min, p_max = (x.T[:, :, None] for x in ranges)  # (n, U, 1)
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]  # (1 or U, K)
     prod = w_a * w_b
     root = np.sqrt(prod)
-    lo = np.full(w_a.shape, np.pi if gain[0] < 0 else 0.0)  # range of ∠C(Ω_a)
+    lo = np.where(sign < 0, np.pi, 0.0) + np.zeros(w_a.shape)  # the range of ∠C(Ω_a), (U, K)
     hi = lo.copy()
-    rate = np.zeros(w_a.shape)  # bound of the sections' phase rates
-    z_min, z_max, p_min, p_max = zeros.min(axis=0), zeros.max(axis=0), poles.min(axis=0), poles.max(axis=0)
-    for i in range(zeros.shape[1]):
-        lo += np.arctan(w_a / z_max[i]) - np.arctan(w_a / p_min[i])
-        hi += np.arctan(w_a / z_min[i]) - np.arctan(w_a / p_max[i])
-        section = np.zeros(w_a.shape)
-        for r_min, r_max in ((z_min[i], z_max[i]), (p_min[i], p_max[i])):
-            np.maximum(section, r_min / (prod + r_min * r_min), out=section)
-            np.maximum(section, r_max / (prod + r_max * r_max), out=section)
-            np.maximum(section, np.where((r_min <= root) & (root <= r_max), 0.5 / root, 0.0), out=section)
-        rate += section
-    reach = rate * (w_b - w_a) + _rows_of(factors.loop_phase_var, blk) + PHASE_PRETEST_SLACK
-    reach += 0.5 * (hi - lo)
-    off = np.remainder(psi + 0.5 * (lo + hi), 2 * np.pi)  # ∠(L/C) + the centre of ∠C, in [0, 2π)
-    return np.abs(off - np.pi) <= reach
+    rate = np.zeros(lo.shape)  # the bound of the sections' phase rates
+    with np.errstate(invalid="ignore", divide="ignore"):  # the blocks that are not ok may hold anything
+        for i in range(zeros.shape[1]):
+            lo += np.arctan(w_a / z_max[i]) - np.arctan(w_a / p_min[i])
+            hi += np.arctan(w_a / z_min[i]) - np.arctan(w_a / p_max[i])
+            section = np.zeros(lo.shape)
+            for r_min, r_max in ((z_min[i], z_max[i]), (p_min[i], p_max[i])):
+                np.maximum(section, r_min / (prod + r_min * r_min), out=section)
+                np.maximum(section, r_max / (prod + r_max * r_max), out=section)
+                np.maximum(section, np.where((r_min <= root) & (root <= r_max), 0.5 / root, 0.0), out=section)
+            rate += section
+        reach = rate * (w_b - w_a) + factors.loop_phase_var + PHASE_PRETEST_SLACK
+        reach += 0.5 * (hi - lo)
+        off = np.remainder(factors.loop_phase + 0.5 * (lo + hi), 2 * np.pi)  # ∠(L/C) + the centre of ∠C, in [0, 2π)
+    return (np.abs(off - np.pi) <= reach) | ~ok
 
 
 # --------------------------------------------------------------------------- band
