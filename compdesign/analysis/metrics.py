@@ -408,6 +408,13 @@ class IntervalTests:
     phase: tuple[np.ndarray, np.ndarray]
 
 
+#: slack of the phase pre-test (:func:`_phase_candidates`) against rounding [rad]
+PHASE_PRETEST_SLACK = 1e-9
+#: batches of at least this many rows run the phase pre-test: for a few rows its fixed cost (some
+#: twenty-five numpy calls) is more than the phase test it saves
+PHASE_PRETEST_ROWS = 80
+
+
 def interval_tests(
     factors: LoopFactors,
     gain: np.ndarray,
@@ -433,7 +440,8 @@ def interval_tests(
         lim_lo = 1.0 / lim_hi
     pairs: list[tuple[np.ndarray, ...]] = []
     blocks = _row_blocks(nb)
-    keep = _phase_candidates(factors, blocks, gain, zeros, poles) if crossings else None
+    pretest = crossings and nb >= PHASE_PRETEST_ROWS
+    keep = _phase_candidates(factors, blocks, gain, zeros, poles) if pretest else None
     per_row = factors.comp_omega.shape[0] > 1  # a batch of plants: the pre-test is per row
     for j, blk in enumerate(blocks):
         rows_blk = gain[blk].shape[0]
@@ -444,8 +452,8 @@ def interval_tests(
             inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
             np.logical_not(inside, out=inside)
             np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
-        if keep is not None:
-            cols = np.flatnonzero(keep[blk if per_row else slice(j, j + 1)].any(axis=0))
+        if crossings:
+            cols = None if keep is None else np.flatnonzero(keep[blk if per_row else slice(j, j + 1)].any(axis=0))
             pairs.append(_crossing_tests(factors, lo, hi, blk, cols, gain, zeros, poles))
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
@@ -457,7 +465,7 @@ def _crossing_tests(
     lo: np.ndarray,
     hi: np.ndarray,
     blk: slice,
-    cols: np.ndarray,
+    cols: np.ndarray | None,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
@@ -465,8 +473,8 @@ def _crossing_tests(
     """The gain and phase tests of the rows ``blk`` of the batch.
 
     ``lo``, ``hi`` (b, K) bound |C|² over each interval of those rows; the phase test runs on the
-    intervals ``cols`` (the pre-test's, :func:`_phase_candidates`); ``gain``, ``zeros`` and
-    ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
+    intervals ``cols`` (those the pre-test keeps, :func:`_phase_candidates`; ``None``: every
+    interval); ``gain``, ``zeros`` and ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
     then (rows, k) of those where ∠L may reach ±180°, rows counted in the whole batch.
     """
     # gain crossovers: intervals where |L|² may reach 1
@@ -481,25 +489,23 @@ def _crossing_tests(
     # widened by 1e-12 against rounding): that cheap test keeps a smaller superset, and the exact
     # one runs on it. v and L at the left ends are computed on the intervals the pre-test keeps.
     zeros, poles = zeros[blk], poles[blk]
-    w_a, w_b = _rows_of(factors.comp_omega[:, cols, 0], blk), _rows_of(factors.comp_omega[:, cols, -1], blk)
+    sel = slice(None) if cols is None else cols
+    w_a, w_b = _rows_of(factors.comp_omega[:, sel, 0], blk), _rows_of(factors.comp_omega[:, sel, -1], blk)
     v = _section_phase_rates(w_a * w_b, zeros, poles)
     v *= w_b - w_a
-    v += _rows_of(factors.loop_phase_var[:, cols], blk)
+    v += _rows_of(factors.loop_phase_var[:, sel], blk)
     vs = v + 1e-12
     lc = np.empty(v.shape, complex)  # L at the left ends
     lc.real, lc.imag = _response_parts(w_a, w_a * w_a, gain[blk, None], zeros, poles)
-    lc *= _rows_of(factors.loop[:, cols, 0], blk)
+    lc *= _rows_of(factors.loop[:, sel, 0], blk)
     x, y = lc.real, lc.imag
     maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
     maybe &= x < 0
     maybe |= vs >= np.pi / 2
     rows, k = np.nonzero(maybe)
     near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
-    return rows_gain + blk.start, k_gain, rows[near] + blk.start, cols[k[near]]
-
-
-#: slack of the phase pre-test (:func:`_phase_candidates`) against rounding [rad]
-PHASE_PRETEST_SLACK = 1e-9
+    k = k[near] if cols is None else cols[k[near]]
+    return rows_gain + blk.start, k_gain, rows[near] + blk.start, k
 
 
 def _phase_candidates(
@@ -521,39 +527,35 @@ def _phase_candidates(
     whose roots are not positive and finite, keeps every interval.
     """
     starts = np.array([blk.start for blk in blocks])
-    per_row = factors.comp_omega.shape[0] > 1
-    ok = np.isfinite(gain) & np.all((zeros > 0) & (poles > 0) & np.isfinite(zeros) & np.isfinite(poles), axis=1)
-    ok = np.logical_and.reduceat(ok, starts)
-    sign = np.sign(np.minimum.reduceat(gain, starts))
-    ok &= sign == np.sign(np.maximum.reduceat(gain, starts))
-    ok &= sign != 0
-    ranges = [np.minimum.reduceat(zeros, starts), np.maximum.reduceat(zeros, starts)]
-    ranges += [np.minimum.reduceat(poles, starts), np.maximum.reduceat(poles, starts)]
-    if per_row:  # each row with its block's ranges
+    n = zeros.shape[1]
+    roots = np.concatenate([zeros, poles], axis=1)
+    r_min, r_max = np.minimum.reduceat(roots, starts), np.maximum.reduceat(roots, starts)  # (blocks, 2n)
+    g_min, g_max = np.minimum.reduceat(gain, starts), np.maximum.reduceat(gain, starts)
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN and overflow make a block not ok
+        ok = (g_min * g_max > 0) & (np.abs(g_min) + np.abs(g_max) < np.inf)
+        ok &= np.all((r_min > 0) & (r_max < np.inf), axis=1)
+    if factors.comp_omega.shape[0] > 1:  # a batch of plants: each row with its block's ranges
         sizes = np.diff(np.append(starts, gain.shape[0]))
-        sign, ok, *ranges = (np.repeat(x, sizes, axis=0) for x in (sign, ok, *ranges))
-    sign, ok = sign[:, None], ok[:, None]
-    z_min, z_max, p_min, p_max = (x.T[:, :, None] for x in ranges)  # (n, U, 1)
+        r_min, r_max, g_min, ok = (np.repeat(x, sizes, axis=0) for x in (r_min, r_max, g_min, ok))
+    # the ranges as (4, n, U, 1): z_min, z_max, p_min, p_max of each section, U blocks (or rows)
+    ranges = np.stack([r_min[:, :n], r_max[:, :n], r_min[:, n:], r_max[:, n:]]).transpose(0, 2, 1)[..., None]
     w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]  # (1 or U, K)
     prod = w_a * w_b
     root = np.sqrt(prod)
-    lo = np.where(sign < 0, np.pi, 0.0) + np.zeros(w_a.shape)  # the range of ∠C(Ω_a), (U, K)
-    hi = lo.copy()
-    rate = np.zeros(lo.shape)  # the bound of the sections' phase rates
     with np.errstate(invalid="ignore", divide="ignore"):  # the blocks that are not ok may hold anything
-        for i in range(zeros.shape[1]):
-            lo += np.arctan(w_a / z_max[i]) - np.arctan(w_a / p_min[i])
-            hi += np.arctan(w_a / z_min[i]) - np.arctan(w_a / p_max[i])
-            section = np.zeros(lo.shape)
-            for r_min, r_max in ((z_min[i], z_max[i]), (p_min[i], p_max[i])):
-                np.maximum(section, r_min / (prod + r_min * r_min), out=section)
-                np.maximum(section, r_max / (prod + r_max * r_max), out=section)
-                np.maximum(section, np.where((r_min <= root) & (root <= r_max), 0.5 / root, 0.0), out=section)
-            rate += section
+        phase = np.arctan(w_a / ranges)  # atan(Ω_a/r) at each end of each range, (4, n, U, K)
+        lo = np.sum(phase[1] - phase[2], axis=0)  # the range of ∠C(Ω_a), (U, K)
+        hi = np.sum(phase[0] - phase[3], axis=0)
+        lo += np.where(g_min < 0, np.pi, 0.0)[:, None]
+        hi += np.where(g_min < 0, np.pi, 0.0)[:, None]
+        rates = ranges / (prod + ranges * ranges)  # f at each end of each range
+        inside = (ranges[0::2] <= root) & (root <= ranges[1::2])  # √P within the range of z or of p
+        peak = np.where(inside.any(axis=0), 0.5 / root, 0.0)
+        rate = np.maximum(rates.max(axis=0), peak).sum(axis=0)  # the bound of the sections' phase rates
         reach = rate * (w_b - w_a) + factors.loop_phase_var + PHASE_PRETEST_SLACK
         reach += 0.5 * (hi - lo)
         off = np.remainder(factors.loop_phase + 0.5 * (lo + hi), 2 * np.pi)  # ∠(L/C) + the centre of ∠C, in [0, 2π)
-    return (np.abs(off - np.pi) <= reach) | ~ok
+    return (np.abs(off - np.pi) <= reach) | ~ok[:, None]
 
 
 # --------------------------------------------------------------------------- band
