@@ -267,34 +267,45 @@ def _bounds_block(
     lo[...] = k * k
     hi[...] = lo
     tmp = np.empty(lo.shape)
+    invs = []
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
-        m2 = w2 + p * p
-        np.reciprocal(m2, out=m2)
-        m2 *= w2 + z * z
+        inv = w2 + p * p
+        np.reciprocal(inv, out=inv)
+        invs.append(inv)
+        m2 = w2 + z * z
+        m2 *= inv
         lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
         hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
     if c is not None:
-        c.real, c.imag = _response_parts(w, w2, k, zeros, poles)
+        c.real, c.imag = _response_parts(w, w2, k, zeros, poles, invs)
 
 
 def _response_parts(
-    w: np.ndarray, w2: np.ndarray, k: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+    w: np.ndarray,
+    w2: np.ndarray,
+    k: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    invs: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re C(jw) and Im C(jw), C = k·∏(jw + z_i)/(jw + p_i), in real arithmetic: each (b, F).
 
     Per section, (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²). ``w`` and ``w2`` = w²
     (b or 1, F) [rad/s] against ``k`` (b, 1), ``zeros`` and ``poles`` (b, n): the same operations
-    in the same order at every point, so that C on a few gathered points (F = 1) is C on the
-    coarse points to the bit.
+    in the same order at every point, so that C on some of the coarse points is C on all of them
+    to the bit. ``invs``: each section's 1/(w² + p_i²), if already computed.
     """
     shape = np.broadcast_shapes(k.shape, w.shape)
     if zeros.shape[1] == 0:
         return np.broadcast_to(k, shape), np.zeros(shape)
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
-        inv = w2 + p * p
-        np.reciprocal(inv, out=inv)
+        if invs is None:
+            inv = w2 + p * p
+            np.reciprocal(inv, out=inv)
+        else:
+            inv = invs[i]
         nr = w2 + z * p
         nr *= inv
         ni = w * (p - z)
@@ -446,7 +457,9 @@ def interval_tests(
     for j, blk in enumerate(blocks):
         rows_blk = gain[blk].shape[0]
         lo, hi = np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
-        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], None, lo, hi)
+        # C on the coarse points, when the phase test runs on every interval
+        c = np.empty((rows_blk, n_int + 1), complex) if crossings and keep is None else None
+        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c, lo, hi)
         if candidate is not None:
             t_lo, t_hi = transparency_mag2_bounds(factors, lo, hi, blk)
             inside = (t_hi <= lim_hi) & (t_lo >= lim_lo)  # inside the corridor, then inverted in place
@@ -454,7 +467,7 @@ def interval_tests(
             np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
         if crossings:
             cols = None if keep is None else np.flatnonzero(keep[blk if per_row else slice(j, j + 1)].any(axis=0))
-            pairs.append(_crossing_tests(factors, lo, hi, blk, cols, gain, zeros, poles))
+            pairs.append(_crossing_tests(factors, lo, hi, blk, cols, c, gain, zeros, poles))
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
     return IntervalTests(candidate, (rows_gain, k_gain), (rows, k))
@@ -466,6 +479,7 @@ def _crossing_tests(
     hi: np.ndarray,
     blk: slice,
     cols: np.ndarray | None,
+    c: np.ndarray | None,
     gain: np.ndarray,
     zeros: np.ndarray,
     poles: np.ndarray,
@@ -473,8 +487,9 @@ def _crossing_tests(
     """The gain and phase tests of the rows ``blk`` of the batch.
 
     ``lo``, ``hi`` (b, K) bound |C|² over each interval of those rows; the phase test runs on the
-    intervals ``cols`` (those the pre-test keeps, :func:`_phase_candidates`; ``None``: every
-    interval); ``gain``, ``zeros`` and ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
+    intervals ``cols`` (those the pre-test keeps, :func:`_phase_candidates`), or on every interval
+    with ``cols`` ``None`` and ``c`` (b, K+1) C on the coarse points; ``gain``, ``zeros`` and
+    ``poles`` are the whole batch's. Returns (rows, k) of the intervals where |L|² may reach 1,
     then (rows, k) of those where ∠L may reach ±180°, rows counted in the whole batch.
     """
     # gain crossovers: intervals where |L|² may reach 1
@@ -495,9 +510,12 @@ def _crossing_tests(
     v *= w_b - w_a
     v += _rows_of(factors.loop_phase_var[:, sel], blk)
     vs = v + 1e-12
-    lc = np.empty(v.shape, complex)  # L at the left ends
-    lc.real, lc.imag = _response_parts(w_a, w_a * w_a, gain[blk, None], zeros, poles)
-    lc *= _rows_of(factors.loop[:, sel, 0], blk)
+    if c is None:
+        c = np.empty(v.shape, complex)  # C at the left ends
+        c.real, c.imag = _response_parts(w_a, w_a * w_a, gain[blk, None], zeros, poles)
+    else:
+        c = c[:, :-1]
+    lc = c * _rows_of(factors.loop[:, sel, 0], blk)  # L at the left ends
     x, y = lc.real, lc.imag
     maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
     maybe &= x < 0
