@@ -200,7 +200,8 @@ def exact_phase_intervals(fac, gain, zeros, poles):
 def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypatch, arch, loop, plants):
     """The block pre-test on the ranges of the roots only skips intervals the exact phase test rejects:
     the phase intervals are those of the exact test run on every interval, for lead and lag sections,
-    negative gains, blocks of mixed signs (which skip the pre-test), and a batch of plants (one per row)."""
+    negative gains and blocks of mixed signs (which skip the pre-test); a batch of plants (one per row)
+    runs the exact test on every interval."""
     if plants:
         values = {"human.Ma": 3.25 * 2 ** rng.uniform(-1, 1, 300), "human.ba": 93 * 2 ** rng.uniform(-1, 1, 300)}
         ev = Evaluator.for_values(phi, arch, loop, values)
@@ -215,7 +216,8 @@ def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypa
     got = set(zip(*(x.tolist() for x in tests.phase)))
     assert got == exact_phase_intervals(fac, gain, zeros, poles)
     assert len(got) > 0  # the batch has intervals to keep
+    if plants:
+        return  # a batch of plants runs the exact test on every interval
     kept = metrics._phase_candidates(fac, metrics._row_blocks(300), gain, zeros, poles)
-    kept = kept[::40] if plants else kept  # per row for a batch of plants, else per block
     assert kept[1].all()  # a block of mixed signs keeps every interval
     assert not kept[0].all()  # the pre-test does skip intervals

@@ -11,7 +11,11 @@ On each coarse interval [Ω_a, Ω_b] of an :class:`~compdesign.analysis.grid.Int
 * each root factor's phase atan(Ω/r) rises by atan((Ω_b − Ω_a)·r/(r² + Ω_aΩ_b))
   ≤ (Ω_b − Ω_a)·r/(r² + Ω_aΩ_b), and a section's phase, the difference of its zero's
   and its pole's, moves by at most the larger rise: this bounds how far ∠C can move;
-* |X| and ∠X are bounded by their dense samples, computed once per problem.
+* |X| and ∠X are bounded by their dense samples, computed once per problem;
+* for a block of compensators, a section's phase at Ω_a lies between its values at the
+  block's extreme zero and pole (it falls with z and rises with p): one test per interval
+  and block of rows clears, before any row's C is computed, the intervals where no row's ∠L
+  can come near −180° (:func:`_phase_candidates`).
 
 A transparency that is affine in C, a·C + b (the impedance definition,
 :func:`~compdesign.analysis.loops.impedance_factors`), is bounded by the triangle inequality:
@@ -421,8 +425,8 @@ class IntervalTests:
 
 #: slack of the phase pre-test (:func:`_phase_candidates`) against rounding [rad]
 PHASE_PRETEST_SLACK = 1e-9
-#: batches of at least this many rows run the phase pre-test: for a few rows its fixed cost (some
-#: twenty-five numpy calls) is more than the phase test it saves
+#: batches of at least this many rows on one plant's grid run the phase pre-test: for a few rows its
+#: fixed cost (some twenty-five numpy calls) is more than the phase test it saves
 PHASE_PRETEST_ROWS = 80
 
 
@@ -451,9 +455,9 @@ def interval_tests(
         lim_lo = 1.0 / lim_hi
     pairs: list[tuple[np.ndarray, ...]] = []
     blocks = _row_blocks(nb)
-    pretest = crossings and nb >= PHASE_PRETEST_ROWS
+    # the pre-test for a large batch on one plant's grid (for a batch of plants, ∠(L/C) differs by row)
+    pretest = crossings and nb >= PHASE_PRETEST_ROWS and factors.comp_omega.shape[0] == 1
     keep = _phase_candidates(factors, blocks, gain, zeros, poles) if pretest else None
-    per_row = factors.comp_omega.shape[0] > 1  # a batch of plants: the pre-test is per row
     for j, blk in enumerate(blocks):
         rows_blk = gain[blk].shape[0]
         lo, hi = np.empty((rows_blk, n_int)), np.empty((rows_blk, n_int))
@@ -466,7 +470,7 @@ def interval_tests(
             np.logical_not(inside, out=inside)
             np.logical_and(inside, _rows_of(in_range, blk), out=candidate[blk])
         if crossings:
-            cols = None if keep is None else np.flatnonzero(keep[blk if per_row else slice(j, j + 1)].any(axis=0))
+            cols = None if keep is None else np.flatnonzero(keep[j])
             pairs.append(_crossing_tests(factors, lo, hi, blk, cols, c, gain, zeros, poles))
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
@@ -529,11 +533,10 @@ def _crossing_tests(
 def _phase_candidates(
     factors: LoopFactors, blocks: list[slice], gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
 ) -> np.ndarray:
-    """The phase pre-test of each block of rows: False where no row of the block can have ∠L reach ±180°.
+    """The phase pre-test of each block of rows on one plant's grid: (blocks, K) bool, False where
+    no row of the block can have ∠L reach ±180°.
 
-    Returns (blocks, K) bool for one plant's grid, (B, K) for a batch of plants (each row with
-    its block's ranges). It tests each interval once per block, on the ranges of the block's
-    roots. For Ω > 0 a section's phase atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so
+    It tests each interval once per block, on the ranges of the block's roots. For Ω > 0 a section's phase atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so
     at each interval's left end Ω_a ∠C lies in
     Σ_i [atan(Ω_a/z_i,max) − atan(Ω_a/p_i,min), atan(Ω_a/z_i,min) − atan(Ω_a/p_i,max)] (π more for
     K < 0). The bound v of :func:`phase_variation` is at most Σ_i max(f(z_i), f(p_i))·Δ +
@@ -552,12 +555,9 @@ def _phase_candidates(
     with np.errstate(invalid="ignore", over="ignore"):  # NaN and overflow make a block not ok
         ok = (g_min * g_max > 0) & (np.abs(g_min) + np.abs(g_max) < np.inf)
         ok &= np.all((r_min > 0) & (r_max < np.inf), axis=1)
-    if factors.comp_omega.shape[0] > 1:  # a batch of plants: each row with its block's ranges
-        sizes = np.diff(np.append(starts, gain.shape[0]))
-        r_min, r_max, g_min, ok = (np.repeat(x, sizes, axis=0) for x in (r_min, r_max, g_min, ok))
-    # the ranges as (4, n, U, 1): z_min, z_max, p_min, p_max of each section, U blocks (or rows)
+    # the ranges as (4, n, U, 1): z_min, z_max, p_min, p_max of each section, U blocks
     ranges = np.stack([r_min[:, :n], r_max[:, :n], r_min[:, n:], r_max[:, n:]]).transpose(0, 2, 1)[..., None]
-    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]  # (1 or U, K)
+    w_a, w_b = factors.comp_omega[:, :, 0], factors.comp_omega[:, :, -1]  # (1, K)
     prod = w_a * w_b
     root = np.sqrt(prod)
     with np.errstate(invalid="ignore", divide="ignore"):  # the blocks that are not ok may hold anything
