@@ -268,8 +268,10 @@ def _bounds_block(
     """:func:`coarse_bounds` of one block into ``c`` (b, K+1) (unless ``None``), ``lo`` and ``hi`` (b, K)."""
     w2 = w * w
     k = gain[:, None]
-    lo[...] = k * k
-    hi[...] = lo
+    k2 = k * k
+    if zeros.shape[1] == 0:
+        lo[...] = k2
+        hi[...] = k2
     tmp = np.empty(lo.shape)
     invs = []
     for i in range(zeros.shape[1]):
@@ -279,8 +281,9 @@ def _bounds_block(
         invs.append(inv)
         m2 = w2 + z * z
         m2 *= inv
-        lo *= np.minimum(m2[:, :-1], m2[:, 1:], out=tmp)
-        hi *= np.maximum(m2[:, :-1], m2[:, 1:], out=tmp)
+        # K² times the product of the sections' extremes (the first section's product starts it)
+        np.multiply(lo if i else k2, np.minimum(m2[:, :-1], m2[:, 1:], out=tmp), out=lo)
+        np.multiply(hi if i else k2, np.maximum(m2[:, :-1], m2[:, 1:], out=tmp), out=hi)
     if c is not None:
         c.real, c.imag = _response_parts(w, w2, k, zeros, poles, invs)
 
