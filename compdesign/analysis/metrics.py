@@ -506,10 +506,10 @@ def _crossing_tests(
     rows_gain, k_gain = np.nonzero(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
     # moves over the interval from its left end (:func:`phase_variation`). The pre-test's ``cols``
-    # are a superset of them; on those, for v < π/2, π − |∠L| ≤ v needs
-    # Re L < 0 and |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v
-    # widened by 1e-12 against rounding): that cheap test keeps a smaller superset, and the exact
-    # one runs on it. v and L at the left ends are computed on the intervals the pre-test keeps.
+    # are a superset of them; on those, for v < π/2, π − |∠L| ≤ v needs Re L < 0 and
+    # |Im L| ≤ tan(v)·|Re L| there, with tan v < π²·v/(π² − 4v²) (Becker–Stark; v widened by 1e-12
+    # against rounding): that cheap test keeps a smaller superset, and the exact one runs on it.
+    # v and L at the left ends are computed on the intervals the pre-test keeps only.
     zeros, poles = zeros[blk], poles[blk]
     sel = slice(None) if cols is None else cols
     w_a, w_b = _rows_of(factors.comp_omega[:, sel, 0], blk), _rows_of(factors.comp_omega[:, sel, -1], blk)
@@ -539,8 +539,9 @@ def _phase_candidates(
     """The phase pre-test of each block of rows on one plant's grid: (blocks, K) bool, False where
     no row of the block can have ∠L reach ±180°.
 
-    It tests each interval once per block, on the ranges of the block's roots. For Ω > 0 a section's phase atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so
-    at each interval's left end Ω_a ∠C lies in
+    It tests each interval once per block, on the ranges of the block's roots. For Ω > 0 a
+    section's phase atan(Ω/z) − atan(Ω/p) falls with z and rises with p, so at each interval's
+    left end Ω_a, ∠C lies in
     Σ_i [atan(Ω_a/z_i,max) − atan(Ω_a/p_i,min), atan(Ω_a/z_i,min) − atan(Ω_a/p_i,max)] (π more for
     K < 0). The bound v of :func:`phase_variation` is at most Σ_i max(f(z_i), f(p_i))·Δ +
     ``loop_phase_var``, f(r) = r/(P + r²) with P = Ω_aΩ_b: f rises up to r = √P, where it is
@@ -565,17 +566,18 @@ def _phase_candidates(
     root = np.sqrt(prod)
     with np.errstate(invalid="ignore", divide="ignore"):  # the blocks that are not ok may hold anything
         phase = np.arctan(w_a / ranges)  # atan(Ω_a/r) at each end of each range, (4, n, U, K)
-        lo = np.sum(phase[1] - phase[2], axis=0)  # the range of ∠C(Ω_a), (U, K)
-        hi = np.sum(phase[0] - phase[3], axis=0)
-        lo += np.where(g_min < 0, np.pi, 0.0)[:, None]
-        hi += np.where(g_min < 0, np.pi, 0.0)[:, None]
+        angle_lo = np.sum(phase[1] - phase[2], axis=0)  # the range of ∠C(Ω_a), (U, K)
+        angle_hi = np.sum(phase[0] - phase[3], axis=0)
+        angle_lo += np.where(g_min < 0, np.pi, 0.0)[:, None]
+        angle_hi += np.where(g_min < 0, np.pi, 0.0)[:, None]
         rates = ranges / (prod + ranges * ranges)  # f at each end of each range
         inside = (ranges[0::2] <= root) & (root <= ranges[1::2])  # √P within the range of z or of p
         peak = np.where(inside.any(axis=0), 0.5 / root, 0.0)
         rate = np.maximum(rates.max(axis=0), peak).sum(axis=0)  # the bound of the sections' phase rates
         reach = rate * (w_b - w_a) + factors.loop_phase_var + PHASE_PRETEST_SLACK
-        reach += 0.5 * (hi - lo)
-        off = np.remainder(factors.loop_phase + 0.5 * (lo + hi), 2 * np.pi)  # ∠(L/C) + the centre of ∠C, in [0, 2π)
+        reach += 0.5 * (angle_hi - angle_lo)
+        # ∠(L/C) + the centre of the range of ∠C, in [0, 2π)
+        off = np.remainder(factors.loop_phase + 0.5 * (angle_lo + angle_hi), 2 * np.pi)
     return (np.abs(off - np.pi) <= reach) | ~ok[:, None]
 
 
