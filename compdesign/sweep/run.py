@@ -311,9 +311,11 @@ def _execute(
     label: str,
     started: float,
     imports: tuple[str, ...] = (),
+    ready: Callable[[dict], None] | None = None,
 ) -> SweepRun:
     """Run every chunk (skipping finished ones) and write the table; a pool's workers import
-    ``imports`` while the sample table is drawn.
+    ``imports`` while the sample table is drawn; ``ready(columns)`` gets the table's columns
+    (column → (rows,) array) before it is written (a figure drawn meanwhile).
 
     The chunk store is left in place: :func:`_finish` removes it once summary and
     figures are written, so a failure before then can still be resumed.
@@ -337,8 +339,10 @@ def _execute(
     reused = run_chunks(fn, tasks, store, execution, rows, label, imports)
     origin = provenance()
     arrow = store.table({**definition, "hash": digest, "provenance": origin}, rows)
-    write_atomic(paths.table, parquet_bytes(arrow))
     columns = {name: arrow.column(name).to_numpy() for name in arrow.column_names}
+    if ready is not None:
+        ready(columns)
+    write_atomic(paths.table, parquet_bytes(arrow))
     return SweepRun(definition, digest, space, columns, paths, store, execution, reused, origin, started)
 
 
@@ -576,6 +580,13 @@ def sweep_evaluate(
         from compdesign.sweep.plots import evaluate_canvas
 
         figure = FigureWorker(lambda: evaluate_canvas(len(space.parameters), title), f"--out {shown(paths.figure)}")
+
+    def draw(columns: dict) -> None:  # the figure is drawn while the table and the summary are written
+        from compdesign.sweep.plots import draw_evaluate_sweep
+
+        assert figure is not None
+        figure.submit(draw_evaluate_sweep, columns, space.parameters, definition["constraints"], paths.figure)
+
     with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
@@ -589,11 +600,8 @@ def sweep_evaluate(
             f"sweep {axis}/{arch}",
             started,
             ("compdesign.analysis.evaluation", "compdesign.optimize.result"),
+            draw if figure else None,
         )
-        if figure:
-            from compdesign.sweep.plots import draw_evaluate_sweep
-
-            figure.submit(draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure)
         summary = {
             "compensator_source": label or ("none" if compensator is None else "given"),
             **evaluate_summary(run.columns, space),

@@ -90,10 +90,16 @@ class Execution:
 
 
 class ChunkStore:
-    """The chunk files of one sweep in ``folder``, tied to the sweep's definition hash."""
+    """The chunk files of one sweep in ``folder``, tied to the sweep's definition hash.
+
+    The chunks this store wrote are kept in memory too, so that :meth:`table` reads back only
+    the chunks of an interrupted run (``--resume``).
+    """
 
     def __init__(self, folder: str | Path, digest: str, definition: dict, chunks: int):
         self.folder, self.digest, self.definition, self.chunks = Path(folder), digest, definition, chunks
+        #: chunk index → the ``pyarrow.Table`` this store wrote to its file
+        self._written: dict[int, Any] = {}
 
     def path(self, index: int) -> Path:
         return self.folder / f"chunk-{index:05d}.parquet"
@@ -158,13 +164,15 @@ class ChunkStore:
             {HASH_KEY: self.digest.encode(), CHUNK_KEY: str(index).encode()}
         )
         write_atomic(self.path(index), parquet_bytes(table))
+        self._written[index] = table
 
     def table(self, metadata: dict, rows: dict | None = None) -> Any:
         """Every chunk, in order, as one ``pyarrow.Table`` with ``metadata`` (JSON-ready) attached.
 
         Each chunk must carry this sweep's definition hash and its own index (and, with
         ``rows``: index → row count, that many rows), so a table never mixes the rows of two
-        sweeps; a foreign or damaged chunk is an error naming the file.
+        sweeps; a foreign or damaged chunk is an error naming the file. The chunks written by
+        this store are taken from memory, the others read from their files.
         """
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -173,9 +181,9 @@ class ChunkStore:
 
         parts = []
         for i in range(self.chunks):
-            path = self.path(i)
+            path, part = self.path(i), self._written.get(i)
             try:
-                part = pq.read_table(path)
+                part = pq.read_table(path) if part is None else part
             except (OSError, ValueError) as exc:
                 raise CompdesignError(
                     f"{path}: unreadable chunk ({exc}): rerun with --resume to recompute it"
