@@ -747,17 +747,20 @@ def _pixels(fig: Any) -> Any:
     return np.asarray(fig.canvas.buffer_rgba()).view(np.uint32)[..., 0]
 
 
-def save_figure(fig: Any, path: str | Path, dpi: int = 120, tight: bool = True, texts: TextLayer | None = None) -> Path:
+def save_figure(
+    fig: Any, path: str | Path, dpi: int = 120, tight: bool = True, texts: TextLayer | None = None, drawn: bool = False
+) -> Path:
     """Render ``fig`` to PNG, close it and write it atomically.
 
     ``tight``: crop to the drawn content (``bbox_inches="tight"``, which costs a second
     draw); a figure whose axes are placed at fixed positions passes ``False``. ``texts``: the
     figure's fixed texts drawn beforehand (:class:`TextLayer`, figures at ``dpi`` and not
     cropped): pasted in rather than drawn again when the layer allows it, the same PNG.
+    ``drawn``: the canvas holds the figure drawn at ``dpi`` already (not cropped): encoded as it is.
     """
     buf = io.BytesIO()
     pil_kwargs = {"compress_level": PNG_COMPRESS_LEVEL}
-    if texts is not None and not tight and fig.dpi == dpi and texts.paste(fig):
+    if not tight and fig.dpi == dpi and (drawn or texts is not None and texts.paste(fig)):
         from matplotlib.image import imsave
 
         # what savefig writes after its own drawing (FigureCanvasAgg.print_png)

@@ -223,14 +223,8 @@ def test_decade_labels_are_plain_text():
     assert not any("$" in s for s in labels)
 
 
-def test_sweep_figure_in_a_worker_has_the_same_pixels(tmp_path):
-    from compdesign.model.problem import SWEEPABLE
-    from compdesign.model.ranges import load_ranges
-    from compdesign.sweep.plots import draw_evaluate_sweep, evaluate_canvas, plot_evaluate_sweep
-
-    parameters = load_ranges("thesis-neighbourhood", SWEEPABLE).parameters
+def _sweep_columns(parameters, rows: int = 500) -> dict:
     rng = np.random.default_rng(0)
-    rows = 500
     columns = {p.key: rng.uniform(p.low, p.high, rows) for p in parameters}
     columns.update(
         band_hz=rng.lognormal(2.0, 1.0, rows),
@@ -238,12 +232,50 @@ def test_sweep_figure_in_a_worker_has_the_same_pixels(tmp_path):
         pm_deg=rng.uniform(30.0, 150.0, rows),
         meets_constraints=rng.random(rows) < 0.9,
     )
+    return columns
+
+
+@pytest.mark.parametrize("split", [False, True], ids=["one process", "band panels in a second process"])
+def test_sweep_figure_in_a_worker_has_the_same_pixels(tmp_path, split):
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
+    from compdesign.sweep.plots import draw_evaluate_sweep, evaluate_canvas, plot_evaluate_sweep
+
+    parameters = load_ranges("thesis-neighbourhood", SWEEPABLE).parameters
+    columns = _sweep_columns(parameters)
     limits = {"min_gm_db": 6.0, "min_pm_deg": 45.0}
     here = plot_evaluate_sweep(columns, parameters, limits, tmp_path / "here.png", "a sweep")
     with FigureWorker(lambda: evaluate_canvas(len(parameters), "a sweep")) as worker:
-        worker.submit(draw_evaluate_sweep, columns, parameters, limits, tmp_path / "there.png")
+        worker.submit(draw_evaluate_sweep, columns, parameters, limits, tmp_path / "there.png", split)
         there = worker.result()
     assert np.array_equal(_pixels(here), _pixels(there))
+
+
+def test_a_figure_drawn_in_two_is_merged_only_where_the_halves_are_apart(tmp_path):
+    """The sweep's figure: merged (True), the pixels of one drawing; two overlapping axes: refused (False)."""
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import load_ranges
+    from compdesign.sweep import plots as sweep_plots
+
+    parameters = load_ranges("literature", SWEEPABLE).parameters
+    columns, limits = _sweep_columns(parameters), {"min_gm_db": 6.0, "min_pm_deg": 45.0}
+    drawn = {}
+    for split in (False, True):
+        fig, axes = sweep_plots.evaluate_canvas(len(parameters), "a sweep")
+        sweep_plots.draw_evaluate_sweep((fig, axes), columns, parameters, limits, tmp_path / "x.png")  # the data
+        if split:
+            assert sweep_plots.draw_in_two(fig, axes[3 : 3 + len(parameters)], "the figure")
+        else:
+            fig.canvas.draw()
+        drawn[split] = np.asarray(fig.canvas.buffer_rgba()).copy()
+    assert np.array_equal(drawn[False], drawn[True])
+
+    fig = _util.agg_figure((4, 3))
+    first, second = fig.add_axes((0.1, 0.1, 0.6, 0.6)), fig.add_axes((0.3, 0.3, 0.6, 0.6))
+    first.plot([0, 1], [0, 1])
+    second.plot([0, 1], [1, 0])
+    fig.canvas.draw()
+    assert not sweep_plots.draw_in_two(fig, [second], "the figure")
 
 
 @pytest.mark.slow

@@ -38,6 +38,7 @@ def _print(args: argparse.Namespace, summary: dict) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
+    from compdesign._util import fork_workers
     from compdesign.model.problem import SWEEPABLE
     from compdesign.model.ranges import SampleSpace, load_ranges
     from compdesign.sweep.run import DEFAULT_SAMPLES, sweep_evaluate
@@ -69,21 +70,22 @@ def run_evaluate(args: argparse.Namespace) -> int:
         comp, label = None, "none"
     axis = axis_name(args, problem)
     out = args.out or f"results/sweep-{axis}-{args.arch}.parquet"
-    summary = sweep_evaluate(
-        problem,
-        args.arch,
-        comp,
-        space,
-        out,
-        axis=axis,
-        label=label,
-        constraints=constraints,
-        execution=_execution(args),
-        chunk_rows=args.chunk_size,
-        resume=args.resume,
-        plot=args.plot,
-        transparency=args.transparency,
-    )
+    with fork_workers():  # this command's own process: the figure's drawing may use the other core
+        summary = sweep_evaluate(
+            problem,
+            args.arch,
+            comp,
+            space,
+            out,
+            axis=axis,
+            label=label,
+            constraints=constraints,
+            execution=_execution(args),
+            chunk_rows=args.chunk_size,
+            resume=args.resume,
+            plot=args.plot,
+            transparency=args.transparency,
+        )
     _print(args, summary)
     return 0
 

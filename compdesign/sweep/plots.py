@@ -8,13 +8,14 @@ figure, so that a 10,000-sample sweep pays for one layout and one render.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from compdesign._util import agg_figure, save_figure
+from compdesign._util import TEXT_MARGIN_PX, _pixels, agg_figure, save_figure, shown
 
 if TYPE_CHECKING:
     from compdesign.model.ranges import ParameterRange
@@ -130,8 +131,10 @@ def draw_evaluate_sweep(
     parameters: Sequence[ParameterRange],
     constraints: dict,
     path: str | Path,
+    split: bool = False,
 ) -> Path:
-    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG)."""
+    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG);
+    ``split``: the last panels drawn in a forked process meanwhile (:func:`draw_in_two`)."""
     fig, axes = canvas
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
@@ -139,7 +142,95 @@ def draw_evaluate_sweep(
     band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
     for ax, parameter in zip(axes[COLUMNS:], parameters):
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
-    return save_figure(fig, path, tight=False)
+    # five band panels take about as long as the histograms, the title, the merge and the PNG encoding
+    there = axes[COLUMNS : COLUMNS + len(parameters)]
+    drawn = split and bool(there) and draw_in_two(fig, there, f"--out {shown(path)}")
+    return save_figure(fig, path, tight=False, drawn=drawn)
+
+
+def draw_in_two(fig: Any, there: list[Any], what: str) -> bool:
+    """Draw ``fig`` on its canvas in two processes: the axes ``there`` in a forked one, everything else here.
+
+    The two drawings are merged where the forked one drew. That is the figure drawn in one go,
+    pixel for pixel, when neither drawing touched a pixel of the other's axes boxes or came within
+    :data:`~compdesign._util.TEXT_MARGIN_PX` of a pixel the other drew (checked; a pixel counts as
+    drawn where it differs from the figure's background, and what is drawn in the colour of the
+    background lies inside an axes box: its patch, a legend's frame, or within that margin of what
+    is seen: antialiased glyph edges): then no pixel is drawn by both, and each is what its own
+    drawing left. Returns whether the canvas holds the merged drawing (``False``: draw the figure
+    in one go).
+    """
+    from compdesign._util import ForkWorker
+    from compdesign.errors import CompdesignError
+
+    here = [ax for ax in fig.axes if ax.get_visible() and ax not in there]
+    with ForkWorker(lambda: (fig, there), what) as worker:
+        worker.submit(_drawn_alone)
+        with _hidden(there):
+            fig.canvas.draw()
+        ours = _pixels(fig)
+        try:
+            blank, theirs = worker.result()
+        except CompdesignError:  # the forked drawing failed: the figure is drawn in one go
+            return False
+    drawn_here, drawn_there = ours != blank, theirs != blank
+    if (_widened(drawn_here, TEXT_MARGIN_PX) & drawn_there).any() or (drawn_here & _boxes(fig, there)).any():
+        return False
+    if (drawn_there & _boxes(fig, here)).any():
+        return False
+    ours[drawn_there] = theirs[drawn_there]
+    return True
+
+
+def _drawn_alone(prepared: tuple[Any, list[Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """A :class:`~compdesign._util.ForkWorker` job: the figure's background alone and with the axes
+    ``there`` drawn on it, each (H, W) uint32 (RGBA)."""
+    fig, there = prepared
+    rest = [a for a in (*fig.axes, *fig.texts) if a not in there]
+    with _hidden([*rest, *there]):
+        fig.canvas.draw()
+        blank = _pixels(fig).copy()
+    with _hidden(rest):
+        fig.canvas.draw()
+    return blank, _pixels(fig)
+
+
+@contextmanager
+def _hidden(artists: list[Any]) -> Iterator[None]:
+    """The visible ones of ``artists`` hidden inside the block."""
+    hidden = [a for a in artists if a.get_visible()]
+    for artist in hidden:
+        artist.set_visible(False)
+    try:
+        yield
+    finally:
+        for artist in hidden:
+            artist.set_visible(True)
+
+
+def _widened(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """(H, W) bool: ``mask`` grown by ``pixels`` in every direction (a square neighbourhood)."""
+    out = mask.copy()
+    for _ in range(pixels):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        grown[:, 1:] |= grown[:, :-1].copy()
+        grown[:, :-1] |= grown[:, 1:].copy()
+        out = grown
+    return out
+
+
+def _boxes(fig: Any, axes: list[Any]) -> np.ndarray:
+    """(H, W) bool: the pixels of the axes' boxes, widened by a pixel (rows from the top)."""
+    height, width = _pixels(fig).shape
+    mask = np.zeros((height, width), bool)
+    for ax in axes:
+        box = ax.get_window_extent()
+        x0, x1 = max(int(np.floor(box.x0)) - 1, 0), min(int(np.ceil(box.x1)) + 1, width)
+        y0, y1 = max(height - int(np.ceil(box.y1)) - 1, 0), min(height - int(np.floor(box.y0)) + 1, height)
+        mask[y0:y1, x0:x1] = True
+    return mask
 
 
 def plot_design_sweep(

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown
+from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown, spare_core
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -574,7 +574,8 @@ def sweep_evaluate(
 
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
-    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated
+    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated; with a spare core
+    # (a command's own process) the worker draws the last panels in a second process at the end
     figure = None
     if plot:
         from compdesign.sweep.plots import evaluate_canvas
@@ -585,7 +586,9 @@ def sweep_evaluate(
         from compdesign.sweep.plots import draw_evaluate_sweep
 
         assert figure is not None
-        figure.submit(draw_evaluate_sweep, columns, space.parameters, definition["constraints"], paths.figure)
+        figure.submit(
+            draw_evaluate_sweep, columns, space.parameters, definition["constraints"], paths.figure, spare_core()
+        )
 
     with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
