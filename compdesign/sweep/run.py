@@ -153,8 +153,9 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
 
     problem = task.problem.load()
     n = _rows(task.values)
+    also = tuple(d for d in TRANSPARENCY_DEFINITIONS if d != task.transparency)
     m = Evaluator.for_values(
-        problem, task.arch, "discrete", task.values, transparency=task.transparency, also=TRANSPARENCY_DEFINITIONS
+        problem, task.arch, "discrete", task.values, transparency=task.transparency, also=also
     ).population(task.compensator, both=True)
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - CONSTRAINT_SLACK
     pm_ok = m.pm_deg >= task.min_pm_deg - CONSTRAINT_SLACK
