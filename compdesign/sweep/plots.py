@@ -106,22 +106,19 @@ def plot_evaluate_sweep(
 ) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
-    return draw_evaluate_sweep(
-        evaluate_canvas(len(parameters), title, warm=False), columns, parameters, constraints, path
-    )
+    return draw_evaluate_sweep(evaluate_canvas(len(parameters), title), columns, parameters, constraints, path)
 
 
-def evaluate_canvas(parameters: int, title: str, warm: bool = True) -> tuple[Any, list[Any]]:
+def evaluate_canvas(parameters: int, title: str) -> tuple[Any, list[Any]]:
     """The figure of :func:`plot_evaluate_sweep` before its data: the panels of ``parameters`` swept
-    values, the title, fixed spacing; ``warm``: drawn once, so that a worker process lays it out and
-    loads the fonts while the rows are evaluated (:class:`~compdesign._util.FigureWorker`)."""
+    values, the title, fixed spacing; a worker process makes it while the rows are evaluated
+    (:class:`~compdesign._util.FigureWorker`). It is not drawn then: a first drawing took the rows'
+    workers' cores about five times the time it saved the drawing of the data (measured on 2 cores)."""
     fig, axes = _panels(COLUMNS * (1 + -(-parameters // COLUMNS)), title)
     for ax in axes[COLUMNS + parameters :]:
         ax.set_visible(False)
     # fixed: tight_layout, or cropping when saved, would lay every tick label out again
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
-    if warm:
-        fig.canvas.draw()
     return fig, axes
 
 
