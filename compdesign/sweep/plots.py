@@ -157,19 +157,26 @@ def draw_in_two(fig: Any, there: list[Any], what: str) -> bool:
     drawing left. Returns whether the canvas holds the merged drawing (``False``: draw the figure
     in one go).
     """
+    import mmap
+
     from compdesign._util import ForkWorker
     from compdesign.errors import CompdesignError
 
     here = [ax for ax in fig.axes if ax.get_visible() and ax not in there]
-    with ForkWorker(lambda: (fig, there), what) as worker:
+    fig.canvas.get_renderer()  # the canvas at the figure's size, so that its pixels have their shape
+    shape = (2, *_pixels(fig).shape)
+    # the forked drawing's pixels come back through shared memory rather than pickled through a pipe
+    shared = np.frombuffer(mmap.mmap(-1, 4 * shape[0] * shape[1] * shape[2]), np.uint32).reshape(shape)
+    with ForkWorker(lambda: (fig, there, shared), what) as worker:
         worker.submit(_drawn_alone)
         with _hidden(there):
             fig.canvas.draw()
         ours = _pixels(fig)
         try:
-            blank, theirs = worker.result()
+            worker.result()
         except CompdesignError:  # the forked drawing failed: the figure is drawn in one go
             return False
+    blank, theirs = shared
     drawn_here, drawn_there = ours != blank, theirs != blank
     if (_widened(drawn_here, TEXT_MARGIN_PX) & drawn_there).any() or (drawn_here & _boxes(fig, there)).any():
         return False
@@ -179,17 +186,17 @@ def draw_in_two(fig: Any, there: list[Any], what: str) -> bool:
     return True
 
 
-def _drawn_alone(prepared: tuple[Any, list[Any]]) -> tuple[np.ndarray, np.ndarray]:
+def _drawn_alone(prepared: tuple[Any, list[Any], np.ndarray]) -> None:
     """A :class:`~compdesign._util.ForkWorker` job: the figure's background alone and with the axes
-    ``there`` drawn on it, each (H, W) uint32 (RGBA)."""
-    fig, there = prepared
+    ``there`` drawn on it, into ``out`` (2, H, W) uint32 (RGBA; memory shared with the caller)."""
+    fig, there, out = prepared
     rest = [a for a in (*fig.axes, *fig.texts) if a not in there]
     with _hidden([*rest, *there]):
         fig.canvas.draw()
-        blank = _pixels(fig).copy()
+        out[0] = _pixels(fig)
     with _hidden(rest):
         fig.canvas.draw()
-    return blank, _pixels(fig)
+    out[1] = _pixels(fig)
 
 
 @contextmanager
