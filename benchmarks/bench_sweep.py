@@ -24,6 +24,11 @@ for a new one; each takes the parsed arguments and prints its own table):
     ``EVALUATE_CHUNK_ROWS``, no files), against the same chunks with each transparency
     definition's factors built from its own plant response (the evaluator without ``also``),
     interleaved; both give the same rows.
+``figure``
+    the sweep's figure of a ``--samples`` table (the ``rows`` sweep's), drawn after its data as the
+    command's figure worker draws it: in one process, and with the band panels drawn in a forked
+    process meanwhile (:func:`compdesign.sweep.plots.draw_in_two`), interleaved, wall and CPU time
+    of this process; both give the same pixels (checked).
 ``dask``
     :func:`compdesign.sweep.run.sweep_evaluate` on a ``dask.distributed.LocalCluster``
     with 1 and then 2 worker processes of one thread (cluster start-up and worker
@@ -173,6 +178,50 @@ def section_rows(args) -> None:
     print(f"  largest relative change of the impedance band: {np.max(np.abs(band - other) / other):.1e}")
 
 
+def section_figure(args) -> None:
+    """The figure drawn in one process against drawn in two (band panels forked), interleaved."""
+    import numpy as np
+
+    from compdesign import Compensator, load_problem
+    from compdesign.model.problem import SWEEPABLE
+    from compdesign.model.ranges import SampleSpace, load_ranges
+    from compdesign.sweep.plots import draw_evaluate_sweep, evaluate_canvas
+    from compdesign.sweep.run import EVALUATE_CHUNK_ROWS, EvaluateTask, ProblemData, evaluate_chunk
+
+    phi = load_problem("phi")
+    comp = Compensator(**json.loads(DESIGN.read_text())["compensator"]) if DESIGN.is_file() else phi.reference("closed")
+    rng = load_ranges("thesis-neighbourhood", SWEEPABLE)
+    table = SampleSpace(rng.name, rng.parameters, "sobol", args.samples, 1).table()
+    data = ProblemData.of(phi)
+    chunks = [
+        evaluate_chunk(
+            EvaluateTask(
+                data, "closed", comp, 10.0, 45.0, i, {k: v[i : i + EVALUATE_CHUNK_ROWS] for k, v in table.items()}
+            )
+        )
+        for i in range(0, args.samples, EVALUATE_CHUNK_ROWS)
+    ]
+    columns = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    limits = {"min_gm_db": 10.0, "min_pm_deg": 45.0}
+    times: dict = {False: [], True: []}
+    pixels = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(args.repeat):
+            for split in (False, True):
+                canvas = evaluate_canvas(len(rng.parameters), "a sweep")
+                path = Path(tmp) / f"{split}.png"
+                t0, c0 = time.perf_counter(), time.process_time()
+                draw_evaluate_sweep(canvas, columns, rng.parameters, limits, path, split)
+                times[split].append((time.perf_counter() - t0, time.process_time() - c0))
+                pixels[split] = path.read_bytes()
+    print(f"\nthe sweep's figure of {args.samples} rows, drawn after its data (best of {args.repeat})")
+    for split, label in ((False, "in one process"), (True, "band panels in a forked process")):
+        wall, cpu = min(t[0] for t in times[split]), min(t[1] for t in times[split])
+        print(f"  {label:34s} {wall:6.3f} s  (CPU here {cpu:6.3f} s)")
+    best = {k: min(t[0] for t in v) for k, v in times.items()}
+    print(f"  ratio {best[True] / best[False]:.2f}; the same PNG: {pixels[False] == pixels[True]}")
+
+
 def section_dask(args) -> None:
     """LocalCluster with 1 and 2 single-threaded worker processes; the time ratio."""
     from dask.distributed import LocalCluster
@@ -217,7 +266,7 @@ def section_dask(args) -> None:
 
 
 #: every section, in the order they run; add a ``name: function(args)`` entry for a new one
-SECTIONS = {"cli": section_cli, "rows": section_rows, "dask": section_dask}
+SECTIONS = {"cli": section_cli, "rows": section_rows, "figure": section_figure, "dask": section_dask}
 
 
 def run_sections(ap: argparse.ArgumentParser, sections: dict) -> None:
