@@ -131,7 +131,7 @@ def draw_evaluate_sweep(
     split: bool = False,
 ) -> Path:
     """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG);
-    ``split``: the last panels drawn in a forked process meanwhile (:func:`draw_in_two`)."""
+    ``split``: the band panels drawn in a forked process meanwhile (:func:`draw_in_two`)."""
     fig, axes = canvas
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
