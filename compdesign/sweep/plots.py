@@ -8,13 +8,14 @@ figure, so that a 10,000-sample sweep pays for one layout and one render.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from compdesign._util import agg_figure, save_figure
+from compdesign._util import TEXT_MARGIN_PX, _pixels, agg_figure, save_figure, shown
 
 if TYPE_CHECKING:
     from compdesign.model.ranges import ParameterRange
@@ -105,22 +106,19 @@ def plot_evaluate_sweep(
 ) -> Path:
     """``sweep evaluate``: histograms of band [Hz], |GM| [dB] and PM [deg] with the constraint floors
     (first row), then band against each swept value with the rows failing a constraint in red."""
-    return draw_evaluate_sweep(
-        evaluate_canvas(len(parameters), title, warm=False), columns, parameters, constraints, path
-    )
+    return draw_evaluate_sweep(evaluate_canvas(len(parameters), title), columns, parameters, constraints, path)
 
 
-def evaluate_canvas(parameters: int, title: str, warm: bool = True) -> tuple[Any, list[Any]]:
+def evaluate_canvas(parameters: int, title: str) -> tuple[Any, list[Any]]:
     """The figure of :func:`plot_evaluate_sweep` before its data: the panels of ``parameters`` swept
-    values, the title, fixed spacing; ``warm``: drawn once, so that a worker process lays it out and
-    loads the fonts while the rows are evaluated (:class:`~compdesign._util.FigureWorker`)."""
+    values, the title, fixed spacing; a worker process makes it while the rows are evaluated
+    (:class:`~compdesign._util.FigureWorker`). It is not drawn then: a first drawing took the rows'
+    workers' cores about five times the time it saved the drawing of the data (measured on 2 cores)."""
     fig, axes = _panels(COLUMNS * (1 + -(-parameters // COLUMNS)), title)
     for ax in axes[COLUMNS + parameters :]:
         ax.set_visible(False)
     # fixed: tight_layout, or cropping when saved, would lay every tick label out again
     fig.subplots_adjust(left=0.06, right=0.98, bottom=0.05, wspace=0.3, hspace=0.35, top=0.94)
-    if warm:
-        fig.canvas.draw()
     return fig, axes
 
 
@@ -130,8 +128,10 @@ def draw_evaluate_sweep(
     parameters: Sequence[ParameterRange],
     constraints: dict,
     path: str | Path,
+    split: bool = False,
 ) -> Path:
-    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG)."""
+    """Draw a sweep table's columns on an :func:`evaluate_canvas` and write it to ``path`` (PNG);
+    ``split``: the band panels drawn in a forked process meanwhile (:func:`draw_in_two`)."""
     fig, axes = canvas
     _histogram(axes[0], np.asarray(columns["band_hz"], float), "band [Hz]", None)
     _histogram(axes[1], np.abs(np.asarray(columns["gm_db"], float)), "|GM| [dB]", constraints["min_gm_db"])
@@ -139,7 +139,102 @@ def draw_evaluate_sweep(
     band, ok = np.asarray(columns["band_hz"], float), np.asarray(columns["meets_constraints"], bool)
     for ax, parameter in zip(axes[COLUMNS:], parameters):
         _band_against(ax, np.asarray(columns[parameter.key], float), band, ok, parameter, "meets constraints")
-    return save_figure(fig, path, tight=False)
+    # five band panels take about as long as the histograms, the title, the merge and the PNG encoding
+    there = axes[COLUMNS : COLUMNS + len(parameters)]
+    drawn = split and bool(there) and draw_in_two(fig, there, f"--out {shown(path)}")
+    return save_figure(fig, path, tight=False, drawn=drawn)
+
+
+def draw_in_two(fig: Any, there: list[Any], what: str) -> bool:
+    """Draw ``fig`` on its canvas in two processes: the axes ``there`` in a forked one, everything else here.
+
+    The two drawings are merged where the forked one drew. That is the figure drawn in one go,
+    pixel for pixel, when neither drawing touched a pixel of the other's axes boxes or came within
+    :data:`~compdesign._util.TEXT_MARGIN_PX` of a pixel the other drew (checked; a pixel counts as
+    drawn where it differs from the figure's background, and what is drawn in the colour of the
+    background lies inside an axes box: its patch, a legend's frame, or within that margin of what
+    is seen: antialiased glyph edges): then no pixel is drawn by both, and each is what its own
+    drawing left. Returns whether the canvas holds the merged drawing (``False``: draw the figure
+    in one go).
+    """
+    import mmap
+
+    from compdesign._util import ForkWorker
+    from compdesign.errors import CompdesignError
+
+    here = [ax for ax in fig.axes if ax.get_visible() and ax not in there]
+    fig.canvas.get_renderer()  # the canvas at the figure's size, so that its pixels have their shape
+    shape = (2, *_pixels(fig).shape)
+    # the forked drawing's pixels come back through shared memory rather than pickled through a pipe
+    shared = np.frombuffer(mmap.mmap(-1, 4 * shape[0] * shape[1] * shape[2]), np.uint32).reshape(shape)
+    with ForkWorker(lambda: (fig, there, shared), what) as worker:
+        worker.submit(_drawn_alone)
+        with _hidden(there):
+            fig.canvas.draw()
+        ours = _pixels(fig)
+        try:
+            worker.result()
+        except CompdesignError:  # the forked drawing failed: the figure is drawn in one go
+            return False
+    blank, theirs = shared
+    drawn_here, drawn_there = ours != blank, theirs != blank
+    if (_widened(drawn_here, TEXT_MARGIN_PX) & drawn_there).any() or (drawn_here & _boxes(fig, there)).any():
+        return False
+    if (drawn_there & _boxes(fig, here)).any():
+        return False
+    ours[drawn_there] = theirs[drawn_there]
+    return True
+
+
+def _drawn_alone(prepared: tuple[Any, list[Any], np.ndarray]) -> None:
+    """A :class:`~compdesign._util.ForkWorker` job: the figure's background alone and with the axes
+    ``there`` drawn on it, into ``out`` (2, H, W) uint32 (RGBA; memory shared with the caller)."""
+    fig, there, out = prepared
+    rest = [a for a in (*fig.axes, *fig.texts) if a not in there]
+    with _hidden([*rest, *there]):
+        fig.canvas.draw()
+        out[0] = _pixels(fig)
+    with _hidden(rest):
+        fig.canvas.draw()
+    out[1] = _pixels(fig)
+
+
+@contextmanager
+def _hidden(artists: list[Any]) -> Iterator[None]:
+    """The visible ones of ``artists`` hidden inside the block."""
+    hidden = [a for a in artists if a.get_visible()]
+    for artist in hidden:
+        artist.set_visible(False)
+    try:
+        yield
+    finally:
+        for artist in hidden:
+            artist.set_visible(True)
+
+
+def _widened(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """(H, W) bool: ``mask`` grown by ``pixels`` in every direction (a square neighbourhood)."""
+    out = mask.copy()
+    for _ in range(pixels):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        grown[:, 1:] |= grown[:, :-1].copy()
+        grown[:, :-1] |= grown[:, 1:].copy()
+        out = grown
+    return out
+
+
+def _boxes(fig: Any, axes: list[Any]) -> np.ndarray:
+    """(H, W) bool: the pixels of the axes' boxes, widened by a pixel (rows from the top)."""
+    height, width = _pixels(fig).shape
+    mask = np.zeros((height, width), bool)
+    for ax in axes:
+        box = ax.get_window_extent()
+        x0, x1 = max(int(np.floor(box.x0)) - 1, 0), min(int(np.ceil(box.x1)) + 1, width)
+        y0, y1 = max(height - int(np.ceil(box.y1)) - 1, 0), min(height - int(np.floor(box.y0)) + 1, height)
+        mask[y0:y1, x0:x1] = True
+    return mask
 
 
 def plot_design_sweep(

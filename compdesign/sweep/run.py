@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown
+from compdesign._util import FigureWorker, content_hash, exclusive_lock, shown, spare_core
 from compdesign.errors import CompdesignError
 from compdesign.model.ranges import SampleSpace
 from compdesign.sweep.scheduler import ChunkStore, Execution, parquet_bytes, run_chunks
@@ -153,8 +153,9 @@ def evaluate_chunk(task: EvaluateTask) -> dict:
 
     problem = task.problem.load()
     n = _rows(task.values)
+    also = tuple(d for d in TRANSPARENCY_DEFINITIONS if d != task.transparency)
     m = Evaluator.for_values(
-        problem, task.arch, "discrete", task.values, transparency=task.transparency, also=TRANSPARENCY_DEFINITIONS
+        problem, task.arch, "discrete", task.values, transparency=task.transparency, also=also
     ).population(task.compensator, both=True)
     gm_ok = np.abs(m.gm_db) >= task.min_gm_db - CONSTRAINT_SLACK
     pm_ok = m.pm_deg >= task.min_pm_deg - CONSTRAINT_SLACK
@@ -311,9 +312,11 @@ def _execute(
     label: str,
     started: float,
     imports: tuple[str, ...] = (),
+    ready: Callable[[dict], None] | None = None,
 ) -> SweepRun:
     """Run every chunk (skipping finished ones) and write the table; a pool's workers import
-    ``imports`` while the sample table is drawn.
+    ``imports`` while the sample table is drawn; ``ready(columns)`` gets the table's columns
+    (column → (rows,) array) before it is written (a figure drawn meanwhile).
 
     The chunk store is left in place: :func:`_finish` removes it once summary and
     figures are written, so a failure before then can still be resumed.
@@ -337,8 +340,10 @@ def _execute(
     reused = run_chunks(fn, tasks, store, execution, rows, label, imports)
     origin = provenance()
     arrow = store.table({**definition, "hash": digest, "provenance": origin}, rows)
-    write_atomic(paths.table, parquet_bytes(arrow))
     columns = {name: arrow.column(name).to_numpy() for name in arrow.column_names}
+    if ready is not None:
+        ready(columns)
+    write_atomic(paths.table, parquet_bytes(arrow))
     return SweepRun(definition, digest, space, columns, paths, store, execution, reused, origin, started)
 
 
@@ -570,12 +575,22 @@ def sweep_evaluate(
 
     check_extremes(problem, space)
     check_size("evaluate", problem, space, chunk_rows, execution)
-    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated
+    # matplotlib is imported and the figure laid out in a worker while the rows are evaluated; with a spare core
+    # (a command's own process) the worker draws the last panels in a second process at the end
     figure = None
     if plot:
         from compdesign.sweep.plots import evaluate_canvas
 
         figure = FigureWorker(lambda: evaluate_canvas(len(space.parameters), title), f"--out {shown(paths.figure)}")
+
+    def draw(columns: dict) -> None:  # the figure is drawn while the table and the summary are written
+        from compdesign.sweep.plots import draw_evaluate_sweep
+
+        assert figure is not None
+        figure.submit(
+            draw_evaluate_sweep, columns, space.parameters, definition["constraints"], paths.figure, spare_core()
+        )
+
     with figure or nullcontext(), exclusive_lock(paths.table, "--out"):
         run = _execute(
             definition,
@@ -589,11 +604,8 @@ def sweep_evaluate(
             f"sweep {axis}/{arch}",
             started,
             ("compdesign.analysis.evaluation", "compdesign.optimize.result"),
+            draw if figure else None,
         )
-        if figure:
-            from compdesign.sweep.plots import draw_evaluate_sweep
-
-            figure.submit(draw_evaluate_sweep, run.columns, space.parameters, definition["constraints"], paths.figure)
         summary = {
             "compensator_source": label or ("none" if compensator is None else "given"),
             **evaluate_summary(run.columns, space),
