@@ -50,17 +50,18 @@ class Screen:
         """
         merit = self.assessment.merit()
         order = np.argsort(merit, kind="stable")
-        patterns = [root_pattern(t) for t in self.theta]
-        first_of: dict[tuple, int] = {}
-        for i in order:
-            first_of.setdefault(patterns[i], i)
-        equal = [i for i in order if i < self.n_equal][:EQUAL_STARTS]
+        keys = canonical(self.theta)
+        patterns = root_patterns(keys)
+        first_of: dict[bytes, int] = {}
+        for i in order.tolist():
+            first_of.setdefault(patterns[i].tobytes(), i)
+        equal = [i for i in order.tolist() if i < self.n_equal][:EQUAL_STARTS]
         lead = equal + [i for i in first_of.values() if i not in equal]
-        ranked = lead + [i for i in order if i not in set(lead)]
+        taken = set(lead)
+        ranked = lead + [i for i in order.tolist() if i not in taken]
         chosen: list[int] = []
         for i in ranked:
-            key = canonical(self.theta[i])
-            if all(np.linalg.norm(key - canonical(self.theta[c])) >= MIN_START_DISTANCE for c in chosen):
+            if all(np.linalg.norm(keys[i] - keys[c]) >= MIN_START_DISTANCE for c in chosen):
                 chosen.append(i)
             if len(chosen) == count:
                 break
@@ -79,18 +80,20 @@ def distinct_best(candidates: np.ndarray, merit: np.ndarray, count: int) -> list
     return chosen
 
 
-def root_pattern(theta: np.ndarray) -> tuple:
-    """The ordering of the roots along the frequency axis, sections sorted by zero."""
-    c = canonical(theta)
-    n = (c.size - 1) // 2
-    return tuple(np.argsort(c[1:], kind="stable") >= n)  # True where a pole comes
+def root_patterns(keys: np.ndarray) -> np.ndarray:
+    """The ordering of the roots along the frequency axis of each :func:`canonical` θ (N, 1 + 2n):
+    (N, 2n) bool, True where a pole comes."""
+    n = (keys.shape[-1] - 1) // 2
+    return np.argsort(keys[:, 1:], axis=-1, kind="stable") >= n
 
 
 def canonical(theta: np.ndarray) -> np.ndarray:
-    """θ with its sections sorted by zero (sections commute)."""
-    n = (theta.size - 1) // 2
-    order = np.argsort(theta[1 : 1 + n])
-    return np.concatenate([theta[:1], theta[1 : 1 + n][order], theta[1 + n :][order]])
+    """θ (N, 1 + 2n) with the sections of each row sorted by zero (sections commute)."""
+    n = (theta.shape[-1] - 1) // 2
+    order = np.argsort(theta[:, 1 : 1 + n], axis=-1)
+    zeros = np.take_along_axis(theta[:, 1 : 1 + n], order, axis=-1)
+    poles = np.take_along_axis(theta[:, 1 + n :], order, axis=-1)
+    return np.concatenate([theta[:, :1], zeros, poles], axis=-1)
 
 
 def screen(problem: Problem, spec: DesignSpec, samples: int = SCREEN_SAMPLES) -> Screen:
