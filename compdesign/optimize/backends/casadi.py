@@ -384,8 +384,13 @@ def _solve_many(solver: BandEdgeSolver, jobs: list[tuple]) -> list[Solution]:
 
 def solve_worker(d: CasadiDesigner) -> ForkWorker | nullcontext[None]:
     """A worker that solves beside this process with ``d``'s IPOPT solvers (forked: the NLP is not
-    built again) when a core is spare (:func:`compdesign._util.spare_core`); a null context otherwise."""
-    return ForkWorker(lambda: d.solver, "the multistart") if spare_core() else nullcontext()
+    built again) when a core is spare (:func:`compdesign._util.spare_core`); a null context otherwise.
+    The warm-start solver is built before the fork, so that the two processes do not each build it
+    for their second rounds."""
+    if not spare_core():
+        return nullcontext()
+    d.solver.warm  # noqa: B018  (built here, once for both processes)
+    return ForkWorker(lambda: d.solver, "the multistart")
 
 
 # --------------------------------------------------------------------------- backend
