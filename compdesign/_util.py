@@ -648,6 +648,30 @@ class FigureWorker(ForkWorker):
 
     FAILED, ENDED = "cannot draw it", "the drawing process ended without drawing it"
 
+    def _serve(self, jobs_r: int, results_w: int) -> None:
+        import_agg_for_drawing()
+        super()._serve(jobs_r, results_w)
+
+
+def import_agg_for_drawing() -> None:
+    """Import matplotlib's ``Figure`` and Agg canvas in a process that only draws (a forked
+    :class:`FigureWorker`), without the property tables that matplotlib writes into the docstring of
+    each artist class's ``set()`` as the class is defined (``matplotlib.artist.kwdoc``): a third of
+    the import's CPU time, for text that only ``help()`` shows. Every class, method and signature is
+    the same, and so is every drawing. Nothing is done if ``matplotlib.figure`` is imported already
+    (then its classes exist, with their docstrings)."""
+    if "matplotlib.figure" in sys.modules:
+        return
+    from matplotlib import artist
+
+    kwdoc = artist.kwdoc
+    artist.kwdoc = lambda artist: ""
+    try:
+        from matplotlib import figure  # noqa: F401
+        from matplotlib.backends import backend_agg  # noqa: F401
+    finally:
+        artist.kwdoc = kwdoc
+
 
 #: zlib level of every PNG: the pixels are the same at any level; 1 encodes about 1.5× faster
 #: than Pillow's default 6 for files about 10 % larger
