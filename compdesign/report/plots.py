@@ -134,10 +134,10 @@ class DesignFigure:
         return cls._of(
             result.problem,
             result.spec,
-            result.compensator,
-            result.axis,
             result.verification,
             result.evaluation.loops["discrete"].crossings.for_row(0),
+            result.compensator,
+            result.axis,
         )
 
     @classmethod
@@ -145,18 +145,11 @@ class DesignFigure:
         """The figure of the design of ``comp`` before its result exists: :meth:`of` of the result that
         :func:`compdesign.optimize.design` makes of it, its band and crossovers computed as the result's
         (:func:`~compdesign.optimize.result.finalize`: the verification, the discrete loop's evaluation)."""
-        from compdesign.analysis.evaluation import evaluate_batch
-        from compdesign.optimize.result import verify, with_design_table
-
-        problem = with_design_table(problem, spec)
-        discrete = evaluate_batch(
-            problem, spec.arch, *comp.arrays(), loop="discrete", transparency=spec.transparency, both=True
-        )
-        return cls._of(problem, spec, comp, axis, verify(problem, spec, comp), discrete.crossings.for_row(0))
+        return cls._of(*_verified(problem, spec, comp), comp, axis)
 
     @classmethod
     def _of(
-        cls, problem: Problem, spec: DesignSpec, comp: Compensator, axis: str, verification: dict, crossings: list
+        cls, problem: Problem, spec: DesignSpec, verification: dict, crossings: list, comp: Compensator, axis: str
     ) -> DesignFigure:
         arch, chosen = spec.arch, spec.transparency
         other = "impedance" if chosen == "thesis" else "thesis"
@@ -320,15 +313,28 @@ def draw_design(canvas: dict, data: DesignFigure, path: str | Path) -> Path:
     return save_figure(fig, path, tight=False, texts=canvas.get("texts"))
 
 
+def _verified(problem: Problem, spec: DesignSpec, comp: Compensator) -> tuple[Problem, DesignSpec, dict, list]:
+    """The numbers of :meth:`DesignFigure.of_compensator` that its result computes: the problem as the
+    result carries it, the spec, the verification and the exact discrete loop's crossovers (as
+    :func:`~compdesign.optimize.result.finalize` makes them)."""
+    from compdesign.analysis.evaluation import evaluate_batch
+    from compdesign.optimize.result import verify, with_design_table
+
+    problem = with_design_table(problem, spec)
+    discrete = evaluate_batch(
+        problem, spec.arch, *comp.arrays(), loop="discrete", transparency=spec.transparency, both=True
+    )
+    return problem, spec, verify(problem, spec, comp), discrete.crossings.for_row(0)
+
+
 def prepare_design_figure(problem: Problem, arch: str, chosen: str) -> None:
     """Build the evaluators that :meth:`DesignFigure.of_compensator` uses for a design of ``problem`` on
-    ``arch`` for the transparency ``chosen`` (by its figure of C = 1). A command calls it before it forks
-    its figure worker, which then has them ready; the design's own verification uses the same ones."""
+    ``arch`` for the transparency ``chosen`` (by the numbers of C = 1, without its curves). A command calls
+    it before it forks its figure worker, which then has them ready; the design's own verification uses
+    the same ones."""
     from compdesign.optimize.spec import DesignSpec
 
-    DesignFigure.of_compensator(
-        problem, DesignSpec.from_problem(problem, arch, transparency=chosen), Compensator(1.0), ""
-    )
+    _verified(problem, DesignSpec.from_problem(problem, arch, transparency=chosen), Compensator(1.0))
 
 
 def draw_design_of(
