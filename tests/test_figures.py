@@ -126,6 +126,40 @@ def _pasted(monkeypatch) -> list[bool]:
     return calls
 
 
+def test_matplotlib_imported_for_drawing_only_draws_the_same(phi_closed, tmp_path):
+    """A fresh process that imports matplotlib as a figure worker does (without the property tables of
+    the artists' docstrings) draws the design figure byte for byte as this process does, and its classes
+    keep their methods and signatures."""
+    import pickle
+    import subprocess
+    import sys
+
+    here = plot_design(phi_closed, tmp_path / "here.png")
+    (tmp_path / "data.pkl").write_bytes(pickle.dumps(DesignFigure.of(phi_closed)))
+    script = (
+        "import inspect, pickle, sys\n"
+        "from compdesign import _util\n"
+        "_util.import_agg_for_drawing()\n"
+        "from matplotlib import artist, lines\n"
+        "assert artist.kwdoc.__name__ == 'kwdoc', 'kwdoc restored'\n"
+        "assert 'linewidth' in inspect.signature(lines.Line2D.set).parameters\n"
+        "assert 'Properties' not in (lines.Line2D.set.__doc__ or '')\n"
+        "from compdesign.report.plots import design_canvas, draw_design\n"
+        "data = pickle.loads(open(sys.argv[1], 'rb').read())\n"
+        "draw_design(design_canvas(data.chosen), data, sys.argv[2])\n"
+    )
+    there = tmp_path / "there.png"
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "data.pkl"), str(there)], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    assert there.read_bytes() == here.read_bytes()
+    _util.import_agg_for_drawing()  # matplotlib.figure is imported here: nothing changes
+    from matplotlib import lines
+
+    assert "Properties" in (lines.Line2D.set.__doc__ or "")
+
+
 def test_fixed_texts_are_pasted_into_the_same_pixels(phi_closed, tmp_path, monkeypatch):
     """The warm canvas's fixed texts pasted in: the PNG of one drawing in one go, byte for byte; a text
     changed after the layer was made, or something drawn over a text, is drawn in one go instead."""
