@@ -190,15 +190,18 @@ class CasadiDesigner:
         ell = 2 * (self.problem.band_db - self.spec.band_guard_db) * np.log(10) / 20
         near = 2 * EXTREMUM_DB * np.log(10) / 20
         inside = (w > 2 * np.pi * self.problem.f_min_hz) & (w < 2 * np.pi * band_hz)
+        inner = np.flatnonzero(inside[1:-1]) + 1
+        peaks = []  # (grid index, side) of each local maximum of side·lg near the corridor
+        for side in (1, -1):
+            a, b, c = side * lg[inner - 1], side * lg[inner], side * lg[inner + 1]
+            peaks += [(i, side) for i in inner[(b > a) & (b >= c) & (b > ell - near)].tolist()]
         found = []
-        for i in np.flatnonzero(inside[1:-1]) + 1:
-            for side in (1, -1):
-                a, b, c = side * lg[i - 1], side * lg[i], side * lg[i + 1]
-                if b > a and b >= c and b > ell - near:
-                    h0, h1 = np.log(w[i] / w[i - 1]), np.log(w[i + 1] / w[i])
-                    den = h1 * (a - b) + h0 * (c - b)  # parabolic vertex in ln ω
-                    shift = 0.5 * (h1**2 * (a - b) - h0**2 * (c - b)) / den if den else 0.0
-                    found.append((ell - b, np.log(w[i]) + float(np.clip(shift, -h0, h1)), side))
+        for i, side in peaks:
+            a, b, c = side * lg[i - 1], side * lg[i], side * lg[i + 1]
+            h0, h1 = np.log(w[i] / w[i - 1]), np.log(w[i + 1] / w[i])
+            den = h1 * (a - b) + h0 * (c - b)  # parabolic vertex in ln ω
+            shift = 0.5 * (h1**2 * (a - b) - h0**2 * (c - b)) / den if den else 0.0
+            found.append((ell - b, np.log(w[i]) + float(np.clip(shift, -h0, h1)), side))
         return tuple((logw, side) for _, logw, side in sorted(found))
 
     def _peak_exchange(self, theta: np.ndarray, peak_db: float, w_extra: np.ndarray, n_w: int) -> int:
