@@ -101,7 +101,7 @@ class FrequencyResponse:
             inv = d.conj()
             inv /= d.real * d.real + d.imag * d.imag
             out = inv @ self._residues_t + self._feedthrough  # (R, F, p·m)
-            return np.moveaxis(out.reshape(x.shape + self.sys.d.shape[1:]), 1, -1)
+            return out.reshape(x.shape + self.sys.d.shape[1:]).transpose(0, 2, 3, 1)
         if rows is None:
             rows = np.arange(x.shape[0])
         out = np.empty((rows.size, self._stacked.shape[1] // 2, x.shape[1]), complex)
@@ -306,7 +306,7 @@ def closed_loop_matrix(plant: StateSpaceBatch, controller: StateSpaceBatch) -> n
     A_cl = [[A_p + B_p D_k C_p, B_p C_k], [B_k C_p, A_k]] (plant D = 0, so there is no
     algebraic loop). Returns (B, n_p + n_k, n_p + n_k).
     """
-    if np.any(plant.d != 0):
+    if plant.d.any():
         raise ValueError("closed_loop_matrix needs a strictly proper plant")
     ap, bp, cp = plant.a, plant.b, plant.c
     ak, bk, ck, dk = controller.a, controller.b, controller.c, controller.d

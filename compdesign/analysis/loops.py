@@ -249,6 +249,7 @@ class HapticLoop:
             self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
         self._command_plant: StateSpaceBatch | None = None
+        self._closing_cache: tuple[LoopConstants, StateSpaceBatch, LoopConstants] | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -367,7 +368,7 @@ class HapticLoop:
         if self.kind in ("zoh", "pade"):
             resp = resp * (exact_hold if self.kind == "zoh" else pade_hold)(1j * omega * self.T)[:, None, :]
         if self.delayed:
-            tau = self.params.delay_s[r][:, None]
+            tau = self._column(self.params.delay_s, omega.shape[0], rows)
             delay = pade_delay(1j * omega * tau) if self.kind == "pade" else np.exp(-1j * omega * tau)
             resp = resp * delay[:, None, :]
         return resp[:, FORCE], resp[:, POSITION]
@@ -377,6 +378,12 @@ class HapticLoop:
         if self.batch == 1:
             return _ONE_PLANT
         return np.arange(count) if rows is None else rows
+
+    def _column(self, values: np.ndarray, count: int, rows: np.ndarray | None) -> np.ndarray:
+        """A per-plant value (P,) for each of ``count`` rows as a column (R, 1); (1, 1) for one plant."""
+        if self.batch == 1:
+            return values[:1, None]
+        return values[self._plant_rows(count, rows)][:, None]
 
     def compensator_frequency(self, omega: np.ndarray) -> np.ndarray:
         """The compensator's frequency variable Ω [rad/s]: C is evaluated at s = jΩ.
@@ -397,8 +404,8 @@ class HapticLoop:
         self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None
     ) -> np.ndarray:
         """C_m = Kp + Ki/s (eq. 2-15), Tustin on the discrete loop: (R, F)."""
-        r = self._plant_rows(omega.shape[0], rows)
-        kp, ki = self.constants.Kp[r][:, None], self.constants.Ki[r][:, None]
+        count = omega.shape[0]
+        kp, ki = self._column(self.constants.Kp, count, rows), self._column(self.constants.Ki, count, rows)
         x = self._variable(omega) if x is None else x
         return force_controller(kp, ki, x, self.T, self.is_discrete)
 
@@ -423,9 +430,9 @@ class HapticLoop:
         With the command at zero, eq. 2-2 gives F_h = −Z_m·X_m for the continuous voluntary
         motion on every loop kind, so G_f = F_h/X_hv = −Z_m·G_x (G_x = X_m/X_hv).
         """
-        r = self._plant_rows(omega.shape[0], rows)
+        count = omega.shape[0]
         s = 1j * omega
-        return s * (self.params.Mm[r][:, None] * s + self.params.bm[r][:, None])
+        return s * (self._column(self.params.Mm, count, rows) * s + self._column(self.params.bm, count, rows))
 
     def transparency_factors(
         self, definition: str, omega: np.ndarray, rows: np.ndarray | None = None
@@ -471,10 +478,10 @@ class HapticLoop:
         self, omega: np.ndarray, rows: np.ndarray | None = None, x: np.ndarray | None = None
     ) -> np.ndarray:
         """Z_e = Ze + Be·s, backward difference on the discrete loop (:func:`environment_response`): (R, F) [N/m]."""
-        r = self._plant_rows(omega.shape[0], rows)
+        count, c = omega.shape[0], self.constants
         x = self._variable(omega) if x is None else x
-        c = self.constants
-        return environment_response(c.Ze[r][:, None], c.Be[r][:, None], x, self.T, self.is_discrete)
+        ze, be = self._column(c.Ze, count, rows), self._column(c.Be, count, rows)
+        return environment_response(ze, be, x, self.T, self.is_discrete)
 
     def transparency_response(
         self,
@@ -579,17 +586,28 @@ class HapticLoop:
         Returns ``stable`` (B,) and the spectral abscissa max Re λ [1/s] (continuous)
         or spectral radius max |λ| (discrete), (B,).
         """
-        c = self.constants
         if self.is_discrete:
             sections = comp_mod.discrete_sections(zeros, poles, self.T)
         else:
             sections = comp_mod.continuous_sections(zeros, poles)
-        plant = self.command_plant
-        if np.any(c.Be != 0):  # the environment's dynamics become part of the plant's output
-            plant = environment_plant(plant, c)
-            c = replace(c, Ze=np.ones_like(c.Ze))
+        plant, c = self._closing()
         ctrl = _controller(plant.batch, self.arch, sections, gain, c, self.T if self.is_discrete else None)
         return is_stable(closed_loop_matrix(plant, ctrl), self.T if self.is_discrete else None)
+
+    def _closing(self) -> tuple[StateSpaceBatch, LoopConstants]:
+        """The plant the stability test closes and the constants its controller uses, built once per constants.
+
+        With a virtual damper (Be ≠ 0) the environment's dynamics become part of the plant's
+        output (:func:`environment_plant`) and the controller sees Ze = 1.
+        """
+        cached = self._closing_cache
+        if cached is None or cached[0] is not self.constants:
+            plant, c = self.command_plant, self.constants
+            if c.Be.any():
+                plant = environment_plant(plant, c)
+                c = replace(c, Ze=np.ones_like(c.Ze))
+            cached = self._closing_cache = (self.constants, plant, c)
+        return cached[1], cached[2]
 
 
 def environment_plant(plant: StateSpaceBatch, c: LoopConstants) -> StateSpaceBatch:
@@ -650,9 +668,10 @@ def _controller(
     n = alpha.shape[1]
     # chain from X_m: rows r (coefficients on chain states) and feedthrough d
     a_c = np.zeros((nb, n, n))
-    b_c = np.zeros((nb, n))
+    b_c = np.empty((nb, n))
     r = np.zeros((nb, n))
-    d = np.broadcast_to(gain, (nb,)).astype(float).copy()
+    d = np.empty(nb)
+    d[:] = gain
     for i in range(n):
         a_c[:, i, :] = r
         a_c[:, i, i] += alpha[:, i]
@@ -660,18 +679,18 @@ def _controller(
         r = r * delta[:, i : i + 1]
         r[:, i] += beta[:, i]
         d = d * delta[:, i]
-    ze = np.broadcast_to(c.Ze, (nb,))
+    ze = _per_row(c.Ze, nb)
     if arch == "open":
-        a = a_c
-        b = np.stack([np.zeros((nb, n)), b_c], axis=2)
-        cc = (-ze[:, None] * r)[:, None, :]
-        dd = np.stack([np.zeros(nb), -ze * d], axis=1)[:, None, :]
-        return StateSpaceBatch(a, b, cc, dd, dt)
-    kp, ki = np.broadcast_to(c.Kp, (nb,)), np.broadcast_to(c.Ki, (nb,))
+        b = np.zeros((nb, n, 2))
+        b[:, :, 1] = b_c
+        dd = np.zeros((nb, 1, 2))
+        dd[:, 0, 1] = -ze * d
+        return StateSpaceBatch(a_c, b, (-ze[:, None] * r)[:, None, :], dd, dt)
+    kp, ki = _per_row(c.Kp, nb), _per_row(c.Ki, nb)
     if dt is None:
-        a_i, b_i, d_i = np.zeros(nb), ki, kp
+        a_i, b_i, d_i = 0.0, ki, kp
     else:
-        a_i, b_i, d_i = np.ones(nb), ki * dt, kp + ki * dt / 2
+        a_i, b_i, d_i = 1.0, ki * dt, kp + ki * dt / 2
     outer = 0.0 if pi_only else 1.0
     a = np.zeros((nb, n + 1, n + 1))
     a[:, :n, :n] = a_c
@@ -681,8 +700,15 @@ def _controller(
     b[:, :n, 1] = outer * b_c
     b[:, n, 0] = 1.0
     b[:, n, 1] = outer * ze * d
-    cc = np.zeros((nb, 1, n + 1))
+    cc = np.empty((nb, 1, n + 1))
     cc[:, 0, :n] = -outer * (d_i * ze)[:, None] * r
     cc[:, 0, n] = -b_i
-    dd = np.stack([-d_i, -outer * d_i * ze * d], axis=1)[:, None, :]
+    dd = np.empty((nb, 1, 2))
+    dd[:, 0, 0] = -d_i
+    dd[:, 0, 1] = -outer * d_i * ze * d
     return StateSpaceBatch(a, b, cc, dd, dt)
+
+
+def _per_row(x: np.ndarray, nb: int) -> np.ndarray:
+    """A per-plant constant (P,) for each of ``nb`` rows: itself, or its one plant broadcast."""
+    return x if x.shape[0] == nb else np.broadcast_to(x, (nb,))

@@ -50,6 +50,8 @@ REFINE_RTOL = 1e-13
 #: relative offsets (in log-frequency) of the probes :func:`refine_roots` evaluates on both
 #: sides of each iterate; the smallest is below REFINE_RTOL, so that it closes a bracket
 REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
+#: the offsets of the points of one bracket in a call of h: −p_1, +p_1, −p_2, +p_2, …, then x itself (0)
+_PROBE_OFFSETS = np.append(np.stack([-REFINE_PROBES, REFINE_PROBES], axis=1).ravel(), 0.0)
 #: the probes are evaluated while at most this many brackets are open: for a large batch a call's
 #: cost grows with its points, and plain Illinois steps are cheaper
 REFINE_PROBE_LIMIT = 64
@@ -78,31 +80,38 @@ def refine_roots(
     """
     a, b = np.log(lo), np.log(hi)
     fa, fb = np.array(h_lo, float), np.array(h_hi, float)
-    n_probe = REFINE_PROBES.size
-    offsets = np.concatenate([-REFINE_PROBES, REFINE_PROBES, [0.0]])  # x itself last
+    everyone = np.arange(a.size)
     for _ in range(REFINE_ITERATIONS):
-        active = np.flatnonzero((np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))) & (fb != 0))
-        if not active.size:
-            break
-        whole = active.size == a.size  # no gathering while every bracket is open (most of the cost is overhead)
-        aa, bb, ffa, ffb = (a, b, fa, fb) if whole else (a[active], b[active], fa[active], fb[active])
+        still = np.abs(b - a) > REFINE_RTOL * np.maximum(1.0, np.abs(b))
+        still &= fb != 0
+        # no gathering while every bracket is open (most of the cost is overhead)
+        whole = bool(still.all()) and a.size > 0
+        if whole:
+            active, aa, bb, ffa, ffb = everyone, a, b, fa, fb
+        else:
+            active = still.nonzero()[0]
+            if not active.size:
+                break
+            aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
         left, right = np.minimum(aa, bb), np.maximum(aa, bb)
-        x = (bb - ffb * (bb - aa) / (ffb - ffa)).clip(left, right)
+        x = bb - ffb * (bb - aa) / (ffb - ffa)
+        np.minimum(np.maximum(x, left, out=x), right, out=x)
         if active.size > REFINE_PROBE_LIMIT:
             fx = np.asarray(h(active, np.exp(x)), float)
             close = np.zeros(x.size, bool)
             probe = probe_f = x  # unused where nothing closes
         else:
-            points = (x[:, None] + offsets * np.maximum(1.0, np.abs(x))[:, None]).clip(left[:, None], right[:, None])
-            f = np.asarray(h(np.repeat(active, offsets.size), np.exp(points).ravel()), float).reshape(points.shape)
+            points = x[:, None] + _PROBE_OFFSETS * np.maximum(1.0, np.abs(x))[:, None]
+            np.minimum(np.maximum(points, left[:, None], out=points), right[:, None], out=points)
+            f = np.asarray(h(np.repeat(active, _PROBE_OFFSETS.size), np.exp(points).ravel()), float)
+            f = f.reshape(points.shape)
             fx = f[:, -1]
-            # the tightest probe (below or above x) across which the sign changes
+            # the tightest probe across which the sign changes: the first in the order of the offsets
+            # (tightest first, the side below x before the one above)
             change = f[:, :-1] * fx[:, None] <= 0
-            either = change[:, :n_probe] | change[:, n_probe:]
-            i = np.arange(x.size)
-            level = either.argmax(axis=1)
-            close = either[i, level] & (fx != 0)
-            j = np.where(change[i, level], level, level + n_probe)
+            i, j = np.arange(x.size), change.argmax(axis=1)
+            close = change[i, j]
+            close &= fx != 0
             probe, probe_f = points[i, j], f[i, j]
         flip = fx * ffb < 0
         new_a = np.where(close, probe, np.where(flip, bb, aa))
@@ -340,12 +349,12 @@ def _gather(
     which: str,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Dense points (R, m+1) [rad/s] and the response there for intervals (rows, k)."""
-    g = rows if factors.omega.shape[0] > 1 else np.zeros_like(rows)
-    c = comp_mod.response(1j * factors.comp_omega[g, k], gain[rows], zeros[rows], poles[rows])
-    out = c * getattr(factors, which)[g, k]
+    at = (rows, k) if factors.omega.shape[0] > 1 else (0, k)  # one plant's grid serves every row
+    c = comp_mod.response(1j * factors.comp_omega[at], gain[rows], zeros[rows], poles[rows])
+    out = c * getattr(factors, which)[at]
     if which == "transparency" and factors.offset is not None:
-        out = out + factors.offset[g, k]
-    return factors.omega[g, k], out
+        out += factors.offset[at]
+    return factors.omega[at], out
 
 
 def transparency_mag2_bounds(
@@ -571,7 +580,7 @@ def band_search(
     while pending.any():
         # each pending row examines its first intervals that the bounds did not clear, in order;
         # the intervals up to its first hit are settled, those after it are never needed
-        rows, k = _first_candidates(candidate, np.flatnonzero(pending))
+        rows, k = _first_candidates(candidate, pending.nonzero()[0])
         omega, g = _gather(factors, rows, k, gain, zeros, poles, "transparency")
         lg = np.log(np.abs(g))
         out = np.abs(lg) > limit
@@ -592,10 +601,13 @@ def band_search(
         brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
         pending[rows[hit]] = False
         pending &= candidate.any(axis=1)
-    empty = np.zeros(0)
-    r, side, a, b, ha, hb = (
-        (np.concatenate(x) for x in zip(*brackets)) if brackets else (np.zeros(0, int),) + (empty,) * 5
-    )
+    if len(brackets) == 1:  # a single pass: nothing to join
+        r, side, a, b, ha, hb = brackets[0]
+    else:
+        empty = np.zeros(0)
+        r, side, a, b, ha, hb = (
+            (np.concatenate(x) for x in zip(*brackets)) if brackets else (np.zeros(0, int),) + (empty,) * 5
+        )
     return BandSearch(band, capped, exit_db, r, side, (a, b, ha, hb), limit)
 
 
@@ -737,23 +749,26 @@ class CrossingSearch:
         """
         n_g, rows = self.n_gain, self.rows
         have, loop = known if known is not None else (np.zeros(rows.size, bool), np.empty(rows.size, complex))
-        need = np.flatnonzero(~have)
+        need = (~have).nonzero()[0]
         at_rows, at_omega = rows[need], omega[need]
         if nyquist is not None:
             at_rows = np.concatenate([at_rows, np.arange(nb)])
             at_omega = np.concatenate([at_omega, np.full(nb, nyquist)])
-        l_all = exact(at_rows, at_omega)  # the evaluators return an empty array for no points
-        loop = loop.copy()
-        loop[need] = l_all[: need.size]
-        l_nyq = l_all[need.size :].real
+        l_nyq = np.zeros(0)
+        if at_rows.size:  # else every L is known and there is no Nyquist point
+            l_all = exact(at_rows, at_omega)
+            loop = loop.copy()
+            loop[need] = l_all[: need.size]
+            l_nyq = l_all[need.size :].real
         rows_g, rows_p = rows[:n_g], rows[n_g:]
         wg, wp, l_gain, l_phase = omega[:n_g], omega[n_g:], loop[:n_g], loop[n_g:]
-        pm = np.degrees(np.angle(-l_gain))  # 180° + ∠L wrapped to (−180°, 180°]
+        neg = -l_gain
+        pm = np.degrees(np.arctan2(neg.imag, neg.real))  # 180° + ∠L wrapped to (−180°, 180°]
         pm = np.where(pm == -180.0, 180.0, pm)
         dm = np.where(pm > 0, np.radians(pm) / np.where(wg > 0, wg, np.inf), np.nan)
         if nyquist is not None:
             at_nyq = l_nyq < 0
-            rows_p = np.concatenate([rows_p, np.flatnonzero(at_nyq)])
+            rows_p = np.concatenate([rows_p, at_nyq.nonzero()[0]])
             wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
             l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
         keep = l_phase.real < 0
