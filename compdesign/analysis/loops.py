@@ -165,8 +165,9 @@ def combine(arch: str, pf: Any, px: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
     """
     if arch == "open":
         return pf, ze * px
-    sens = 1.0 / (1.0 + cm * pf)
-    return cm * pf * sens, ze * cm * px * sens
+    cm_pf = cm * pf
+    sens = 1.0 / (1.0 + cm_pf)
+    return cm_pf * sens, ze * cm * px * sens
 
 
 def impedance_factors(arch: str, pf: Any, px: Any, gf: Any, gx: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
@@ -537,7 +538,7 @@ class HapticLoop:
         transparency, loop : (max(R, B), F) complex
         """
         if rows is not None:
-            gain, zeros, poles = gain[rows], zeros[rows], poles[rows]
+            gain, zeros, poles = comp_mod.rows_of(rows, gain, zeros, poles)
         rows_plant: np.ndarray | None
         if self.batch > 1 and rows is None:
             rows_plant = np.arange(max(omega.shape[0], gain.shape[0]))

@@ -350,7 +350,7 @@ def _gather(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Dense points (R, m+1) [rad/s] and the response there for intervals (rows, k)."""
     at = (rows, k) if factors.omega.shape[0] > 1 else (0, k)  # one plant's grid serves every row
-    c = comp_mod.response(1j * factors.comp_omega[at], gain[rows], zeros[rows], poles[rows])
+    c = comp_mod.response(1j * factors.comp_omega[at], *comp_mod.rows_of(rows, gain, zeros, poles))
     out = c * getattr(factors, which)[at]
     if which == "transparency" and factors.offset is not None:
         out += factors.offset[at]
@@ -575,7 +575,7 @@ def band_search(
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
     limit = band_db * np.log(10) / 20
-    pending = np.asarray(candidate.any(axis=1))
+    pending: np.ndarray = candidate.any(axis=1)
     brackets = []  # per pass: rows, side, bracket ends and function values
     while pending.any():
         # each pending row examines its first intervals that the bounds did not clear, in order;
@@ -589,7 +589,7 @@ def band_search(
         clear = settled & ~hit
         candidate[rows[clear], k[clear]] = False
         hit &= settled
-        r, j, w, lgh = rows[hit], np.argmax(out[hit], axis=1), omega[hit], lg[hit]
+        r, j, w, lgh = rows[hit], out[hit].argmax(axis=1), omega[hit], lg[hit]
         i = np.arange(r.size)
         side = np.sign(lgh[i, j])
         capped[r] = False
@@ -621,8 +621,8 @@ def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarr
     if scan == 1:
         return rows, np.argmax(candidate[rows], axis=1)
     if rows.size == 1:
-        k = np.flatnonzero(candidate[rows[0]])[:scan]
-        return np.full(k.size, rows[0]), k
+        k = candidate[rows[0]].nonzero()[0][:scan]
+        return rows.repeat(k.size), k
     sub = candidate[rows]
     order = np.argsort(~sub, axis=1, kind="stable")[:, :scan]
     valid = np.take_along_axis(sub, order, axis=1)
@@ -816,38 +816,44 @@ def crossing_search(
     :func:`interval_tests`) are evaluated densely.
     """
     (rows_gain, k_gain), (rows, k) = tests.gain, tests.phase
-    # L on the dense points of both kinds of interval at once
     n_gain = rows_gain.size
-    omega_all, lo_all = _gather(
-        factors, np.concatenate([rows_gain, rows]), np.concatenate([k_gain, k]), gain, zeros, poles, "loop"
-    )
+    # L on the dense points of both kinds of interval at once
+    omega_all, lo_all = _gather(factors, _join(rows_gain, rows), _join(k_gain, k), gain, zeros, poles, "loop")
     omega, lo = omega_all[:n_gain], lo_all[:n_gain]
     lg = np.log(np.abs(lo))
     q, j = _dense_brackets(lg)
-    rows_g, gain_brackets = rows_gain[q], (omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1])
+    found = rows_gain[q]
+    brackets: tuple[np.ndarray, ...] = (omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1])
+    n_found = found.size
+    if rows.size:  # phase crossovers
+        omega, lo = omega_all[n_gain:], lo_all[n_gain:]
+        im = lo.imag / np.abs(lo)
+        q, j = _dense_brackets(im)
+        neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
+        q, j = q[neg], j[neg]
+        found = _join(found, rows[q])
+        phase = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
+        brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
+    return CrossingSearch(found, n_found, brackets)
 
-    omega, lo = omega_all[n_gain:], lo_all[n_gain:]
-    im = lo.imag / np.abs(lo)
-    q, j = _dense_brackets(im)
-    neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
-    q, j = q[neg], j[neg]
-    phase_brackets = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
-    return CrossingSearch(
-        np.concatenate([rows_g, rows[q]]),
-        rows_g.size,
-        tuple(np.concatenate([a, b]) for a, b in zip(gain_brackets, phase_brackets)),
-    )
+
+def _join(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a`` and ``b`` (1-D) end to end; either one itself when the other is empty."""
+    if not b.size:
+        return a
+    return b if not a.size else np.concatenate([a, b])
 
 
 def _worst(
     nb: int, rows: np.ndarray, values: np.ndarray, omega: np.ndarray, key: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per row, the value (and its frequency [Hz]) with the smallest ``key``."""
-    best_key = np.full(nb, np.inf)
-    np.minimum.at(best_key, rows, key)
-    out = np.full(nb, np.inf)
-    freq = np.full(nb, np.nan)
+    out, freq = np.empty(nb), np.empty(nb)
+    out.fill(np.inf)
+    freq.fill(np.nan)
     if rows.size:
+        best_key = out.copy()
+        np.minimum.at(best_key, rows, key)
         match = key == best_key[rows]
         out[rows[match]] = values[match]
         freq[rows[match]] = omega[match] / (2 * np.pi)

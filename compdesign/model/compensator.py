@@ -127,6 +127,15 @@ def as_batch(
     return gain, zeros, poles
 
 
+def rows_of(
+    rows: np.ndarray, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The compensators ``rows`` (R,) of a batch; a batch of one is returned as it is (it broadcasts)."""
+    if gain.shape[0] == 1:
+        return gain, zeros, poles
+    return gain[rows], zeros[rows], poles[rows]
+
+
 def response(s: np.ndarray, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> np.ndarray:
     """C(s) section by section (eq. 2-12).
 
@@ -255,4 +264,4 @@ def discrete_sections(zeros: np.ndarray, poles: np.ndarray, T: float) -> tuple[n
 
 def dc_gain(gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> np.ndarray:
     """C(0) = K·∏ z_i/p_i: (B,)."""
-    return gain * np.prod(zeros / poles, axis=1)
+    return gain * (zeros / poles).prod(axis=1)
