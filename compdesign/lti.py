@@ -77,6 +77,7 @@ class FrequencyResponse:
         self._single = sys.batch == 1
         if self._single:
             self._residues_t = self.residues[0].reshape(-1, sys.order).T
+            self._poles_single = lam[0]
             self._feedthrough = sys.d[0].reshape(-1)
 
     def __call__(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
@@ -97,9 +98,10 @@ class FrequencyResponse:
         if self._single:  # every row uses the one system, whatever ``rows`` says
             if not self._all_modal:
                 return _solve_response(self.sys, x, np.zeros(x.shape[0], int))
-            d = x[:, :, None] - self.poles[0]  # (R, F, n)
+            d = x[:, :, None] - self._poles_single  # (R, F, n)
             inv = d.conj()
-            inv /= d.real * d.real + d.imag * d.imag
+            re, im = d.real, d.imag
+            inv /= re * re + im * im
             out = inv @ self._residues_t + self._feedthrough  # (R, F, p·m)
             return out.reshape(x.shape + self.sys.d.shape[1:]).transpose(0, 2, 3, 1)
         if rows is None:

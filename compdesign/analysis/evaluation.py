@@ -300,7 +300,7 @@ class Evaluator:
 
         def h(sel: np.ndarray, omega: np.ndarray) -> np.ndarray:
             t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
-            split = int(np.searchsorted(sel, n_band))  # sel is non-decreasing: the band's exits first
+            split = int(sel.searchsorted(n_band))  # sel is non-decreasing: the band's exits first
             at = sel[split:] - n_band
             last = np.ones(at.size, bool)  # each crossing's iterate comes last among its points
             last[:-1] = at[1:] != at[:-1]

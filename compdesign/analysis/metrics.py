@@ -103,7 +103,7 @@ def refine_roots(
         else:
             points = x[:, None] + _PROBE_OFFSETS * np.maximum(1.0, np.abs(x))[:, None]
             np.minimum(np.maximum(points, left[:, None], out=points), right[:, None], out=points)
-            f = np.asarray(h(np.repeat(active, _PROBE_OFFSETS.size), np.exp(points).ravel()), float)
+            f = np.asarray(h(active.repeat(_PROBE_OFFSETS.size), np.exp(points).ravel()), float)
             f = f.reshape(points.shape)
             fx = f[:, -1]
             # the tightest probe across which the sign changes: the first in the order of the offsets
@@ -575,7 +575,7 @@ def band_search(
     exit_db = np.zeros(nb)
     capped = np.ones(nb, bool)
     limit = band_db * np.log(10) / 20
-    pending: np.ndarray = candidate.any(axis=1)
+    pending = np.asarray(candidate.any(axis=1))
     brackets = []  # per pass: rows, side, bracket ends and function values
     while pending.any():
         # each pending row examines its first intervals that the bounds did not clear, in order;
@@ -631,7 +631,7 @@ def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarr
 
 def _before_first_hit(rows: np.ndarray, hit: np.ndarray) -> np.ndarray:
     """Pairs (ordered by row) with no hit before them in their row: (N,) bool."""
-    before = np.cumsum(hit) - hit  # hits before each pair, over all rows
+    before = hit.cumsum() - hit  # hits before each pair, over all rows
     if rows.size < 2 or rows[0] == rows[-1]:  # one row
         return before == 0
     start = np.r_[True, rows[1:] != rows[:-1]]
@@ -707,7 +707,7 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     s = np.sign(values)
     hit = (s[:, :-1] != 0) & (s[:, :-1] * s[:, 1:] <= 0)
-    intervals, points = np.nonzero(hit)
+    intervals, points = hit.nonzero()
     return intervals, points
 
 
