@@ -295,25 +295,36 @@ class Evaluator:
         n_band = band.rows.size
         rows = np.concatenate([band.rows, cross.rows])
 
-        # L at each crossover's last iterate, which is where its refinement ends
+        # L at each crossover's last iterate, which is where its refinement ends, and on a discrete
+        # loop L(z = −1) of every row, evaluated with the refinement's first points
         have, l_last = np.zeros(cross.rows.size, bool), np.empty(cross.rows.size, complex)
+        nyquist = loop.nyquist if loop.is_discrete else None
+        l_nyquist: list[np.ndarray] = []
 
         def h(sel: np.ndarray, omega: np.ndarray) -> np.ndarray:
-            t, lo = loop.responses(omega[:, None], gain, zeros, poles, rows[sel], self.transparency)
+            k, at_rows = sel.size, rows[sel]
+            first = nyquist is not None and not l_nyquist
+            if first:
+                omega, at_rows = np.concatenate([omega, np.full(nb, nyquist)]), np.concatenate([at_rows, np.arange(nb)])
+            t, lo = loop.responses(omega[:, None], gain, zeros, poles, at_rows, self.transparency)
+            if first:
+                l_nyquist.append(lo[k:, 0])
             split = int(sel.searchsorted(n_band))  # sel is non-decreasing: the band's exits first
             at = sel[split:] - n_band
             last = np.ones(at.size, bool)  # each crossing's iterate comes last among its points
             last[:-1] = at[1:] != at[:-1]
-            have[at[last]], l_last[at[last]] = True, lo[split:, 0][last]
-            return np.concatenate([band.value(sel[:split], t[:split, 0]), cross.value(at, lo[split:, 0])])
+            l_cross = lo[split:k, 0]
+            have[at[last]], l_last[at[last]] = True, l_cross[last]
+            return np.concatenate([band.value(sel[:split], t[:split, 0]), cross.value(at, l_cross)])
 
         roots = refine_roots(h, *(np.concatenate(pair) for pair in zip(band.brackets, cross.brackets)))
         margins = cross.finish(
             nb,
             roots[n_band:],
             loop.exact(gain, zeros, poles, 1),
-            loop.nyquist if loop.is_discrete else None,
+            nyquist,
             (have, l_last),
+            l_nyquist[0] if l_nyquist else None,
         )
         return band.finish(roots[:n_band], self._dc(self.transparency, gain, zeros, poles)), margins
 

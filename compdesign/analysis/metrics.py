@@ -739,27 +739,29 @@ class CrossingSearch:
         exact: Exact,
         nyquist: float | None = None,
         known: tuple[np.ndarray, np.ndarray] | None = None,
+        known_nyquist: np.ndarray | None = None,
     ) -> Margins:
         """The margins of the B = ``nb`` rows from the refined crossings ``omega`` (N,) [rad/s].
 
         ``exact`` evaluates L where ``known`` = (mask (N,) bool, L (N,) complex) does not
         already give it (the refinement's last evaluation). With ``nyquist`` [rad/s], the
-        real L(z = −1) of each row is evaluated with them; a negative value is a phase
-        crossover at Nyquist.
+        real L(z = −1) of each row is evaluated with them unless ``known_nyquist`` (B,) complex
+        gives it; a negative value is a phase crossover at Nyquist.
         """
         n_g, rows = self.n_gain, self.rows
         have, loop = known if known is not None else (np.zeros(rows.size, bool), np.empty(rows.size, complex))
         need = (~have).nonzero()[0]
         at_rows, at_omega = rows[need], omega[need]
-        if nyquist is not None:
+        if nyquist is not None and known_nyquist is None:
             at_rows = np.concatenate([at_rows, np.arange(nb)])
             at_omega = np.concatenate([at_omega, np.full(nb, nyquist)])
-        l_nyq = np.zeros(0)
-        if at_rows.size:  # else every L is known and there is no Nyquist point
+        l_nyq = np.zeros(0) if known_nyquist is None else known_nyquist.real
+        if at_rows.size:  # else every L is known and no Nyquist point is left
             l_all = exact(at_rows, at_omega)
             loop = loop.copy()
             loop[need] = l_all[: need.size]
-            l_nyq = l_all[need.size :].real
+            if l_all.size > need.size:
+                l_nyq = l_all[need.size :].real
         rows_g, rows_p = rows[:n_g], rows[n_g:]
         wg, wp, l_gain, l_phase = omega[:n_g], omega[n_g:], loop[:n_g], loop[n_g:]
         neg = -l_gain
