@@ -165,9 +165,8 @@ def combine(arch: str, pf: Any, px: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
     """
     if arch == "open":
         return pf, ze * px
-    cm_pf = cm * pf
-    sens = 1.0 / (1.0 + cm_pf)
-    return cm_pf * sens, ze * cm * px * sens
+    sens = 1.0 / (1.0 + cm * pf)
+    return cm * pf * sens, ze * cm * px * sens
 
 
 def impedance_factors(arch: str, pf: Any, px: Any, gf: Any, gx: Any, cm: Any, ze: Any) -> tuple[Any, Any]:
