@@ -45,13 +45,20 @@ positive = st.floats(0.05, 500.0)
 @given(Ma=positive, ba=positive, ka=positive, bf=positive, kf=positive, Mm=positive, bm=positive)
 def test_state_space_equals_seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm):
     p = params(Ma=Ma, ba=ba, ka=ka, bf=bf, kf=kf, Mm=Mm, bm=bm)
-    h = FrequencyResponse(human_manipulator(p))(S[None])[0]
+    fr = FrequencyResponse(human_manipulator(p))
+    h = fr(S[None])[0]
     den, gm_num, ghv_num, yh_num, yh_den = seed_polynomials(Ma, ba, ka, bf, kf, Mm, bm)
     gm = np.polyval(gm_num, S) / np.polyval(den, S)
     yh = np.polyval(yh_num, S) / np.polyval(yh_den, S)
     np.testing.assert_allclose(h[FORCE, 0], gm, rtol=1e-7)
-    # eq. 2-6 takes X_hv positive the other way: only the sign differs
-    np.testing.assert_allclose(h[FORCE, 1], -np.polyval(ghv_num, S) / np.polyval(den, S), rtol=1e-6)
+    # eq. 2-6 takes X_hv positive the other way: only the sign differs. G_hv is the least accurate channel:
+    # its voluntary input enters with gains up to ~1e7 (1.4e-7 relative seen on extreme draws), and it has a
+    # zero at s = 0, so at low frequency its modal terms cancel: the sum's rounding error is ~1e-16 of
+    # Σ|r_k/(s − λ_k)|, up to 1e8 times |G_hv| when the poles spread over six decades
+    ghv = -np.polyval(ghv_num, S) / np.polyval(den, S)
+    terms = np.abs(fr.residues[0, FORCE, 1][:, None] / (S[None, :] - fr.poles[0][:, None])).sum(axis=0)
+    cancellation = 1e-13 * terms if fr.modal[0] else 0.0  # a linear solve has no such sum
+    assert np.all(np.abs(h[FORCE, 1] - ghv) <= 1e-6 * np.abs(ghv) + cancellation)
     # X_m/F_m = G_m·Y_h, with no polynomial product formed
     np.testing.assert_allclose(h[POSITION, 0], gm * yh, rtol=1e-7)
     ya = FrequencyResponse(human_admittance(p))(S[None])[0, 0, 0]
