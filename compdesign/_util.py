@@ -659,18 +659,21 @@ def import_agg_for_drawing() -> None:
     each artist class's ``set()`` as the class is defined (``matplotlib.artist.kwdoc``): a third of
     the import's CPU time, for text that only ``help()`` shows. Every class, method and signature is
     the same, and so is every drawing. Nothing is done if ``matplotlib.figure`` is imported already
-    (then its classes exist, with their docstrings)."""
+    (then its classes exist, with their docstrings); a matplotlib without ``kwdoc`` is imported as it
+    is."""
     if "matplotlib.figure" in sys.modules:
         return
     from matplotlib import artist
 
-    kwdoc = artist.kwdoc
-    artist.kwdoc = lambda artist: ""
+    kwdoc = getattr(artist, "kwdoc", None)
+    if kwdoc is not None:
+        artist.kwdoc = lambda artist: ""
     try:
         from matplotlib import figure  # noqa: F401
         from matplotlib.backends import backend_agg  # noqa: F401
     finally:
-        artist.kwdoc = kwdoc
+        if kwdoc is not None:
+            artist.kwdoc = kwdoc
 
 
 #: zlib level of every PNG: the pixels are the same at any level; 1 encodes about 1.5× faster
