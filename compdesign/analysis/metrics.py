@@ -48,6 +48,8 @@ from compdesign.model import compensator as comp_mod
 #: ``exact(rows (M,), omega (M,)) -> (M,) complex``: the response at arbitrary points
 Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
+#: masks of at least this many elements take the flat way of :func:`_nonzero_2d`
+NONZERO_FLAT_SIZE = 1024
 #: iterations of the bracketing root refinement (Illinois); converges to ~1e-13
 REFINE_ITERATIONS = 40
 REFINE_RTOL = 1e-13
@@ -512,7 +514,7 @@ def _crossing_tests(
     l_m2 = _rows_of(factors.loop_mag2, blk)
     maybe = hi * l_m2[..., 1] >= 1
     maybe &= lo * l_m2[..., 0] <= 1
-    rows_gain, k_gain = np.nonzero(maybe)
+    rows_gain, k_gain = _nonzero_2d(maybe)
     # phase crossovers: intervals whose phase may come within v of ±180°, v the bound on how far ∠L
     # moves over the interval from its left end (:func:`phase_variation`). The pre-test's ``cols``
     # are a superset of them; on those, for v < π/2, π − |∠L| ≤ v needs Re L < 0 and
@@ -536,7 +538,7 @@ def _crossing_tests(
     maybe = np.abs(y) * (np.pi**2 - 4 * vs * vs) <= (np.pi**2 * vs) * np.abs(x)
     maybe &= x < 0
     maybe |= vs >= np.pi / 2
-    rows, k = np.nonzero(maybe)
+    rows, k = _nonzero_2d(maybe)
     near = np.pi - np.abs(np.angle(lc[rows, k])) <= v[rows, k]
     k = k[near] if cols is None else cols[k[near]]
     return rows_gain + blk.start, k_gain, rows[near] + blk.start, k
@@ -710,7 +712,10 @@ def band_search(
         i, j, r, side = i[~edge], j[~edge], r[~edge], side[~edge]
         brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
         pending[rows[hit]] = False
-        pending &= candidate.any(axis=1)
+        if rows.size < nb:  # only the rows examined can have run out of candidates
+            pending[rows] &= candidate[rows].any(axis=1)
+        else:
+            pending &= candidate.any(axis=1)
     if len(brackets) == 1:  # a single pass: nothing to join
         r, side, a, b, ha, hb = brackets[0]
     else:
@@ -817,7 +822,7 @@ def _dense_brackets(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     s = np.sign(values)
     hit = (s[:, :-1] != 0) & (s[:, :-1] * s[:, 1:] <= 0)
-    intervals, points = hit.nonzero()
+    intervals, points = _nonzero_2d(hit)
     return intervals, points
 
 
@@ -947,6 +952,19 @@ def crossing_search(
         phase = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
         brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
     return CrossingSearch(found, n_found, brackets)
+
+
+def _nonzero_2d(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.nonzero`` of a 2-D ``mask`` (R, K): (rows, columns), each (N,) int, in row-major order.
+
+    A large mask goes through its flat indices: ``np.nonzero`` of a 2-D array costs some 4 ns per
+    element here, several times more than ``np.flatnonzero``; for a small one, its fixed cost is less.
+    """
+    if mask.size < NONZERO_FLAT_SIZE:
+        rows, cols = mask.nonzero()
+    else:
+        rows, cols = np.divmod(np.flatnonzero(mask), mask.shape[1])
+    return rows, cols
 
 
 def _join(a: np.ndarray, b: np.ndarray) -> np.ndarray:
