@@ -283,18 +283,24 @@ def _bounds_block(
     if zeros.shape[1] == 0:
         lo[...] = k2
         hi[...] = k2
-    tmp = np.empty(lo.shape)
+    tmp = np.empty(lo.shape[0] * (lo.shape[1] + 1))
+    ends = tmp.reshape(lo.shape[0], -1)[:, :-1]  # (b, K) view: the extremes of each interval's ends
     invs = []
     for i in range(zeros.shape[1]):
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         inv = w2 + p * p
-        np.reciprocal(inv, out=inv)
+        np.divide(1.0, inv, out=inv)  # faster than np.reciprocal here, and the same
         invs.append(inv)
         m2 = w2 + z * z
         m2 *= inv
-        # K² times the product of the sections' extremes (the first section's product starts it)
-        np.multiply(lo if i else k2, np.minimum(m2[:, :-1], m2[:, 1:], out=tmp), out=lo)
-        np.multiply(hi if i else k2, np.maximum(m2[:, :-1], m2[:, 1:], out=tmp), out=hi)
+        # K² times the product of the sections' extremes (the first section's product starts it);
+        # the extremes of neighbours over the flat (b, K+1) m2, faster than row by row (the pair
+        # that straddles two rows is dropped)
+        flat = m2.ravel()
+        np.minimum(flat[:-1], flat[1:], out=tmp[:-1])
+        np.multiply(lo if i else k2, ends, out=lo)
+        np.maximum(flat[:-1], flat[1:], out=tmp[:-1])
+        np.multiply(hi if i else k2, ends, out=hi)
     if c is not None:
         c.real, c.imag = _response_parts(w, w2, k, zeros, poles, invs)
 
@@ -321,7 +327,7 @@ def _response_parts(
         z, p = zeros[:, i : i + 1], poles[:, i : i + 1]
         if invs is None:
             inv = w2 + p * p
-            np.reciprocal(inv, out=inv)
+            np.divide(1.0, inv, out=inv)
         else:
             inv = invs[i]
         nr = w2 + z * p
