@@ -8,7 +8,6 @@ from compdesign.analysis.evaluation import Evaluator
 from compdesign.analysis.grid import build_grid
 from compdesign.analysis.metrics import (
     LoopFactors,
-    coarse_bounds,
     interval_tests,
     loop_margins,
     phase_variation,
@@ -18,6 +17,18 @@ from compdesign.analysis.metrics import (
 )
 
 NO_SECTIONS = np.zeros((1, 0))
+
+
+def coarse_bounds(factors, gain, zeros, poles):
+    """C (B, K+1) at every coarse point and the bounds (B, K) of |C|² over every interval, block by block
+    as :func:`interval_tests` makes them (it makes C only where its phase test needs it)."""
+    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
+    nb, npts = gain.shape[0], w.shape[1]
+    c = np.empty((nb, npts), complex)
+    lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))
+    for blk in metrics._row_blocks(nb):
+        metrics._bounds_block(metrics._rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
+    return c, lo, hi
 
 
 def unit_gain_band(fun, fac):
@@ -131,13 +142,13 @@ def test_interval_bounds_contain_the_dense_response(rng):
     fac = factors_for(lambda w: np.ones_like(w, dtype=complex), f_lo=1e-2, f_hi=1e4, ppd=8, m=50)
     gain = 10 ** rng.uniform(-1, 1, 30)
     zeros, poles = 10 ** rng.uniform(-1, 3.3, (30, 2)), 10 ** rng.uniform(-1, 3.3, (30, 2))
-    bounds = coarse_bounds(fac, gain, zeros, poles)
+    _, mag2_lo, mag2_hi = coarse_bounds(fac, gain, zeros, poles)
     from compdesign.model.compensator import response
 
     c = response(1j * fac.omega.reshape(1, -1), gain, zeros, poles).reshape((30,) + fac.omega.shape[1:])
     m2 = np.abs(c) ** 2
-    assert np.all(m2 <= bounds.mag2_hi[..., None] * (1 + 1e-12))
-    assert np.all(m2 >= bounds.mag2_lo[..., None] * (1 - 1e-12))
+    assert np.all(m2 <= mag2_hi[..., None] * (1 + 1e-12))
+    assert np.all(m2 >= mag2_lo[..., None] * (1 - 1e-12))
     dphi = np.abs(np.angle(c / c[:, :, :1]))
     rows, k = (x.ravel() for x in np.indices(dphi.shape[:2]))
     var = phase_variation(fac, zeros, poles, rows, k).reshape(dphi.shape[:2])
@@ -178,12 +189,12 @@ def test_interval_tests_keep_every_dense_phase_crossover(phi, rng, monkeypatch, 
 
 def exact_phase_intervals(fac, gain, zeros, poles):
     """(row, k) of every interval where π − |∠L(Ω_a)| ≤ v, v from :func:`phase_variation`, on every interval."""
-    bounds = coarse_bounds(fac, gain, zeros, poles)
-    nb, n_int = bounds.mag2_lo.shape
+    c, mag2_lo, _ = coarse_bounds(fac, gain, zeros, poles)
+    nb, n_int = mag2_lo.shape
     rows, k = (x.ravel() for x in np.indices((nb, n_int)))
     g = rows if fac.loop.shape[0] > 1 else np.zeros_like(rows)
     v = phase_variation(fac, zeros, poles, rows, k) + fac.loop_phase_var[g, k]
-    lc = bounds.c[rows, k] * fac.loop[g, k, 0]
+    lc = c[rows, k] * fac.loop[g, k, 0]
     near = np.pi - np.abs(np.angle(lc)) <= v
     return set(zip(rows[near].tolist(), k[near].tolist()))
 

@@ -217,41 +217,9 @@ def _reduce_last(ufunc: np.ufunc, x: np.ndarray) -> np.ndarray:
     return out
 
 
-@dataclass(frozen=True)
-class CoarseBounds:
-    """The compensator on the coarse points and its bounds over each interval.
-
-    Attributes
-    ----------
-    c : (B, K+1) complex, C at the coarse points
-    mag2_lo, mag2_hi : (B, K) min and max of |C|² over each interval
-
-    :func:`interval_tests` makes the bounds block by block and C only where its phase test needs it.
-    """
-
-    c: np.ndarray
-    mag2_lo: np.ndarray
-    mag2_hi: np.ndarray
-
-
-#: rows per block of :func:`coarse_bounds` and of :func:`interval_tests`, so that their temporaries
+#: rows per block of :func:`interval_tests`, so that their temporaries
 #: stay in cache (about 3× faster than one block of 1000 rows here)
 BOUNDS_BLOCK = 128
-
-
-def coarse_bounds(factors: LoopFactors, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> CoarseBounds:
-    """C at the coarse points and bounds of |C|² over each interval, in real arithmetic, in blocks of rows.
-
-    Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
-    and |·|² = (w² + z²)/(w² + p²), monotone in w.
-    """
-    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
-    nb, npts = gain.shape[0], w.shape[1]
-    c = np.empty((nb, npts), complex)
-    lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))
-    for blk in _row_blocks(nb):
-        _bounds_block(_rows_of(w, blk), gain[blk], zeros[blk], poles[blk], c[blk], lo[blk], hi[blk])
-    return CoarseBounds(c, lo, hi)
 
 
 def _row_blocks(nb: int) -> list[slice]:
@@ -276,7 +244,12 @@ def _bounds_block(
     lo: np.ndarray,
     hi: np.ndarray,
 ) -> None:
-    """:func:`coarse_bounds` of one block into ``c`` (b, K+1) (unless ``None``), ``lo`` and ``hi`` (b, K)."""
+    """C at the coarse points ``w`` (b, K+1) [rad/s] of one block into ``c`` (unless ``None``), and bounds of
+    |C|² over each interval into ``lo`` and ``hi`` (b, K), in real arithmetic.
+
+    Per section, with w = Ω: (jw + z)/(jw + p) = ((zp + w²) + jw(p − z))/(p² + w²)
+    and |·|² = (w² + z²)/(w² + p²), monotone in w.
+    """
     w2 = w * w
     k = gain[:, None]
     k2 = k * k
