@@ -22,7 +22,7 @@ NO_SECTIONS = np.zeros((1, 0))
 def coarse_bounds(factors, gain, zeros, poles):
     """C (B, K+1) at every coarse point and the bounds (B, K) of |C|² over every interval, block by block
     as :func:`interval_tests` makes them (it makes C only where its phase test needs it)."""
-    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
+    w = factors.coarse_comp_omega
     nb, npts = gain.shape[0], w.shape[1]
     c = np.empty((nb, npts), complex)
     lo, hi = np.empty((nb, npts - 1)), np.empty((nb, npts - 1))

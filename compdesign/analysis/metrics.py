@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -199,9 +200,10 @@ class LoopFactors:
             offset_mag2=None if offset is None else _extremes(np.abs(offset) ** 2),
         )
 
-    @property
-    def coarse_omega(self) -> np.ndarray:
-        return np.concatenate([self.omega[:, :, 0], self.omega[:, -1:, -1]], axis=1)
+    @cached_property
+    def coarse_comp_omega(self) -> np.ndarray:
+        """(G, K+1) Ω at the coarse points: each interval's left end, then the last right end [rad/s]."""
+        return np.concatenate([self.comp_omega[:, :, 0], self.comp_omega[:, -1:, -1]], axis=1)
 
 
 def _extremes(x: np.ndarray) -> np.ndarray:
@@ -438,7 +440,7 @@ def interval_tests(
     whole batch; C itself is computed only where the phase test needs it (:func:`_crossing_tests`).
     """
     nb, n_int = gain.shape[0], factors.omega.shape[1]
-    w = np.concatenate([factors.comp_omega[:, :, 0], factors.comp_omega[:, -1:, -1]], axis=1)
+    w = factors.coarse_comp_omega
     candidate = None if band is None else np.empty((nb, n_int), bool)
     if band is not None:
         omega_min, omega_cap, band_db = band

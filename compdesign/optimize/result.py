@@ -199,13 +199,13 @@ def design_loop_figures(problem: Problem, spec: DesignSpec, theta: np.ndarray) -
     if inside.any() and abs(lg[first]) >= half - 0.01:  # the corridor is spent at the band's lower edge
         touches.append({"freq_hz": float(w[first]), "side_db": float(np.sign(lg[first]) * half)})
     inner = np.flatnonzero(inside[1:-1]) + 1
-    peaks = []  # (grid index, side) of each local maximum of side·lg at the corridor, by frequency
+    peaks = []  # (grid index, side) of each local maximum of side·lg at the corridor
     for side in (1, -1):
         v = side * lg
         at = inner[(v[inner] >= v[inner - 1]) & (v[inner] > v[inner + 1]) & (v[inner] >= half - 0.01)]
-        peaks += [(i, -side) for i in at.tolist()]
-    for i, minus_side in sorted(peaks):
-        touches.append({"freq_hz": float(w[i]), "side_db": -minus_side * half})
+        peaks += [(i, side) for i in at.tolist()]
+    for i, side in sorted(peaks, key=lambda peak: (peak[0], -peak[1])):  # by frequency, the upper side first
+        touches.append({"freq_hz": float(w[i]), "side_db": side * half})
     return {
         "loop": spec.loop,
         "transparency": spec.transparency,
