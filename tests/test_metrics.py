@@ -232,3 +232,70 @@ def test_phase_pretest_drops_no_interval_the_exact_test_keeps(phi, rng, monkeypa
     kept = metrics._phase_candidates(fac, metrics._row_blocks(300), gain, zeros, poles)
     assert kept[1].all()  # a block of mixed signs keeps every interval
     assert not kept[0].all()  # the pre-test does skip intervals
+
+
+def _metrics_fields(m):
+    c = m.crossings
+    return (
+        m.band_hz,
+        m.capped,
+        m.dc_db,
+        m.gm_db,
+        m.gm_hz,
+        m.pm_deg,
+        m.pm_hz,
+        m.stable,
+        *(b.band_hz for b in m.bands.values()),
+        c.row,
+        c.kind.astype(str),
+        c.freq_hz,
+        c.value,
+        c.delay_margin_s,
+    )
+
+
+@pytest.mark.parametrize(
+    ("axis", "arch", "loop"),
+    [("phi", "open", "continuous"), ("phi", "closed", "discrete"), ("x", "closed", "pade"), ("z", "open", "zoh")],
+)
+def test_the_dense_search_gives_the_interval_tests_figures(axis, arch, loop, rng, monkeypatch):
+    """A few compensators searched on every dense point and through the interval tests: the same band
+    brackets, and every figure and crossing the same to the bit (both definitions)."""
+    from compdesign import load_problem
+
+    prob = load_problem(axis)
+    ev = Evaluator.for_problem(prob, arch, loop)
+    batch = perturbed_batch(rng, prob.reference(arch), 3, 0.4)
+    band = (2 * np.pi * prob.f_min_hz, ev.loop.nyquist, prob.band_db)
+    got = {}
+    for mode, limit in (("dense", 10**9), ("intervals", 0)):
+        monkeypatch.setattr(metrics, "DENSE_SEARCH_POINTS", limit)
+        got[mode] = (metrics.searches(ev.factors, *batch, band, crossings=False)[0], ev(*batch, both=True))
+    (dense_band, dense), (interval_band, intervals) = got["dense"], got["intervals"]
+
+    def search_fields(search):
+        return (search.band, search.capped, search.exit_db, search.rows, search.side, *search.brackets)
+
+    for a, b in zip(search_fields(dense_band), search_fields(interval_band)):
+        assert np.array_equal(a, b)
+    assert dense.crossings.row.size >= 3  # there are crossings to compare
+    for a, b in zip(_metrics_fields(dense), _metrics_fields(intervals)):
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+@pytest.mark.parametrize(("loop", "zero_hz"), [("pade", np.sqrt(42) / (2 * np.pi * 1e-3)), ("zoh", 1000.0)])
+def test_a_zero_of_the_loop_on_the_axis_is_no_phase_crossover(loop, zero_hz):
+    """The holds' zeros on the jω axis (Padé: √42/T, exact: 1/T) make ∠L jump by π: on the z axis the
+    search brackets the jump, and the refined point, where L is not real, is not reported as a phase
+    crossover."""
+    from compdesign import load_problem
+
+    prob = load_problem("z")
+    ev = Evaluator.for_problem(prob, "open", loop)
+    gain, zeros, poles = prob.reference("open").arrays()
+    search = metrics.searches(ev.factors, gain, zeros, poles, None)[1]
+    lo, hi = (b[search.n_gain :] / (2 * np.pi) for b in search.brackets[:2])
+    assert np.any((lo <= zero_hz) & (zero_hz <= hi))  # the jump is bracketed
+    m = ev(gain, zeros, poles)
+    phase_hz = m.crossings.freq_hz[m.crossings.kind == "phase"]
+    assert phase_hz.size > 0 and not np.any(np.abs(phase_hz / zero_hz - 1) < 1e-6)

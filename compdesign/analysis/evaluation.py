@@ -20,13 +20,10 @@ from compdesign.analysis.loops import REPORTED_LOOPS, TRANSPARENCY_DEFINITIONS, 
 from compdesign.analysis.metrics import (
     Band,
     Crossings,
-    IntervalTests,
     LoopFactors,
     Margins,
-    band_search,
-    crossing_search,
-    interval_tests,
     refine_roots,
+    searches,
     stiffness_error_pct,
     transparency_band,
 )
@@ -250,9 +247,7 @@ class Evaluator:
         the other definition's band is computed too (``bands``).
         """
         gain, zeros, poles = comp_mod.as_batch(gain, zeros, poles)
-        band_range = (2 * np.pi * self.f_min_hz, self.loop.nyquist, self.band_db)
-        tests = interval_tests(self.factors, gain, zeros, poles, band_range)
-        band, margins = self._band_and_margins(gain, zeros, poles, tests)
+        band, margins = self._band_and_margins(gain, zeros, poles)
         bands = {self.transparency: band}
         if both:
             for other in TRANSPARENCY_DEFINITIONS:
@@ -278,20 +273,16 @@ class Evaluator:
             bands,
         )
 
-    def _band_and_margins(
-        self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray, tests: IntervalTests
-    ) -> tuple[Band, Margins]:
+    def _band_and_margins(self, gain: np.ndarray, zeros: np.ndarray, poles: np.ndarray) -> tuple[Band, Margins]:
         """The band of the evaluator's definition and the margins, their roots refined together.
 
-        The band's exits and the crossovers are bracketed first; one root refinement then
-        evaluates the transparency and L once per iteration for all of them.
+        The band's exits and the crossovers are bracketed first (:func:`~compdesign.analysis.metrics.searches`);
+        one root refinement then evaluates the transparency and L once per iteration for all of them.
         """
         loop, nb = self.loop, gain.shape[0]
-        assert tests.band is not None  # the evaluation's tests include the band's
-        band = band_search(
-            self.factors, tests.band, gain, zeros, poles, 2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db
-        )
-        cross = crossing_search(self.factors, tests, gain, zeros, poles)
+        band_range = (2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db)
+        band, cross = searches(self.factors, gain, zeros, poles, band_range)
+        assert band is not None and cross is not None  # searched with both
         n_band = band.rows.size
         rows = np.concatenate([band.rows, cross.rows])
 

@@ -24,21 +24,24 @@ A transparency that is affine in C, a·C + b (the impedance definition,
 An interval whose bounds clear the ±3 dB corridor, |L| = 1 or ∠L = −180° holds
 no crossing. Only the others are evaluated on their dense points, and crossings
 found there are refined by root-finding on the exact response, so figures do not
-depend on the grid once its dense points resolve X.
+depend on the grid once its dense points resolve X. A batch of a few compensators is
+searched on every dense point instead (:func:`searches`): the same brackets, for less
+than the tests' fixed cost.
 
 Conventions (docs/references.md §1, MATLAB ``allmargin``):
 
 * L is closed with negative feedback;
 * at each gain crossover |L| = 1: PM = 180° + ∠L, wrapped to (−180°, 180°];
 * at each phase crossover ∠L = −180°: GM = −20·log10|L| [dB], signed, so that a
-  gain-reduction margin shows as negative;
+  gain-reduction margin shows as negative; where L passes through zero on the jω axis
+  (a hold's zero), ∠L jumps by π and no crossover is counted;
 * the summary is the smallest PM and the GM of smallest magnitude.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -59,9 +62,18 @@ REFINE_RTOL = 1e-13
 REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
 #: the offsets of the points of one bracket in a call of h: −p_1, +p_1, −p_2, +p_2, …, then x itself (0)
 _PROBE_OFFSETS = np.append(np.stack([-REFINE_PROBES, REFINE_PROBES], axis=1).ravel(), 0.0)
+#: a refined phase crossover is kept where |Im L| ≤ PHASE_ROOT_TOL·|L|: at the crossings of the
+#: negative real axis it is below 1e-10; a zero of L on the jω axis (the Padé hold's at √42/T,
+#: the exact hold's at multiples of 1/T) refines to a jump of ∠L by π, where it stays near the
+#: sine of ∠L beside the zero (0.02–0.97 seen)
+PHASE_ROOT_TOL = 1e-6
 #: the probes are evaluated while at most this many brackets are open: for a large batch a call's
 #: cost grows with its points, and plain Illinois steps are cheaper
 REFINE_PROBE_LIMIT = 64
+#: a batch with at most this many dense points in all (rows × points per row) is searched on every
+#: dense point instead of through the interval tests (:func:`searches`): for a few rows the tests' fixed
+#: cost, some hundred numpy calls, is more than computing C everywhere
+DENSE_SEARCH_POINTS = 4096
 #: intervals the band search examines per pass over its pending rows (at least one per row): a
 #: single compensator settles its band in one or two passes instead of one pass per interval
 BAND_SCAN_INTERVALS = 16
@@ -171,8 +183,7 @@ class LoopFactors:
         offset: np.ndarray | None = None,
     ) -> LoopFactors:
         t2, l2 = np.abs(transparency) ** 2, np.abs(loop) ** 2
-        flat = np.concatenate([loop[:, :, :-1].reshape(loop.shape[0], -1), loop[:, -1:, -1]], axis=1)
-        phase = np.unwrap(np.angle(flat), axis=1)
+        phase = np.unwrap(np.angle(_flat(loop)), axis=1)
         k, m1 = loop.shape[1], loop.shape[2]
         idx = np.arange(k)[:, None] * (m1 - 1) + np.arange(m1)[None, :]
         ph = phase[:, idx]  # (G, K, m+1)
@@ -204,6 +215,61 @@ class LoopFactors:
     def coarse_comp_omega(self) -> np.ndarray:
         """(G, K+1) Ω at the coarse points: each interval's left end, then the last right end [rad/s]."""
         return np.concatenate([self.comp_omega[:, :, 0], self.comp_omega[:, -1:, -1]], axis=1)
+
+    @cached_property
+    def dense(self) -> DensePoints:
+        """Every dense point once, in order (:class:`DensePoints`)."""
+        return DensePoints(
+            _flat(self.omega),
+            1j * _flat(self.comp_omega),
+            _flat(self.transparency),
+            _flat(self.loop),
+            None if self.offset is None else _flat(self.offset),
+        )
+
+
+@dataclass(frozen=True)
+class DensePoints:
+    """The dense points of an interval grid, each once: intervals share their ends.
+
+    Attributes (each (G, F), F = K·m + 1; point k·m + j is point j of interval k)
+    ----------
+    omega : dense points [rad/s]
+    s : complex, jΩ there [rad/s], where C is evaluated
+    transparency, loop : complex, G_transp/C (or a) and L/C there
+    offset : complex, b of a transparency a·C + b there, or None
+    """
+
+    omega: np.ndarray
+    s: np.ndarray
+    transparency: np.ndarray
+    loop: np.ndarray
+    offset: np.ndarray | None
+    _band_points: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def at(self, rows: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """ω [rad/s] at dense ``points`` of compensators ``rows``, each (N,); one plant's grid serves every row."""
+        return self.omega[0, points] if self.omega.shape[0] == 1 else self.omega[rows, points]
+
+    def band_points(self, factors: LoopFactors, omega_min: float, omega_cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """The points the band search examines, (G, F) bool, and the first of them, (G,) int; made once per band.
+
+        They are the points of the intervals :func:`_band_intervals` keeps, ends included.
+        """
+        key = (omega_min, omega_cap)
+        if key not in self._band_points:
+            in_range = _band_intervals(factors, omega_min, omega_cap)  # (G, K)
+            m = factors.omega.shape[2] - 1
+            checked = np.zeros(self.omega.shape, bool)
+            checked[:, :-1] = in_range.repeat(m, axis=1)
+            checked[:, m::m] |= in_range
+            self._band_points[key] = (checked, checked.argmax(axis=1))
+        return self._band_points[key]
+
+
+def _flat(x: np.ndarray) -> np.ndarray:
+    """(G, K, m+1) per interval → (G, K·m + 1), each interval's right end (the next one's left end) once."""
+    return np.concatenate([x[:, :, :-1].reshape(x.shape[0], -1), x[:, -1:, -1]], axis=1)
 
 
 def _extremes(x: np.ndarray) -> np.ndarray:
@@ -444,8 +510,7 @@ def interval_tests(
     candidate = None if band is None else np.empty((nb, n_int), bool)
     if band is not None:
         omega_min, omega_cap, band_db = band
-        start = factors.omega[:, :, 0]
-        in_range = (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
+        in_range = _band_intervals(factors, omega_min, omega_cap)
         lim_hi = 10 ** (band_db / 10)
         lim_lo = 1.0 / lim_hi
     pairs: list[tuple[np.ndarray, ...]] = []
@@ -470,6 +535,12 @@ def interval_tests(
     empty = np.zeros(0, int)
     rows_gain, k_gain, rows, k = (np.concatenate(x) for x in zip(*pairs)) if pairs else (empty,) * 4
     return IntervalTests(candidate, (rows_gain, k_gain), (rows, k))
+
+
+def _band_intervals(factors: LoopFactors, omega_min: float, omega_cap: float) -> np.ndarray:
+    """(G, K) bool: the intervals the band search examines, those that start in [ω_min, ω_cap) [rad/s]."""
+    start = factors.omega[:, :, 0]
+    return (start >= omega_min * (1 - 1e-12)) & (start < omega_cap * (1 - 1e-12))
 
 
 def _crossing_tests(
@@ -638,11 +709,10 @@ def transparency_band(
 ) -> Band:
     """±``band_db`` band of the transparency (the thesis's ±3 dB band, §II), either definition.
 
-    :func:`band_search`, then its exits refined on ``exact``, the transparency.
+    :func:`searches`, then its exits refined on ``exact``, the transparency.
     """
-    candidate = interval_tests(factors, gain, zeros, poles, (omega_min, omega_cap, band_db), crossings=False).band
-    assert candidate is not None  # tested with the band
-    search = band_search(factors, candidate, gain, zeros, poles, omega_min, omega_cap, band_db)
+    search = searches(factors, gain, zeros, poles, (omega_min, omega_cap, band_db), crossings=False)[0]
+    assert search is not None  # searched with the band
     r = search.rows
     return search.finish(refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets), dc)
 
@@ -869,7 +939,10 @@ class CrossingSearch:
             rows_p = np.concatenate([rows_p, at_nyq.nonzero()[0]])
             wp = np.concatenate([wp, np.full(int(at_nyq.sum()), nyquist)])
             l_phase = np.concatenate([l_phase, l_nyq[at_nyq] + 0j])
+        # a phase crossover is where L is real and negative; a bracket across a zero of L (the
+        # holds' zeros on the jω axis) refines to a jump of ∠L by π, where L is not real
         keep = l_phase.real < 0
+        keep &= np.abs(l_phase.imag) <= PHASE_ROOT_TOL * np.abs(l_phase)
         rows_p, wp, l_phase = rows_p[keep], wp[keep], l_phase[keep]
         gm = -20 * np.log10(np.abs(l_phase))
         crossings = Crossings(
@@ -894,12 +967,13 @@ def loop_margins(
 ) -> Margins:
     """All gain and phase crossovers of L with refined frequencies, and the worst margins.
 
-    :func:`crossing_search`, then its crossings refined on ``exact``, the loop L.
+    :func:`searches`, then its crossings refined on ``exact``, the loop L.
     ``nyquist`` [rad/s] marks a discrete loop whose grid stops just short of
     Nyquist: L(z = −1) is real, and a negative value is a phase crossover there
     (as MATLAB's ``allmargin`` reports it).
     """
-    search = crossing_search(factors, interval_tests(factors, gain, zeros, poles, None), gain, zeros, poles)
+    search = searches(factors, gain, zeros, poles, None)[1]
+    assert search is not None  # searched with the crossings
     r = search.rows
     omega = refine_roots(lambda sel, w: search.value(sel, exact(r[sel], w)), *search.brackets)
     return search.finish(gain.shape[0], omega, exact, nyquist)
@@ -933,6 +1007,90 @@ def crossing_search(
         phase = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
         brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
     return CrossingSearch(found, n_found, brackets)
+
+
+def searches(
+    factors: LoopFactors,
+    gain: np.ndarray,
+    zeros: np.ndarray,
+    poles: np.ndarray,
+    band: tuple[float, float, float] | None,
+    crossings: bool = True,
+) -> tuple[BandSearch | None, CrossingSearch | None]:
+    """The band's exits and every crossover of B compensators, bracketed: (band or None, crossings or None).
+
+    ``band`` = (ω_min [rad/s], ω_cap [rad/s], band_db), or ``None`` for no band. A batch of at most
+    ``DENSE_SEARCH_POINTS`` dense points in all is searched on every dense point
+    (:func:`dense_band_search`, :func:`dense_crossing_search`); a larger one through
+    :func:`interval_tests`, :func:`band_search` and :func:`crossing_search`. Both give the same
+    brackets: an interval whose bounds clear it holds no exit or crossing, so no sign change
+    between its dense points either.
+    """
+    n_int, m1 = factors.omega.shape[1:]
+    if gain.shape[0] * (n_int * (m1 - 1) + 1) <= DENSE_SEARCH_POINTS:
+        c = comp_mod.response(factors.dense.s, gain, zeros, poles)
+        return (
+            None if band is None else dense_band_search(factors, c, *band),
+            dense_crossing_search(factors, c) if crossings else None,
+        )
+    tests = interval_tests(factors, gain, zeros, poles, band, crossings)
+    band_out = None
+    if band is not None:
+        assert tests.band is not None  # tested with the band
+        band_out = band_search(factors, tests.band, gain, zeros, poles, *band)
+    return band_out, crossing_search(factors, tests, gain, zeros, poles) if crossings else None
+
+
+def dense_band_search(
+    factors: LoopFactors, c: np.ndarray, omega_min: float, omega_cap: float, band_db: float
+) -> BandSearch:
+    """:func:`band_search` on every dense point: C there (B, F) (:class:`DensePoints`).
+
+    The first dense point of the band's intervals (:func:`_band_intervals`) where the transparency
+    lies outside the corridor is the exit, bracketed with the point before it; the band is 0 when it
+    is the first one at ω_min, and capped at ``omega_cap`` when there is none.
+    """
+    dense, nb = factors.dense, c.shape[0]
+    g = c * dense.transparency
+    if dense.offset is not None:
+        g += dense.offset
+    lg = np.log(np.abs(g))
+    limit = band_db * np.log(10) / 20
+    checked, first = dense.band_points(factors, omega_min, omega_cap)
+    out = np.abs(lg) > limit
+    out &= checked
+    r = out.any(axis=1).nonzero()[0]
+    j = out[r].argmax(axis=1)
+    side = np.sign(lg[r, j])
+    band, exit_db, capped = np.full(nb, omega_cap), np.zeros(nb), np.ones(nb, bool)
+    capped[r] = False
+    exit_db[r] = side * band_db
+    # an exit on the first point can only be the band's start: band 0
+    edge = j == (first[0] if first.size == 1 else first[r])
+    if edge.any():
+        w_edge = dense.at(r[edge], j[edge])
+        band[r[edge]] = np.where(w_edge <= omega_min * (1 + 1e-12), 0.0, w_edge)
+        r, j, side = r[~edge], j[~edge], side[~edge]
+    brackets = (dense.at(r, j - 1), dense.at(r, j), side * lg[r, j - 1] - limit, side * lg[r, j] - limit)
+    return BandSearch(band, capped, exit_db, r, side, brackets, limit)
+
+
+def dense_crossing_search(factors: LoopFactors, c: np.ndarray) -> CrossingSearch:
+    """:func:`crossing_search` on every dense point: C there (B, F) (:class:`DensePoints`)."""
+    dense = factors.dense
+    lo = c * dense.loop
+    mag = np.abs(lo)
+    lg = np.log(mag)
+    q, j = _dense_brackets(lg)
+    brackets: tuple[np.ndarray, ...] = (dense.at(q, j), dense.at(q, j + 1), lg[q, j], lg[q, j + 1])
+    n_found = q.size
+    im = lo.imag / mag
+    qp, jp = _dense_brackets(im)
+    neg = np.minimum(lo.real[qp, jp], lo.real[qp, jp + 1]) < 0
+    qp, jp = qp[neg], jp[neg]
+    phase = (dense.at(qp, jp), dense.at(qp, jp + 1), im[qp, jp], im[qp, jp + 1])
+    brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
+    return CrossingSearch(_join(q, qp), n_found, brackets)
 
 
 def _nonzero_2d(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
