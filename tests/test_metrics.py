@@ -299,3 +299,31 @@ def test_a_zero_of_the_loop_on_the_axis_is_no_phase_crossover(loop, zero_hz):
     m = ev(gain, zeros, poles)
     phase_hz = m.crossings.freq_hz[m.crossings.kind == "phase"]
     assert phase_hz.size > 0 and not np.any(np.abs(phase_hz / zero_hz - 1) < 1e-6)
+
+
+def test_a_few_brackets_refine_in_python_floats_to_the_vectorised_bits(monkeypatch):
+    """:func:`metrics._refine_few` (at most ``REFINE_FEW`` brackets) takes the vectorised steps' values
+    to the bit: on curved functions where Illinois steps, probes and a root on a bracket's end all occur."""
+    rng = np.random.default_rng(5)
+    targets = 10 ** rng.uniform(-1, 3, 4)
+    lo, hi = targets * (1 - rng.uniform(0.001, 0.05, 4)), targets * (1 + rng.uniform(0.001, 0.05, 4))
+    hi[3] = targets[3]  # a root on the bracket's end: h(hi) = 0 ends it at once
+
+    def h(sel, w):
+        u = np.log(w / targets[sel])
+        return u + 40 * u**2 + 900 * u**3  # increasing: one root, at the target
+
+    idx = np.arange(4)
+    h_lo, h_hi = h(idx, lo), h(idx, hi)
+    assert h_hi[3] == 0
+    calls = []
+
+    def counting(sel, w):
+        calls.append(sel.size)
+        return h(sel, w)
+
+    few = refine_roots(counting, lo, hi, h_lo, h_hi)
+    assert len(calls) >= 3  # more than one step with probes
+    monkeypatch.setattr(metrics, "REFINE_FEW", 0)
+    assert np.array_equal(few, refine_roots(h, lo, hi, h_lo, h_hi))
+    np.testing.assert_allclose(few, targets, rtol=1e-12)

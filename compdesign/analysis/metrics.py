@@ -62,6 +62,9 @@ REFINE_RTOL = 1e-13
 REFINE_PROBES = np.array([4e-14, 1e-11, 1e-9, 1e-7, 1e-5])
 #: the offsets of the points of one bracket in a call of h: −p_1, +p_1, −p_2, +p_2, …, then x itself (0)
 _PROBE_OFFSETS = np.append(np.stack([-REFINE_PROBES, REFINE_PROBES], axis=1).ravel(), 0.0)
+#: at most this many brackets are refined in Python floats (:func:`_refine_few`): for a few roots a
+#: numpy call on arrays of a few elements costs more than the arithmetic it does
+REFINE_FEW = 4
 #: a refined phase crossover is kept where |Im L| ≤ PHASE_ROOT_TOL·|L|: at the crossings of the
 #: negative real axis it is below 1e-10; a zero of L on the jω axis (the Padé hold's at √42/T,
 #: the exact hold's at multiples of 1/T) refines to a jump of ∠L by π, where it stays near the
@@ -95,8 +98,11 @@ def refine_roots(
     other end. The bracket then shrinks to the probe's offset at once, where Illinois would need
     more calls: for a few roots a call costs about the same for one point or a dozen. ``h(sel, omega)`` evaluates the functions with indices ``sel``
     (K,), non-decreasing, at ``omega`` (K,) [rad/s]; each index's iterate x comes last among
-    its points. Returns (M,) [rad/s], the last iterate of each bracket.
+    its points. Returns (M,) [rad/s], the last iterate of each bracket. At most ``REFINE_FEW``
+    brackets go through :func:`_refine_few`, the same steps in Python floats.
     """
+    if lo.size <= REFINE_FEW:
+        return _refine_few(h, lo, hi, h_lo, h_hi)
     a, b = np.log(lo), np.log(hi)
     fa, fb = np.array(h_lo, float), np.array(h_hi, float)
     everyone = np.arange(a.size)
@@ -140,6 +146,51 @@ def refine_roots(
         else:
             a[active], fa[active], b[active], fb[active] = new_a, new_fa, x, fx
     return np.exp(b)
+
+
+def _refine_few(
+    h: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    h_lo: np.ndarray,
+    h_hi: np.ndarray,
+) -> np.ndarray:
+    """:func:`refine_roots` of a few brackets, its steps with probes done bracket by bracket in Python floats.
+
+    The same operations in the same order, so the same roots to the bit; only the calls of ``h`` and
+    the logarithms and exponentials are numpy's.
+    """
+    a, b = np.log(lo).tolist(), np.log(hi).tolist()
+    fa, fb = np.asarray(h_lo, float).tolist(), np.asarray(h_hi, float).tolist()
+    offsets = _PROBE_OFFSETS.tolist()
+    per_bracket = len(offsets)
+    for _ in range(REFINE_ITERATIONS):
+        active = [i for i in range(len(a)) if abs(b[i] - a[i]) > REFINE_RTOL * max(1.0, abs(b[i])) and fb[i] != 0]
+        if not active:
+            break
+        steps: list[float] = []
+        points: list[float] = []
+        for i in active:
+            left, right = min(a[i], b[i]), max(a[i], b[i])
+            x = min(max(b[i] - fb[i] * (b[i] - a[i]) / (fb[i] - fa[i]), left), right)
+            scale = max(1.0, abs(x))
+            steps.append(x)
+            points.extend([min(max(x + off * scale, left), right) for off in offsets])
+        sel = np.repeat(np.array(active), per_bracket)
+        values = np.asarray(h(sel, np.exp(np.array(points))), dtype=np.float64).tolist()
+        for n, (i, x) in enumerate(zip(active, steps)):
+            f = values[n * per_bracket : (n + 1) * per_bracket]
+            fx = f[-1]
+            # the tightest probe across which the sign changes, in the order of the offsets
+            j = next((k for k in range(per_bracket - 1) if f[k] * fx <= 0), None)
+            if j is not None and fx != 0:
+                a[i], fa[i] = points[n * per_bracket + j], f[j]
+            elif fx * fb[i] < 0:
+                a[i], fa[i] = b[i], fb[i]
+            else:
+                fa[i] = 0.5 * fa[i]
+            b[i], fb[i] = x, fx
+    return np.exp(np.array(b))
 
 
 # --------------------------------------------------------------------------- factors
