@@ -75,8 +75,9 @@ PHASE_ROOT_TOL = 1e-6
 REFINE_PROBE_LIMIT = 64
 #: a batch with at most this many dense points in all (rows × points per row) is searched on every
 #: dense point instead of through the interval tests (:func:`searches`): for a few rows the tests' fixed
-#: cost, some hundred numpy calls, is more than computing C everywhere
-DENSE_SEARCH_POINTS = 4096
+#: cost, some hundred numpy calls, is more than computing C everywhere (measured: faster up to 16 rows
+#: of the default grid's 661 points, slower from 24)
+DENSE_SEARCH_POINTS = 10_000
 #: intervals the band search examines per pass over its pending rows (at least one per row): a
 #: single compensator settles its band in one or two passes instead of one pass per interval
 BAND_SCAN_INTERVALS = 16
