@@ -12,8 +12,9 @@ the machine inflate it less than wall time; the load average is printed):
 * "one compensator": ``evaluate_batch`` of a single compensator on that loop, the
   in-process evaluation of one compensator: the transparency band with its exit
   refined, every gain and phase crossover refined to 1e-13 on the exact response,
-  and stability from the closed-loop eigenvalues, on the default interval grid whose
-  bounds certify every interval they clear. It is what design and sweeps call per
+  and stability from the closed-loop eigenvalues, on the default interval grid (a
+  batch this small is searched on every dense point, which brackets what the interval
+  bounds would, and is refined in Python floats). It is what design and sweeps call per
   candidate; the plant factors are built once per problem and loop, outside the timing;
 * "per loop in a batch": ``evaluate_batch`` of ``--batch`` perturbed compensators,
   divided by the batch size.

@@ -255,16 +255,27 @@ def _metrics_fields(m):
 
 
 @pytest.mark.parametrize(
-    ("axis", "arch", "loop"),
-    [("phi", "open", "continuous"), ("phi", "closed", "discrete"), ("x", "closed", "pade"), ("z", "open", "zoh")],
+    ("axis", "arch", "loop", "plants"),
+    [
+        ("phi", "open", "continuous", False),
+        ("phi", "closed", "discrete", False),
+        ("x", "closed", "pade", False),
+        ("z", "open", "zoh", False),
+        ("phi", "closed", "zoh", True),
+    ],
 )
-def test_the_dense_search_gives_the_interval_tests_figures(axis, arch, loop, rng, monkeypatch):
-    """A few compensators searched on every dense point and through the interval tests: the same band
-    brackets, and every figure and crossing the same to the bit (both definitions)."""
+def test_the_dense_search_gives_the_interval_tests_figures(axis, arch, loop, plants, rng, monkeypatch):
+    """A few compensators (or a few plants, one per row) searched on every dense point and through the
+    interval tests: the same band brackets, and every figure and crossing the same to the bit (both
+    definitions)."""
     from compdesign import load_problem
 
     prob = load_problem(axis)
-    ev = Evaluator.for_problem(prob, arch, loop)
+    if plants:
+        values = {"human.Ma": 3.25 * 2 ** rng.uniform(-1, 1, 3), "human.kf": 200 * 2 ** rng.uniform(-1, 1, 3)}
+        ev = Evaluator.for_values(prob, arch, loop, values)
+    else:
+        ev = Evaluator.for_problem(prob, arch, loop)
     batch = perturbed_batch(rng, prob.reference(arch), 3, 0.4)
     band = (2 * np.pi * prob.f_min_hz, ev.loop.nyquist, prob.band_db)
     got = {}
