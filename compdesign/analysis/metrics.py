@@ -51,6 +51,8 @@ from compdesign.model import compensator as comp_mod
 
 #: ``exact(rows (M,), omega (M,)) -> (M,) complex``: the response at arbitrary points
 Exact = Callable[[np.ndarray, np.ndarray], np.ndarray]
+#: ``h(sel (K,), omega (K,)) -> (K,) float``: functions ``sel`` of a root refinement at ``omega`` [rad/s]
+Functions = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 #: masks of at least this many elements take the flat way of :func:`_nonzero_2d`
 NONZERO_FLAT_SIZE = 1024
@@ -83,13 +85,7 @@ DENSE_SEARCH_POINTS = 10_000
 BAND_SCAN_INTERVALS = 16
 
 
-def refine_roots(
-    h: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    lo: np.ndarray,
-    hi: np.ndarray,
-    h_lo: np.ndarray,
-    h_hi: np.ndarray,
-) -> np.ndarray:
+def refine_roots(h: Functions, lo: np.ndarray, hi: np.ndarray, h_lo: np.ndarray, h_hi: np.ndarray) -> np.ndarray:
     """Roots of M scalar functions in brackets [lo, hi] with h(lo)·h(hi) ≤ 0, vectorised.
 
     Illinois (modified regula falsi) in log-frequency: superlinear, and it never
@@ -149,13 +145,7 @@ def refine_roots(
     return np.exp(b)
 
 
-def _refine_few(
-    h: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    lo: np.ndarray,
-    hi: np.ndarray,
-    h_lo: np.ndarray,
-    h_hi: np.ndarray,
-) -> np.ndarray:
+def _refine_few(h: Functions, lo: np.ndarray, hi: np.ndarray, h_lo: np.ndarray, h_hi: np.ndarray) -> np.ndarray:
     """:func:`refine_roots` of a few brackets, its steps with probes done bracket by bracket in Python floats.
 
     The same operations in the same order, so the same roots to the bit; only the calls of ``h`` and
