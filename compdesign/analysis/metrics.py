@@ -214,6 +214,8 @@ class LoopFactors:
     loop_phase: np.ndarray
     offset: np.ndarray | None = None
     offset_mag2: np.ndarray | None = None
+    #: (ω_min, ω_cap) → :meth:`dense_band_points`
+    _band_points: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def build(
@@ -258,6 +260,22 @@ class LoopFactors:
         """(G, K+1) Ω at the coarse points: each interval's left end, then the last right end [rad/s]."""
         return np.concatenate([self.comp_omega[:, :, 0], self.comp_omega[:, -1:, -1]], axis=1)
 
+    def dense_band_points(self, omega_min: float, omega_cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """The dense points the band search examines, (G, F) bool, and the first of them, (G,) int.
+
+        They are the points of the intervals :func:`_band_intervals` keeps, ends included; made once
+        per band.
+        """
+        key = (omega_min, omega_cap)
+        if key not in self._band_points:
+            in_range = _band_intervals(self, omega_min, omega_cap)  # (G, K)
+            m = self.omega.shape[2] - 1
+            checked = np.zeros(self.dense.omega.shape, bool)
+            checked[:, :-1] = in_range.repeat(m, axis=1)
+            checked[:, m::m] |= in_range
+            self._band_points[key] = (checked, checked.argmax(axis=1))
+        return self._band_points[key]
+
     @cached_property
     def dense(self) -> DensePoints:
         """Every dense point once, in order (:class:`DensePoints`)."""
@@ -287,26 +305,10 @@ class DensePoints:
     transparency: np.ndarray
     loop: np.ndarray
     offset: np.ndarray | None
-    _band_points: dict = field(default_factory=dict, compare=False, repr=False)
 
     def at(self, rows: np.ndarray, points: np.ndarray) -> np.ndarray:
         """ω [rad/s] at dense ``points`` of compensators ``rows``, each (N,); one plant's grid serves every row."""
         return self.omega[0, points] if self.omega.shape[0] == 1 else self.omega[rows, points]
-
-    def band_points(self, factors: LoopFactors, omega_min: float, omega_cap: float) -> tuple[np.ndarray, np.ndarray]:
-        """The points the band search examines, (G, F) bool, and the first of them, (G,) int; made once per band.
-
-        They are the points of the intervals :func:`_band_intervals` keeps, ends included.
-        """
-        key = (omega_min, omega_cap)
-        if key not in self._band_points:
-            in_range = _band_intervals(factors, omega_min, omega_cap)  # (G, K)
-            m = factors.omega.shape[2] - 1
-            checked = np.zeros(self.omega.shape, bool)
-            checked[:, :-1] = in_range.repeat(m, axis=1)
-            checked[:, m::m] |= in_range
-            self._band_points[key] = (checked, checked.argmax(axis=1))
-        return self._band_points[key]
 
 
 def _flat(x: np.ndarray) -> np.ndarray:
@@ -1098,7 +1100,7 @@ def dense_band_search(
         g += dense.offset
     lg = np.log(np.abs(g))
     limit = band_db * np.log(10) / 20
-    checked, first = dense.band_points(factors, omega_min, omega_cap)
+    checked, first = factors.dense_band_points(omega_min, omega_cap)
     out = np.abs(lg) > limit
     out &= checked
     r = out.any(axis=1).nonzero()[0]
