@@ -466,7 +466,7 @@ class HapticLoop:
         if self.constants.Be.any():
             ze = self.environment_response(omega, rows, x)
         else:  # Z_e = Ze: each product with it the same to the bit as with Ze + 0j, at a column per row
-            ze = self.constants.Ze[self._plant_rows(omega.shape[0], rows)][:, None]
+            ze = self._column(self.constants.Ze, omega.shape[0], rows)
         t0, l0 = combine(self.arch, pf, px, cm, ze)
         out: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
         for definition in definitions:

@@ -306,10 +306,6 @@ class DensePoints:
     loop: np.ndarray
     offset: np.ndarray | None
 
-    def at(self, rows: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """ω [rad/s] at dense ``points`` of compensators ``rows``, each (N,); one plant's grid serves every row."""
-        return self.omega[0, points] if self.omega.shape[0] == 1 else self.omega[rows, points]
-
 
 def _flat(x: np.ndarray) -> np.ndarray:
     """(G, K, m+1) per interval → (G, K·m + 1), each interval's right end (the next one's left end) once."""
@@ -796,16 +792,11 @@ def band_search(
         clear = settled & ~hit
         candidate[rows[clear], k[clear]] = False
         hit &= settled
-        r, j, w, lgh = rows[hit], out[hit].argmax(axis=1), omega[hit], lg[hit]
+        r, j = rows[hit], out[hit].argmax(axis=1)
         i = np.arange(r.size)
-        side = np.sign(lgh[i, j])
-        capped[r] = False
-        exit_db[r] = side * band_db
-        # a left end outside the corridor can only be the band's start: band 0
-        edge = j == 0
-        band[r[edge]] = np.where(w[edge, 0] <= omega_min * (1 + 1e-12), 0.0, w[edge, 0])
-        i, j, r, side = i[~edge], j[~edge], r[~edge], side[~edge]
-        brackets.append((r, side, w[i, j - 1], w[i, j], side * lgh[i, j - 1] - limit, side * lgh[i, j] - limit))
+        # a left end outside the corridor can only be the band's start
+        exits = _record_exits(band, capped, exit_db, r, i, j, j == 0, omega[hit], lg[hit], omega_min, band_db)
+        brackets.append(exits)
         pending[rows[hit]] = False
         if rows.size < nb:  # only the rows examined can have run out of candidates
             pending[rows] &= candidate[rows].any(axis=1)
@@ -819,6 +810,42 @@ def band_search(
             (np.concatenate(x) for x in zip(*brackets)) if brackets else (np.zeros(0, int),) + (empty,) * 5
         )
     return BandSearch(band, capped, exit_db, r, side, (a, b, ha, hb), limit)
+
+
+def _record_exits(
+    band: np.ndarray,
+    capped: np.ndarray,
+    exit_db: np.ndarray,
+    r: np.ndarray,
+    q: np.ndarray,
+    j: np.ndarray,
+    start: np.ndarray,
+    omega: np.ndarray,
+    lg: np.ndarray,
+    omega_min: float,
+    band_db: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``r`` (N,) leave the corridor at point ``j`` of row ``q`` of ``lg`` = ln|G| over ``omega`` [rad/s]
+    (each (·, P); one row of ``omega`` serves every row).
+
+    Records each exit's side in ``capped`` and ``exit_db`` (B,); an exit on the band's first point
+    (``start``) sets ``band`` (B,) to 0 (at ω_min) or to that point. Returns the brackets of the others:
+    (rows, side, ω_{j−1}, ω_j, and :meth:`BandSearch.value` there).
+    """
+    limit = band_db * np.log(10) / 20
+    side = np.sign(lg[q, j])
+    capped[r] = False
+    exit_db[r] = side * band_db
+    if start.any():
+        w_start = _at(omega, q[start], j[start])
+        band[r[start]] = np.where(w_start <= omega_min * (1 + 1e-12), 0.0, w_start)
+        r, q, j, side = r[~start], q[~start], j[~start], side[~start]
+    return r, side, _at(omega, q, j - 1), _at(omega, q, j), side * lg[q, j - 1] - limit, side * lg[q, j] - limit
+
+
+def _at(values: np.ndarray, q: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """``values`` (R, P) at rows ``q`` and points ``j``, each (N,); a single row (1, P) serves every row."""
+    return values[0, j] if values.shape[0] == 1 else values[q, j]
 
 
 def _first_candidates(candidate: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1035,22 +1062,32 @@ def crossing_search(
     n_gain = rows_gain.size
     # L on the dense points of both kinds of interval at once
     omega_all, lo_all = _gather(factors, _join(rows_gain, rows), _join(k_gain, k), gain, zeros, poles, "loop")
-    omega, lo = omega_all[:n_gain], lo_all[:n_gain]
-    lg = np.log(np.abs(lo))
-    q, j = _dense_brackets(lg)
+    lo = lo_all[:n_gain]
+    q, brackets = _sign_brackets(np.log(np.abs(lo)), omega_all[:n_gain])
     found = rows_gain[q]
-    brackets: tuple[np.ndarray, ...] = (omega[q, j], omega[q, j + 1], lg[q, j], lg[q, j + 1])
     n_found = found.size
     if rows.size:  # phase crossovers
-        omega, lo = omega_all[n_gain:], lo_all[n_gain:]
-        im = lo.imag / np.abs(lo)
-        q, j = _dense_brackets(im)
-        neg = np.minimum(lo.real[q, j], lo.real[q, j + 1]) < 0
-        q, j = q[neg], j[neg]
+        lo = lo_all[n_gain:]
+        q, phase = _sign_brackets(lo.imag / np.abs(lo), omega_all[n_gain:], lo)
         found = _join(found, rows[q])
-        phase = (omega[q, j], omega[q, j + 1], im[q, j], im[q, j + 1])
         brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
     return CrossingSearch(found, n_found, brackets)
+
+
+def _sign_brackets(
+    values: np.ndarray, omega: np.ndarray, loop: np.ndarray | None = None
+) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """Where ``values`` (R, P) changes sign between neighbouring points (:func:`_dense_brackets`) over
+    ``omega`` (R or 1, P) [rad/s]: the rows (N,) and the brackets (ω_j, ω_{j+1}, v_j, v_{j+1}).
+
+    With ``loop`` (R, P), L there, only the brackets where Re L < 0 at an end: ∠L crossing ±180°
+    rather than 0° (``values`` = Im L/|L|).
+    """
+    q, j = _dense_brackets(values)
+    if loop is not None:
+        neg = np.minimum(loop.real[q, j], loop.real[q, j + 1]) < 0
+        q, j = q[neg], j[neg]
+    return q, (_at(omega, q, j), _at(omega, q, j + 1), values[q, j], values[q, j + 1])
 
 
 def searches(
@@ -1105,18 +1142,12 @@ def dense_band_search(
     out &= checked
     r = out.any(axis=1).nonzero()[0]
     j = out[r].argmax(axis=1)
-    side = np.sign(lg[r, j])
     band, exit_db, capped = np.full(nb, omega_cap), np.zeros(nb), np.ones(nb, bool)
-    capped[r] = False
-    exit_db[r] = side * band_db
-    # an exit on the first point can only be the band's start: band 0
-    edge = j == (first[0] if first.size == 1 else first[r])
-    if edge.any():
-        w_edge = dense.at(r[edge], j[edge])
-        band[r[edge]] = np.where(w_edge <= omega_min * (1 + 1e-12), 0.0, w_edge)
-        r, j, side = r[~edge], j[~edge], side[~edge]
-    brackets = (dense.at(r, j - 1), dense.at(r, j), side * lg[r, j - 1] - limit, side * lg[r, j] - limit)
-    return BandSearch(band, capped, exit_db, r, side, brackets, limit)
+    start = j == (first[0] if first.size == 1 else first[r])
+    r, side, w_lo, w_hi, h_lo, h_hi = _record_exits(
+        band, capped, exit_db, r, r, j, start, dense.omega, lg, omega_min, band_db
+    )
+    return BandSearch(band, capped, exit_db, r, side, (w_lo, w_hi, h_lo, h_hi), limit)
 
 
 def dense_crossing_search(factors: LoopFactors, c: np.ndarray) -> CrossingSearch:
@@ -1124,17 +1155,9 @@ def dense_crossing_search(factors: LoopFactors, c: np.ndarray) -> CrossingSearch
     dense = factors.dense
     lo = c * dense.loop
     mag = np.abs(lo)
-    lg = np.log(mag)
-    q, j = _dense_brackets(lg)
-    brackets: tuple[np.ndarray, ...] = (dense.at(q, j), dense.at(q, j + 1), lg[q, j], lg[q, j + 1])
-    n_found = q.size
-    im = lo.imag / mag
-    qp, jp = _dense_brackets(im)
-    neg = np.minimum(lo.real[qp, jp], lo.real[qp, jp + 1]) < 0
-    qp, jp = qp[neg], jp[neg]
-    phase = (dense.at(qp, jp), dense.at(qp, jp + 1), im[qp, jp], im[qp, jp + 1])
-    brackets = tuple(_join(a, b) for a, b in zip(brackets, phase))
-    return CrossingSearch(_join(q, qp), n_found, brackets)
+    q, brackets = _sign_brackets(np.log(mag), dense.omega)
+    qp, phase = _sign_brackets(lo.imag / mag, dense.omega, lo)
+    return CrossingSearch(_join(q, qp), q.size, tuple(_join(a, b) for a, b in zip(brackets, phase)))
 
 
 def _nonzero_2d(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
