@@ -25,7 +25,10 @@ The figures of the batch are checked against the verification grid of ``evaluate
 each recomputed on that denser grid; both grids' evaluators are cached after the first call,
 so this is the time of a repeated call in one process).
 
-The table is Markdown; the README quotes it.
+Then it times a compensator whose phase bracket holds a zero of the hold on the jω axis, split
+there (the figures unchanged) against refined onto the jump, on the Padé and zoh loops.
+
+The tables are Markdown; the README quotes them.
 """
 
 from __future__ import annotations
@@ -82,6 +85,45 @@ def best_time(fn, repeat):
     return min(times)
 
 
+def hold_zeros(args, rng) -> None:
+    """Phase brackets across a hold's zero split there, against refining them onto the jump (the baseline).
+
+    The z axis's open reference brackets the Padé hold's zero (√42/T, 1031 Hz) and the exact hold's
+    (k/T); the baseline is the same evaluator with its ``axis_zeros`` emptied, timed interleaved. Both
+    must give the same figures and crossings (to 1e-12; the jump is dropped either way).
+    """
+    z_axis = load_problem("z")
+    comp = z_axis.reference("open")
+    g, z, p = comp.arrays()
+    gb = g * 10 ** rng.uniform(-0.2, 0.2, args.batch)
+    zb = z * 10 ** rng.uniform(-0.2, 0.2, (args.batch, z.shape[1]))
+    pb = p * 10 ** rng.uniform(-0.2, 0.2, (args.batch, p.shape[1]))
+    print()
+    print("Phase brackets across the hold's zeros (z axis, open): split there, against refined onto the jump")
+    print()
+    print("| loop | compensators | refined onto the jump (per call) | split | ratio | same figures |")
+    print("|---|---|---|---|---|---|")
+    for loop in ("pade", "zoh"):
+        split = Evaluator.for_problem(z_axis, "open", loop)
+        refined = Evaluator.for_problem(z_axis, "open", loop)
+        refined.axis_zeros = np.zeros(0)
+        for label, args_c in (("1 (reference)", (g, z, p)), (f"{args.batch} (perturbed)", (gb, zb, pb))):
+            n = 20 if label.startswith("1 ") else 1
+            t_split = t_refined = np.inf
+            for _ in range(args.repeat):
+                t_refined = min(t_refined, best_time(lambda: [refined(*args_c) for _ in range(n)], 1) / n)
+                t_split = min(t_split, best_time(lambda: [split(*args_c) for _ in range(n)], 1) / n)
+            a, b = split(*args_c), refined(*args_c)
+            same = a.crossings.row.size == b.crossings.row.size and all(
+                np.allclose(getattr(a, f), getattr(b, f), rtol=1e-12, equal_nan=True)
+                for f in ("band_hz", "gm_db", "gm_hz", "pm_deg", "pm_hz")
+            )
+            print(
+                f"| {loop} | {label} | {t_refined * 1e3:.3f} ms | {t_split * 1e3:.3f} ms |"
+                f" {t_split / t_refined:.2f} | {'yes' if same else 'NO'} |"
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=1000)
@@ -134,6 +176,7 @@ def main() -> None:
                 f" {t_batch * 1e6:.2f} µs | {t_ct / t_batch:.0f}× | band {dev_band:.0e}, GM {dev_gm:.0e} dB,"
                 f" PM {dev_pm:.0e}° {'ok' if ok else 'FAIL'} |"
             )
+    hold_zeros(args, rng)
     print()
     for arch in ("open", "closed"):
         comp = problem.reference(arch)

@@ -302,26 +302,6 @@ def series(first: StateSpaceBatch, second: StateSpaceBatch) -> StateSpaceBatch:
     return StateSpaceBatch(a, b, c, d, first.dt)
 
 
-def closed_loop_matrix(plant: StateSpaceBatch, controller: StateSpaceBatch) -> np.ndarray:
-    """State matrix of ``u = K(y)`` closed around a strictly proper plant ``y = P(u)``.
-
-    A_cl = [[A_p + B_p D_k C_p, B_p C_k], [B_k C_p, A_k]] (plant D = 0, so there is no
-    algebraic loop). Returns (B, n_p + n_k, n_p + n_k).
-    """
-    if plant.d.any():
-        raise ValueError("closed_loop_matrix needs a strictly proper plant")
-    ap, bp, cp = plant.a, plant.b, plant.c
-    ak, bk, ck, dk = controller.a, controller.b, controller.c, controller.d
-    batch = max(plant.batch, controller.batch)
-    npl, nk = plant.order, controller.order
-    out = np.zeros((batch, npl + nk, npl + nk))
-    out[:, :npl, :npl] = ap + bp @ dk @ cp
-    out[:, :npl, npl:] = bp @ ck
-    out[:, npl:, :npl] = bk @ cp
-    out[:, npl:, npl:] = ak
-    return out
-
-
 def is_stable(a_cl: np.ndarray, dt: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop stability from eigenvalues.
 

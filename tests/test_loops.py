@@ -56,9 +56,10 @@ def test_continuous_margins_agree_with_python_control(phi, rng, arch):
         for (f, g), (fo, go) in zip(our_phases, phases):
             assert f == pytest.approx(fo, rel=1e-5)
             assert g == pytest.approx(go, abs=1e-5)
-        # stability from eigenvalues agrees with the poles of feedback(L, 1)
+        # stability from eigenvalues agrees with the poles of feedback(L, 1): the spectral abscissa
         poles = ct.feedback(to_control(prob, arch, comp)["loop"], 1).poles()
         assert bool(ev.stable[0]) == bool(np.all(poles.real < 0))
+        assert ev.abscissa[0] == pytest.approx(np.max(poles.real), rel=1e-8, abs=1e-9)
 
 
 def discrete_oracle(prob, arch, comp, w):
@@ -76,6 +77,27 @@ def discrete_oracle(prob, arch, comp, w):
     cm = ct.sample_system(ct.tf([prob.Kp, prob.Ki], [1, 0]), T, "tustin")
     cmz = np.array([cm(zi) for zi in z]).reshape(-1)
     return cz * cmz * pf / (1 + cmz * pf), prob.Ze * cz * cmz * px / (1 + cmz * pf)
+
+
+@pytest.mark.parametrize("arch", ["open", "closed"])
+def test_discrete_stability_agrees_with_the_sampled_interconnection(phi, rng, arch):
+    """The spectral radius of the discrete loop against the poles of python-control's feedback of
+    L = Ze·C·X_m/F_m built from sample_system pieces and closed as state spaces."""
+    T = phi.T
+    for _ in range(10):
+        prob, comp = random_case(phi, rng)
+        sys = force_input_plant(PlantParameters.from_problems([prob]))
+        plant = ct.sample_system(ct.ss(sys.a[0], sys.b[0], sys.c[0], sys.d[0]), T, "zoh")
+        c = ct.sample_system(to_control(prob, arch, comp)["C"], T, "tustin")
+        if arch == "open":
+            to_position = plant[1, 0]
+        else:
+            cm = ct.sample_system(ct.ss([[0.0]], [[1.0]], [[prob.Ki]], [[prob.Kp]]), T, "tustin")
+            to_position = ct.feedback(plant * cm, ct.ss([], [], [], [[1.0, 0.0]], T), sign=-1)[1, 0]
+        radius = np.max(np.abs(ct.feedback(prob.Ze * c * to_position, 1).poles()))
+        ev = evaluate_batch(prob, arch, *comp.arrays(), loop="discrete")
+        assert ev.abscissa[0] == pytest.approx(radius, rel=1e-9)
+        assert bool(ev.stable[0]) == bool(radius < 1)
 
 
 @pytest.mark.parametrize("arch", ["open", "closed"])

@@ -312,6 +312,55 @@ def test_a_zero_of_the_loop_on_the_axis_is_no_phase_crossover(loop, zero_hz):
     assert phase_hz.size > 0 and not np.any(np.abs(phase_hz / zero_hz - 1) < 1e-6)
 
 
+@pytest.mark.parametrize("loop", ["pade", "zoh"])
+def test_a_bracket_across_a_hold_zero_is_split_not_refined(monkeypatch, loop):
+    """Split at the hold's zeros, the jump's bracket costs one call of the exact response instead of a
+    refinement that halves it call by call, and every figure and crossing is what refining it gave."""
+    from compdesign import load_problem
+
+    prob = load_problem("z")
+    ev = Evaluator.for_problem(prob, "open", loop)
+    gain, zeros, poles = prob.reference("open").arrays()
+    calls = []
+    responses = ev.loop.responses
+    monkeypatch.setattr(ev.loop, "responses", lambda *a, **k: calls.append(1) or responses(*a, **k))
+    split = ev(gain, zeros, poles)
+    n_split = len(calls)
+    monkeypatch.setattr(ev, "axis_zeros", np.zeros(0))
+    calls.clear()
+    refined = ev(gain, zeros, poles)
+    assert len(calls) > 3 * n_split  # 5 and 7 calls against 23 and 26
+    for a, b in zip(_metrics_fields(split), _metrics_fields(refined)):
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+        else:
+            assert np.array_equal(a, b)
+
+
+def test_splitting_at_an_axis_zero_keeps_a_crossover_on_each_side():
+    """L(ω) = (ω − ω0)·e^{jθ(ω)} with θ rising from 0 at c1 < ω0 to π at c2 > ω0: one bracket holds the
+    zero and a crossover on each side of it (L real and negative at c1 and c2), which the split finds;
+    with θ constant the bracket is the jump alone, and nothing is left of it."""
+    w0, c1, c2 = 100.0, 99.0, 101.5
+    lo, hi = np.array([98.0]), np.array([102.0])
+    rising, flat = (lambda w: np.pi * (w - c1) / (c2 - c1)), (lambda w: 0.5 + 0 * w)
+    for theta, roots in ((rising, [c1, c2]), (flat, [])):
+
+        def exact(rows, w, theta=theta):
+            return (w - w0) * np.exp(1j * theta(w))
+
+        def sine(sel, w, exact=exact):
+            v = exact(sel, w)
+            return v.imag / np.abs(v)
+
+        f_lo, f_hi = sine(None, lo), sine(None, hi)
+        assert f_lo * f_hi < 0 and exact(None, lo).real < 0  # a phase bracket as the search makes it
+        search = metrics.CrossingSearch(np.array([0]), 0, (lo, hi, f_lo, f_hi))
+        split = search.split_at_axis_zeros(np.array([w0]), exact)
+        assert split.rows.tolist() == [0] * len(roots)
+        np.testing.assert_allclose(refine_roots(sine, *split.brackets), roots, rtol=1e-12)
+
+
 def test_a_few_brackets_refine_in_python_floats_to_the_vectorised_bits(monkeypatch):
     """:func:`metrics._refine_few` (at most ``REFINE_FEW`` brackets) takes the vectorised steps' values
     to the bit: on curved functions where Illinois steps, probes and a root on a bracket's end all occur."""

@@ -51,7 +51,6 @@ from compdesign.errors import ProblemError
 from compdesign.lti import (
     FrequencyResponse,
     StateSpaceBatch,
-    closed_loop_matrix,
     delay_line,
     is_stable,
     series,
@@ -215,10 +214,13 @@ class LoopConstants:
     Kp: np.ndarray  #: PI proportional gain [N/N]
     Ki: np.ndarray  #: PI integral gain [N/(N·s)]
     Be: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: environment damping [N·s/m]; empty is 0
+    damped: bool = field(init=False, repr=False, compare=False)  #: whether any plant's Be is non-zero
 
     def __post_init__(self) -> None:
         be = np.asarray(self.Be, float)
-        object.__setattr__(self, "Be", np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be)
+        be = np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be
+        object.__setattr__(self, "Be", be)
+        object.__setattr__(self, "damped", bool(be.any()))
 
 
 class HapticLoop:
@@ -309,6 +311,19 @@ class HapticLoop:
     def batch(self) -> int:
         return self.params.batch
 
+    @property
+    def axis_zeros(self) -> np.ndarray:
+        """The hold's zeros on the jω axis within the continuous grid [rad/s], where ∠L jumps by π: (Z,).
+
+        ``zoh``: (1 − e^{−sT})/(sT) vanishes at ω = 2πk/T, k ≥ 1; ``pade``: 1 + (sT)²/42 at ω = √42/T
+        (:func:`pade_hold`). Other loops have none.
+        """
+        if self.kind == "zoh":
+            return 2 * np.pi * np.arange(1, int(CONTINUOUS_SPAN / 2) + 1) / self.T
+        if self.kind == "pade":
+            return np.array([np.sqrt(42.0) / self.T])
+        return np.zeros(0)
+
     def grid(
         self,
         f_lo_hz: float,
@@ -339,8 +354,8 @@ class HapticLoop:
     def force_loop_poles(self) -> np.ndarray:
         """Continuous poles of the PI force loop closed around G_m: (P, 5) [rad/s]."""
         c = self.constants
-        ctrl = _controller(self.continuous_plant.batch, self.arch, _no_sections(1), np.ones(1), c, None, pi_only=True)
-        return np.linalg.eigvals(closed_loop_matrix(self.continuous_plant, ctrl))
+        a_cl = closed_loop_state_matrix(self.continuous_plant, self.arch, _no_sections(1), np.ones(1), c, None, True)
+        return np.linalg.eigvals(a_cl)
 
     # ------------------------------------------------------------------ responses
     def _variable(self, omega: np.ndarray) -> np.ndarray:
@@ -463,7 +478,7 @@ class HapticLoop:
         x = self._variable(omega)
         pf, px = self.plant_response(omega, rows, x)
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
-        if self.constants.Be.any():
+        if self.constants.damped:
             ze = self.environment_response(omega, rows, x)
         else:  # Z_e = Ze: each product with it the same to the bit as with Ze + 0j, at a column per row
             ze = self._column(self.constants.Ze, omega.shape[0], rows)
@@ -594,8 +609,8 @@ class HapticLoop:
         else:
             sections = comp_mod.continuous_sections(zeros, poles)
         plant, c = self._closing()
-        ctrl = _controller(plant.batch, self.arch, sections, gain, c, self.T if self.is_discrete else None)
-        return is_stable(closed_loop_matrix(plant, ctrl), self.T if self.is_discrete else None)
+        dt = self.T if self.is_discrete else None
+        return is_stable(closed_loop_state_matrix(plant, self.arch, sections, gain, c, dt), dt)
 
     def _closing(self) -> tuple[StateSpaceBatch, LoopConstants]:
         """The plant the stability test closes and the constants its controller uses, built once per constants.
@@ -606,9 +621,11 @@ class HapticLoop:
         cached = self._closing_cache
         if cached is None or cached[0] is not self.constants:
             plant, c = self.command_plant, self.constants
-            if c.Be.any():
+            if c.damped:
                 plant = environment_plant(plant, c)
                 c = replace(c, Ze=np.ones_like(c.Ze))
+            if plant.d.any():  # closed_loop_state_matrix has no algebraic loop to solve
+                raise ValueError("the stability test needs a strictly proper plant")
             cached = self._closing_cache = (self.constants, plant, c)
         return cached[1], cached[2]
 
@@ -649,67 +666,67 @@ def _no_sections(batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return empty, empty, empty
 
 
-def _controller(
-    n_plant: int,
+def closed_loop_state_matrix(
+    plant: StateSpaceBatch,
     arch: str,
     sections: tuple[np.ndarray, np.ndarray, np.ndarray],
     gain: np.ndarray,
     c: LoopConstants,
     dt: float | None,
     pi_only: bool = False,
-) -> StateSpaceBatch:
-    """The digital side as one state space from y = [F_h, X_m] to u = F_m.
+) -> np.ndarray:
+    """State matrix of the digital side u = K(y) closed around the plant y = P(u): (B, n_p + n (+ 1), same).
 
-    ``sections`` = (α, β, δ), each (B, n): section i is x' = α x + u_i,
-    y_i = β x + δ u_i, fed in a chain from K·X_m. The outer loop is
-    F_d = −Z_e·C(X_m); for ``closed`` the PI loop gives F_m = C_m(F_d − F_h)
-    (eqs. 2-15, 2-18), with C_m continuous (x' = v, u = Ki x + Kp v) or Tustin
-    (x⁺ = x + v, u = Ki·T·x + (Kp + Ki·T/2)·v). ``pi_only`` drops the outer loop.
+    The plant is strictly proper, from the command u = F_m to y = [F_h, X_m]. ``sections`` = (α, β, δ),
+    each (B, n): section i is x' = α x + u_i, y_i = β x + δ u_i, fed in a chain from K·X_m, whose
+    output is r·x + d·X_m. The outer loop is F_d = −Z_e·C(X_m); for ``closed`` the PI loop gives
+    F_m = C_m(F_d − F_h) (eqs. 2-15, 2-18), with C_m continuous (x' = v, u = Ki x + Kp v) or Tustin
+    (x⁺ = x + v, u = Ki·T·x + (Kp + Ki·T/2)·v). ``pi_only`` drops the outer loop. The states are the
+    plant's, the chain's, then the PI integrator's; the blocks are written in place (no algebraic loop
+    since the plant has no feedthrough): A_cl = [[A_p + B_p D_k C_p, B_p C_k], [B_k C_p, A_k]].
     """
     alpha, beta, delta = sections
-    nb = max(alpha.shape[0], gain.shape[0], n_plant)
-    n = alpha.shape[1]
-    # chain from X_m: rows r (coefficients on chain states) and feedthrough d
-    a_c = np.zeros((nb, n, n))
-    b_c = np.empty((nb, n))
-    r = np.zeros((nb, n))
-    d = np.empty(nb)
+    nb = max(alpha.shape[0], gain.shape[0], plant.batch)
+    n_p, n = plant.order, alpha.shape[1]
+    closed = arch == "closed"
+    size = n_p + n + int(closed)
+    out = np.zeros((nb, size, size))
+    bp = plant.b[:, :, 0, None]  # (P, n_p, 1)
+    cf, cx = plant.c[:, FORCE, None, :], plant.c[:, POSITION, None, :]  # (P, 1, n_p)
+    ze = _per_row(c.Ze, nb)
+    # the chain from X_m: section i's state row, its input's X_m coefficient b_i = d, then r and d advance
+    r, d = np.zeros((nb, n)), np.empty(nb)
     d[:] = gain
+    outer = 0.0 if pi_only else 1.0
     for i in range(n):
-        a_c[:, i, :] = r
-        a_c[:, i, i] += alpha[:, i]
-        b_c[:, i] = d
+        row = out[:, n_p + i]
+        row[:, n_p : n_p + n] = r
+        row[:, n_p + i] += alpha[:, i]
+        row[:, :n_p] = (outer * d)[:, None] * cx[:, 0]
         r = r * delta[:, i : i + 1]
         r[:, i] += beta[:, i]
         d = d * delta[:, i]
-    ze = _per_row(c.Ze, nb)
-    if arch == "open":
-        b = np.zeros((nb, n, 2))
-        b[:, :, 1] = b_c
-        dd = np.zeros((nb, 1, 2))
-        dd[:, 0, 1] = -ze * d
-        return StateSpaceBatch(a_c, b, (-ze[:, None] * r)[:, None, :], dd, dt)
+    chain = out[:, :n_p, n_p : n_p + n]
+    if not closed:  # u = −Z_e·(r·x + d·X_m)
+        out[:, :n_p, :n_p] = plant.a + bp * (-ze * d)[:, None, None] * cx
+        chain[:] = bp * (-ze[:, None] * r)[:, None, :]
+        return out
     kp, ki = _per_row(c.Kp, nb), _per_row(c.Ki, nb)
     if dt is None:
         a_i, b_i, d_i = 0.0, ki, kp
     else:
         a_i, b_i, d_i = 1.0, ki * dt, kp + ki * dt / 2
-    outer = 0.0 if pi_only else 1.0
-    a = np.zeros((nb, n + 1, n + 1))
-    a[:, :n, :n] = a_c
-    a[:, n, :n] = outer * ze[:, None] * r
-    a[:, n, n] = a_i
-    b = np.zeros((nb, n + 1, 2))
-    b[:, :n, 1] = outer * b_c
-    b[:, n, 0] = 1.0
-    b[:, n, 1] = outer * ze * d
-    cc = np.empty((nb, 1, n + 1))
-    cc[:, 0, :n] = -outer * (d_i * ze)[:, None] * r
-    cc[:, 0, n] = -b_i
-    dd = np.empty((nb, 1, 2))
-    dd[:, 0, 0] = -d_i
-    dd[:, 0, 1] = -outer * d_i * ze * d
-    return StateSpaceBatch(a, b, cc, dd, dt)
+    # v = F_d − F_h = −Z_e·(r·x + d·X_m) − F_h; the integrator state x_i carries −∫v, u = −b_i·x_i + d_i·v
+    v_x = outer * ze * d  # X_m's coefficient in −v
+    y_v = cf + v_x[:, None, None] * cx  # −v = F_h + Z_e·(r·x + d·X_m): its plant part
+    out[:, :n_p, :n_p] = plant.a - bp * (d_i[:, None, None] * y_v)
+    chain[:] = bp * (-(d_i * outer * ze)[:, None] * r)[:, None, :]
+    out[:, :n_p, -1] = bp[:, :, 0] * -b_i[:, None]
+    pi_row = out[:, -1]  # x_i' = −v (continuous) or x_i⁺ = x_i − v (Tustin)
+    pi_row[:, :n_p] = y_v[:, 0]
+    pi_row[:, n_p : n_p + n] = (outer * ze)[:, None] * r
+    pi_row[:, -1] = a_i
+    return out
 
 
 def _per_row(x: np.ndarray, nb: int) -> np.ndarray:

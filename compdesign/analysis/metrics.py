@@ -34,7 +34,9 @@ Conventions (docs/references.md §1, MATLAB ``allmargin``):
 * at each gain crossover |L| = 1: PM = 180° + ∠L, wrapped to (−180°, 180°];
 * at each phase crossover ∠L = −180°: GM = −20·log10|L| [dB], signed, so that a
   gain-reduction margin shows as negative; where L passes through zero on the jω axis
-  (a hold's zero), ∠L jumps by π and no crossover is counted;
+  (a hold's zero), ∠L jumps by π and no crossover is counted: a bracket across a hold's
+  known zero is split there (:meth:`CrossingSearch.split_at_axis_zeros`), any other is
+  refined and dropped where L is not real (``PHASE_ROOT_TOL``);
 * the summary is the smallest PM and the GM of smallest magnitude.
 """
 
@@ -72,6 +74,10 @@ REFINE_FEW = 4
 #: the exact hold's at multiples of 1/T) refines to a jump of ∠L by π, where it stays near the
 #: sine of ∠L beside the zero (0.02–0.97 seen)
 PHASE_ROOT_TOL = 1e-6
+#: a phase bracket across a zero of L on the jω axis is split into the sides at ω0·(1 ∓ this)
+#: (:meth:`CrossingSearch.split_at_axis_zeros`): close enough that no crossover lies between, far
+#: enough that |L| there is well above the round-off of L near its zero
+AXIS_ZERO_OFFSET = 1e-9
 #: the probes are evaluated while at most this many brackets are open: for a large batch a call's
 #: cost grows with its points, and plain Illinois steps are cheaper
 REFINE_PROBE_LIMIT = 64
@@ -968,6 +974,41 @@ class CrossingSearch:
         """The function whose root is crossing ``sel`` (K,), from L (K,): ln|L| or Im L/|L|."""
         mag = np.abs(loop)
         return np.where(sel < self.n_gain, np.log(mag), loop.imag / mag)
+
+    def split_at_axis_zeros(self, zeros_rad_s: np.ndarray, exact: Exact) -> CrossingSearch:
+        """The search with every phase bracket that holds a zero of L on the jω axis split there.
+
+        Across such a zero (a hold's, ``zeros_rad_s`` (Z,) [rad/s]) ∠L jumps by π, so Im L/|L| changes
+        sign with no crossover: refined, the bracket would close onto the jump, about one halving per
+        call of the exact response, to be dropped in :meth:`finish`. Instead each side of the zero ω0
+        becomes a bracket where Im L/|L| changes sign between the outer end and ω0·(1 ∓
+        ``AXIS_ZERO_OFFSET``) with Re L < 0 at one of the two, the test of :func:`_sign_brackets`; L at
+        both comes from one call of ``exact``. Every other bracket is kept as it is, in its place.
+        """
+        n_g, (lo, hi, h_lo, h_hi) = self.n_gain, self.brackets
+        inside = (lo[n_g:, None] < zeros_rad_s) & (zeros_rad_s < hi[n_g:, None])
+        hit = n_g + np.flatnonzero(inside.any(axis=1))
+        if not hit.size:
+            return self
+        w0 = zeros_rad_s[inside[hit - n_g].argmax(axis=1)]
+        w_below, w_above = w0 * (1 - AXIS_ZERO_OFFSET), w0 * (1 + AXIS_ZERO_OFFSET)
+        loop = exact(np.tile(self.rows[hit], 4), np.concatenate([lo[hit], w_below, w_above, hi[hit]])).reshape(4, -1)
+        f_below, f_above = loop[1].imag / np.abs(loop[1]), loop[2].imag / np.abs(loop[2])
+        below = (h_lo[hit] * f_below < 0) & (np.minimum(loop[0].real, loop[1].real) < 0)
+        above = (f_above * h_hi[hit] < 0) & (np.minimum(loop[2].real, loop[3].real) < 0)
+        keep = np.ones(lo.size, bool)
+        keep[hit] = False
+        parent = np.concatenate([keep.nonzero()[0], hit[below], hit[above]])
+        parts = zip(
+            (lo, hi, h_lo, h_hi),
+            (lo[hit], w_below, h_lo[hit], f_below),
+            (w_above, hi[hit], f_above, h_hi[hit]),
+        )
+        order = np.argsort(parent, kind="stable")  # in the parent's place, the side below the zero first
+        brackets = tuple(
+            np.concatenate([whole[keep], side_b[below], side_a[above]])[order] for whole, side_b, side_a in parts
+        )
+        return CrossingSearch(self.rows[parent[order]], n_g, brackets)
 
     def finish(
         self,
