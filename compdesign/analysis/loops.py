@@ -214,13 +214,10 @@ class LoopConstants:
     Kp: np.ndarray  #: PI proportional gain [N/N]
     Ki: np.ndarray  #: PI integral gain [N/(N·s)]
     Be: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: environment damping [N·s/m]; empty is 0
-    damped: bool = field(init=False, repr=False, compare=False)  #: whether any plant's Be is non-zero
 
     def __post_init__(self) -> None:
         be = np.asarray(self.Be, float)
-        be = np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be
-        object.__setattr__(self, "Be", be)
-        object.__setattr__(self, "damped", bool(be.any()))
+        object.__setattr__(self, "Be", np.zeros_like(self.Ze, dtype=float) if be.size == 0 else be)
 
 
 class HapticLoop:
@@ -354,8 +351,10 @@ class HapticLoop:
     def force_loop_poles(self) -> np.ndarray:
         """Continuous poles of the PI force loop closed around G_m: (P, 5) [rad/s]."""
         c = self.constants
-        a_cl = closed_loop_state_matrix(self.continuous_plant, self.arch, _no_sections(1), np.ones(1), c, None, True)
-        return np.linalg.eigvals(a_cl)
+        plant, no_sections = self.continuous_plant, _no_sections(1)
+        return np.linalg.eigvals(
+            closed_loop_state_matrix(plant, self.arch, no_sections, np.ones(1), c, None, pi_only=True)
+        )
 
     # ------------------------------------------------------------------ responses
     def _variable(self, omega: np.ndarray) -> np.ndarray:
@@ -478,7 +477,7 @@ class HapticLoop:
         x = self._variable(omega)
         pf, px = self.plant_response(omega, rows, x)
         cm = self.force_controller_response(omega, rows, x) if self.arch == "closed" else None
-        if self.constants.damped:
+        if self.constants.Be.any():
             ze = self.environment_response(omega, rows, x)
         else:  # Z_e = Ze: each product with it the same to the bit as with Ze + 0j, at a column per row
             ze = self._column(self.constants.Ze, omega.shape[0], rows)
@@ -621,7 +620,7 @@ class HapticLoop:
         cached = self._closing_cache
         if cached is None or cached[0] is not self.constants:
             plant, c = self.command_plant, self.constants
-            if c.damped:
+            if c.Be.any():
                 plant = environment_plant(plant, c)
                 c = replace(c, Ze=np.ones_like(c.Ze))
             if plant.d.any():  # closed_loop_state_matrix has no algebraic loop to solve
