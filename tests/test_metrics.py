@@ -337,6 +337,32 @@ def test_a_bracket_across_a_hold_zero_is_split_not_refined(monkeypatch, loop):
             assert np.array_equal(a, b)
 
 
+@pytest.mark.parametrize("loop", ["pade", "zoh"])
+def test_the_split_on_a_batch_of_plants_gives_what_refining_onto_the_jump_gave(loop):
+    """Each bracket's row is its plant: L beside the zero comes from that row's plant (the delays turn
+    ∠L there by up to 30 rad from plant to plant)."""
+    from compdesign import load_problem
+
+    prob = load_problem("z")
+    values = {"actuator.delay_s": np.linspace(0.0005, 0.005, 12)}
+    split = Evaluator.for_values(prob, "closed", loop, values)
+    refined = Evaluator.for_values(prob, "closed", loop, values)
+    refined.axis_zeros = np.zeros(0)
+    calls = []
+    for ev in (split, refined):
+        responses = ev.loop.responses
+        ev.loop.responses = lambda *a, responses=responses, ev=ev, **k: calls.append(ev) or responses(*a, **k)
+    a, b = split.population(prob.reference("closed")), refined.population(prob.reference("closed"))
+    # a side kept by mistake would be refined onto the jump, as the unsplit brackets are
+    assert 3 * calls.count(split) < calls.count(refined)
+    assert a.crossings.row.size == b.crossings.row.size > 12
+    for x, y in zip(_metrics_fields(a), _metrics_fields(b)):
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(x, y, rtol=1e-12)
+        else:
+            assert np.array_equal(x, y)
+
+
 def test_splitting_at_an_axis_zero_keeps_a_crossover_on_each_side():
     """L(ω) = (ω − ω0)·e^{jθ(ω)} with θ rising from 0 at c1 < ω0 to π at c2 > ω0: one bracket holds the
     zero and a crossover on each side of it (L real and negative at c1 and c2), which the split finds;
