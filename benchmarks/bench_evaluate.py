@@ -89,7 +89,7 @@ def hold_zeros(args, rng) -> None:
     """Phase brackets across a hold's zero split there, against refining them onto the jump (the baseline).
 
     The z axis's open reference brackets the Padé hold's zero (√42/T, 1031 Hz) and the exact hold's
-    (k/T); the baseline is the same evaluator with its ``axis_zeros`` emptied, timed interleaved. Both
+    (k/T); the baseline is the same evaluator with its loop's ``axis_zeros`` emptied, timed interleaved. Both
     must give the same figures and crossings (to 1e-12; the jump is dropped either way).
     """
     z_axis = load_problem("z")
@@ -106,7 +106,7 @@ def hold_zeros(args, rng) -> None:
     for loop in ("pade", "zoh"):
         split = Evaluator.for_problem(z_axis, "open", loop)
         refined = Evaluator.for_problem(z_axis, "open", loop)
-        refined.axis_zeros = np.zeros(0)
+        refined.loop.axis_zeros = np.zeros(0)
         for label, args_c in (("1 (reference)", (g, z, p)), (f"{args.batch} (perturbed)", (gb, zb, pb))):
             n = 20 if label.startswith("1 ") else 1
             t_split = t_refined = np.inf

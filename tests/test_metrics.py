@@ -326,7 +326,7 @@ def test_a_bracket_across_a_hold_zero_is_split_not_refined(monkeypatch, loop):
     monkeypatch.setattr(ev.loop, "responses", lambda *a, **k: calls.append(1) or responses(*a, **k))
     split = ev(gain, zeros, poles)
     n_split = len(calls)
-    monkeypatch.setattr(ev, "axis_zeros", np.zeros(0))
+    monkeypatch.setattr(ev.loop, "axis_zeros", np.zeros(0))
     calls.clear()
     refined = ev(gain, zeros, poles)
     assert len(calls) > 3 * n_split  # 5 and 7 calls against 23 and 26
@@ -347,7 +347,7 @@ def test_the_split_on_a_batch_of_plants_gives_what_refining_onto_the_jump_gave(l
     values = {"actuator.delay_s": np.linspace(0.0005, 0.005, 12)}
     split = Evaluator.for_values(prob, "closed", loop, values)
     refined = Evaluator.for_values(prob, "closed", loop, values)
-    refined.axis_zeros = np.zeros(0)
+    refined.loop.axis_zeros = np.zeros(0)
     calls = []
     for ev in (split, refined):
         responses = ev.loop.responses

@@ -132,8 +132,6 @@ class Evaluator:
         self._factors: dict[str, tuple[LoopFactors, np.ndarray, np.ndarray | None]] = {}
         self.prepare((transparency, *also))
         self.factors, self.dc0, self.dc_offset = self._definition(transparency)
-        #: the hold's zeros on the jω axis [rad/s], where phase brackets are split (no crossover there)
-        self.axis_zeros = loop.axis_zeros
 
     def _definition(self, definition: str) -> tuple[LoopFactors, np.ndarray, np.ndarray | None]:
         """Interval factors of one transparency definition, and its DC factor and offset (P,)."""
@@ -286,8 +284,8 @@ class Evaluator:
         band_range = (2 * np.pi * self.f_min_hz, loop.nyquist, self.band_db)
         band, cross = searches(self.factors, gain, zeros, poles, band_range)
         assert band is not None and cross is not None  # searched with both
-        if self.axis_zeros.size:
-            cross = cross.split_at_axis_zeros(self.axis_zeros, loop.exact(gain, zeros, poles, 1))
+        if loop.axis_zeros.size:
+            cross = cross.split_at_axis_zeros(loop.axis_zeros, loop.exact(gain, zeros, poles, 1))
         n_band = band.rows.size
         rows = np.concatenate([band.rows, cross.rows])
 

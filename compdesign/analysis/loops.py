@@ -247,6 +247,14 @@ class HapticLoop:
         else:
             self.plant = zoh_discretize(self.continuous_plant, T)
         self._response = FrequencyResponse(self.plant)
+        #: the hold's zeros on the jω axis within the continuous grid [rad/s], where ∠L jumps by π and
+        #: phase brackets are split (:meth:`~compdesign.analysis.metrics.CrossingSearch.split_at_axis_zeros`):
+        #: ``zoh``: (1 − e^{−sT})/(sT) vanishes at ω = 2πk/T, k ≥ 1; ``pade``: 1 + (sT)²/42 at ω = √42/T
+        #: (:func:`pade_hold`); other loops have none. (Z,)
+        self.axis_zeros = {
+            "zoh": 2 * np.pi * np.arange(1, int(CONTINUOUS_SPAN / 2) + 1) / self.T,
+            "pade": np.array([np.sqrt(42.0) / self.T]),
+        }.get(kind, np.zeros(0))
         self._command_plant: StateSpaceBatch | None = None
         self._closing_cache: tuple[LoopConstants, StateSpaceBatch, LoopConstants] | None = None
 
@@ -307,19 +315,6 @@ class HapticLoop:
     @property
     def batch(self) -> int:
         return self.params.batch
-
-    @property
-    def axis_zeros(self) -> np.ndarray:
-        """The hold's zeros on the jω axis within the continuous grid [rad/s], where ∠L jumps by π: (Z,).
-
-        ``zoh``: (1 − e^{−sT})/(sT) vanishes at ω = 2πk/T, k ≥ 1; ``pade``: 1 + (sT)²/42 at ω = √42/T
-        (:func:`pade_hold`). Other loops have none.
-        """
-        if self.kind == "zoh":
-            return 2 * np.pi * np.arange(1, int(CONTINUOUS_SPAN / 2) + 1) / self.T
-        if self.kind == "pade":
-            return np.array([np.sqrt(42.0) / self.T])
-        return np.zeros(0)
 
     def grid(
         self,

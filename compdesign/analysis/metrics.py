@@ -980,10 +980,10 @@ class CrossingSearch:
 
         Across such a zero (a hold's, ``zeros_rad_s`` (Z,) [rad/s]) ∠L jumps by π, so Im L/|L| changes
         sign with no crossover: refined, the bracket would close onto the jump, about one halving per
-        call of the exact response, to be dropped in :meth:`finish`. Instead each side of the zero ω0
-        becomes a bracket where Im L/|L| changes sign between the outer end and ω0·(1 ∓
-        ``AXIS_ZERO_OFFSET``) with Re L < 0 at one of the two, the test of :func:`_sign_brackets`; L at
-        both comes from one call of ``exact``. Every other bracket is kept as it is, in its place.
+        call of the exact response, to be dropped in :meth:`finish`. Instead each side of the zero ω0,
+        from its outer end to ω0·(1 ∓ ``AXIS_ZERO_OFFSET``), is bracketed by :func:`_sign_brackets`, the
+        test of the search itself, on L from one call of ``exact``. Every other bracket is kept as it
+        is, in its place.
         """
         n_g, (lo, hi, h_lo, h_hi) = self.n_gain, self.brackets
         inside = (lo[n_g:, None] < zeros_rad_s) & (zeros_rad_s < hi[n_g:, None])
@@ -991,23 +991,24 @@ class CrossingSearch:
         if not hit.size:
             return self
         w0 = zeros_rad_s[inside[hit - n_g].argmax(axis=1)]
-        w_below, w_above = w0 * (1 - AXIS_ZERO_OFFSET), w0 * (1 + AXIS_ZERO_OFFSET)
-        loop = exact(np.tile(self.rows[hit], 4), np.concatenate([lo[hit], w_below, w_above, hi[hit]])).reshape(4, -1)
-        f_below, f_above = loop[1].imag / np.abs(loop[1]), loop[2].imag / np.abs(loop[2])
-        below = (h_lo[hit] * f_below < 0) & (np.minimum(loop[0].real, loop[1].real) < 0)
-        above = (f_above * h_hi[hit] < 0) & (np.minimum(loop[2].real, loop[3].real) < 0)
+        # the sides (2H, 2): below the zero [lo, ω0⁻], then above it [ω0⁺, hi]
+        omega = np.stack(
+            [
+                np.concatenate([lo[hit], w0 * (1 + AXIS_ZERO_OFFSET)]),
+                np.concatenate([w0 * (1 - AXIS_ZERO_OFFSET), hi[hit]]),
+            ],
+            axis=1,
+        )
+        loop = exact(np.tile(self.rows[hit], 4), omega.T.ravel()).reshape(2, -1).T
+        value = loop.imag / np.abs(loop)
+        ends = np.concatenate([h_lo[hit], h_hi[hit]])  # the outer ends keep the search's values
+        value[: hit.size, 0], value[hit.size :, 1] = ends[: hit.size], ends[hit.size :]
+        q, sides = _sign_brackets(value, omega, loop)
         keep = np.ones(lo.size, bool)
         keep[hit] = False
-        parent = np.concatenate([keep.nonzero()[0], hit[below], hit[above]])
-        parts = zip(
-            (lo, hi, h_lo, h_hi),
-            (lo[hit], w_below, h_lo[hit], f_below),
-            (w_above, hi[hit], f_above, h_hi[hit]),
-        )
+        parent = np.concatenate([keep.nonzero()[0], np.tile(hit, 2)[q]])
         order = np.argsort(parent, kind="stable")  # in the parent's place, the side below the zero first
-        brackets = tuple(
-            np.concatenate([whole[keep], side_b[below], side_a[above]])[order] for whole, side_b, side_a in parts
-        )
+        brackets = tuple(np.concatenate([whole[keep], side])[order] for whole, side in zip(self.brackets, sides))
         return CrossingSearch(self.rows[parent[order]], n_g, brackets)
 
     def finish(
